@@ -1,0 +1,146 @@
+"""The ``actaim2`` command line.
+
+Commands:
+    actaim2 doctor [--json]                  what this installation can do
+    actaim2 objects list [--json]            every procedural instance and its joints
+    actaim2 objects render CATEGORY INDEX --out DIR
+    actaim2 demo [--out DIR]                 the main job on the embedded default
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+
+def _quiet_sapien() -> None:
+    os.environ.setdefault("SAPIEN_LOG_LEVEL", "error")
+    try:
+        import sapien
+
+        sapien.set_log_level("error")
+    except Exception:  # pragma: no cover
+        pass
+
+
+def cmd_doctor(args) -> int:
+    from .doctor import report
+
+    rep = report()
+    if args.json:
+        print(json.dumps(rep, indent=2))
+    elif not args.quiet:
+        print("actaim2 doctor")
+        for k, v in rep["versions"].items():
+            print(f"  {k:14s} {v}")
+        dev = rep["render_device"]
+        print(f"  render device  {dev['name'] + ' (' + dev['kind'] + ')' if dev else 'NONE'}")
+        print(f"  sim backends   {rep['sim_backends']}")
+        for k, v in rep["weights"].items():
+            print(f"  weights {k:18s} {v or 'not found locally'}")
+    for p in rep["problems"]:
+        print(f"actaim2 doctor: {p}", file=sys.stderr)
+    return 0 if rep["ok"] else 1
+
+
+def _objects_table(categories=None) -> list[dict]:
+    from .envs.objects import list_procedural, procedural_object
+
+    rows = []
+    for cat, idx in list_procedural(categories):
+        asset = procedural_object(cat, idx)
+        rows.append({"category": cat, "index": idx, "name": asset.name,
+                     "joints": [{"name": j.name, "type": j.type, "lower": round(j.lower, 4),
+                                 "upper": round(j.upper, 4), "semantic": j.semantic} for j in asset.joints]})
+    return rows
+
+
+def cmd_objects_list(args) -> int:
+    rows = _objects_table(args.category)
+    if args.json:
+        print(json.dumps(rows, indent=2))
+    else:
+        for r in rows:
+            joints = ", ".join(f"{j['name']}({j['type']} {j['lower']:.2f}..{j['upper']:.2f})" for j in r["joints"])
+            print(f"{r['category']:18s} {r['index']:2d}  {joints}")
+    return 0
+
+
+def cmd_objects_render(args) -> int:
+    _quiet_sapien()
+    from .envs.render import render_object
+
+    res = render_object(f"{args.category}:{args.index}", args.out, width=args.width, height=args.height,
+                        hide_robot=args.hide_robot)
+    print(json.dumps(res, indent=2))
+    return 0
+
+
+def cmd_demo(args) -> int:
+    _quiet_sapien()
+    from tqdm import tqdm
+
+    from .envs.objects import CATEGORIES
+    from .envs.render import contact_sheet, render_object
+
+    out = Path(args.out) / "scenes"
+    objects = args.objects or [f"{c}:0" for c in CATEGORIES]
+    results = []
+    for obj in tqdm(objects, desc="rendering scenes", unit="scene"):
+        results.append(render_object(obj, out / obj.replace(":", "_"), width=args.width, height=args.height))
+    import numpy as np
+    from PIL import Image
+
+    rows = [[np.asarray(Image.open(p).convert("RGB")) for p in r["images"]] for r in results]
+    sheet = contact_sheet(rows, labels=[r["object"] for r in results],
+                          col_labels=[Path(p).stem.replace("_rgb", "") for p in results[0]["images"]])
+    path = Path(args.out) / "contact_sheet.png"
+    sheet.save(path)
+    print(json.dumps({"scenes": results, "contact_sheet": str(path)}, indent=2))
+    print(f"wrote {len(results)} scenes and {path}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="actaim2", description=__doc__.split("\n")[0])
+    sub = p.add_subparsers(dest="command", required=True)
+
+    d = sub.add_parser("doctor", help="versions, rendering device, simulation backends, local weights")
+    d.add_argument("--json", action="store_true")
+    d.add_argument("--quiet", action="store_true", help="print only problems")
+    d.set_defaults(func=cmd_doctor)
+
+    o = sub.add_parser("objects", help="procedural articulated objects")
+    osub = o.add_subparsers(dest="objects_command", required=True)
+    ol = osub.add_parser("list", help="list every procedural instance")
+    ol.add_argument("--json", action="store_true")
+    ol.add_argument("--category", action="append", help="only this category (repeatable)")
+    ol.set_defaults(func=cmd_objects_list)
+    orr = osub.add_parser("render", help="render the camera views of one instance")
+    orr.add_argument("category")
+    orr.add_argument("index", type=int)
+    orr.add_argument("--out", required=True)
+    orr.add_argument("--width", type=int, default=128)
+    orr.add_argument("--height", type=int, default=128)
+    orr.add_argument("--hide-robot", action="store_true")
+    orr.set_defaults(func=cmd_objects_render)
+
+    dm = sub.add_parser("demo", help="the main job on the embedded default")
+    dm.add_argument("--out", default="outputs")
+    dm.add_argument("--objects", nargs="*", help="object specs (default: instance 0 of each category)")
+    dm.add_argument("--width", type=int, default=128)
+    dm.add_argument("--height", type=int, default=128)
+    dm.set_defaults(func=cmd_demo)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,84 @@
+"""``actaim2 doctor``: what this installation can do."""
+
+from __future__ import annotations
+
+import importlib
+import importlib.metadata
+import platform
+import re
+from typing import Any
+
+PACKAGES = ["torch", "torchrl", "tensordict", "mani-skill", "sapien", "open3d", "numpy", "scikit-learn"]
+
+
+def _version(dist: str) -> str | None:
+    try:
+        return importlib.metadata.version(dist)
+    except importlib.metadata.PackageNotFoundError:
+        return None
+
+
+def render_device() -> tuple[dict | None, str | None]:
+    """The Vulkan device SAPIEN renders with: ``({"name", "kind"}, None)`` or ``(None, reason)``."""
+    try:
+        import sapien
+
+        sapien.render.RenderSystem()
+        summary = sapien.render.get_device_summary()
+    except Exception as e:  # SAPIEN raises RuntimeError when no device is found
+        return None, f"SAPIEN found no rendering device: {e}"
+    name = None
+    for block in summary.split("GPU:")[1:]:
+        first = block.strip().splitlines()[0].strip()
+        if re.search(r"Supported:\s*1", block):
+            name = first
+            break
+    if name is None:
+        return None, f"SAPIEN lists no supported rendering device:\n{summary}"
+    cpu = bool(re.search(r"llvmpipe|lavapipe|swiftshader", name, re.I))
+    return {"name": name, "kind": "cpu" if cpu else "gpu"}, None
+
+
+def sim_backends() -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    try:
+        import sapien
+
+        sapien.Scene()
+        out["physx_cpu"] = True
+    except Exception as e:
+        out["physx_cpu"] = f"unavailable: {e}"
+    try:
+        import torch
+
+        out["physx_cuda"] = bool(torch.cuda.is_available())
+    except Exception as e:  # pragma: no cover
+        out["physx_cuda"] = f"unavailable: {e}"
+    return out
+
+
+def report() -> dict[str, Any]:
+    """Everything ``actaim2 doctor --json`` prints."""
+    from .weights import available_weights
+
+    device, reason = render_device()
+    rep: dict[str, Any] = {
+        "python": platform.python_version(),
+        "versions": {p: _version(p) for p in PACKAGES},
+        "render_device": device,
+        "sim_backends": sim_backends(),
+        "weights": available_weights(),
+    }
+    try:
+        importlib.import_module("open3d")
+        rep["open3d_import"] = True
+    except Exception as e:
+        rep["open3d_import"] = f"failed: {e} (open3d needs the system library libusb-1.0-0)"
+    problems = []
+    if device is None:
+        problems.append(reason)
+    if rep["open3d_import"] is not True:
+        problems.append(rep["open3d_import"])
+    rep["ok"] = not problems
+    rep["problems"] = problems
+    return rep

@@ -1,0 +1,106 @@
+"""Every TensorDict key that actaim2 reads or writes, in one place.
+
+Modules, transforms and collectors import their keys from here instead of
+spelling strings, so that one schema holds across the package. Nested keys are
+tuples, as in torchrl.
+
+Observation layout (what a policy may read), for an env with batch size ``B``
+and ``V`` cameras of ``H x W`` pixels:
+
+=====================  ==========================  ========  =========================================
+key                    shape                       dtype     meaning
+=====================  ==========================  ========  =========================================
+``RGB``                ``[B, V, H, W, 3]``         uint8     colour images
+``DEPTH``              ``[B, V, H, W, 1]``         float32   depth along the optical axis, metres
+``SEGMENTATION``       ``[B, V, H, W, 1]``         int32     per-pixel actor / link id (optional)
+``INTRINSICS``         ``[B, V, 3, 3]``            float32   OpenCV pinhole intrinsics
+``EXTRINSICS``         ``[B, V, 3, 4]``            float32   world -> camera, OpenCV convention
+``CAM2WORLD``          ``[B, V, 4, 4]``            float32   camera -> world, OpenCV convention
+``AGENT_QPOS``         ``[B, dof]``                float32   robot joint positions (proprioception)
+``AGENT_QVEL``         ``[B, dof]``                float32   robot joint velocities
+``TCP_POSE``           ``[B, 7]``                  float32   tool-centre pose, xyz + wxyz quaternion
+``STATE``              ``[B, n]``                  float32   flat state for ``obs_mode="state"`` envs
+=====================  ==========================  ========  =========================================
+
+Validation-only entries live under the ``VALIDATION`` prefix. They carry the
+object's ground-truth joint values and limits so that tests and evaluation can
+score an outcome. No sampler, success filter or model may list a
+``VALIDATION`` key among its ``in_keys``; :func:`assert_no_validation_keys`
+checks that.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+NestedKey = str | tuple[str, ...]
+
+# --- observation --------------------------------------------------------------------------
+RGB = "rgb"
+DEPTH = "depth"
+SEGMENTATION = "segmentation"
+INTRINSICS = "intrinsics"
+EXTRINSICS = "extrinsics"
+CAM2WORLD = "cam2world"
+AGENT_QPOS = ("agent", "qpos")
+AGENT_QVEL = ("agent", "qvel")
+TCP_POSE = ("extra", "tcp_pose")
+STATE = "observation"
+
+#: The camera keys that an observation with images always carries.
+CAMERA_KEYS: tuple[str, ...] = (RGB, DEPTH, INTRINSICS, EXTRINSICS, CAM2WORLD)
+
+# --- robot-hidden captures (O_init / O_final of a trajectory) -------------------------------
+OBS_INIT = "obs_init"
+OBS_FINAL = "obs_final"
+
+# --- action / env bookkeeping (torchrl's names) ---------------------------------------------
+ACTION = "action"
+REWARD = "reward"
+DONE = "done"
+TERMINATED = "terminated"
+TRUNCATED = "truncated"
+SUCCESS = "success"
+
+# --- validation only: ground truth that no policy, sampler or filter may read --------------
+VALIDATION = "validation"
+GT_QPOS = (VALIDATION, "object_qpos")
+GT_QLIMITS = (VALIDATION, "object_qlimits")
+GT_DOF_MASK = (VALIDATION, "object_dof_mask")
+
+
+def _as_tuple(key: NestedKey) -> tuple[str, ...]:
+    return (key,) if isinstance(key, str) else tuple(key)
+
+
+def is_validation_key(key: NestedKey) -> bool:
+    """Return True when ``key`` lies under the validation-only prefix.
+
+    Examples:
+        >>> is_validation_key(("validation", "object_qpos"))
+        True
+        >>> is_validation_key("rgb")
+        False
+    """
+    return _as_tuple(key)[0] == VALIDATION
+
+
+def assert_no_validation_keys(in_keys: Iterable[NestedKey], *, owner: str = "module") -> None:
+    """Raise ``ValueError`` if any of ``in_keys`` is a validation-only key.
+
+    Samplers, filters and models call this on their ``in_keys`` so that ground
+    truth can never leak into what they compute.
+
+    Examples:
+        >>> assert_no_validation_keys(["rgb", ("agent", "qpos")])
+        >>> assert_no_validation_keys([("validation", "object_qpos")], owner="MySampler")
+        Traceback (most recent call last):
+        ...
+        ValueError: MySampler lists the validation-only key ('validation', 'object_qpos') among its in_keys; ground truth is for evaluation code only.
+    """
+    for key in in_keys:
+        if is_validation_key(key):
+            raise ValueError(
+                f"{owner} lists the validation-only key {_as_tuple(key)!r} among its in_keys; "
+                "ground truth is for evaluation code only."
+            )

@@ -1,0 +1,41 @@
+import json
+import subprocess
+import sys
+
+import pytest
+
+from actaim2.cli import main
+
+
+def test_objects_list_json(capsys):
+    assert main(["objects", "list", "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    cats = {}
+    for r in rows:
+        assert set(r) >= {"category", "index", "name", "joints"}
+        for j in r["joints"]:
+            assert set(j) >= {"name", "type", "lower", "upper"} and j["lower"] < j["upper"]
+        cats.setdefault(r["category"], []).append(r["index"])
+    assert len(cats) == 6 and all(len(v) >= 8 for v in cats.values())
+
+
+def test_doctor_json_reports_a_render_device():
+    out = subprocess.run([sys.executable, "-m", "actaim2.cli", "doctor", "--json"], capture_output=True, text=True)
+    rep = json.loads(out.stdout)
+    assert rep["render_device"] is not None, rep["problems"]
+    assert rep["render_device"]["kind"] in ("cpu", "gpu")
+    assert rep["versions"]["torchrl"] and rep["versions"]["mani-skill"]
+    assert rep["sim_backends"]["physx_cpu"] is True
+    assert out.returncode == 0
+
+
+@pytest.mark.slow
+def test_objects_render_writes_views_and_contact_sheet(tmp_path, capsys):
+    assert main(["objects", "render", "switch", "1", "--out", str(tmp_path), "--width", "64", "--height", "64"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert len(res["images"]) == 5
+    from PIL import Image
+
+    for p in res["images"]:
+        assert Image.open(p).size == (64, 64)
+    assert Image.open(res["contact_sheet"]).size[0] > 5 * 64
