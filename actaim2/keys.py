@@ -47,6 +47,12 @@ AGENT_QVEL = ("agent", "qvel")
 TCP_POSE = ("extra", "tcp_pose")
 STATE = "observation"
 
+# --- derived observations (actaim2.envs.transforms) -----------------------------------------
+POINTS = "points"               # [B, N, 3] float32, fused world-frame point cloud
+POINT_COLORS = "point_colors"   # [B, N, 3] float32 in [0, 1]
+POINT_MASK = "point_mask"       # [B, N] bool
+ORTHO_VIEWS = "ortho_views"     # [B, V, 10, S, S] float32, RVT-style virtual views
+
 #: The camera keys that an observation with images always carries.
 CAMERA_KEYS: tuple[str, ...] = (RGB, DEPTH, INTRINSICS, EXTRINSICS, CAM2WORLD)
 
@@ -66,6 +72,7 @@ SUCCESS = "success"
 VALIDATION = "validation"
 GT_QPOS = (VALIDATION, "object_qpos")
 GT_QLIMITS = (VALIDATION, "object_qlimits")
+GT_INITIAL_QPOS = (VALIDATION, "object_initial_qpos")
 GT_DOF_MASK = (VALIDATION, "object_dof_mask")
 
 

@@ -34,3 +34,8 @@ __all__ = [
 from .maniskill_env import ManiSkillEnv, stack_cameras  # noqa: E402
 
 __all__ += ["ManiSkillEnv", "stack_cameras"]
+
+from .geometry import OrthoViews, backproject_depth, fuse_point_cloud  # noqa: E402
+from .transforms import FusedPointCloud, OrthographicViews  # noqa: E402
+
+__all__ += ["FusedPointCloud", "OrthoViews", "OrthographicViews", "backproject_depth", "fuse_point_cloud"]

@@ -76,3 +76,21 @@ def render_object(obj: str, out_dir: str | os.PathLike, *, width: int = 128, hei
     return {"object": obj, "images": paths, "contact_sheet": str(sheet_path)}
 
 
+
+
+def ortho_views_image(views, *, names=None, scale: int = 2) -> Image.Image:
+    """One picture of RVT-style virtual views ``[V, C, S, S]``: RGB on top, depth below.
+
+    Depth is drawn bright where near; empty pixels are black.
+    """
+    import torch
+
+    v = views.detach().cpu() if isinstance(views, torch.Tensor) else torch.as_tensor(views)
+    occ = v[:, 9] > 0
+    rgb = [(v[i, :3].permute(1, 2, 0).clamp(0, 1).numpy() * 255).astype(np.uint8) for i in range(v.shape[0])]
+    depth = [np.repeat((np.where(occ[i].numpy(), 1.0 - v[i, 3].numpy(), 0.0) * 255).astype(np.uint8)[..., None], 3, -1)
+             for i in range(v.shape[0])]
+    if scale > 1:
+        rgb = [np.kron(x, np.ones((scale, scale, 1), np.uint8)) for x in rgb]
+        depth = [np.kron(x, np.ones((scale, scale, 1), np.uint8)) for x in depth]
+    return contact_sheet([rgb, depth], labels=["rgb", "depth"], col_labels=list(names) if names else None)

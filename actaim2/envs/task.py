@@ -281,6 +281,28 @@ class ActAIM2ArticulatedEnv(BaseEnv):
         frac = (gt["object_qpos"] - gt["object_initial_qpos"]).abs() / rng
         return torch.where(gt["object_dof_mask"], frac, torch.zeros_like(frac))
 
+    # --- workspace ----------------------------------------------------------------------
+    def workspace_bounds(self, margin: float = 0.1) -> torch.Tensor:
+        """``[2, 3]`` world box around the object over its whole range of motion, plus ``margin``.
+
+        Derived from the object's geometry (as a crop to the object would be), not
+        from its current joint values.
+        """
+        boxes = []
+        for asset, placement in zip(self.assets, self.placements, strict=True):
+            offset = np.asarray(placement.position)
+            for pick in ("lower", "middle", "upper"):
+                q = {j.name: getattr(j, pick) for j in asset.joints}
+                boxes.append(asset.bounds(q) + offset)
+        b = np.stack(boxes)
+        lo, hi = b[:, 0].min(0) - margin, b[:, 1].max(0) + margin
+        lo[2] = max(lo[2], -0.01)
+        return torch.tensor(np.stack([lo, hi]), dtype=torch.float32)
+
+    def object_segmentation_ids(self) -> list[int]:
+        """Segmentation ids of the object's links (to crop a point cloud to the object)."""
+        return sorted({int(i) for link in self.object.links for i in link.per_scene_id.reshape(-1).tolist()})
+
     # --- robot-hidden capture -----------------------------------------------------------
     def _robot_bodies(self):
         if self._robot_render_bodies is None:

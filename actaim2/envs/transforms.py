@@ -1,0 +1,162 @@
+"""torchrl transforms that turn multi-view RGB-D into a fused point cloud and RVT's orthographic views.
+
+Both work inside a :class:`~torchrl.envs.TransformedEnv` (``_call`` on steps,
+``_reset`` on resets, specs through ``transform_observation_spec``) and offline
+on stored TensorDicts or replay-buffer samples (``forward``). Their keys come
+from :mod:`actaim2.keys`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs.transforms import Transform
+
+from .. import keys
+from .geometry import VIEW_CHANNELS, VIEW_FRAMES, OrthoViews, fuse_point_cloud
+
+
+def _require(td: TensorDictBase, in_keys, owner: str):
+    missing = [k for k in in_keys if td.get(k, None) is None]
+    if missing:
+        raise KeyError(f"{owner} needs the keys {missing}, missing from a tensordict with keys "
+                       f"{sorted(map(str, td.keys(include_nested=True, leaves_only=True)))}")
+
+
+def _flat(td: TensorDictBase, key):
+    """Flatten the tensordict's batch dims of ``td[key]`` into one: returns (tensor, batch_shape)."""
+    x = td.get(key)
+    bs = td.batch_size
+    return x.reshape(-1, *x.shape[len(bs):]), bs
+
+
+class FusedPointCloud(Transform):
+    """Fuse every camera's RGB-D into one world-frame RGB point cloud of fixed size.
+
+    Back-projection goes through pixel centres; points are bounded to a
+    workspace box, optionally cropped to given segmentation ids, voxel-averaged
+    and sampled to ``num_points``.
+
+    Args:
+        num_points: points per cloud (default 16384).
+        bounds: ``[2, 3]`` workspace box (world, metres), or None.
+        voxel_size: voxel edge in metres (default 5 mm), or None.
+        keep_segmentation_ids: crop to these ids (needs a ``segmentation`` key).
+        seed: seed of the sampling generator (reproducible clouds).
+        in_keys: rgb, depth, intrinsics, cam2world (and segmentation when cropping).
+        out_keys: points, colours, mask.
+
+    Examples:
+        >>> from torchrl.envs import TransformedEnv
+        >>> from actaim2.envs import ManiSkillEnv
+        >>> env = TransformedEnv(ManiSkillEnv("ActAIM2-Articulated-v1", object="door:0"),
+        ...                      FusedPointCloud(num_points=4096))  # doctest: +SKIP
+        >>> env.reset()["points"].shape  # doctest: +SKIP
+        torch.Size([1, 4096, 3])
+    """
+
+    def __init__(self, *, num_points: int = 16384, bounds: torch.Tensor | None = None,
+                 voxel_size: float | None = 0.005, keep_segmentation_ids: Sequence[int] | None = None,
+                 seed: int | None = 0, in_keys=None, out_keys=None):
+        crop = keep_segmentation_ids is not None
+        if in_keys is None:
+            in_keys = [keys.RGB, keys.DEPTH, keys.INTRINSICS, keys.CAM2WORLD] + ([keys.SEGMENTATION] if crop else [])
+        if out_keys is None:
+            out_keys = [keys.POINTS, keys.POINT_COLORS, keys.POINT_MASK]
+        if len(in_keys) != (5 if crop else 4) or len(out_keys) != 3:
+            raise ValueError("FusedPointCloud takes in_keys (rgb, depth, intrinsics, cam2world[, segmentation]) "
+                             "and out_keys (points, colors, mask)")
+        super().__init__(in_keys=in_keys, out_keys=out_keys)
+        self.num_points = int(num_points)
+        self.register_buffer("bounds", None if bounds is None else torch.as_tensor(bounds, dtype=torch.float32))
+        self.voxel_size = voxel_size
+        self.keep_segmentation_ids = None if keep_segmentation_ids is None else list(keep_segmentation_ids)
+        self.seed = seed
+        self._generator = None
+
+    def _gen(self, device) -> torch.Generator | None:
+        if self.seed is None:
+            return None
+        if self._generator is None or self._generator.device != torch.device(device):
+            self._generator = torch.Generator(device=device).manual_seed(self.seed)
+        return self._generator
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        _require(next_tensordict, self.in_keys, type(self).__name__)
+        rgb, bs = _flat(next_tensordict, self.in_keys[0])
+        depth, _ = _flat(next_tensordict, self.in_keys[1])
+        intr, _ = _flat(next_tensordict, self.in_keys[2])
+        c2w, _ = _flat(next_tensordict, self.in_keys[3])
+        seg = _flat(next_tensordict, self.in_keys[4])[0] if self.keep_segmentation_ids is not None else None
+        pts, col, mask = fuse_point_cloud(rgb, depth, intr, c2w, num_points=self.num_points, bounds=self.bounds,
+                                          voxel_size=self.voxel_size, segmentation=seg,
+                                          keep_ids=self.keep_segmentation_ids, generator=self._gen(rgb.device))
+        for key, val in zip(self.out_keys, (pts, col, mask), strict=True):
+            next_tensordict.set(key, val.reshape(*bs, *val.shape[1:]))
+        return next_tensordict
+
+    forward = _call
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return self._call(tensordict_reset)
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        shape = observation_spec.shape
+        dev = observation_spec.device
+        n = self.num_points
+        observation_spec[self.out_keys[0]] = Unbounded(shape=(*shape, n, 3), dtype=torch.float32, device=dev)
+        observation_spec[self.out_keys[1]] = Bounded(0.0, 1.0, shape=(*shape, n, 3), dtype=torch.float32, device=dev)
+        observation_spec[self.out_keys[2]] = Categorical(2, shape=(*shape, n), dtype=torch.bool, device=dev)
+        return observation_spec
+
+
+class OrthographicViews(Transform):
+    """Render a point cloud into RVT-style orthographic virtual views.
+
+    Each view is ``S x S`` with channels :data:`~actaim2.envs.geometry.VIEW_CHANNELS`
+    (RGB, depth, the point's workspace coordinates, RVT's pixel-location channels, occupancy).
+
+    Args:
+        views: an :class:`~actaim2.envs.geometry.OrthoViews` (workspace cube,
+            image size, view names), or None to build one from ``bounds``.
+        bounds: ``[2, 3]`` workspace box used when ``views`` is None.
+        image_size: ``S`` when ``views`` is None (default 64).
+        view_names: default top, front, back, left, right.
+        in_keys: points, colours, mask; out_keys: the views ``[B, V, 10, S, S]``.
+    """
+
+    def __init__(self, views: OrthoViews | None = None, *, bounds: torch.Tensor | None = None,
+                 image_size: int = 64, view_names: Sequence[str] = tuple(VIEW_FRAMES), in_keys=None,
+                 out_keys=None):
+        if views is None:
+            if bounds is None:
+                raise ValueError("OrthographicViews needs either views= or bounds= (the workspace box)")
+            views = OrthoViews.from_bounds(torch.as_tensor(bounds), image_size=image_size, views=view_names)
+        in_keys = in_keys or [keys.POINTS, keys.POINT_COLORS, keys.POINT_MASK]
+        out_keys = out_keys or [keys.ORTHO_VIEWS]
+        super().__init__(in_keys=in_keys, out_keys=out_keys)
+        self.views = views
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        _require(next_tensordict, self.in_keys, type(self).__name__)
+        pts, bs = _flat(next_tensordict, self.in_keys[0])
+        col, _ = _flat(next_tensordict, self.in_keys[1])
+        mask, _ = _flat(next_tensordict, self.in_keys[2])
+        out = self.views.render(pts, col, mask)
+        next_tensordict.set(self.out_keys[0], out.reshape(*bs, *out.shape[1:]))
+        return next_tensordict
+
+    forward = _call
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return self._call(tensordict_reset)
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        V, S = len(self.views.views), self.views.image_size
+        observation_spec[self.out_keys[0]] = Unbounded(
+            shape=(*observation_spec.shape, V, len(VIEW_CHANNELS), S, S), dtype=torch.float32,
+            device=observation_spec.device)
+        return observation_spec
