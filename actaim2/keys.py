@@ -59,6 +59,11 @@ CAMERA_KEYS: tuple[str, ...] = (RGB, DEPTH, INTRINSICS, EXTRINSICS, CAM2WORLD)
 # --- robot-hidden captures (O_init / O_final of a trajectory) -------------------------------
 OBS_INIT = "obs_init"
 OBS_FINAL = "obs_final"
+OBS_KEYPOSES = "obs_keyposes"  # O_i at each key pose, camera keys with a stage dim [B, 4, V, ...]
+
+# --- key-pose primitive (actaim2.envs.primitive) ------------------------------------------
+PRIMITIVE = "primitive"  # ("primitive", k): valid, reachable, reached, pos_error, rot_error, steps, grasped
+STAGE = "stage"          # [B] int, the next key pose to execute (stepwise env)
 
 # --- action / env bookkeeping (torchrl's names) ---------------------------------------------
 ACTION = "action"
@@ -73,6 +78,8 @@ VALIDATION = "validation"
 GT_QPOS = (VALIDATION, "object_qpos")
 GT_QLIMITS = (VALIDATION, "object_qlimits")
 GT_INITIAL_QPOS = (VALIDATION, "object_initial_qpos")
+GT_QPOS_BEFORE = (VALIDATION, "object_qpos_before")  # at the start of a trajectory
+GT_DELTA = (VALIDATION, "object_delta")              # (after - before) / range, per joint
 GT_DOF_MASK = (VALIDATION, "object_dof_mask")
 
 

@@ -39,3 +39,9 @@ from .geometry import OrthoViews, backproject_depth, fuse_point_cloud  # noqa: E
 from .transforms import FusedPointCloud, OrthographicViews  # noqa: E402
 
 __all__ += ["FusedPointCloud", "OrthoViews", "OrthographicViews", "backproject_depth", "fuse_point_cloud"]
+
+from .keypose import STAGES, InvalidKeyPoseError, KeyPoses  # noqa: E402
+from .keypose_env import KeyPoseEnv  # noqa: E402
+from .primitive import KeyPosePrimitive, PrimitiveConfig  # noqa: E402
+
+__all__ += ["STAGES", "InvalidKeyPoseError", "KeyPoseEnv", "KeyPosePrimitive", "KeyPoses", "PrimitiveConfig"]

@@ -91,6 +91,16 @@ def _spec_for(value: torch.Tensor):
     return Unbounded(shape=value.shape, dtype=value.dtype, device=value.device)
 
 
+def spec_from_tensordict(td: TensorDictBase, *, exclude=()) -> Composite:
+    """A ``Composite`` spec that describes ``td`` (nested tensordicts keep their own batch size)."""
+    spec = Composite(shape=td.batch_size, device=td.device)
+    for key, value in td.items():
+        if key in exclude:
+            continue
+        spec[key] = spec_from_tensordict(value) if isinstance(value, TensorDictBase) else _spec_for(value)
+    return spec
+
+
 class ManiSkillEnv(EnvBase):
     """torchrl env over a ManiSkill3 env, CPU or GPU simulation, one or many parallel envs.
 
@@ -188,10 +198,7 @@ class ManiSkillEnv(EnvBase):
         return td
 
     def _make_specs(self, td: TensorDict) -> None:
-        obs_spec = Composite(shape=self.batch_size, device=self.device)
-        for key in td.keys(include_nested=True, leaves_only=True):
-            obs_spec[key] = _spec_for(td.get(key))
-        self.observation_spec = obs_spec
+        self.observation_spec = spec_from_tensordict(td)
         space = getattr(self.base_env, "single_action_space", self._env.action_space)
         if not isinstance(space, gym.spaces.Box):
             raise TypeError(f"{self.env_id}: only Box action spaces are supported, got {space}")

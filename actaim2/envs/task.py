@@ -28,7 +28,7 @@ HOME_QPOS = np.array([0.0, -1.0, 0.0, -2.7, 0.0, 1.7, math.pi / 4, 0.04, 0.04])
 
 #: Joint friction and viscous damping applied to every object joint, so that a
 #: half-open part stays where it is put but yields to the robot.
-JOINT_FRICTION = {"revolute": 0.3, "prismatic": 1.0}
+JOINT_FRICTION = {"revolute": 0.15, "prismatic": 0.15}
 JOINT_DAMPING = {"revolute": 1.0, "prismatic": 5.0}
 
 
@@ -42,14 +42,15 @@ class Placement:
     bounds: np.ndarray  # world bounds at the middle configuration, [2, 3]
 
 
-def place_object(asset: ArticulatedObjectAsset, *, standoff: float = 0.42, target_height: float = 0.5,
-                 max_lift: float = 0.45) -> Placement:
+def place_object(asset: ArticulatedObjectAsset, *, standoff: float = 0.42, target_height: float = 0.65,
+                 max_lift: float = 0.6) -> Placement:
     """Choose a world pose for ``asset`` in front of a Panda at the origin facing +x.
 
     The object (front towards -x) is put so that its closest point at the
     middle configuration is ``standoff`` metres ahead of the robot base, centred
     on ``y = 0``, and lifted on a plinth when its movable parts sit lower than
-    ``target_height`` (the Panda cannot reach low handles from the side).
+    ``target_height``: a Panda at the origin reaches a handle with a horizontal
+    approach only between about 0.5 and 0.9 m above its base.
     """
     mid = asset.middle_qpos()
     bounds = asset.bounds(mid)
@@ -320,16 +321,29 @@ class ActAIM2ArticulatedEnv(BaseEnv):
         for comp in self._robot_bodies():
             comp.visibility = 1.0 if visible else 0.0
 
-    def capture_sensors(self, *, hide_robot: bool = False) -> dict:
+    def capture_sensors(self, *, hide_robot: bool = False, segmentation: bool | None = None) -> dict:
         """Render every camera now and return ManiSkill's ``{"sensor_data", "sensor_param"}``.
 
-        With ``hide_robot=True`` the robot is invisible in the images (O_init /
-        O_final of a trajectory); its physics is untouched.
+        Works in any ``obs_mode`` (with ``"state"`` nothing is rendered on
+        ``step``, so images are paid for only where they are captured). With
+        ``hide_robot=True`` the robot is invisible in the images (O_init /
+        O_final of a trajectory); its physics is untouched. ``segmentation``
+        defaults to what ``obs_mode`` asks for.
         """
+        from mani_skill.sensors.camera import Camera
+
+        if segmentation is None:
+            visual = getattr(self.obs_mode_struct, "visual", None)
+            segmentation = bool(getattr(visual, "segmentation", False))
         if hide_robot:
             self.set_robot_visible(False)
         try:
-            data = self._get_obs_sensor_data()
+            self.scene.update_render(update_sensors=True, update_human_render_cameras=False)
+            self.capture_sensor_data()
+            data = {name: sensor.get_obs(rgb=True, depth=True, position=False, segmentation=segmentation)
+                    for name, sensor in self.scene.sensors.items() if isinstance(sensor, Camera)}
+            if self.backend.render_device.is_cuda():
+                torch.cuda.synchronize()
         finally:
             if hide_robot:
                 self.set_robot_visible(True)

@@ -33,7 +33,7 @@ import numpy as np
 from .urdf import URDF, Link
 
 #: Bump when the generators change, so cached instances are rebuilt.
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2
 
 #: The six categories, with the PartNet-Mobility ``model_cat`` name of each.
 CATEGORIES: dict[str, str] = {
@@ -147,7 +147,7 @@ def _add_drawer(doc: URDF, design: Design, rng, *, parent: str, idx: int, front_
               axis=(-1, 0, 0), lower=0.0, upper=travel)
     design.semantics.append((name, "slider", "drawer"))
     design.handles.append({"link": name, "joint": f"joint_{name}", "grasp": list(grasp),
-                           "approach": [1.0, 0.0, 0.0], "kind": handle_kind})
+                           "approach": [1.0, 0.0, 0.0], "kind": handle_kind, "bar_axis": [0.0, 1.0, 0.0]})
 
 
 def _add_hinged_door(doc: URDF, design: Design, rng, *, parent: str, idx: int, front_x: float,
@@ -169,7 +169,7 @@ def _add_hinged_door(doc: URDF, design: Design, rng, *, parent: str, idx: int, f
               axis=(0, 0, axis_z), lower=0.0, upper=round(max_angle, 4))
     design.semantics.append((name, "hinge", semantic))
     design.handles.append({"link": name, "joint": f"joint_{name}", "grasp": list(grasp),
-                           "approach": [1.0, 0.0, 0.0], "kind": handle_kind})
+                           "approach": [1.0, 0.0, 0.0], "kind": handle_kind, "bar_axis": [0.0, 0.0, 1.0]})
 
 
 # --- categories ---------------------------------------------------------------------------
