@@ -2,6 +2,9 @@
 
 Commands:
     actaim2 doctor [--json]                  what this installation can do
+    actaim2 train mode-selector --dataset DIR --out CKPT
+    actaim2 evaluate mode-selector --dataset DIR --checkpoint CKPT [--json]
+    actaim2 dataset synthetic-modes --out DIR
     actaim2 objects list [--json]            every procedural instance and its joints
     actaim2 objects render CATEGORY INDEX --out DIR
     actaim2 demo [--out DIR]                 the main job on the embedded default
@@ -104,6 +107,67 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def _load_dataset(path):
+    from tensordict import TensorDict
+
+    from . import keys
+
+    if not Path(path).exists():
+        raise SystemExit(f"actaim2: dataset {path} does not exist")
+    td = TensorDict.load_memmap(path)
+    missing = [k for k in (keys.OBS_FEATURES, keys.TASK_EMBEDDING) if td.get(k, None) is None]
+    if missing:
+        raise SystemExit(f"actaim2: dataset {path} has no {missing} (a TensorDict memmap with per-view "
+                         f"'{keys.OBS_FEATURES}' and '{keys.TASK_EMBEDDING}' is expected)")
+    return td
+
+
+def cmd_train_mode_selector(args) -> int:
+    from .modules.mode_selector import ModeSelectorConfig, train_mode_selector
+    from .training import TrainConfig
+
+    data = _load_dataset(args.dataset)
+    V, Do = data.get("obs_features").shape[-2:]
+    cfg = ModeSelectorConfig(num_views=V, obs_dim=Do, embedding_dim=data.get("task_embedding").shape[-1],
+                             num_clusters=args.clusters)
+    _, history = train_mode_selector(data, config=cfg, checkpoint=args.out, log_dir=args.log_dir,
+                                     train=TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr,
+                                                       device=args.device, seed=args.seed))
+    print(json.dumps({"checkpoint": args.out, "final": history[-1] if history else None}))
+    return 0
+
+
+def cmd_evaluate_mode_selector(args) -> int:
+    import torch
+
+    from . import keys
+    from .evaluation import tsne_figure
+    from .modules.mode_selector import evaluate_mode_selector, load_mode_selector
+
+    data = _load_dataset(args.dataset)
+    model = load_mode_selector(args.checkpoint)
+    res = evaluate_mode_selector(model, data)
+    n = min(args.figure_samples, data.shape[0])
+    sub = data[:n]
+    gen = model.generate_all(sub.get(keys.OBS_FEATURES)[: max(1, n // model.config.num_clusters)]).detach()
+    K = model.config.num_clusters
+    fig = args.figure or str(Path(args.checkpoint).with_suffix("")) + "_tsne.png"
+    res["figure"] = tsne_figure(sub.get(keys.TASK_EMBEDDING), gen.flatten(0, 1),
+                                real_modes=sub.get((keys.VALIDATION, "mode"), None), real_clusters=model.assign(sub),
+                                generated_clusters=torch.arange(K).repeat(gen.shape[0]), path=fig)
+    print(json.dumps(res, indent=None if args.json else 2))
+    return 0
+
+
+def cmd_dataset_synthetic_modes(args) -> int:
+    from .modules.mode_selector import synthetic_modes
+
+    td = synthetic_modes(args.n, num_modes=args.modes, num_views=args.views, seed=args.seed)
+    td.memmap(args.out)
+    print(json.dumps({"out": args.out, "n": args.n, "modes": args.modes}))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="actaim2", description=__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -127,6 +191,40 @@ def build_parser() -> argparse.ArgumentParser:
     orr.add_argument("--height", type=int, default=128)
     orr.add_argument("--hide-robot", action="store_true")
     orr.set_defaults(func=cmd_objects_render)
+
+    tr = sub.add_parser("train", help="train a model")
+    trs = tr.add_subparsers(dest="train_command", required=True)
+    tm = trs.add_parser("mode-selector", help="the conditional GMVAE mode selector")
+    tm.add_argument("--dataset", required=True, help="TensorDict memmap with obs_features and task_embedding")
+    tm.add_argument("--out", required=True, help="checkpoint path (resumed from if it exists)")
+    tm.add_argument("--clusters", type=int, default=8)
+    tm.add_argument("--steps", type=int, default=3000)
+    tm.add_argument("--batch-size", type=int, default=128)
+    tm.add_argument("--lr", type=float, default=1e-3)
+    tm.add_argument("--device", default="auto")
+    tm.add_argument("--seed", type=int, default=0)
+    tm.add_argument("--log-dir", default=None, help="CSV logs (torchrl CSVLogger)")
+    tm.set_defaults(func=cmd_train_mode_selector)
+
+    ev = sub.add_parser("evaluate", help="evaluate a model")
+    evs = ev.add_subparsers(dest="evaluate_command", required=True)
+    em = evs.add_parser("mode-selector", help="reconstruction error, NMI / ARI, t-SNE figure")
+    em.add_argument("--dataset", required=True)
+    em.add_argument("--checkpoint", required=True)
+    em.add_argument("--json", action="store_true")
+    em.add_argument("--figure", default=None, help="PNG path (default: next to the checkpoint)")
+    em.add_argument("--figure-samples", type=int, default=800)
+    em.set_defaults(func=cmd_evaluate_mode_selector)
+
+    ds = sub.add_parser("dataset", help="datasets")
+    dss = ds.add_subparsers(dest="dataset_command", required=True)
+    sm = dss.add_parser("synthetic-modes", help="write a synthetic conditional mixture (for trying the mode selector)")
+    sm.add_argument("--out", required=True)
+    sm.add_argument("--n", type=int, default=2000)
+    sm.add_argument("--modes", type=int, default=3)
+    sm.add_argument("--views", type=int, default=5)
+    sm.add_argument("--seed", type=int, default=0)
+    sm.set_defaults(func=cmd_dataset_synthetic_modes)
 
     dm = sub.add_parser("demo", help="the main job on the embedded default")
     dm.add_argument("--out", default="outputs")

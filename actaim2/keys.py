@@ -65,6 +65,13 @@ OBS_KEYPOSES = "obs_keyposes"  # O_i at each key pose, camera keys with a stage 
 PRIMITIVE = "primitive"  # ("primitive", k): valid, reachable, reached, pos_error, rot_error, steps, grasped
 STAGE = "stage"          # [B] int, the next key pose to execute (stepwise env)
 
+# --- models (actaim2.modules) ---------------------------------------------------------------
+OBS_FEATURES = "obs_features"              # [B, V, D_o] frozen-encoder features of O_init, per view
+TASK_EMBEDDING = "task_embedding"          # [B, V, D_e] z = E(O_init) - E(O_final), per view
+GENERATED_EMBEDDING = "generated_embedding"  # [B, V, D_e] the mode selector's decoded embedding
+CLUSTER = "cluster"                        # [B] long, the chosen / assigned cluster
+MODE_SELECTOR = "mode_selector"            # (MODE_SELECTOR, k): latents and q(c | x, y, O) of the CGMVAE
+
 # --- action / env bookkeeping (torchrl's names) ---------------------------------------------
 ACTION = "action"
 REWARD = "reward"

@@ -1,0 +1,5 @@
+"""Evaluation: metrics and figures."""
+
+from .figures import tsne_figure
+
+__all__ = ["tsne_figure"]

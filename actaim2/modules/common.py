@@ -1,0 +1,36 @@
+"""Small building blocks shared by the networks."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+
+def positive_scale(raw: torch.Tensor, *, minimum: float = 1e-3) -> torch.Tensor:
+    """A strictly positive scale from an unconstrained network output."""
+    return F.softplus(raw) + minimum
+
+
+class ResidualBlock(nn.Module):
+    def __init__(self, dim: int):
+        super().__init__()
+        self.norm = nn.LayerNorm(dim)
+        self.fc1 = nn.Linear(dim, dim)
+        self.fc2 = nn.Linear(dim, dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.fc2(F.gelu(self.fc1(self.norm(x))))
+
+
+class ResidualMLP(nn.Module):
+    """``in_dim -> hidden -> (depth residual blocks) -> out_dim``."""
+
+    def __init__(self, in_dim: int, out_dim: int, hidden: int = 128, depth: int = 2):
+        super().__init__()
+        self.inp = nn.Linear(in_dim, hidden)
+        self.blocks = nn.Sequential(*[ResidualBlock(hidden) for _ in range(depth)])
+        self.out = nn.Sequential(nn.LayerNorm(hidden), nn.Linear(hidden, out_dim))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.out(self.blocks(self.inp(x)))

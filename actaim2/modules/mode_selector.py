@@ -1,0 +1,428 @@
+"""The mode selector of ActAIM2: a conditional Gaussian-mixture VAE (the paper's section 7.3.1).
+
+Generative model, for an observation ``O`` (per-view features ``f`` from a
+frozen image encoder, ``[V, D_o]``) and a task embedding ``eps`` (``[V, D_e]``)::
+
+    c ~ Multi(pi)                      cluster (K = 8 by default, pi uniform)
+    y ~ N(0, I)                        global latent [D_y]
+    x | y, c, O ~ N(mu_c(y, O), sigma_c(y, O)^2)      per-view latent [V, D_x]
+    eps | x, O ~ N(g(x, O), sigma_eps^2)               g: multi-view transformer decoder
+
+Inference: ``q(x | eps, O)`` and ``q(y | eps, O)`` are residual MLPs (Gaussian);
+``q(c | x, y, O)`` follows from Bayes' rule, ``q(c) ∝ pi_c N(x; mu_c, sigma_c)``.
+During training the cluster enters the prior through a Gumbel-softmax sample
+of ``q(c | x, y, O)`` whose temperature is annealed.
+
+Every network is a :class:`~tensordict.nn.TensorDictModule` with explicit keys
+(from :mod:`actaim2.keys`); stochastic nodes are
+:class:`~tensordict.nn.ProbabilisticTensorDictModule` s; the pieces chain in
+:class:`~tensordict.nn.ProbabilisticTensorDictSequential`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from dataclasses import asdict, dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import (
+    InteractionType,
+    ProbabilisticTensorDictModule,
+    ProbabilisticTensorDictSequential,
+    TensorDictModule,
+    set_interaction_type,
+)
+from torch import nn
+from torch.distributions import Independent, Normal
+
+from .. import keys
+from .common import ResidualMLP, positive_scale
+
+
+@dataclass
+class ModeSelectorConfig:
+    """Sizes of the conditional GMVAE.
+
+    Attributes:
+        num_views: views V of the observation features and the embedding.
+        obs_dim: per-view observation feature size D_o.
+        embedding_dim: per-view task-embedding size D_e.
+        num_clusters: K.
+        x_dim, y_dim: latent sizes.
+        hidden: width of the residual MLPs and the transformer.
+        mlp_depth: residual blocks per MLP.
+        decoder_layers, decoder_heads: the multi-view transformer decoder.
+        embedding_scale: sigma_eps of the Gaussian likelihood of eps.
+        max_prior_scale: upper bound of the per-cluster prior scales.
+    """
+
+    num_views: int = 5
+    obs_dim: int = 64
+    embedding_dim: int = 64
+    num_clusters: int = 8
+    x_dim: int = 16
+    y_dim: int = 16
+    hidden: int = 128
+    mlp_depth: int = 2
+    decoder_layers: int = 4
+    decoder_heads: int = 4
+    embedding_scale: float = 0.1
+    max_prior_scale: float = 0.5
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+# --- networks ----------------------------------------------------------------------------------
+
+class PosteriorY(nn.Module):
+    """q(y | eps, O): a residual MLP on the flattened embedding and observation features."""
+
+    def __init__(self, cfg: ModeSelectorConfig):
+        super().__init__()
+        self.net = ResidualMLP(cfg.num_views * (cfg.embedding_dim + cfg.obs_dim), 2 * cfg.y_dim, cfg.hidden,
+                               cfg.mlp_depth)
+
+    def forward(self, eps: torch.Tensor, obs: torch.Tensor):
+        h = self.net(torch.cat([eps, obs], -1).flatten(-2))
+        loc, raw = h.chunk(2, -1)
+        return loc, positive_scale(raw)
+
+
+class PosteriorX(nn.Module):
+    """q(x | eps, O): a residual MLP per view (shared weights) on ``[eps_v, f_v]``."""
+
+    def __init__(self, cfg: ModeSelectorConfig):
+        super().__init__()
+        self.view_embed = nn.Parameter(torch.zeros(cfg.num_views, cfg.embedding_dim + cfg.obs_dim))
+        self.net = ResidualMLP(cfg.embedding_dim + cfg.obs_dim, 2 * cfg.x_dim, cfg.hidden, cfg.mlp_depth)
+
+    def forward(self, eps: torch.Tensor, obs: torch.Tensor):
+        h = self.net(torch.cat([eps, obs], -1) + self.view_embed)
+        loc, raw = h.chunk(2, -1)
+        return loc, positive_scale(raw)
+
+
+class ClusterPrior(nn.Module):
+    """p(x | y, c, O) for every cluster: per-cluster mean and scale networks (residual MLPs).
+
+    Returns ``loc`` and ``scale`` of shape ``[..., K, V, D_x]``.
+    """
+
+    def __init__(self, cfg: ModeSelectorConfig):
+        super().__init__()
+        self.cfg = cfg
+        in_dim = cfg.y_dim + cfg.obs_dim
+        self.view_embed = nn.Parameter(torch.zeros(cfg.num_views, in_dim))
+        self.mean = ResidualMLP(in_dim, cfg.num_clusters * cfg.x_dim, cfg.hidden, cfg.mlp_depth)
+        self.scale = ResidualMLP(in_dim, cfg.num_clusters * cfg.x_dim, cfg.hidden, cfg.mlp_depth)
+        self.min_scale, self.max_scale = 0.05, cfg.max_prior_scale
+        self.scale_bias = nn.Parameter(torch.zeros(cfg.num_clusters, cfg.num_views, cfg.x_dim))
+        # small distinct offsets: at initialisation the samples spread over the clusters
+        self.cluster_offset = nn.Parameter(0.1 * torch.randn(cfg.num_clusters, cfg.num_views, cfg.x_dim))
+
+    @torch.no_grad()
+    def init_from_mixture(self, means: torch.Tensor, stds: torch.Tensor) -> None:
+        """Start every cluster's prior at a fitted mixture component (``[K, V, D_x]`` means and stds).
+
+        The networks' last layers are zeroed so that ``mu_c(y, O)`` starts at the
+        component mean and ``sigma_c`` at its std, then learn their dependence on y and O.
+        """
+        self.cluster_offset.copy_(means)
+        for net in (self.mean, self.scale):
+            last = net.out[-1]
+            last.weight.zero_()
+            last.bias.zero_()
+        frac = ((stds - self.min_scale) / (self.max_scale - self.min_scale)).clamp(0.02, 0.98)
+        self.scale_bias = nn.Parameter(torch.logit(frac))
+
+    def forward(self, y: torch.Tensor, obs: torch.Tensor):
+        K, D = self.cfg.num_clusters, self.cfg.x_dim
+        h = torch.cat([y.unsqueeze(-2).expand(*obs.shape[:-1], y.shape[-1]), obs], -1) + self.view_embed
+        loc = self.mean(h).unflatten(-1, (K, D)).movedim(-2, -3) + self.cluster_offset  # [..., K, V, D]
+        # bounded scales: a cluster cannot widen to cover every mode (the usual GMVAE collapse)
+        scale = self.min_scale + (self.max_scale - self.min_scale) * torch.sigmoid(
+            self.scale(h).unflatten(-1, (K, D)).movedim(-2, -3) + self.scale_bias)
+        return loc, scale
+
+
+def gaussian_log_prob(x: torch.Tensor, loc: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    return (-0.5 * ((x - loc) / scale) ** 2 - scale.log() - 0.5 * math.log(2 * math.pi))
+
+
+class ClusterPosterior(nn.Module):
+    """q(c | x, y, O) by Bayes' rule: ``log pi_c + log N(x; mu_c, sigma_c)``, normalised (eq. 22-23)."""
+
+    def __init__(self, cfg: ModeSelectorConfig):
+        super().__init__()
+        self.register_buffer("log_pi", torch.full((cfg.num_clusters,), -math.log(cfg.num_clusters)))
+
+    def forward(self, x: torch.Tensor, prior_loc: torch.Tensor, prior_scale: torch.Tensor):
+        ll = gaussian_log_prob(x.unsqueeze(-3), prior_loc, prior_scale).sum((-1, -2))  # [..., K]
+        logits = ll + self.log_pi
+        return logits - logits.logsumexp(-1, keepdim=True)
+
+
+class MultiViewDecoder(nn.Module):
+    """p(eps | x, O): a transformer over one token per camera view (4 layers by default)."""
+
+    def __init__(self, cfg: ModeSelectorConfig):
+        super().__init__()
+        self.inp = nn.Linear(cfg.x_dim + cfg.obs_dim, cfg.hidden)
+        self.view_embed = nn.Parameter(torch.zeros(cfg.num_views, cfg.hidden))
+        layer = nn.TransformerEncoderLayer(cfg.hidden, cfg.decoder_heads, dim_feedforward=2 * cfg.hidden,
+                                           dropout=0.0, batch_first=True, norm_first=True)
+        self.transformer = nn.TransformerEncoder(layer, cfg.decoder_layers, enable_nested_tensor=False)
+        self.out = nn.Sequential(nn.LayerNorm(cfg.hidden), nn.Linear(cfg.hidden, cfg.embedding_dim))
+
+    def forward(self, x: torch.Tensor, obs: torch.Tensor):
+        lead = x.shape[:-2]
+        tokens = self.inp(torch.cat([x, obs.expand(*lead, *obs.shape[-2:])], -1)) + self.view_embed
+        h = self.transformer(tokens.reshape(-1, *tokens.shape[-2:]))
+        return self.out(h).reshape(*lead, *h.shape[-2:-1], -1)
+
+
+class _SelectCluster(nn.Module):
+    """Pick cluster ``c`` of the per-cluster prior parameters."""
+
+    def forward(self, loc: torch.Tensor, scale: torch.Tensor, cluster: torch.Tensor):
+        idx = cluster.long().reshape(*cluster.shape, 1, 1, 1).expand(*cluster.shape, 1, *loc.shape[-2:])
+        return loc.gather(-3, idx).squeeze(-3), scale.gather(-3, idx).squeeze(-3)
+
+
+def _normal(loc, scale):
+    return Independent(Normal(loc, scale), 1)
+
+
+def _prob(in_loc, in_scale, out_key) -> ProbabilisticTensorDictModule:
+    return ProbabilisticTensorDictModule(in_keys={"loc": in_loc, "scale": in_scale}, out_keys=[out_key],
+                                         distribution_class=_normal, default_interaction_type=InteractionType.RANDOM)
+
+
+# --- the model -----------------------------------------------------------------------------------
+
+class ModeSelector(nn.Module):
+    """The conditional GMVAE, assembled from TensorDictModules.
+
+    Keys: reads :data:`~actaim2.keys.OBS_FEATURES` ``[B, V, D_o]`` and (for
+    training) :data:`~actaim2.keys.TASK_EMBEDDING` ``[B, V, D_e]``; writes the
+    latents and cluster posterior under ``"mode_selector"`` and the decoded
+    embedding under :data:`~actaim2.keys.GENERATED_EMBEDDING`.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> ms = ModeSelector(ModeSelectorConfig(num_views=2, obs_dim=8, embedding_dim=8, hidden=32))
+        >>> td = TensorDict({"obs_features": torch.randn(4, 2, 8), "task_embedding": torch.randn(4, 2, 8)}, [4])
+        >>> out = ms.inference(td)
+        >>> out["mode_selector", "cluster_logits"].shape
+        torch.Size([4, 8])
+        >>> ms.generate_all(torch.randn(4, 2, 8)).shape   # an embedding for every cluster
+        torch.Size([4, 8, 2, 8])
+    """
+
+    def __init__(self, config: ModeSelectorConfig | None = None):
+        super().__init__()
+        self.config = cfg = config or ModeSelectorConfig()
+        MS = keys.MODE_SELECTOR
+        self.q_y = TensorDictModule(PosteriorY(cfg), in_keys=[keys.TASK_EMBEDDING, keys.OBS_FEATURES],
+                                    out_keys=[(MS, "y_loc"), (MS, "y_scale")])
+        self.q_x = TensorDictModule(PosteriorX(cfg), in_keys=[keys.TASK_EMBEDDING, keys.OBS_FEATURES],
+                                    out_keys=[(MS, "x_loc"), (MS, "x_scale")])
+        self.prior = TensorDictModule(ClusterPrior(cfg), in_keys=[(MS, "y"), keys.OBS_FEATURES],
+                                      out_keys=[(MS, "prior_loc"), (MS, "prior_scale")])
+        self.q_c = TensorDictModule(ClusterPosterior(cfg), in_keys=[(MS, "x"), (MS, "prior_loc"), (MS, "prior_scale")],
+                                    out_keys=[(MS, "cluster_logits")])
+        self.decoder = TensorDictModule(MultiViewDecoder(cfg), in_keys=[(MS, "x"), keys.OBS_FEATURES],
+                                        out_keys=[keys.GENERATED_EMBEDDING])
+        self.select = TensorDictModule(_SelectCluster(), in_keys=[(MS, "prior_loc"), (MS, "prior_scale"), keys.CLUSTER],
+                                       out_keys=[(MS, "x_prior_loc"), (MS, "x_prior_scale")])
+        #: training / clustering path: eps, O -> y, x, q(c | x, y, O), reconstruction
+        self.inference = ProbabilisticTensorDictSequential(
+            self.q_y, _prob((MS, "y_loc"), (MS, "y_scale"), (MS, "y")),
+            self.q_x, _prob((MS, "x_loc"), (MS, "x_scale"), (MS, "x")),
+            self.prior, self.q_c, self.decoder, return_composite=True)
+        #: generation path: O, cluster c (and y, default N(0, I)) -> x -> eps
+        self.generation = ProbabilisticTensorDictSequential(
+            self.prior, self.select, _prob((MS, "x_prior_loc"), (MS, "x_prior_scale"), (MS, "x")), self.decoder,
+            return_composite=True)
+        keys.assert_no_validation_keys(self.inference.in_keys + self.generation.in_keys, owner="ModeSelector")
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self.inference(tensordict)
+
+    # --- inference API ------------------------------------------------------------------
+    @torch.no_grad()
+    def assign(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """Cluster of each (O, eps) pair: argmax of q(c | x, y, O) at the posterior means, ``[B]``."""
+        with set_interaction_type(InteractionType.DETERMINISTIC):
+            out = self.inference(tensordict.select(keys.OBS_FEATURES, keys.TASK_EMBEDDING).clone(False))
+        return out.get((keys.MODE_SELECTOR, "cluster_logits")).argmax(-1)
+
+    def generate(self, obs_features: torch.Tensor, cluster: torch.Tensor | int, *, y: torch.Tensor | None = None,
+                 sample: bool = True) -> torch.Tensor:
+        """Task embeddings ``[B, V, D_e]`` for observations ``[B, V, D_o]`` and clusters ``[B]`` (or one int).
+
+        ``y`` defaults to a draw from N(0, I) (``sample=True``) or its mean 0.
+        """
+        B = obs_features.shape[0]
+        cluster = torch.as_tensor(cluster, device=obs_features.device).long().expand(B)
+        if y is None:
+            y = torch.randn(B, self.config.y_dim, device=obs_features.device) if sample else \
+                torch.zeros(B, self.config.y_dim, device=obs_features.device)
+        td = TensorDict({keys.OBS_FEATURES: obs_features, keys.CLUSTER: cluster, (keys.MODE_SELECTOR, "y"): y},
+                        batch_size=[B], device=obs_features.device)
+        kind = InteractionType.RANDOM if sample else InteractionType.DETERMINISTIC
+        with set_interaction_type(kind):
+            return self.generation(td).get(keys.GENERATED_EMBEDDING)
+
+    def generate_all(self, obs_features: torch.Tensor, *, sample: bool = True) -> torch.Tensor:
+        """An embedding for every cluster at once: ``[B, K, V, D_e]``."""
+        B, K = obs_features.shape[0], self.config.num_clusters
+        rep = obs_features.unsqueeze(1).expand(B, K, *obs_features.shape[1:]).reshape(B * K, *obs_features.shape[1:])
+        clusters = torch.arange(K, device=obs_features.device).repeat(B)
+        y = None if sample else torch.zeros(B * K, self.config.y_dim, device=obs_features.device)
+        if y is None:
+            y = torch.randn(B, self.config.y_dim, device=obs_features.device).repeat_interleave(K, 0)
+        out = self.generate(rep, clusters, y=y, sample=sample)
+        return out.reshape(B, K, *out.shape[1:])
+
+
+# --- synthetic data, training and evaluation -------------------------------------------------------
+
+def synthetic_modes(n: int, *, num_modes: int = 3, num_views: int = 5, obs_dim: int = 16, embedding_dim: int = 16,
+                    noise: float = 0.05, seed: int = 0) -> TensorDict:
+    """A conditional mixture with known modes: ``eps = A_m f + b_m + noise``, the mean depending on O.
+
+    Returns a TensorDict ``[n]`` with :data:`~actaim2.keys.OBS_FEATURES`,
+    :data:`~actaim2.keys.TASK_EMBEDDING` and the ground-truth mode under
+    ``("validation", "mode")``.
+    """
+    g = torch.Generator().manual_seed(seed)
+    A = torch.randn(num_modes, obs_dim, embedding_dim, generator=g) / obs_dim**0.5
+    b = torch.randn(num_modes, 1, embedding_dim, generator=g)
+    b = 1.5 * b / b.norm(dim=-1, keepdim=True)
+    obs = torch.randn(n, num_views, obs_dim, generator=g)
+    mode = torch.randint(0, num_modes, (n,), generator=g)
+    eps = torch.einsum("nvd,nde->nve", obs, A[mode]) + b[mode] + noise * torch.randn(n, num_views, embedding_dim, generator=g)
+    return TensorDict({keys.OBS_FEATURES: obs, keys.TASK_EMBEDDING: eps, (keys.VALIDATION, "mode"): mode}, [n])
+
+
+@torch.no_grad()
+def init_clusters(model: ModeSelector, data: TensorDictBase, *, seed: int = 0, max_samples: int = 5000) -> None:
+    """Fit a K-component Gaussian mixture to the posterior means of x and start the prior there."""
+    from sklearn.mixture import GaussianMixture
+
+    cfg = model.config
+    sub = data[: min(max_samples, data.shape[0])]
+    device = next(model.parameters()).device
+    with set_interaction_type(InteractionType.DETERMINISTIC):
+        out = model.q_x(sub.select(keys.OBS_FEATURES, keys.TASK_EMBEDDING).to(device).clone(False))
+    x = out.get((keys.MODE_SELECTOR, "x_loc")).flatten(1).cpu().double().numpy()
+    gmm = GaussianMixture(cfg.num_clusters, covariance_type="diag", random_state=seed, reg_covar=1e-4).fit(x)
+    means = torch.as_tensor(gmm.means_, dtype=torch.float32).reshape(cfg.num_clusters, cfg.num_views, cfg.x_dim)
+    stds = torch.as_tensor(gmm.covariances_, dtype=torch.float32).sqrt().reshape_as(means)
+    model.prior.module.init_from_mixture(means.to(device), stds.to(device))
+
+
+def train_mode_selector(data: TensorDictBase, *, config: ModeSelectorConfig | None = None, train=None,
+                        checkpoint=None, log_dir=None, warmup_fraction: float = 0.3,
+                        temperature: tuple[float, float, float] = (1.0, 0.5, 2e-3)):
+    """Fit a :class:`ModeSelector` on ``data`` (``obs_features``, ``task_embedding``).
+
+    Training has two phases, as VaDE: a warm-up (``warmup_fraction`` of the
+    steps) trains the encoder and decoder with x pulled to N(0, I); a Gaussian
+    mixture fitted to the posterior means of x then initialises the per-cluster
+    priors, and the full ELBO (Gumbel-softmax clusters, annealed temperature)
+    trains the rest. Without the warm-up, q(c | x, y, O) saturates onto one
+    cluster at initialisation and never leaves it.
+
+    Args:
+        data: TensorDict ``[N]``.
+        config: model sizes (default: inferred from ``data``'s shapes).
+        train: a :class:`~actaim2.training.TrainConfig` (``steps`` counts both phases).
+        checkpoint: path to write and resume from.
+        log_dir: where the CSV logger writes (None: no logging).
+        warmup_fraction: share of the steps spent warming up.
+        temperature: Gumbel-softmax ``(initial, minimum, anneal rate per step)``.
+
+    Returns:
+        ``(model, history)``.
+    """
+    from ..objectives.gmvae import ModeSelectorLoss
+    from ..training import TrainConfig, fit, make_logger
+
+    train = train or TrainConfig()
+    V, Do = data.get(keys.OBS_FEATURES).shape[-2:]
+    De = data.get(keys.TASK_EMBEDDING).shape[-1]
+    if config is None:
+        config = ModeSelectorConfig(num_views=V, obs_dim=Do, embedding_dim=De)
+    if (config.num_views, config.obs_dim, config.embedding_dim) != (V, Do, De):
+        raise ValueError(f"config expects views/obs/embedding sizes {(config.num_views, config.obs_dim, config.embedding_dim)}, "
+                         f"the data has {(V, Do, De)}")
+    resumed_step = 0
+    if checkpoint is not None and os.path.exists(checkpoint):
+        saved = torch.load(checkpoint, map_location="cpu", weights_only=False)
+        config = ModeSelectorConfig(**saved["config"]) if saved.get("config") else config
+        resumed_step = int(saved.get("step", 0))
+    model = ModeSelector(config)
+    loss = ModeSelectorLoss(model, temperature=temperature[0], min_temperature=temperature[1], anneal_rate=temperature[2])
+    logger = make_logger(log_dir, "mode_selector")
+    subset = data.select(keys.OBS_FEATURES, keys.TASK_EMBEDDING)
+    warm = int(round(warmup_fraction * train.steps))
+    history: list[dict] = []
+    if warm > 0 and resumed_step < warm:
+        loss.warmup = True
+        history = fit(model, loss, subset, config=dataclasses.replace(train, steps=warm), checkpoint=checkpoint,
+                      logger=logger, model_config=config.to_dict())
+        loss.warmup = False
+        init_clusters(model, subset, seed=train.seed)
+        if checkpoint is not None:  # the full phase starts from the initialised mixture
+            from ..training import save_checkpoint
+
+            state = torch.load(checkpoint, map_location="cpu", weights_only=False)
+            state["model"] = model.state_dict()
+            save_checkpoint(checkpoint, state)
+    # with a checkpoint the step counter carries on from the warm-up; without, it restarts at 0
+    offset = warm if checkpoint is not None else 0
+    if train.steps > warm:
+        phase = train if checkpoint is not None else dataclasses.replace(train, steps=train.steps - warm)
+        full = fit(model, loss, subset, config=phase, checkpoint=checkpoint, logger=logger,
+                   on_step=lambda s: loss.set_step(s - offset), model_config=config.to_dict())
+        history = full if checkpoint is not None else history + full
+    return model, history
+
+
+def load_mode_selector(checkpoint, map_location="cpu") -> ModeSelector:
+    """Rebuild a trained :class:`ModeSelector` from a checkpoint written by :func:`train_mode_selector`."""
+    state = torch.load(checkpoint, map_location=map_location, weights_only=False)
+    model = ModeSelector(ModeSelectorConfig(**state["config"]))
+    model.load_state_dict(state["model"])
+    return model.eval()
+
+
+@torch.no_grad()
+def evaluate_mode_selector(model: ModeSelector, data: TensorDictBase, *, mode_key=(keys.VALIDATION, "mode")) -> dict:
+    """Reconstruction error, and (validation only) NMI / ARI of assigned clusters against ground-truth modes."""
+    from sklearn.metrics import adjusted_rand_score, normalized_mutual_info_score
+
+    model.eval()
+    with set_interaction_type(InteractionType.DETERMINISTIC):
+        out = model.inference(data.select(keys.OBS_FEATURES, keys.TASK_EMBEDDING).clone(False))
+    rec = out.get(keys.GENERATED_EMBEDDING)
+    eps = data.get(keys.TASK_EMBEDDING)
+    clusters = out.get((keys.MODE_SELECTOR, "cluster_logits")).argmax(-1)
+    res = {
+        "n": int(data.shape[0]),
+        "reconstruction_mse": float(((rec - eps) ** 2).mean()),
+        "relative_reconstruction_error": float((rec - eps).norm() / eps.norm().clamp_min(1e-12)),
+        "clusters_used": int(clusters.unique().numel()),
+    }
+    if data.get(mode_key, None) is not None:
+        modes = data.get(mode_key).reshape(-1).cpu().numpy()
+        res["nmi"] = float(normalized_mutual_info_score(modes, clusters.cpu().numpy()))
+        res["ari"] = float(adjusted_rand_score(modes, clusters.cpu().numpy()))
+    return res

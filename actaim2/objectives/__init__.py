@@ -1,0 +1,5 @@
+"""Losses as torchrl LossModules."""
+
+from .gmvae import ModeSelectorLoss
+
+__all__ = ["ModeSelectorLoss"]

@@ -1,0 +1,169 @@
+"""A small training loop shared by the models: CPU or CUDA, DDP under torchrun, resumable checkpoints.
+
+Data parallelism: launched by ``torchrun --nproc_per_node N``, each rank draws
+its own minibatches (a rank-seeded generator) and DDP averages the gradients;
+only rank 0 writes checkpoints and logs. Checkpoints are written atomically
+(temporary file + rename) and a run resumes from its last checkpoint.
+Metrics go to a torchrl logger (CSV by default).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+import torch.distributed as dist
+from tensordict import TensorDictBase
+from tqdm import tqdm
+
+
+@dataclass
+class TrainConfig:
+    """Settings of :func:`fit`."""
+
+    steps: int = 2000
+    batch_size: int = 128
+    lr: float = 1e-3
+    weight_decay: float = 0.0
+    grad_clip: float = 10.0
+    log_every: int = 50
+    checkpoint_every: int = 500
+    seed: int = 0
+    device: str = "auto"
+    amp: bool = False  # bfloat16 autocast on CUDA
+    progress: bool = True
+    extra: dict = field(default_factory=dict)
+
+
+def resolve_device(device: str) -> torch.device:
+    if device == "auto":
+        if "LOCAL_RANK" in os.environ and torch.cuda.is_available():
+            return torch.device("cuda", int(os.environ["LOCAL_RANK"]))
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(device)
+
+
+def distributed() -> tuple[int, int]:
+    """``(rank, world_size)``; initialises the process group when launched by torchrun."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if torch.cuda.is_available() else "gloo")
+    if dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def save_checkpoint(path: str | os.PathLike, state: dict) -> None:
+    """Write ``state`` to ``path`` atomically."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def make_logger(log_dir: str | os.PathLike | None, name: str):
+    """A torchrl CSV logger under ``log_dir`` (None: no logging)."""
+    if log_dir is None:
+        return None
+    from torchrl.record.loggers import CSVLogger
+
+    return CSVLogger(exp_name=name, log_dir=str(log_dir))
+
+
+class _AsDict(torch.nn.Module):
+    """Return the loss TensorDict as a plain dict, so that DDP finds the tensors that need gradients."""
+
+    def __init__(self, loss_module: torch.nn.Module):
+        super().__init__()
+        self.loss_module = loss_module
+
+    def forward(self, batch):
+        return dict(self.loss_module(batch).items())
+
+
+def fit(model: torch.nn.Module, loss_module: torch.nn.Module, data: TensorDictBase, *, config: TrainConfig,
+        checkpoint: str | os.PathLike | None = None, logger=None, on_step: Callable[[int], None] | None = None,
+        model_config: dict | None = None) -> list[dict]:
+    """Minimise the sum of the ``loss_*`` entries of ``loss_module(batch)`` over minibatches of ``data``.
+
+    Args:
+        model: the module whose parameters are trained (and checkpointed).
+        loss_module: returns a TensorDict whose ``loss_*`` entries are summed.
+        data: a TensorDict ``[N]`` of training samples (kept on its device; batches move).
+        config: a :class:`TrainConfig`.
+        checkpoint: path of the checkpoint; an existing one is resumed from.
+        logger: a torchrl logger (``log_scalar``), or None.
+        on_step: called with the step number before each step (schedules).
+        model_config: stored in the checkpoint so that the model can be rebuilt.
+
+    Returns:
+        The logged history: one dict of floats every ``log_every`` steps.
+    """
+    rank, world = distributed()
+    device = resolve_device(config.device)
+    model.to(device)
+    loss_module.to(device)
+    params = [p for p in loss_module.parameters() if p.requires_grad]
+    optim = torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
+    step = 0
+    history: list[dict] = []
+    if checkpoint is not None and Path(checkpoint).exists():
+        state = torch.load(checkpoint, map_location=device, weights_only=False)
+        model.load_state_dict(state["model"])
+        optim.load_state_dict(state["optim"])
+        step = int(state["step"])
+        history = list(state.get("history", []))
+    train_module = _AsDict(loss_module)
+    if world > 1:
+        from torch.nn.parallel import DistributedDataParallel as DDP
+
+        # find_unused_parameters: phases such as the mode selector's warm-up leave some parameters out
+        train_module = DDP(train_module, device_ids=[device.index] if device.type == "cuda" else None,
+                           find_unused_parameters=True)
+    gen = torch.Generator().manual_seed(config.seed * 1000 + rank * 7919 + step)
+    n = data.shape[0]
+    if n == 0:
+        raise ValueError("fit: the training data is empty")
+    bar = tqdm(total=config.steps, initial=step, desc=type(model).__name__, disable=not config.progress or rank != 0,
+               unit="step")
+
+    def _save():
+        if checkpoint is not None and rank == 0:
+            save_checkpoint(checkpoint, {"model": model.state_dict(), "optim": optim.state_dict(), "step": step,
+                                         "history": history, "config": model_config or {}})
+
+    while step < config.steps:
+        if on_step is not None:
+            on_step(step)
+        idx = torch.randint(0, n, (min(config.batch_size, n),), generator=gen)
+        batch = data[idx].to(device)
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=config.amp and device.type == "cuda"):
+            losses = train_module(batch)
+        total = sum(v for k, v in losses.items() if k.startswith("loss_"))
+        if not torch.isfinite(total):
+            raise FloatingPointError(f"non-finite loss at step {step}: "
+                                     f"{ {k: float(v) for k, v in losses.items()} }")
+        optim.zero_grad(set_to_none=True)
+        total.backward()
+        if config.grad_clip:
+            torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
+        optim.step()
+        step += 1
+        bar.update(1)
+        if step % config.log_every == 0 or step == config.steps:
+            row = {"step": step, "loss": float(total), **{k: float(v) for k, v in losses.items()}}
+            history.append(row)
+            bar.set_postfix(loss=f"{row['loss']:.3f}")
+            if logger is not None and rank == 0:
+                for k, v in row.items():
+                    if k != "step":
+                        logger.log_scalar(k, v, step=step)
+        if step % config.checkpoint_every == 0:
+            _save()
+    _save()
+    bar.close()
+    return history

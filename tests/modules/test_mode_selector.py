@@ -1,0 +1,106 @@
+"""The conditional GMVAE mode selector on a synthetic conditional mixture."""
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from actaim2 import keys
+from actaim2.modules.mode_selector import (
+    ModeSelector,
+    ModeSelectorConfig,
+    evaluate_mode_selector,
+    load_mode_selector,
+    synthetic_modes,
+    train_mode_selector,
+)
+from actaim2.objectives import ModeSelectorLoss
+from actaim2.training import TrainConfig
+
+SMALL = dict(num_views=3, obs_dim=8, embedding_dim=8, hidden=64, x_dim=8, y_dim=8)
+
+
+def test_every_parameter_gets_a_gradient_and_the_terms_are_separate():
+    model = ModeSelector(ModeSelectorConfig(**SMALL))
+    loss = ModeSelectorLoss(model)
+    data = synthetic_modes(64, num_views=3, obs_dim=8, embedding_dim=8)
+    out = loss(data)
+    assert {"loss_reconstruction", "loss_kl_x", "loss_kl_y", "loss_kl_c", "loss_cluster_balance"} <= set(out.keys())
+    sum(v for k, v in out.items() if k.startswith("loss_")).backward()
+    missing = [n for n, p in model.named_parameters() if p.grad is None]
+    # scale_bias and cluster_offset get gradients through the prior; nothing is left out
+    assert not missing, missing
+
+
+def test_missing_key_is_named():
+    loss = ModeSelectorLoss(ModeSelector(ModeSelectorConfig(**SMALL)))
+    with pytest.raises(KeyError, match="task_embedding"):
+        loss(TensorDict({keys.OBS_FEATURES: torch.randn(2, 3, 8)}, [2]))
+
+
+def test_generate_shapes():
+    model = ModeSelector(ModeSelectorConfig(**SMALL, num_clusters=4))
+    obs = torch.randn(5, 3, 8)
+    assert model.generate(obs, 2).shape == (5, 3, 8)
+    assert model.generate_all(obs, sample=False).shape == (5, 4, 3, 8)
+
+
+@pytest.mark.slow
+def test_short_cpu_training_recovers_three_modes(tmp_path):
+    torch.manual_seed(0)
+    data = synthetic_modes(2500, num_views=3, obs_dim=8, embedding_dim=8, seed=0)
+    train, test = data[:2000], data[2000:]
+    cfg = ModeSelectorConfig(**SMALL, num_clusters=3)
+    ckpt = tmp_path / "ms.pt"
+    model, history = train_mode_selector(train, config=cfg, checkpoint=ckpt, log_dir=tmp_path / "logs",
+                                         train=TrainConfig(steps=1200, batch_size=128, lr=2e-3, progress=False,
+                                                           log_every=100, checkpoint_every=400))
+    assert all(torch.isfinite(torch.tensor(h["loss"])) for h in history)
+    res = evaluate_mode_selector(model, test)
+    assert res["nmi"] >= 0.9, res
+    assert (tmp_path / "logs").exists()
+
+    # samples generated from each cluster land on one mode
+    g = torch.Generator().manual_seed(0)
+    A = torch.randn(3, 8, 8, generator=g) / 8**0.5  # the generator of synthetic_modes(seed=0)
+    b = torch.randn(3, 1, 8, generator=g)
+    b = 1.5 * b / b.norm(dim=-1, keepdim=True)
+    obs = test[keys.OBS_FEATURES][:200]
+    means = torch.einsum("nvd,mde->nmve", obs, A) + b[None]  # [n, mode, V, D]
+    for c in range(3):
+        eps = model.generate(obs, c).detach()
+        nearest = ((eps[:, None] - means) ** 2).sum((-1, -2)).argmin(1)
+        purity = nearest.bincount(minlength=3).max().item() / len(nearest)
+        assert purity >= 0.9, (c, nearest.bincount(minlength=3))
+
+    # the checkpoint rebuilds the same model
+    again = load_mode_selector(ckpt)
+    assert evaluate_mode_selector(again, test)["nmi"] == pytest.approx(res["nmi"])
+
+
+@pytest.mark.slow
+def test_cli_training_under_torchrun_ddp_and_resume(tmp_path):
+    import json
+    import os
+    import subprocess
+    import sys
+
+    data_dir = tmp_path / "data"
+    synthetic_modes(400, num_views=3, obs_dim=8, embedding_dim=8).memmap(data_dir)
+    ckpt = tmp_path / "ms.pt"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    torchrun = os.path.join(os.path.dirname(sys.executable), "torchrun")
+    cmd = [torchrun, "--nproc_per_node", "2", "-m", "actaim2.cli", "train", "mode-selector", "--dataset", str(data_dir),
+           "--out", str(ckpt), "--clusters", "3", "--steps", "30", "--device", "cpu", "--batch-size", "32"]
+    out = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert torch.load(ckpt, weights_only=False)["step"] == 30
+    # resuming with more steps continues from step 30
+    cmd[cmd.index("--steps") + 1] = "40"
+    out = subprocess.run([sys.executable] + cmd[3:], capture_output=True, text=True, env=env, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert torch.load(ckpt, weights_only=False)["step"] == 40
+    res = subprocess.run([sys.executable, "-m", "actaim2.cli", "evaluate", "mode-selector", "--dataset", str(data_dir),
+                          "--checkpoint", str(ckpt), "--json", "--figure-samples", "200"],
+                         capture_output=True, text=True, timeout=300)
+    report = json.loads(res.stdout.strip().splitlines()[-1])
+    assert {"nmi", "ari", "reconstruction_mse", "figure"} <= set(report) and os.path.exists(report["figure"])
