@@ -3,6 +3,7 @@
 Commands:
     actaim2 doctor [--json]                  what this installation can do
     actaim2 train mode-selector --dataset DIR --out CKPT
+    actaim2 train action-predictor --dataset DIR [--mode-selector CKPT] --out CKPT
     actaim2 evaluate mode-selector --dataset DIR --checkpoint CKPT [--json]
     actaim2 dataset synthetic-modes --out DIR
     actaim2 objects list [--json]            every procedural instance and its joints
@@ -137,6 +138,47 @@ def cmd_train_mode_selector(args) -> int:
     return 0
 
 
+def cmd_train_action_predictor(args) -> int:
+    from tensordict import TensorDict
+
+    from . import keys
+    from .modules.action_predictor import ActionPredictorConfig, train_action_predictor
+    from .training import TrainConfig
+
+    if not Path(args.dataset).exists():
+        raise SystemExit(f"actaim2: dataset {args.dataset} does not exist")
+    data = TensorDict.load_memmap(args.dataset)
+    need = [keys.ORTHO_VIEWS, keys.TASK_EMBEDDING, keys.STAGE, keys.ACTION]
+    missing = [k for k in need if data.get(k, None) is None]
+    if missing:
+        raise SystemExit(f"actaim2: dataset {args.dataset} has no {missing} (a TensorDict memmap of key-pose "
+                         f"samples with {need} is expected)")
+    data = data.select(*need, keys.OBS_FEATURES, strict=False).to_tensordict()
+    if args.mode_selector:
+        # train on the embeddings the policy will feed at run time: the mode selector's reconstruction
+        from .modules.mode_selector import load_mode_selector
+
+        ms = load_mode_selector(args.mode_selector)
+        if data.get(keys.OBS_FEATURES, None) is None:
+            raise SystemExit("actaim2: --mode-selector needs 'obs_features' in the dataset")
+        eps = data.get(keys.TASK_EMBEDDING)
+        with __import__("torch").no_grad():
+            rec = ms.inference(data.select(keys.OBS_FEATURES, keys.TASK_EMBEDDING).clone(False)).get(keys.GENERATED_EMBEDDING)
+        data.set(keys.TASK_EMBEDDING, rec.reshape(eps.shape))
+    V, C, S = data.get(keys.ORTHO_VIEWS).shape[1:4]
+    cfg = ActionPredictorConfig.paper() if args.paper else ActionPredictorConfig()
+    cfg.image_size, cfg.embedding_dim = int(S), int(data.get(keys.TASK_EMBEDDING)[0].numel())
+    if args.workspace:
+        cx, cy, cz, half = args.workspace
+        cfg.workspace_center, cfg.workspace_half_size = [cx, cy, cz], half
+    data.set(keys.TASK_EMBEDDING, data.get(keys.TASK_EMBEDDING).flatten(1))
+    _, history = train_action_predictor(data, config=cfg, checkpoint=args.out, log_dir=args.log_dir,
+                                        train=TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr,
+                                                          device=args.device, amp=args.amp, seed=args.seed))
+    print(json.dumps({"checkpoint": args.out, "final": history[-1] if history else None}))
+    return 0
+
+
 def cmd_evaluate_mode_selector(args) -> int:
     import torch
 
@@ -205,6 +247,22 @@ def build_parser() -> argparse.ArgumentParser:
     tm.add_argument("--seed", type=int, default=0)
     tm.add_argument("--log-dir", default=None, help="CSV logs (torchrl CSVLogger)")
     tm.set_defaults(func=cmd_train_mode_selector)
+
+    ta = trs.add_parser("action-predictor", help="the RVT-style action predictor")
+    ta.add_argument("--dataset", required=True, help="TensorDict memmap with ortho_views, task_embedding, stage, action")
+    ta.add_argument("--mode-selector", default=None, help="checkpoint: train on its reconstructed embeddings")
+    ta.add_argument("--out", required=True, help="checkpoint path (resumed from if it exists)")
+    ta.add_argument("--steps", type=int, default=2000)
+    ta.add_argument("--batch-size", type=int, default=16)
+    ta.add_argument("--lr", type=float, default=5e-4)
+    ta.add_argument("--device", default="auto")
+    ta.add_argument("--amp", action="store_true", help="bfloat16 autocast on CUDA")
+    ta.add_argument("--paper", action="store_true", help="the paper's size (220 px views, 8 joint layers)")
+    ta.add_argument("--workspace", type=float, nargs=4, metavar=("CX", "CY", "CZ", "HALF"),
+                    help="centre and half-size of the views' workspace cube")
+    ta.add_argument("--seed", type=int, default=0)
+    ta.add_argument("--log-dir", default=None)
+    ta.set_defaults(func=cmd_train_action_predictor)
 
     ev = sub.add_parser("evaluate", help="evaluate a model")
     evs = ev.add_subparsers(dest="evaluate_command", required=True)

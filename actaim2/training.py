@@ -155,7 +155,7 @@ def fit(model: torch.nn.Module, loss_module: torch.nn.Module, data: TensorDictBa
         step += 1
         bar.update(1)
         if step % config.log_every == 0 or step == config.steps:
-            row = {"step": step, "loss": float(total), **{k: float(v) for k, v in losses.items()}}
+            row = {"step": step, "loss": float(total.detach()), **{k: float(v.detach()) for k, v in losses.items()}}
             history.append(row)
             bar.set_postfix(loss=f"{row['loss']:.3f}")
             if logger is not None and rank == 0:

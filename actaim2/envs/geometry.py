@@ -321,7 +321,7 @@ class OrthoViews:
         return g * self.half_size + self.center
 
     def heatmaps_to_point(self, heatmaps: torch.Tensor, *, resolution: int | None = None,
-                          eps: float = 1e-12) -> torch.Tensor:
+                          eps: float = 1e-12, refine: int = 2) -> torch.Tensor:
         """The 3D point whose projections score best on per-view heatmaps.
 
         Each candidate of a grid over the workspace is scored by the sum over
@@ -330,7 +330,10 @@ class OrthoViews:
 
         Args:
             heatmaps: ``[B, V, S, S]`` non-negative (probabilities or softmaxed logits).
-            resolution: candidate grid per axis (default ``S``).
+            resolution: candidate grid per axis (default ``S // 2``; the refinement recovers the rest).
+            refine: half-width (pixels) of a local soft-argmax window in each view
+                around the best candidate's projection; the sub-pixel pixels are then
+                triangulated (0 disables it).
 
         Returns:
             ``[B, 3]`` world points.
@@ -338,7 +341,7 @@ class OrthoViews:
         B = heatmaps.shape[0]
         S = self.image_size
         logh = torch.log(heatmaps.clamp_min(0) + eps).reshape(B, len(self.views), -1)
-        res = resolution or S
+        res = resolution or max(8, S // 2)
 
         def score(cands: torch.Tensor) -> torch.Tensor:  # cands [B, P, 3] -> [B, P]
             pix = self.to_view(cands)[..., :2].floor().long().clamp(0, S - 1)  # [B, V, P, 2]
@@ -351,4 +354,18 @@ class OrthoViews:
         fine = torch.stack(torch.meshgrid(*[torch.linspace(-step, step, 9, device=heatmaps.device)] * 3,
                                           indexing="ij"), -1).reshape(-1, 3)
         cands = best[:, None] + fine[None]
-        return cands.gather(1, score(cands).argmax(1)[:, None, None].expand(-1, 1, 3)).squeeze(1)
+        point = cands.gather(1, score(cands).argmax(1)[:, None, None].expand(-1, 1, 3)).squeeze(1)
+        if not refine:
+            return point
+        # sub-pixel: the heatmap's centre of mass in a small window around the projection, per view
+        V = len(self.views)
+        pix = self.to_view(point[:, None])[..., 0, :2].floor().long()  # [B, V, 2]
+        off = torch.arange(-refine, refine + 1, device=heatmaps.device)
+        cols = (pix[..., 0, None] + off).clamp(0, S - 1)  # [B, V, w]
+        rows = (pix[..., 1, None] + off).clamp(0, S - 1)
+        lin = rows[..., :, None] * S + cols[..., None, :]  # [B, V, w, w]
+        w = heatmaps.clamp_min(0).reshape(B, V, -1).gather(2, lin.flatten(2)).reshape(lin.shape)
+        w = w / w.sum((-1, -2), keepdim=True).clamp_min(eps)
+        u = (w * (cols[..., None, :].float() + 0.5)).sum((-1, -2))
+        v = (w * (rows[..., :, None].float() + 0.5)).sum((-1, -2))
+        return self.triangulate(torch.stack([u, v], -1))

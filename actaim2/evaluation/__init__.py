@@ -1,5 +1,5 @@
 """Evaluation: metrics and figures."""
 
-from .figures import tsne_figure
+from .figures import heatmap_figure, tsne_figure
 
-__all__ = ["tsne_figure"]
+__all__ = ["heatmap_figure", "tsne_figure"]

@@ -48,3 +48,49 @@ def tsne_figure(real: torch.Tensor, generated: torch.Tensor, *, real_modes=None,
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return str(path)
+
+
+@torch.no_grad()
+def heatmap_figure(model, views: torch.Tensor, embeddings: torch.Tensor, *, path: str | os.PathLike, stage: int = 1,
+                   labels=None) -> str:
+    """The action predictor's heatmaps for several task embeddings of one observation (the paper's figure 11).
+
+    Args:
+        model: an :class:`~actaim2.modules.action_predictor.ActionPredictor`.
+        views: ``[V, C, S, S]`` orthographic views of the observation.
+        embeddings: ``[K, ...]`` task embeddings (e.g. one per cluster).
+        stage: the key pose to show.
+        labels: row labels (default ``cluster k``).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from tensordict import TensorDict
+
+    from .. import keys
+
+    K, V = embeddings.shape[0], views.shape[0]
+    td = TensorDict({keys.ORTHO_VIEWS: views.expand(K, *views.shape), keys.TASK_EMBEDDING: embeddings,
+                     keys.STAGE: torch.full((K,), stage, dtype=torch.long)}, [K])
+    heat = model(td).get((keys.ACTION_PREDICTOR, "heatmap_logits"))
+    prob = heat.flatten(2).softmax(-1).reshape_as(heat).cpu().numpy()
+    rgb = views[:, :3].permute(0, 2, 3, 1).clamp(0, 1).cpu().numpy()
+    names = list(getattr(model.config, "views", [f"view {v}" for v in range(V)]))
+    fig, axes = plt.subplots(K, V, figsize=(2.0 * V, 2.0 * K), squeeze=False)
+    for k in range(K):
+        for v in range(V):
+            ax = axes[k, v]
+            ax.imshow(rgb[v])
+            ax.imshow(prob[k, v], cmap="jet", alpha=0.55)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if k == 0:
+                ax.set_title(names[v], fontsize=9)
+            if v == 0:
+                ax.set_ylabel(labels[k] if labels else f"cluster {k}", fontsize=9)
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return str(path)

@@ -1,5 +1,6 @@
 """Losses as torchrl LossModules."""
 
+from .action_predictor import ActionPredictorLoss
 from .gmvae import ModeSelectorLoss
 
-__all__ = ["ModeSelectorLoss"]
+__all__ = ["ActionPredictorLoss", "ModeSelectorLoss"]

@@ -1,0 +1,281 @@
+"""The action predictor of ActAIM2: an RVT-style multi-view transformer conditioned on the task embedding.
+
+Input: the V orthographic views of the observation (``[B, V, 10, S, S]``, see
+:class:`~actaim2.envs.transforms.OrthographicViews`), the task embedding eps
+and the key-pose stage (0-3). Each view is cut into patches; per-view
+attention layers run on each view's tokens, then joint attention layers on
+the tokens of all views. eps and the stage enter every token (added to the
+tokens before every per-view layer and the first ``cond_layers`` joint
+layers). Outputs: a translation heatmap per view at full resolution
+(upsampled from the patch tokens), rotation as 72 bins per XYZ Euler axis,
+and gripper open / closed logits. :func:`decode` turns them into a key pose.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import asdict, dataclass, field
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule
+from torch import nn
+
+from .. import keys
+from ..envs.geometry import VIEW_CHANNELS, VIEW_FRAMES, OrthoViews
+from ..envs.keypose import (
+    KEYPOSE_DIM,
+    NUM_STAGES,
+    euler_xyz_to_matrix,
+    matrix_to_quat,
+    quat_to_euler_xyz,
+)
+
+AP = keys.ACTION_PREDICTOR
+
+
+@dataclass
+class ActionPredictorConfig:
+    """Sizes of the multi-view transformer. ``paper()`` gives the paper's size."""
+
+    image_size: int = 64
+    patch_size: int = 8
+    views: tuple[str, ...] = tuple(VIEW_FRAMES)
+    in_channels: int = len(VIEW_CHANNELS)
+    embedding_dim: int = 5 * 64  # flattened task embedding (V_e * D_e)
+    dim: int = 128
+    heads: int = 4
+    view_layers: int = 2
+    joint_layers: int = 4
+    cond_layers: int = 2
+    rotation_bins: int = 72
+    workspace_center: list[float] = field(default_factory=lambda: [0.7, 0.0, 0.6])
+    workspace_half_size: float = 0.5
+
+    @classmethod
+    def paper(cls, **kw) -> ActionPredictorConfig:
+        """The paper's size: 220 px views, 8 joint layers of which 4 are conditioned."""
+        base = dict(image_size=220, patch_size=11, dim=512, heads=8, view_layers=4, joint_layers=8, cond_layers=4)
+        base.update(kw)
+        return cls(**base)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["views"] = list(self.views)
+        return d
+
+    def ortho_views(self) -> OrthoViews:
+        return OrthoViews(torch.tensor(self.workspace_center), self.workspace_half_size, self.image_size, tuple(self.views))
+
+
+def _layer(cfg: ActionPredictorConfig) -> nn.TransformerEncoderLayer:
+    return nn.TransformerEncoderLayer(cfg.dim, cfg.heads, dim_feedforward=4 * cfg.dim, dropout=0.0,
+                                      batch_first=True, norm_first=True)
+
+
+class MultiViewTransformer(nn.Module):
+    """The network: views, eps, stage -> heatmap logits ``[B, V, S, S]``, rotation ``[B, 3, bins]``, gripper ``[B, 2]``."""
+
+    def __init__(self, cfg: ActionPredictorConfig):
+        super().__init__()
+        if cfg.image_size % cfg.patch_size:
+            raise ValueError(f"image_size {cfg.image_size} is not a multiple of patch_size {cfg.patch_size}")
+        self.cfg = cfg
+        V, g = len(cfg.views), cfg.image_size // cfg.patch_size
+        self.grid = g
+        self.patch = nn.Conv2d(cfg.in_channels, cfg.dim, cfg.patch_size, stride=cfg.patch_size)
+        self.pos = nn.Parameter(torch.randn(1, 1, g * g, cfg.dim) * 0.02)
+        self.view_embed = nn.Parameter(torch.randn(1, V, 1, cfg.dim) * 0.02)
+        self.cond = nn.Sequential(nn.Linear(cfg.embedding_dim, cfg.dim), nn.GELU(), nn.Linear(cfg.dim, cfg.dim))
+        self.stage = nn.Embedding(NUM_STAGES, cfg.dim)
+        self.view_layers = nn.ModuleList([_layer(cfg) for _ in range(cfg.view_layers)])
+        self.joint_layers = nn.ModuleList([_layer(cfg) for _ in range(cfg.joint_layers)])
+        self.norm = nn.LayerNorm(cfg.dim)
+        self.heat = nn.Linear(cfg.dim, cfg.patch_size * cfg.patch_size)
+        self.glob = nn.Sequential(nn.Linear(2 * V * cfg.dim, cfg.dim), nn.GELU())
+        self.rot = nn.Linear(cfg.dim, 3 * cfg.rotation_bins)
+        self.grip = nn.Linear(cfg.dim, 2)
+
+    def forward(self, views: torch.Tensor, embedding: torch.Tensor, stage: torch.Tensor):
+        cfg, g = self.cfg, self.grid
+        B, V = views.shape[:2]
+        tok = self.patch(views.flatten(0, 1)).flatten(2).transpose(1, 2).reshape(B, V, g * g, cfg.dim)
+        tok = tok + self.pos + self.view_embed
+        cond = (self.cond(embedding.flatten(1)) + self.stage(stage.long().clamp(0, NUM_STAGES - 1)))[:, None, None]
+        for layer in self.view_layers:
+            tok = layer((tok + cond).flatten(0, 1)).reshape(B, V, g * g, cfg.dim)
+        tok = tok.reshape(B, V * g * g, cfg.dim)
+        for i, layer in enumerate(self.joint_layers):
+            tok = layer(tok + cond[:, 0] if i < cfg.cond_layers else tok)
+        tok = self.norm(tok).reshape(B, V, g * g, cfg.dim)
+        P = cfg.patch_size
+        heat = self.heat(tok).reshape(B, V, g, g, P, P).permute(0, 1, 2, 4, 3, 5).reshape(B, V, g * P, g * P)
+        pooled = torch.cat([tok.mean(2), tok.amax(2)], -1).flatten(1)
+        h = self.glob(pooled)
+        return heat, self.rot(h).reshape(B, 3, cfg.rotation_bins), self.grip(h)
+
+
+class ActionPredictor(nn.Module):
+    """The action predictor as a TensorDictModule plus decoding to key poses.
+
+    Keys: reads ``ortho_views``, ``task_embedding`` and ``stage``; writes
+    ``("action_predictor", "heatmap_logits" | "rotation_logits" | "gripper_logits")``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> cfg = ActionPredictorConfig(image_size=32, patch_size=8, embedding_dim=16, dim=32, view_layers=1, joint_layers=1)
+        >>> ap = ActionPredictor(cfg)
+        >>> td = TensorDict({"ortho_views": torch.rand(2, 5, 10, 32, 32), "task_embedding": torch.randn(2, 16),
+        ...                  "stage": torch.tensor([0, 3])}, [2])
+        >>> ap.predict_keypose(td).shape   # position, quaternion, gripper
+        torch.Size([2, 8])
+    """
+
+    def __init__(self, config: ActionPredictorConfig | None = None):
+        super().__init__()
+        self.config = cfg = config or ActionPredictorConfig()
+        self.net = TensorDictModule(MultiViewTransformer(cfg), in_keys=[keys.ORTHO_VIEWS, keys.TASK_EMBEDDING, keys.STAGE],
+                                    out_keys=[(AP, "heatmap_logits"), (AP, "rotation_logits"), (AP, "gripper_logits")])
+        keys.assert_no_validation_keys(self.net.in_keys, owner="ActionPredictor")
+        self.views = cfg.ortho_views()
+        bins = cfg.rotation_bins
+        self.register_buffer("bin_centres", -math.pi + (torch.arange(bins) + 0.5) * (2 * math.pi / bins))
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        missing = [k for k in self.net.in_keys if tensordict.get(k, None) is None]
+        if missing:
+            raise KeyError(f"ActionPredictor needs {missing} in the tensordict")
+        return self.net(tensordict)
+
+    # --- targets and decoding -----------------------------------------------------------
+    def rotation_to_bins(self, quaternion: torch.Tensor) -> torch.Tensor:
+        """``[B, 4]`` -> ``[B, 3]`` bin index per XYZ Euler axis."""
+        e = quat_to_euler_xyz(quaternion.double()).to(quaternion.device)
+        width = 2 * math.pi / self.config.rotation_bins
+        return ((e + math.pi) / width).floor().long().clamp(0, self.config.rotation_bins - 1)
+
+    def bins_to_rotation(self, bins: torch.Tensor) -> torch.Tensor:
+        """``[B, 3]`` bin indices -> ``[B, 4]`` quaternions (bin centres)."""
+        e = self.bin_centres[bins]
+        return matrix_to_quat(euler_xyz_to_matrix(e.double())).to(bins.device).float()
+
+    @torch.no_grad()
+    def decode(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """Network outputs in ``tensordict`` -> flat key poses ``[B, 8]``."""
+        heat = tensordict.get((AP, "heatmap_logits"))
+        B = heat.shape[0]
+        prob = heat.flatten(2).softmax(-1).reshape_as(heat)
+        point = self.views.heatmaps_to_point(prob.float())
+        q = self.bins_to_rotation(tensordict.get((AP, "rotation_logits")).argmax(-1))
+        grip = tensordict.get((AP, "gripper_logits")).argmax(-1).float()
+        out = torch.cat([point, q.to(point), grip[:, None]], -1)
+        assert out.shape == (B, KEYPOSE_DIM)
+        return out
+
+    @torch.no_grad()
+    def predict_keypose(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """One key pose ``[B, 8]`` for the stage in ``tensordict``."""
+        return self.decode(self(tensordict.select(*self.net.in_keys).clone(False)))
+
+    @torch.no_grad()
+    def predict_trajectory(self, views: torch.Tensor, embedding: torch.Tensor) -> torch.Tensor:
+        """All four key poses ``[B, 4, 8]`` for one observation, in one batched forward pass."""
+        B = views.shape[0]
+        td = TensorDict({keys.ORTHO_VIEWS: views.repeat_interleave(NUM_STAGES, 0),
+                         keys.TASK_EMBEDDING: embedding.repeat_interleave(NUM_STAGES, 0),
+                         keys.STAGE: torch.arange(NUM_STAGES, device=views.device).repeat(B)}, [B * NUM_STAGES])
+        return self.predict_keypose(td).reshape(B, NUM_STAGES, KEYPOSE_DIM)
+
+
+def load_action_predictor(checkpoint: str | os.PathLike, map_location="cpu") -> ActionPredictor:
+    state = torch.load(checkpoint, map_location=map_location, weights_only=False)
+    cfg = dict(state["config"])
+    cfg["views"] = tuple(cfg["views"])
+    model = ActionPredictor(ActionPredictorConfig(**cfg))
+    model.load_state_dict(state["model"])
+    return model.eval()
+
+
+def synthetic_keypose_data(n: int, *, config: ActionPredictorConfig, scenes: int = 4, seed: int = 0) -> TensorDict:
+    """Small scenes of boxes rendered into orthographic views, with targets that depend on eps.
+
+    Each scene has two boxes; eps picks which box's top centre is the target, so
+    one observation has two different targets for two different eps. Rotations
+    and gripper states are drawn per (scene, eps, stage).
+    """
+    from ..collectors.policies import random_unit_quaternions
+
+    g = torch.Generator().manual_seed(seed)
+    ov = config.ortho_views()
+    c, h = ov.center, config.workspace_half_size
+    views, targets_by_scene = [], []
+    for _ in range(scenes):
+        boxes = []
+        pts, cols = [], []
+        for _ in range(2):
+            size = 0.06 + 0.1 * torch.rand(3, generator=g)
+            centre = c + (torch.rand(3, generator=g) - 0.5) * (h * 1.2)
+            p = (torch.rand(3000, 3, generator=g) - 0.5) * size + centre
+            face = torch.randint(0, 3, (3000,), generator=g)
+            p[torch.arange(3000), face] = centre[face] + size[face] / 2 * torch.sign(torch.rand(3000, generator=g) - 0.5)
+            pts.append(p)
+            cols.append(torch.rand(1, 3, generator=g).expand(3000, 3))
+            boxes.append(centre + torch.tensor([0.0, 0.0, 1.0]) * size / 2)
+        views.append(ov.render(torch.cat(pts)[None], torch.cat(cols)[None])[0])
+        targets_by_scene.append(torch.stack(boxes))
+    E = config.embedding_dim
+    eps_codes = torch.randn(2, E, generator=g)
+    quats = random_unit_quaternions(scenes * 2 * NUM_STAGES, generator=g).reshape(scenes, 2, NUM_STAGES, 4)
+    grips = torch.randint(0, 2, (scenes, 2, NUM_STAGES), generator=g).float()
+    idx_scene = torch.randint(0, scenes, (n,), generator=g)
+    idx_eps = torch.randint(0, 2, (n,), generator=g)
+    stage = torch.randint(0, NUM_STAGES, (n,), generator=g)
+    tgt = torch.stack(targets_by_scene)[idx_scene, idx_eps]
+    action = torch.cat([tgt, quats[idx_scene, idx_eps, stage], grips[idx_scene, idx_eps, stage, None]], -1)
+    return TensorDict({keys.ORTHO_VIEWS: torch.stack(views)[idx_scene], keys.TASK_EMBEDDING: eps_codes[idx_eps],
+                       keys.STAGE: stage, keys.ACTION: action, (keys.VALIDATION, "scene"): idx_scene,
+                       (keys.VALIDATION, "code"): idx_eps}, [n])
+
+
+def train_action_predictor(data: TensorDictBase, *, config: ActionPredictorConfig, train=None, checkpoint=None,
+                           log_dir=None, sigma: float = 1.5):
+    """Fit an :class:`ActionPredictor` on ``data`` (``ortho_views``, ``task_embedding``, ``stage``, ``action``).
+
+    Returns ``(model, history)``.
+    """
+    from ..objectives.action_predictor import ActionPredictorLoss
+    from ..training import TrainConfig, fit, make_logger
+
+    if checkpoint is not None and os.path.exists(checkpoint):
+        saved = torch.load(checkpoint, map_location="cpu", weights_only=False).get("config")
+        if saved:
+            config = ActionPredictorConfig(**{**saved, "views": tuple(saved["views"])})
+    model = ActionPredictor(config)
+    loss = ActionPredictorLoss(model, sigma=sigma)
+    sel = data.select(keys.ORTHO_VIEWS, keys.TASK_EMBEDDING, keys.STAGE, keys.ACTION)
+    history = fit(model, loss, sel, config=train or TrainConfig(), checkpoint=checkpoint,
+                  logger=make_logger(log_dir, "action_predictor"), model_config=config.to_dict())
+    return model, history
+
+
+@torch.no_grad()
+def evaluate_action_predictor(model: ActionPredictor, data: TensorDictBase, *, batch_size: int = 64) -> dict:
+    """Position error, rotation-bin and gripper accuracy of predicted key poses against ``"action"``."""
+    model.eval()
+    errs, rot_ok, grip_ok = [], [], []
+    for i in range(0, data.shape[0], batch_size):
+        b = data[i:i + batch_size]
+        pred = model.predict_keypose(b)
+        tgt = b.get(keys.ACTION)
+        errs.append((pred[:, :3] - tgt[:, :3]).norm(dim=-1))
+        pb, tb = model.rotation_to_bins(pred[:, 3:7]), model.rotation_to_bins(tgt[:, 3:7])
+        d = (pb - tb).abs()
+        d = torch.minimum(d, model.config.rotation_bins - d)  # angles wrap
+        rot_ok.append((d <= 1).all(-1))
+        grip_ok.append(pred[:, 7] == (tgt[:, 7] > 0.5).float())
+    err = torch.cat(errs)
+    return {"n": int(data.shape[0]), "position_error_mean_m": float(err.mean()), "position_error_max_m": float(err.max()),
+            "within_1cm": float((err <= 0.01).float().mean()), "rotation_within_one_bin": float(torch.cat(rot_ok).float().mean()),
+            "gripper_accuracy": float(torch.cat(grip_ok).float().mean())}

@@ -1,0 +1,98 @@
+"""The RVT-style action predictor on small synthetic scenes."""
+
+import pytest
+import torch
+
+from actaim2 import keys
+from actaim2.modules.action_predictor import (
+    ActionPredictor,
+    ActionPredictorConfig,
+    evaluate_action_predictor,
+    load_action_predictor,
+    synthetic_keypose_data,
+    train_action_predictor,
+)
+from actaim2.objectives import ActionPredictorLoss
+from actaim2.objectives.action_predictor import gaussian_heatmaps
+from actaim2.training import TrainConfig
+
+CFG = dict(image_size=48, patch_size=8, dim=64, view_layers=1, joint_layers=2, cond_layers=1, embedding_dim=16,
+           workspace_center=[0.6, 0.0, 0.5], workspace_half_size=0.4)
+
+
+def test_output_shapes_and_gradients():
+    cfg = ActionPredictorConfig(**CFG)
+    model = ActionPredictor(cfg)
+    data = synthetic_keypose_data(4, config=cfg, scenes=1)
+    out = model(data.clone())
+    assert out[keys.ACTION_PREDICTOR, "heatmap_logits"].shape == (4, 5, 48, 48)  # full resolution
+    assert out[keys.ACTION_PREDICTOR, "rotation_logits"].shape == (4, 3, 72)
+    assert out[keys.ACTION_PREDICTOR, "gripper_logits"].shape == (4, 2)
+    losses = ActionPredictorLoss(model)(data)
+    assert set(losses.keys()) == {"loss_heatmap", "loss_rotation", "loss_gripper"}
+    sum(losses.values()).backward()
+    assert all(p.grad is not None for p in model.parameters())
+    assert model.predict_trajectory(data[:1][keys.ORTHO_VIEWS], data[:1][keys.TASK_EMBEDDING]).shape == (1, 4, 8)
+
+
+def test_rotation_bins_round_trip():
+    from actaim2.collectors import random_unit_quaternions
+    from actaim2.envs.keypose import quat_angle
+
+    model = ActionPredictor(ActionPredictorConfig(**CFG))
+    q = random_unit_quaternions(100, generator=torch.Generator().manual_seed(1))
+    back = model.bins_to_rotation(model.rotation_to_bins(q))
+    assert quat_angle(q, back).max() < 3 * (2 * torch.pi / 72)  # within the bins' diagonal
+
+
+def test_gaussian_targets_peak_at_the_pixel():
+    h = gaussian_heatmaps(torch.tensor([[[10.5, 20.5]]]), 32, 1.5)
+    assert torch.isclose(h.sum(), torch.tensor(1.0))
+    assert divmod(int(h.flatten().argmax()), 32) == (20, 10)
+
+
+@pytest.mark.slow
+def test_overfits_a_small_synthetic_dataset(tmp_path):
+    torch.manual_seed(0)
+    cfg = ActionPredictorConfig(**CFG)
+    data = synthetic_keypose_data(64, config=cfg, scenes=4)
+    ckpt = tmp_path / "ap.pt"
+    model, history = train_action_predictor(data, config=cfg, checkpoint=ckpt,
+                                            train=TrainConfig(steps=500, batch_size=16, lr=5e-4, progress=False,
+                                                              log_every=100))
+    res = evaluate_action_predictor(model, data)
+    assert res["within_1cm"] == 1.0, res
+    assert res["rotation_within_one_bin"] == 1.0 and res["gripper_accuracy"] == 1.0, res
+    # two different embeddings on the same observation give two different targets
+    scene = data[keys.VALIDATION, "scene"]
+    code = data[keys.VALIDATION, "code"]
+    a = data[(scene == 0) & (code == 0)][:1]
+    b = data[(scene == 0) & (code == 1)][:1]
+    pa, pb = model.predict_keypose(a), model.predict_keypose(b)
+    assert (a[keys.ACTION][:, :3] - b[keys.ACTION][:, :3]).norm() > 0.03
+    assert (pa[:, :3] - a[keys.ACTION][:, :3]).norm() < 0.01 and (pb[:, :3] - b[keys.ACTION][:, :3]).norm() < 0.01
+    again = load_action_predictor(ckpt)
+    assert torch.allclose(again.predict_keypose(a), pa, atol=1e-5)
+
+    from actaim2.evaluation import heatmap_figure
+
+    path = heatmap_figure(model, a[0][keys.ORTHO_VIEWS], torch.cat([a[keys.TASK_EMBEDDING], b[keys.TASK_EMBEDDING]]),
+                          path=tmp_path / "heat.png", stage=int(a[0][keys.STAGE]))
+    assert (tmp_path / "heat.png").stat().st_size > 1000 and path.endswith("heat.png")
+
+
+def test_cli_train_action_predictor_and_bad_dataset(tmp_path, capsys):
+    import json
+
+    from actaim2.cli import main
+
+    cfg = ActionPredictorConfig(**CFG)
+    synthetic_keypose_data(8, config=cfg, scenes=1).memmap(tmp_path / "d")
+    ckpt = tmp_path / "ap.pt"
+    assert main(["train", "action-predictor", "--dataset", str(tmp_path / "d"), "--out", str(ckpt), "--steps", "3",
+                 "--workspace", "0.6", "0", "0.5", "0.4"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["final"]["step"] == 3
+    assert load_action_predictor(ckpt).config.image_size == 48
+    synthetic_keypose_data(4, config=cfg, scenes=1).exclude(keys.ACTION).memmap(tmp_path / "bad")
+    with pytest.raises(SystemExit, match="has no \\['action'\\]"):
+        main(["train", "action-predictor", "--dataset", str(tmp_path / "bad"), "--out", str(ckpt)])
