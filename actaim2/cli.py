@@ -5,6 +5,7 @@ Commands:
     actaim2 train mode-selector --dataset DIR --out CKPT
     actaim2 train action-predictor --dataset DIR [--mode-selector CKPT] --out CKPT
     actaim2 evaluate mode-selector --dataset DIR --checkpoint CKPT [--json]
+    actaim2 success-filter evaluate [--objects ...] [--trajectories N] [--json]
     actaim2 dataset synthetic-modes --out DIR
     actaim2 objects list [--json]            every procedural instance and its joints
     actaim2 objects render CATEGORY INDEX --out DIR
@@ -18,6 +19,8 @@ import json
 import os
 import sys
 from pathlib import Path
+
+CATEGORY_NAMES = ("faucet", "table", "storage_furniture", "door", "refrigerator", "switch")
 
 
 def _quiet_sapien() -> None:
@@ -201,6 +204,24 @@ def cmd_evaluate_mode_selector(args) -> int:
     return 0
 
 
+def cmd_success_filter_evaluate(args) -> int:
+    _quiet_sapien()
+    from .collectors.success import TaskEmbedder
+    from .collectors.success_eval import evaluate_success_filter
+    from .modules.encoders import MultiViewEncoder, make_image_encoder
+
+    embedder = TaskEmbedder(MultiViewEncoder(make_image_encoder(args.encoder)))
+    calib = args.calibration_objects or [f"{c}:{i}" for c in CATEGORY_NAMES for i in (4, 5)]
+    rep = evaluate_success_filter(args.objects, calib, trajectories=args.trajectories,
+                                  calib_trajectories=args.calibration_trajectories, embedder=embedder,
+                                  camera_size=args.camera_size, seed=args.seed, gt_threshold=args.gt_threshold)
+    scores = rep.pop("_scores")
+    if args.scores_out:
+        Path(args.scores_out).write_text(json.dumps(scores))
+    print(json.dumps(rep, indent=None if args.json else 2))
+    return 0
+
+
 def cmd_dataset_synthetic_modes(args) -> int:
     from .modules.mode_selector import synthetic_modes
 
@@ -273,6 +294,22 @@ def build_parser() -> argparse.ArgumentParser:
     em.add_argument("--figure", default=None, help="PNG path (default: next to the checkpoint)")
     em.add_argument("--figure-samples", type=int, default=800)
     em.set_defaults(func=cmd_evaluate_mode_selector)
+
+    sf = sub.add_parser("success-filter", help="the visual success filter")
+    sfs = sf.add_subparsers(dest="success_command", required=True)
+    se = sfs.add_parser("evaluate", help="accuracy against ground truth on held-out procedural objects")
+    se.add_argument("--objects", nargs="+", default=[f"{c}:{i}" for c in CATEGORY_NAMES for i in (6, 7)])
+    se.add_argument("--calibration-objects", nargs="*", default=None,
+                    help="objects the threshold is calibrated on without labels (default: instances 4, 5)")
+    se.add_argument("--trajectories", type=int, default=204)
+    se.add_argument("--calibration-trajectories", type=int, default=120)
+    se.add_argument("--encoder", default="pixels", choices=["pixels", "vgg19", "vgg19-random"])
+    se.add_argument("--camera-size", type=int, default=64)
+    se.add_argument("--gt-threshold", type=float, default=0.3, help="|dq| / range that counts as success")
+    se.add_argument("--seed", type=int, default=0)
+    se.add_argument("--scores-out", default=None, help="write every trajectory's score and label as JSON")
+    se.add_argument("--json", action="store_true")
+    se.set_defaults(func=cmd_success_filter_evaluate)
 
     ds = sub.add_parser("dataset", help="datasets")
     dss = ds.add_subparsers(dest="dataset_command", required=True)

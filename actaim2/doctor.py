@@ -74,6 +74,9 @@ def report() -> dict[str, Any]:
         rep["open3d_import"] = True
     except Exception as e:
         rep["open3d_import"] = f"failed: {e} (open3d needs the system library libusb-1.0-0)"
+    from .modules.encoders import active_encoder_description
+
+    rep["image_encoder"] = active_encoder_description()
     problems = []
     if device is None:
         problems.append(reason)

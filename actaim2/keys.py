@@ -79,7 +79,8 @@ REWARD = "reward"
 DONE = "done"
 TERMINATED = "terminated"
 TRUNCATED = "truncated"
-SUCCESS = "success"
+SUCCESS = "success"              # [B] bool, the visual success filter's verdict
+SUCCESS_SCORE = "success_score"  # [B] float, size of the task embedding
 
 # --- validation only: ground truth that no policy, sampler or filter may read --------------
 VALIDATION = "validation"

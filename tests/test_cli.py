@@ -39,3 +39,10 @@ def test_objects_render_writes_views_and_contact_sheet(tmp_path, capsys):
     for p in res["images"]:
         assert Image.open(p).size == (64, 64)
     assert Image.open(res["contact_sheet"]).size[0] > 5 * 64
+
+
+def test_cli_category_names_match_the_objects():
+    from actaim2.cli import CATEGORY_NAMES
+    from actaim2.envs.objects import CATEGORIES
+
+    assert tuple(CATEGORY_NAMES) == tuple(CATEGORIES)

@@ -64,7 +64,10 @@ def scripted_keyposes(asset: ArticulatedObjectAsset, placement: Placement, joint
     offset = np.asarray(placement.position)
     c_w, target_w = c + offset, target + offset
     move = target_w - c_w
-    m = move / max(np.linalg.norm(move), 1e-9)
+    if np.linalg.norm(move) < 1e-3:
+        raise ValueError(f"{asset.name}: the handle of {joint_name!r} lies on the joint axis; a straight "
+                         "move cannot turn it")
+    m = move / np.linalg.norm(move)
     if mode == "grasp":
         approach = link_pose[:3, :3] @ np.asarray(handle.get("approach", [1.0, 0.0, 0.0]))
         bar = handle.get("bar_axis")
@@ -87,13 +90,17 @@ def scripted_keyposes(asset: ArticulatedObjectAsset, placement: Placement, joint
     return KeyPoses.from_sequence(pos, q.expand(4, 4).numpy(), grip)
 
 
-def interaction_catalog(asset: ArticulatedObjectAsset) -> list[dict]:
+def interaction_catalog(asset: ArticulatedObjectAsset, placement: Placement | None = None) -> list[dict]:
     """Every scripted interaction worth trying on ``asset``: per joint, both directions.
 
-    Parts whose motion leaves the handle (pushing a drawer in, a button, a rocker)
-    are pushed; the others are grasped and pulled. Returns dicts of
-    ``scripted_keyposes`` keyword arguments.
+    Levers, knobs, rockers, toggles and buttons are pushed, doors are pushed
+    closed, the others are grasped and pulled or pushed. Interactions that a
+    straight move cannot perform (a knob turned about its own axis) are left
+    out. Returns dicts of ``scripted_keyposes`` keyword arguments.
     """
+    from .task import place_object
+
+    placement = placement or place_object(asset)
     out = []
     for j in asset.joints:
         if not any(h["joint"] == j.name for h in asset.handles):
@@ -101,6 +108,10 @@ def interaction_catalog(asset: ArticulatedObjectAsset) -> list[dict]:
         for direction in (1, -1):
             kinds = {h.get("kind") for h in asset.handles if h["joint"] == j.name}
             pushy = kinds & {"lever", "knob", "rocker", "toggle", "button"} or j.semantic in ("door",) and direction < 0
-            mode = "push" if pushy else "grasp"
-            out.append(dict(joint_name=j.name, direction=direction, mode=mode))
+            spec = dict(joint_name=j.name, direction=direction, mode="push" if pushy else "grasp")
+            try:
+                scripted_keyposes(asset, placement, **spec)
+            except ValueError:
+                continue
+            out.append(spec)
     return out

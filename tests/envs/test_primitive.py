@@ -56,19 +56,12 @@ def test_push_closes_a_drawer_by_30_percent(cabinet):
     assert delta <= -0.3, delta
 
 
-def test_faucet_lever_turns():
-    env = make_task("faucet:0")
+@pytest.mark.parametrize("obj,joint", [("faucet:0", "joint_lever_0"), ("door:0", "joint_door_0")],
+                         ids=["faucet lever turns", "door swings"])
+def test_pushing_turns_a_revolute_part(obj, joint):
+    env = make_task(obj)
     try:
-        _, delta = run(env, "joint_lever_0", -1, "push")
-        assert delta <= -0.3, delta
-    finally:
-        env.close()
-
-
-def test_door_swings():
-    env = make_task("door:0")
-    try:
-        _, delta = run(env, "joint_door_0", -1, "push")
+        _, delta = run(env, joint, -1, "push")
         assert delta <= -0.3, delta
     finally:
         env.close()

@@ -1,0 +1,97 @@
+"""Measure the visual success filter against ground truth on procedural objects.
+
+Evaluation trajectories mix uniformly random key poses with scripted
+interactions built from the procedural objects' known handles (each moving a
+part by a random fraction of its range), so that both outcomes are well
+represented. This is evaluation data only: nothing is tuned on it. Ground
+truth labels a trajectory a success when some joint moved by at least
+``threshold`` of its range.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from tqdm import tqdm
+
+from .. import keys
+from ..envs.keypose_env import KeyPoseEnv
+from ..envs.scripted import interaction_catalog, scripted_keyposes
+from .policies import UniformKeyPosePolicy
+from .success import (
+    TaskEmbedder,
+    classification_report,
+    supervised_threshold,
+    unsupervised_threshold,
+)
+
+
+def collect_scored(objects, per_object: int, *, embedder: TaskEmbedder, scripted_fraction: float = 0.6,
+                   camera_size: int = 64, seed: int = 0, gt_threshold: float = 0.3, progress: bool = True) -> dict:
+    """Run ``per_object`` trajectories on each object; return per-trajectory scores and labels.
+
+    Returns ``{"object", "kind", "score", "label", "change"}`` lists (``change`` is the
+    largest ``|Δq| / range``, validation only).
+    """
+    rng = np.random.default_rng(seed)
+    out = {"object": [], "kind": [], "score": [], "label": [], "change": []}
+    bar = tqdm(total=len(objects) * per_object, desc="success-filter trajectories", disable=not progress)
+    for obj in objects:
+        env = KeyPoseEnv(obj, camera_width=camera_size, camera_height=camera_size)
+        try:
+            base = env.base_env
+            asset, placement = base.assets[0], base.placements[0]
+            catalog = interaction_catalog(asset, placement)
+            policy = UniformKeyPosePolicy(base.workspace_bounds(margin=0.02), seed=int(rng.integers(1 << 31)))
+            for _ in range(per_object):
+                td = env.reset()
+                if catalog and rng.random() < scripted_fraction:
+                    spec = catalog[int(rng.integers(len(catalog)))]
+                    kp = scripted_keyposes(asset, placement, amount=float(rng.uniform(0.05, 0.5)), **spec)
+                    td.set(keys.ACTION, kp.to_action()[None])
+                    kind = "scripted"
+                else:
+                    policy(td)
+                    kind = "random"
+                nxt = env.step(td)["next"]
+                scored = embedder(nxt.select((keys.OBS_INIT,), (keys.OBS_FINAL,)).clone(False))
+                change = float(nxt.get(keys.GT_DELTA).abs().max())
+                out["object"].append(obj)
+                out["kind"].append(kind)
+                out["score"].append(float(scored.get(keys.SUCCESS_SCORE)[0]))
+                out["change"].append(change)
+                out["label"].append(change >= gt_threshold)
+                bar.update(1)
+        finally:
+            env.close()
+    bar.close()
+    return out
+
+
+def evaluate_success_filter(eval_objects, calib_objects, *, trajectories: int, calib_trajectories: int,
+                            embedder: TaskEmbedder | None = None, camera_size: int = 64, seed: int = 0,
+                            gt_threshold: float = 0.3, progress: bool = True) -> dict:
+    """Calibrate the threshold without labels on ``calib_objects``, score it on ``eval_objects``."""
+    embedder = embedder or TaskEmbedder()
+    per_eval = max(1, -(-trajectories // len(eval_objects)))
+    per_calib = max(1, -(-calib_trajectories // len(calib_objects)))
+    calib = collect_scored(calib_objects, per_calib, embedder=embedder, camera_size=camera_size, seed=seed + 1,
+                           gt_threshold=gt_threshold, progress=progress)
+    ev = collect_scored(eval_objects, per_eval, embedder=embedder, camera_size=camera_size, seed=seed,
+                        gt_threshold=gt_threshold, progress=progress)
+    t = unsupervised_threshold(calib["score"], seed=seed)
+    rep = classification_report(ev["score"], ev["label"], t)
+    gt_t = supervised_threshold(ev["score"], ev["label"])
+    rep.update({
+        "encoder": getattr(embedder.encoder.image_encoder, "source", type(embedder.encoder.image_encoder).__name__),
+        "calibration": "unsupervised two-component mixture on log scores, calibration objects only",
+        "calibration_objects": list(calib_objects), "eval_objects": list(eval_objects),
+        "calibration_n": len(calib["score"]), "gt_threshold": gt_threshold,
+        "oracle_threshold": gt_t, "oracle_balanced_accuracy": classification_report(ev["score"], ev["label"], gt_t)["balanced_accuracy"],
+        "by_kind": {k: classification_report([s for s, kk in zip(ev["score"], ev["kind"], strict=True) if kk == k],
+                                             [y for y, kk in zip(ev["label"], ev["kind"], strict=True) if kk == k], t)
+                    for k in sorted(set(ev["kind"]))},
+    })
+    rep["_scores"] = {"eval": ev, "calibration": calib}
+    return rep
+
+
