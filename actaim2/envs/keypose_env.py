@@ -39,7 +39,7 @@ from torchrl.envs import EnvBase
 
 from .. import keys
 from .keypose import KEYPOSE_DIM, NUM_STAGES, OPEN, KeyPoses
-from .maniskill_env import spec_from_tensordict, stack_cameras
+from .maniskill_env import spec_from_tensordict
 from .primitive import KeyPosePrimitive, PrimitiveConfig
 from .task import ENV_ID
 
@@ -80,8 +80,7 @@ class KeyPoseEnv(EnvBase):
         super().__init__(device=base.device, batch_size=torch.Size([base.num_envs]))
         self.stepwise = bool(stepwise)
         self.include_validation = include_validation
-        self.segmentation = segmentation
-        self.primitive = KeyPosePrimitive(self._gym, primitive_config)
+        self.primitive = KeyPosePrimitive(self._gym, primitive_config, segmentation=segmentation)
         self._seed: int | None = None
         self._stage = torch.zeros(self.batch_size, dtype=torch.long, device=self.device)
         self._grip_prev = torch.full(self.batch_size, OPEN, device=self.device)
@@ -106,11 +105,6 @@ class KeyPoseEnv(EnvBase):
         return self.primitive.workspace
 
     # --- helpers ------------------------------------------------------------------------
-    def _capture(self, hide_robot: bool) -> TensorDict:
-        raw = self.base_env.capture_sensors(hide_robot=hide_robot, segmentation=self.segmentation)
-        return TensorDict(stack_cameras(raw["sensor_data"], raw["sensor_param"]), batch_size=self.batch_size,
-                          device=self.device)
-
     def _proprio(self, td: TensorDictBase) -> None:
         agent = self.base_env.agent
         td.set(keys.AGENT_QPOS, agent.robot.get_qpos().to(self.device))
@@ -168,8 +162,8 @@ class KeyPoseEnv(EnvBase):
         if mask is not None and not bool(mask.all()):
             options["env_idx"] = mask.reshape(-1).nonzero().squeeze(-1).to(self.device)
         self._gym.reset(seed=seed, options=options)
-        cams = self._capture(hide_robot=False)
-        obs_init = self._capture(hide_robot=True)
+        cams = self.primitive.capture(hide_robot=False)
+        obs_init = self.primitive.capture(hide_robot=True)
         self._obs_init = obs_init
         self._stage.zero_()
         self._grip_prev.fill_(OPEN)
@@ -209,10 +203,10 @@ class KeyPoseEnv(EnvBase):
                                        active)
         self._grip_prev = torch.where(active, kp.gripper[:, 0], self._grip_prev)
         self._stage = self._stage + active.long()
-        td = self._capture(hide_robot=False)
+        td = self.primitive.capture(hide_robot=False)
         done = self._stage >= NUM_STAGES
         td.set(keys.OBS_INIT, self._obs_init)
-        td.set(keys.OBS_FINAL, self._capture(hide_robot=True) if bool(done.any()) else torch.zeros_like(self._obs_init))
+        td.set(keys.OBS_FINAL, self.primitive.capture(hide_robot=True) if bool(done.any()) else torch.zeros_like(self._obs_init))
         td.set((keys.PRIMITIVE, "reached"), res["reached"])
         td.set((keys.PRIMITIVE, "valid"), valid)
         td.set(keys.STAGE, self._stage.clone())

@@ -71,6 +71,7 @@ class KeyPosePrimitive:
         config: a :class:`PrimitiveConfig`.
         workspace: ``[2, 3]`` box that key poses must lie in (default: the
             object's box from ``workspace_bounds(margin=0.3)``).
+        segmentation: also capture per-pixel segmentation (default: as the env's ``obs_mode``).
 
     Examples:
         >>> import gymnasium as gym
@@ -81,7 +82,8 @@ class KeyPosePrimitive:
         >>> traj["primitive", "reached"]  # doctest: +SKIP
     """
 
-    def __init__(self, env, config: PrimitiveConfig | None = None, *, workspace: torch.Tensor | None = None):
+    def __init__(self, env, config: PrimitiveConfig | None = None, *, workspace: torch.Tensor | None = None,
+                 segmentation: bool | None = None):
         self.base = env.unwrapped if hasattr(env, "unwrapped") else env
         mode = getattr(self.base, "control_mode", None)
         if mode not in ("pd_joint_pos", "pd_ee_pose"):
@@ -89,6 +91,7 @@ class KeyPosePrimitive:
                              f"default) or 'pd_ee_pose' (batched, for the GPU sim); the env has {mode!r}")
         self.joint_control = mode == "pd_joint_pos"
         self.config = config or PrimitiveConfig()
+        self.segmentation = segmentation
         self.device = self.base.device
         self.num_envs = self.base.num_envs
         if workspace is None and hasattr(self.base, "workspace_bounds"):
@@ -213,7 +216,7 @@ class KeyPosePrimitive:
 
     def capture(self, *, hide_robot: bool) -> TensorDict:
         """All cameras now, in the view-stacked key schema, ``[num_envs]``."""
-        raw = self.base.capture_sensors(hide_robot=hide_robot)
+        raw = self.base.capture_sensors(hide_robot=hide_robot, segmentation=self.segmentation)
         return TensorDict(stack_cameras(raw["sensor_data"], raw["sensor_param"]), batch_size=[self.num_envs],
                           device=self.device)
 

@@ -25,7 +25,7 @@ def _rotate_about(point: np.ndarray, pivot: np.ndarray, axis: np.ndarray, angle:
 
 def joint_frame(asset: ArticulatedObjectAsset, joint_name: str, qpos: dict[str, float] | None = None
                 ) -> tuple[np.ndarray, np.ndarray, dict]:
-    """World-free (object-frame) pivot and unit axis of a joint at ``qpos``, and its JointInfo."""
+    """Pivot and unit axis (object frame) of a joint at ``qpos``, and its JointInfo."""
     joint = next((j for j in asset.joints if j.name == joint_name), None)
     if joint is None:
         raise KeyError(f"{asset.name} has no movable joint {joint_name!r}; it has {[j.name for j in asset.joints]}")
