@@ -329,6 +329,10 @@ class ActAIM2ArticulatedEnv(BaseEnv):
         ``hide_robot=True`` the robot is invisible in the images (O_init /
         O_final of a trajectory); its physics is untouched. ``segmentation``
         defaults to what ``obs_mode`` asks for.
+
+        Hiding sets ``visibility = 0`` on every render body of the robot's links
+        (well under a millisecond on the CPU renderer). On the GPU sim's batched
+        renderer this path has not been verified yet.
         """
         from mani_skill.sensors.camera import Camera
 
