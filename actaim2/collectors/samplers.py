@@ -97,3 +97,160 @@ class RandomSampler(TensorDictModuleBase):
         act = torch.cat([pos, q[:, None].expand(-1, NUM_STAGES, 4), grip[..., None]], -1)
         tensordict.set(keys.ACTION, act.reshape(*lead, NUM_STAGES, 8))
         return tensordict
+
+
+# --- heuristic grasp sampling ----------------------------------------------------------------
+
+class AntipodalGraspProposer:
+    """Antipodal grasps on a point segment: pairs of points whose normals face each other.
+
+    ``propose(points [N, 3], normals [N, 3], approach_hint [3]) -> list of (centre, approach,
+    finger, score)``, best first. The finger axis joins the two contacts; the approach is
+    ``approach_hint`` made orthogonal to it. A pair scores by how antipodal its contact
+    normals are and by how far its finger axis is from the approach hint.
+
+    Args:
+        max_width: the gripper's largest opening (Panda: 0.08 m).
+        pairs: candidate pairs drawn per call.
+        seed: for the pair draws.
+    """
+
+    def __init__(self, *, max_width: float = 0.075, min_width: float = 0.004, pairs: int = 2000, seed: int = 0):
+        import numpy as np
+
+        self.max_width, self.min_width, self.pairs = max_width, min_width, pairs
+        self.rng = np.random.default_rng(seed)
+
+    def propose(self, points, normals, approach_hint):
+        import numpy as np
+
+        n = len(points)
+        if n < 2:
+            return []
+        i = self.rng.integers(0, n, self.pairs)
+        j = self.rng.integers(0, n, self.pairs)
+        d = points[j] - points[i]
+        width = np.linalg.norm(d, axis=1)
+        keep = (width > self.min_width) & (width < self.max_width)
+        if not keep.any():
+            return []
+        i, j, d, width = i[keep], j[keep], d[keep], width[keep]
+        u = d / width[:, None]
+        # antipodal: each contact normal (anti)parallel to the line between the contacts, and the
+        # fingers across the approach direction (the gripper closes sideways, not along its approach)
+        hint = np.asarray(approach_hint, dtype=np.float64)
+        hint = hint / np.linalg.norm(hint)
+        score = np.abs((normals[i] * u).sum(1)) * np.abs((normals[j] * u).sum(1)) * (1 - np.abs(u @ hint))
+        out = []
+        for k in np.argsort(-score)[:16]:
+            a = hint - (hint @ u[k]) * u[k]
+            if np.linalg.norm(a) < 1e-3:
+                continue
+            out.append(((points[i[k]] + points[j[k]]) / 2, a / np.linalg.norm(a), u[k], float(score[k])))
+        return out
+
+
+def handle_segments(points, *, plane_distance: float = 0.01, eps: float = 0.02, min_points: int = 10,
+                    max_extent: float = 0.3, max_offset: float = 0.15):
+    """Segments of a cloud that look like handles or buttons, and the dominant plane's normal.
+
+    The dominant plane (a cabinet front, a wall, a door) is fitted with RANSAC and
+    removed; DBSCAN splits the rest into segments; a segment is kept when it is
+    small (largest extent below ``max_extent``) and stands off the plane by at
+    most ``max_offset``.
+
+    Returns ``(segments: list of index arrays, normal [3] or None)``.
+    """
+    import numpy as np
+    import open3d as o3d
+
+    pts = np.asarray(points, dtype=np.float64)
+    if len(pts) < 3 * min_points:
+        return [], None
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    plane, inliers = pcd.segment_plane(plane_distance, 3, 200)
+    normal = np.asarray(plane[:3]) / np.linalg.norm(plane[:3])
+    rest = np.setdiff1d(np.arange(len(pts)), np.asarray(inliers))
+    if len(rest) < min_points:
+        return [], normal
+    labels = np.asarray(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts[rest])).cluster_dbscan(
+        eps=eps, min_points=min_points))
+    segments = []
+    for lab in set(labels.tolist()) - {-1}:
+        idx = rest[labels == lab]
+        seg = pts[idx]
+        extent = np.ptp(seg, axis=0).max()
+        offset = np.abs(seg @ normal + plane[3]).max()
+        if extent <= max_extent and offset <= max_offset:
+            segments.append(idx)
+    return segments, normal
+
+
+class GraspHeuristicSampler(RandomSampler):
+    """ActAIM2's heuristic grasp sampling: grasp a handle- or button-like segment of the cloud.
+
+    Crops the cloud to ``bounds``, removes the dominant plane, segments the rest
+    with DBSCAN, keeps handle-like segments (:func:`handle_segments`), proposes
+    grasps with a pluggable ``proposer`` (default :class:`AntipodalGraspProposer`,
+    normals from open3d) and uses the best as p1 / R0; p0 and p2 are drawn as in
+    :class:`RandomSampler`. With no handle-like segment it falls back to random sampling.
+    """
+
+    def __init__(self, bounds: torch.Tensor, *, proposer=None, top_k: int = 3, **kwargs):
+        super().__init__(bounds, **kwargs)
+        self.proposer = proposer or AntipodalGraspProposer(seed=0 if self.generator is None else
+                                                           int(torch.randint(0, 2**31, (1,), generator=self.generator)))
+        self.top_k = top_k
+
+    def _grasp(self, cloud, mask):
+        import numpy as np
+        import open3d as o3d
+
+        pts = cloud[mask].double().cpu().numpy()
+        segments, normal = handle_segments(pts)
+        if not segments or normal is None:
+            return None
+        # the plane normal that points towards the robot (at the origin) is the approach's opposite
+        centre = pts.mean(0)
+        if normal @ (-centre) < 0:
+            normal = -normal
+        approach = -normal
+        cands = []
+        for idx in segments:
+            seg = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts[idx]))
+            seg.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.02, max_nn=20))
+            cands += self.proposer.propose(pts[idx], np.asarray(seg.normals), approach)
+        if not cands:
+            return None
+        cands.sort(key=lambda c: -c[3])
+        pick = cands[int(torch.randint(0, min(self.top_k, len(cands)), (1,), generator=self.generator))]
+        return pick
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        from ..envs.keypose import look_rotation
+
+        super().forward(tensordict)  # the random draw: kept where no grasp is found, p2 reused otherwise
+        cloud, mask = tensordict.get(keys.POINTS), tensordict.get(keys.POINT_MASK)
+        act = tensordict.get(keys.ACTION)
+        flat_act = act.reshape(-1, NUM_STAGES, 8).clone()
+        flat_cloud, flat_mask = cloud.reshape(-1, *cloud.shape[-2:]), mask.reshape(-1, mask.shape[-1])
+        lo, hi = self.bounds[0].to(cloud), self.bounds[1].to(cloud)
+        grasped = torch.zeros(flat_act.shape[0], dtype=torch.bool, device=cloud.device)
+        for b in range(flat_act.shape[0]):
+            m = flat_mask[b] & ((flat_cloud[b] >= lo) & (flat_cloud[b] <= hi)).all(-1)
+            g = self._grasp(flat_cloud[b], m)
+            if g is None:
+                continue
+            centre, approach, finger, _ = g
+            p1 = torch.as_tensor(centre, dtype=torch.float32, device=cloud.device)
+            a = torch.as_tensor(approach, dtype=torch.float32, device=cloud.device)
+            q = look_rotation(a, torch.as_tensor(finger, dtype=torch.float32, device=cloud.device))
+            p0 = (p1 - self.approach_distance * a).clamp(lo, hi)
+            move = flat_act[b, 3, :3] - flat_act[b, 1, :3]
+            p2 = (p1 + move).clamp(lo, hi)
+            flat_act[b, :, :3] = torch.stack([p0, p1, p1, p2])
+            flat_act[b, :, 3:7] = q
+            grasped[b] = True
+        tensordict.set(keys.ACTION, flat_act.reshape(act.shape))
+        tensordict.set(keys.SAMPLER_GRASP_FOUND, grasped.reshape(act.shape[:-2]))
+        return tensordict

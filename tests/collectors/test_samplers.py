@@ -59,3 +59,46 @@ def test_random_sampler_drives_the_keypose_env():
         assert clearance(p1[None, None], td[keys.POINTS][:1]).item() < 1e-3  # on the observed cloud
     finally:
         env.close()
+
+
+def wall_with_bar(n_wall=3000, n_bar=600, seed=0):
+    """A wall (x = 0.7) and a horizontal bar handle 4 cm in front of it, along y."""
+    g = torch.Generator().manual_seed(seed)
+    wall = torch.rand(n_wall, 3, generator=g) * torch.tensor([0.0, 0.6, 0.6]) + torch.tensor([0.7, -0.3, 0.3])
+    t = torch.rand(n_bar, generator=g) * 0.16 - 0.08
+    ang = torch.rand(n_bar, generator=g) * 2 * torch.pi
+    bar = torch.stack([0.66 + 0.007 * torch.cos(ang), t, 0.6 + 0.007 * torch.sin(ang)], -1)
+    return torch.cat([wall, bar])
+
+
+def test_handle_segments_and_antipodal_grasps_find_the_bar():
+    import numpy as np
+
+    from actaim2.collectors import AntipodalGraspProposer, handle_segments
+
+    pts = wall_with_bar().double().numpy()
+    segments, normal = handle_segments(pts)
+    assert abs(abs(normal[0]) - 1) < 1e-3  # the wall's normal is +-x
+    assert len(segments) == 1 and (segments[0] >= 3000).mean() > 0.95  # the bar, not the wall
+    bar = pts[segments[0]]
+    radial = bar - np.array([0.66, 0.0, 0.6])
+    radial[:, 1] = 0
+    normals = radial / np.linalg.norm(radial, axis=1, keepdims=True)
+    grasps = AntipodalGraspProposer(seed=0).propose(bar, normals, np.array([1.0, 0, 0]))
+    centre, approach, finger, score = grasps[0]
+    assert np.linalg.norm(centre[[0, 2]] - [0.66, 0.6]) < 0.005  # on the bar's axis
+    assert abs(finger[1]) < 0.2  # the fingers close across the bar, not along it
+    assert abs(approach @ finger) < 1e-6 and approach[0] > 0.9 and score > 0.5
+
+
+def test_grasp_heuristic_sampler_grasps_the_bar():
+    from actaim2.collectors import GraspHeuristicSampler
+
+    pts = wall_with_bar()[None]
+    td = TensorDict({keys.POINTS: pts, keys.POINT_MASK: torch.ones(pts.shape[:2], dtype=torch.bool)}, [1])
+    bounds = torch.tensor([[0.3, -0.5, 0.2], [1.0, 0.5, 1.0]])
+    out = GraspHeuristicSampler(bounds, seed=0)(td)
+    assert bool(out[keys.SAMPLER_GRASP_FOUND].all())
+    kp = KeyPoses.from_action(out[keys.ACTION])
+    assert (kp.position[0, 1, [0, 2]] - torch.tensor([0.66, 0.6])).norm() < 0.01
+    assert kp.rotation_matrix()[0, 0, 0, 2] < -0.9 or kp.rotation_matrix()[0, 0, 0, 2] > 0.9  # approach along x
