@@ -254,3 +254,87 @@ class GraspHeuristicSampler(RandomSampler):
         tensordict.set(keys.ACTION, flat_act.reshape(act.shape))
         tensordict.set(keys.SAMPLER_GRASP_FOUND, grasped.reshape(act.shape[:-2]))
         return tensordict
+
+
+# --- GMM adaptive sampling -------------------------------------------------------------------
+
+class GMMAdaptiveSampler(TensorDictModuleBase):
+    """ActAIM2's adaptive sampling: cluster the successes' task embeddings, then sample actions per cluster.
+
+    :meth:`fit` fits a K-component Gaussian mixture (scikit-learn) to the task
+    embeddings of the successful trajectories so far (reduced by PCA), labels each
+    trajectory with its cluster, and fits a Gaussian mixture over the action
+    vectors of each cluster. ``forward`` then draws an equal number of actions
+    from every cluster (round-robin over the batch) and writes them with their
+    ``cluster``.
+
+    Args:
+        bounds: ``[2, 3]`` box the sampled positions are clipped to.
+        num_clusters: K of the embedding mixture.
+        action_components: components of each cluster's action mixture (at most the cluster's size).
+        pca_dim: embedding dimensions kept before clustering.
+        seed: for the mixtures and the draws.
+    """
+
+    def __init__(self, bounds: torch.Tensor, *, num_clusters: int = 8, action_components: int = 3,
+                 pca_dim: int = 16, seed: int = 0):
+        super().__init__()
+        self.in_keys = []
+        self.out_keys = [keys.ACTION, keys.CLUSTER]
+        self.register_buffer("bounds", torch.as_tensor(bounds, dtype=torch.float32))
+        self.num_clusters, self.action_components, self.pca_dim, self.seed = num_clusters, action_components, pca_dim, seed
+        self.action_models: list = []
+        self._next = 0
+
+    def fit(self, embeddings: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Fit on successes: ``embeddings [M, ...]``, ``actions [M, 4, 8]``; returns each one's cluster ``[M]``."""
+        import numpy as np
+        from sklearn.decomposition import PCA
+        from sklearn.mixture import GaussianMixture
+
+        X = embeddings.reshape(embeddings.shape[0], -1).double().cpu().numpy()
+        M = X.shape[0]
+        if M < 2:
+            raise ValueError(f"GMMAdaptiveSampler.fit needs at least 2 successful trajectories, got {M}")
+        K = min(self.num_clusters, M)
+        Z = PCA(min(self.pca_dim, M, X.shape[1]), random_state=self.seed).fit_transform(X)
+        labels = GaussianMixture(K, covariance_type="diag", random_state=self.seed, reg_covar=1e-6).fit_predict(Z)
+        A = actions.reshape(M, -1).double().cpu().numpy()
+        self.action_models = []
+        for k in np.unique(labels):
+            Ak = A[labels == k]
+            comps = max(1, min(self.action_components, len(Ak) - 1)) if len(Ak) > 1 else 1
+            if len(Ak) == 1:  # a single success: a tight Gaussian around it
+                Ak = np.concatenate([Ak, Ak + 1e-3 * np.random.default_rng(self.seed).standard_normal(Ak.shape)])
+            self.action_models.append(GaussianMixture(comps, covariance_type="diag", random_state=self.seed,
+                                                      reg_covar=1e-4).fit(Ak))
+        return torch.as_tensor(labels)
+
+    @property
+    def fitted_clusters(self) -> int:
+        return len(self.action_models)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if not self.action_models:
+            raise RuntimeError("GMMAdaptiveSampler: call fit() on successful trajectories first")
+        shape = tensordict.batch_size
+        n = int(torch.Size(shape).numel())
+        K = len(self.action_models)
+        clusters = (torch.arange(n) + self._next) % K
+        self._next = (self._next + n) % K
+        out = torch.zeros(n, NUM_STAGES * 8)
+        for k in range(K):
+            sel = (clusters == k).nonzero().squeeze(-1)
+            if len(sel):
+                samples, _ = self.action_models[k].sample(len(sel))
+                out[sel] = torch.as_tensor(samples, dtype=torch.float32)[torch.randperm(len(sel))]
+        act = out.reshape(n, NUM_STAGES, 8)
+        lo, hi = self.bounds[0], self.bounds[1]
+        act[..., :3] = act[..., :3].clamp(lo, hi)
+        q = act[..., 3:7]
+        act[..., 3:7] = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+        act[..., 7] = torch.tensor([OPEN, OPEN, CLOSED, CLOSED])
+        device = tensordict.device or "cpu"
+        tensordict.set(keys.ACTION, act.reshape(*shape, NUM_STAGES, 8).to(device))
+        tensordict.set(keys.CLUSTER, clusters.reshape(shape).to(device))
+        return tensordict

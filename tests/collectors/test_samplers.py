@@ -102,3 +102,33 @@ def test_grasp_heuristic_sampler_grasps_the_bar():
     kp = KeyPoses.from_action(out[keys.ACTION])
     assert (kp.position[0, 1, [0, 2]] - torch.tensor([0.66, 0.6])).norm() < 0.01
     assert kp.rotation_matrix()[0, 0, 0, 2] < -0.9 or kp.rotation_matrix()[0, 0, 0, 2] > 0.9  # approach along x
+
+
+def test_gmm_sampler_draws_equally_from_each_cluster_near_its_successes():
+    from actaim2.collectors import GMMAdaptiveSampler
+
+    g = torch.Generator().manual_seed(0)
+    q = torch.tensor([1.0, 0, 0, 0])
+    groups = [torch.tensor([0.5, -0.2, 0.6]), torch.tensor([0.7, 0.2, 0.8])]
+    emb, acts = [], []
+    for k, centre in enumerate(groups):
+        for _ in range(30):
+            e = torch.zeros(2, 8)
+            e[:, k] = 1.0
+            emb.append(e + 0.01 * torch.randn(2, 8, generator=g))
+            p = centre + 0.01 * torch.randn(3, generator=g)
+            a = torch.cat([p.expand(4, 3), q.expand(4, 4), torch.tensor([1.0, 1, 0, 0])[:, None]], -1)
+            acts.append(a)
+    sampler = GMMAdaptiveSampler(torch.tensor([[0.0, -1, 0], [1.5, 1, 1.5]]), num_clusters=2, seed=0)
+    labels = sampler.fit(torch.stack(emb), torch.stack(acts))
+    assert len(set(labels[:30].tolist())) == 1 and labels[0] != labels[30]  # one cluster per group
+    td = sampler(TensorDict({}, [40]))
+    assert td[keys.CLUSTER].bincount().tolist() == [20, 20]  # an equal number from each cluster
+    kp = KeyPoses.from_action(td[keys.ACTION])
+    assert bool(kp.validate().all())
+    for c in (0, 1):
+        pos = kp.position[td[keys.CLUSTER] == c][:, 1]
+        d = torch.stack([(pos - gc).norm(dim=-1).mean() for gc in groups])
+        assert d.min() < 0.05  # the cluster's samples sit on one group's successes
+    with pytest.raises(RuntimeError, match="call fit"):
+        GMMAdaptiveSampler(torch.zeros(2, 3))(TensorDict({}, [1]))
