@@ -19,6 +19,31 @@ def random_unit_quaternions(n: int, *, generator: torch.Generator | None = None)
     return q * torch.where(q[:, :1] < 0, -1.0, 1.0)
 
 
+def approach_and_move(p1: torch.Tensor, q: torch.Tensor, *, approach_distance: float,
+                      move_distance: tuple[float, float], bounds: torch.Tensor,
+                      generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """p0 and p2 of ActAIM2's sequence for interaction points ``p1 [..., 3]`` and rotations ``q [..., 4]``.
+
+    p0 sits ``approach_distance`` behind p1 along the gripper's approach axis (not
+    clipped); p2 is p1 moved in a uniformly random direction by a length drawn
+    from ``move_distance``, clipped to ``bounds``.
+    """
+    p0 = p1 - approach_distance * quat_to_matrix(q)[..., :, 2]
+    d = torch.randn(p1.shape, generator=generator).to(p1.device)
+    d = d / d.norm(dim=-1, keepdim=True)
+    lo_m, hi_m = move_distance
+    length = lo_m + (hi_m - lo_m) * torch.rand((*p1.shape[:-1], 1), generator=generator).to(p1.device)
+    lo, hi = bounds[0].to(p1), bounds[1].to(p1)
+    return p0, (p1 + d * length).clamp(lo, hi)
+
+
+def grasp_sequence(p0: torch.Tensor, p1: torch.Tensor, p2: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+    """``{(p0,R,open), (p1,R,open), (p1,R,closed), (p2,R,closed)}`` as flat key poses ``[n, 4, 8]``."""
+    pos = torch.stack([p0, p1, p1, p2], 1)
+    grip = torch.tensor([OPEN, OPEN, CLOSED, CLOSED], device=p1.device).expand(pos.shape[0], NUM_STAGES)
+    return torch.cat([pos, q[:, None].expand(-1, NUM_STAGES, 4), grip[..., None]], -1)
+
+
 class UniformKeyPosePolicy(TensorDictModuleBase):
     """Key poses with the interaction point uniform in a box and a rotation uniform in SO(3).
 
@@ -49,15 +74,9 @@ class UniformKeyPosePolicy(TensorDictModuleBase):
         lo, hi = self.bounds[0].cpu(), self.bounds[1].cpu()
         p1 = lo + (hi - lo) * torch.rand((n, 3), generator=g)
         q = random_unit_quaternions(n, generator=g)
-        approach = quat_to_matrix(q)[..., :, 2]
-        p0 = p1 - self.approach_distance * approach
-        d = torch.randn((n, 3), generator=g)
-        d = d / d.norm(dim=-1, keepdim=True)
-        length = self.move_distance[0] + (self.move_distance[1] - self.move_distance[0]) * torch.rand((n, 1), generator=g)
-        p2 = (p1 + d * length).clamp(lo, hi)
-        pos = torch.stack([p0.clamp(lo, hi), p1, p1, p2], 1)
-        grip = torch.tensor([OPEN, OPEN, CLOSED, CLOSED]).expand(n, NUM_STAGES)
-        return torch.cat([pos, q[:, None].expand(n, NUM_STAGES, 4), grip[..., None]], -1)
+        p0, p2 = approach_and_move(p1, q, approach_distance=self.approach_distance, move_distance=self.move_distance,
+                                   bounds=self.bounds.cpu(), generator=g)
+        return grasp_sequence(p0.clamp(lo, hi), p1, p2, q)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         shape = tensordict.batch_size

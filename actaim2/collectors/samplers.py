@@ -10,8 +10,8 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from .. import keys
-from ..envs.keypose import CLOSED, NUM_STAGES, OPEN, quat_to_matrix
-from .policies import random_unit_quaternions
+from ..envs.keypose import CLOSED, NUM_STAGES, OPEN
+from .policies import approach_and_move, grasp_sequence, random_unit_quaternions
 
 
 def clearance(points: torch.Tensor, cloud: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
@@ -64,14 +64,8 @@ class RandomSampler(TensorDictModuleBase):
         idx = torch.multinomial(w.cpu(), T, replacement=True, generator=g).to(cloud.device)  # [B, T]
         p1 = cloud.gather(1, idx[..., None].expand(-1, -1, 3))
         q = random_unit_quaternions(B * T, generator=g).to(cloud.device).reshape(B, T, 4)
-        approach = quat_to_matrix(q)[..., :, 2]
-        p0 = p1 - self.approach_distance * approach
-        d = torch.randn((B, T, 3), generator=g).to(cloud.device)
-        d = d / d.norm(dim=-1, keepdim=True)
-        lo_m, hi_m = self.move_distance
-        length = lo_m + (hi_m - lo_m) * torch.rand((B, T, 1), generator=g).to(cloud.device)
-        lo, hi = self.bounds[0].to(cloud), self.bounds[1].to(cloud)
-        p2 = (p1 + d * length).clamp(lo, hi)
+        p0, p2 = approach_and_move(p1, q, approach_distance=self.approach_distance, move_distance=self.move_distance,
+                                   bounds=self.bounds, generator=g)
         return p0, p1, p2, q
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -92,9 +86,7 @@ class RandomSampler(TensorDictModuleBase):
         pick = torch.where(ok.any(1), ok.float().argmax(1), score.argmax(1))
         sel = lambda x: x.gather(1, pick[:, None, None].expand(-1, 1, x.shape[-1])).squeeze(1)  # noqa: E731
         p0, p1, p2, q = sel(p0), sel(p1), sel(p2), sel(q)
-        pos = torch.stack([p0, p1, p1, p2], 1)
-        grip = torch.tensor([OPEN, OPEN, CLOSED, CLOSED], device=cloud.device).expand(pos.shape[0], NUM_STAGES)
-        act = torch.cat([pos, q[:, None].expand(-1, NUM_STAGES, 4), grip[..., None]], -1)
+        act = grasp_sequence(p0, p1, p2, q)
         tensordict.set(keys.ACTION, act.reshape(*lead, NUM_STAGES, 8))
         return tensordict
 

@@ -30,6 +30,7 @@ from .keypose import (
     slerp,
 )
 from .maniskill_env import stack_cameras
+from .task import joint_change
 
 
 @dataclass
@@ -268,11 +269,11 @@ class KeyPosePrimitive:
         gt_after = self.ground_truth()
         if not gt_after:
             return {}
-        rng = (gt_after["object_qlimits"][..., 1] - gt_after["object_qlimits"][..., 0]).clamp_min(1e-9)
-        delta = (gt_after["object_qpos"] - gt_before["object_qpos"]) / rng
+        delta = joint_change(gt_after["object_qpos"], gt_before["object_qpos"], gt_after["object_qlimits"],
+                             gt_after["object_dof_mask"])
         return {keys.GT_QPOS_BEFORE: gt_before["object_qpos"], keys.GT_QPOS: gt_after["object_qpos"],
                 keys.GT_QLIMITS: gt_after["object_qlimits"], keys.GT_DOF_MASK: gt_after["object_dof_mask"],
-                keys.GT_DELTA: torch.where(gt_after["object_dof_mask"], delta, torch.zeros_like(delta))}
+                keys.GT_DELTA: delta}
 
     def execute(self, keyposes: KeyPoses, *, on_invalid: str = "raise", capture: bool = True,
                 obs_init: TensorDict | None = None) -> TensorDict:

@@ -32,6 +32,13 @@ JOINT_FRICTION = {"revolute": 0.15, "prismatic": 0.15}
 JOINT_DAMPING = {"revolute": 1.0, "prismatic": 5.0}
 
 
+def joint_change(qpos: torch.Tensor, reference: torch.Tensor, limits: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Signed ``(qpos - reference) / range`` per joint, 0 on padded joints (``mask`` False). Validation only."""
+    rng = (limits[..., 1] - limits[..., 0]).clamp_min(1e-9)
+    frac = (qpos - reference) / rng
+    return torch.where(mask, frac, torch.zeros_like(frac))
+
+
 @dataclass(frozen=True)
 class Placement:
     """Where an object stands in the world: its root position and the plinth under it."""
@@ -278,9 +285,8 @@ class ActAIM2ArticulatedEnv(BaseEnv):
     def joint_change_fraction(self) -> torch.Tensor:
         """``|q - q_initial| / range`` per object joint, ``[B, dof]`` (0 on padding). Validation only."""
         gt = self.ground_truth()
-        rng = (gt["object_qlimits"][..., 1] - gt["object_qlimits"][..., 0]).clamp_min(1e-9)
-        frac = (gt["object_qpos"] - gt["object_initial_qpos"]).abs() / rng
-        return torch.where(gt["object_dof_mask"], frac, torch.zeros_like(frac))
+        return joint_change(gt["object_qpos"], gt["object_initial_qpos"], gt["object_qlimits"],
+                            gt["object_dof_mask"]).abs()
 
     # --- workspace ----------------------------------------------------------------------
     def workspace_bounds(self, margin: float = 0.1) -> torch.Tensor:
