@@ -6,10 +6,14 @@ Commands:
     actaim2 train action-predictor --dataset DIR [--mode-selector CKPT] --out CKPT
     actaim2 evaluate mode-selector --dataset DIR --checkpoint CKPT [--json]
     actaim2 success-filter evaluate [--objects ...] [--trajectories N] [--json]
+    actaim2 collect --objects ... --per-object N --out DIR   ActAIM2's Algorithm 1 (resumable)
+    actaim2 dataset stats DIR [--json]       per sampler / object: attempts, pass rate, modes found
     actaim2 dataset synthetic-modes --out DIR
     actaim2 objects list [--json]            every procedural instance and its joints
     actaim2 objects render CATEGORY INDEX --out DIR
-    actaim2 demo [--out DIR]                 the main job on the embedded default
+    actaim2 pipeline --out DIR               collect, train both models and the baselines, evaluate, report
+    actaim2 evaluate policy --run DIR [--objects ...] [--json]   closed loop, ActAIM2 against baselines
+    actaim2 demo [--out DIR]                 the main job on the embedded default (the pipeline, CPU size)
 """
 
 from __future__ import annotations
@@ -222,6 +226,103 @@ def cmd_success_filter_evaluate(args) -> int:
     return 0
 
 
+def cmd_collect(args) -> int:
+    _quiet_sapien()
+    from .collectors.iterative import CollectionConfig, IterativeCollector
+    from .collectors.success import TaskEmbedder
+    from .modules.encoders import MultiViewEncoder, make_image_encoder
+
+    mix = {}
+    for item in args.mix:
+        name, _, w = item.partition("=")
+        try:
+            mix[name] = float(w)
+        except ValueError:
+            raise SystemExit(f"actaim2 collect: --mix takes NAME=WEIGHT (random=0.5 grasp=0.5), got {item!r}") from None
+    cfg = CollectionConfig(per_object=args.per_object, round_size=args.round_size, max_rounds=args.max_rounds,
+                           explore_mix=mix, gmm_share=args.gmm_share, num_clusters=args.clusters,
+                           workers=args.workers, camera_size=args.camera_size, num_cameras=args.cameras,
+                           num_points=args.points, threshold=args.threshold, seed=args.seed)
+    embedder = TaskEmbedder(MultiViewEncoder(make_image_encoder(args.encoder)))
+    summary = IterativeCollector(args.objects, args.out, cfg, embedder=embedder, progress=not args.no_progress).run()
+    print(json.dumps(summary, indent=None if args.json else 2))
+    return 0
+
+
+def cmd_dataset_stats(args) -> int:
+    from .collectors.dataset import DatasetError
+    from .collectors.iterative import dataset_stats
+
+    try:
+        st = dataset_stats(args.dir, gt_threshold=args.gt_threshold)
+    except DatasetError as e:
+        raise SystemExit(f"actaim2 dataset stats: {e}") from None
+    if args.json:
+        print(json.dumps(st))
+        return 0
+    print(f"{st['n']} trajectories, success threshold {st['threshold']}")
+    print(f"{'sampler':8s} {'attempts':>8s} {'filter pass':>11s} {'gt success':>10s} {'gt modes':>8s}")
+    for s, v in st["by_sampler"].items():
+        print(f"{s:8s} {v['attempts']:8d} {v['filter_pass_rate']:11.3f} {v['gt_success_rate']:10.3f} "
+              f"{v['gt_modes_found']:8d}")
+    for obj, v in st["objects"].items():
+        f, g = v["first_round"], v["gmm_rounds"]
+        print(f"{obj}: {v['all']['attempts']} attempts in {v['rounds']} rounds; modes found "
+              f"{v['all']['gt_modes_found']} of {v['modes_total']} (first round {f['gt_modes_found']}, "
+              f"GMM {g['gt_modes_found']}); attempts per gt success: first round "
+              f"{f['attempts_per_gt_success']}, GMM {g['attempts_per_gt_success']}")
+    return 0
+
+
+def _pipeline_config(args):
+    from .pipeline import PipelineConfig
+
+    cfg = PipelineConfig()
+    for name in ("objects", "heldout", "per_object", "workers", "clusters", "samples", "camera_size"):
+        v = getattr(args, name, None)
+        if v is not None:
+            setattr(cfg, name, v)
+    if getattr(args, "quick", False):  # a smoke-sized run (tests, tutorials)
+        cfg.per_object, cfg.round_size, cfg.max_rounds, cfg.clusters, cfg.samples = 3, 3, 2, 2, 1
+        cfg.mode_selector_steps, cfg.action_predictor_steps, cfg.action_predictor_dim = 40, 10, 32
+        cfg.camera_size, cfg.workers = 64, 1
+    return cfg
+
+
+def cmd_pipeline(args) -> int:
+    _quiet_sapien()
+    from .pipeline import run_pipeline
+
+    summary = run_pipeline(args.out, _pipeline_config(args))
+    print(json.dumps({k: summary[k] for k in ("evaluation", "timings", "figures")}, indent=None if args.json else 2))
+    print(f"wrote {Path(args.out) / 'report.md'}", file=sys.stderr)
+    return 0
+
+
+def cmd_evaluate_policy(args) -> int:
+    _quiet_sapien()
+    from .collectors.iterative import make_collection_env
+    from .evaluation.closed_loop import evaluate_methods, markdown_tables
+    from .pipeline import build_methods
+
+    try:
+        methods = build_methods(args.run, seed=args.seed)
+    except FileNotFoundError as e:
+        raise SystemExit(f"actaim2 evaluate policy: {e}") from None
+    from .modules.mode_selector import load_mode_selector
+
+    K = load_mode_selector(Path(args.run) / "mode_selector.pt").config.num_clusters
+    objects = args.objects or json.loads((Path(args.run) / "summary.json").read_text())["objects"]
+    res = evaluate_methods(objects, methods, num_clusters=K, samples=args.samples, gt_threshold=args.gt_threshold,
+                           env_fn=lambda o: make_collection_env(o, camera_size=args.camera_size, stepwise=True))
+    res.pop("frames", None)
+    if args.json:
+        print(json.dumps(res))
+    else:
+        print(markdown_tables(res))
+    return 0
+
+
 def cmd_dataset_synthetic_modes(args) -> int:
     from .modules.mode_selector import synthetic_modes
 
@@ -295,6 +396,29 @@ def build_parser() -> argparse.ArgumentParser:
     em.add_argument("--figure-samples", type=int, default=800)
     em.set_defaults(func=cmd_evaluate_mode_selector)
 
+    ep = evs.add_parser("policy", help="closed loop in simulation: ActAIM2 against its baselines")
+    ep.add_argument("--run", required=True, help="a pipeline output folder (its checkpoints)")
+    ep.add_argument("--objects", nargs="*", default=None, help="default: the run's training objects")
+    ep.add_argument("--samples", type=int, default=2, help="episodes per cluster")
+    ep.add_argument("--camera-size", type=int, default=128)
+    ep.add_argument("--gt-threshold", type=float, default=0.3)
+    ep.add_argument("--seed", type=int, default=0)
+    ep.add_argument("--json", action="store_true")
+    ep.set_defaults(func=cmd_evaluate_policy)
+
+    pl = sub.add_parser("pipeline", help="collect, train, evaluate and write a report (resumes --out)")
+    pl.add_argument("--out", required=True)
+    pl.add_argument("--objects", nargs="+", default=None)
+    pl.add_argument("--heldout", nargs="*", default=None)
+    pl.add_argument("--per-object", type=int, default=None)
+    pl.add_argument("--workers", type=int, default=None)
+    pl.add_argument("--clusters", type=int, default=None)
+    pl.add_argument("--samples", type=int, default=None)
+    pl.add_argument("--camera-size", type=int, default=None)
+    pl.add_argument("--quick", action="store_true", help="smoke-test sizes (about two minutes)")
+    pl.add_argument("--json", action="store_true")
+    pl.set_defaults(func=cmd_pipeline)
+
     sf = sub.add_parser("success-filter", help="the visual success filter")
     sfs = sf.add_subparsers(dest="success_command", required=True)
     se = sfs.add_parser("evaluate", help="accuracy against ground truth on held-out procedural objects")
@@ -311,8 +435,33 @@ def build_parser() -> argparse.ArgumentParser:
     se.add_argument("--json", action="store_true")
     se.set_defaults(func=cmd_success_filter_evaluate)
 
+    co = sub.add_parser("collect", help="collect a dataset with ActAIM2's iterative sampling (resumes DIR)")
+    co.add_argument("--objects", nargs="+", required=True, help="object specs (category:index or folders)")
+    co.add_argument("--per-object", type=int, default=150, help="successful trajectories wanted per object")
+    co.add_argument("--out", required=True, help="dataset folder (resumed when it exists)")
+    co.add_argument("--round-size", type=int, default=32)
+    co.add_argument("--max-rounds", type=int, default=12)
+    co.add_argument("--mix", nargs="+", default=["random=0.5", "grasp=0.5"], help="exploration mix NAME=WEIGHT")
+    co.add_argument("--gmm-share", type=float, default=0.5, help="GMM-sampled share of the later rounds")
+    co.add_argument("--clusters", type=int, default=8)
+    co.add_argument("--workers", type=int, default=1, help="collector worker processes")
+    co.add_argument("--camera-size", type=int, default=128)
+    co.add_argument("--cameras", type=int, default=5)
+    co.add_argument("--points", type=int, default=16384)
+    co.add_argument("--threshold", type=float, default=None, help="fixed success threshold (default: calibrated)")
+    co.add_argument("--encoder", default="pixels", choices=["pixels", "vgg19", "vgg19-random"])
+    co.add_argument("--seed", type=int, default=0)
+    co.add_argument("--no-progress", action="store_true")
+    co.add_argument("--json", action="store_true")
+    co.set_defaults(func=cmd_collect)
+
     ds = sub.add_parser("dataset", help="datasets")
     dss = ds.add_subparsers(dest="dataset_command", required=True)
+    dst = dss.add_parser("stats", help="attempts, filter pass rate, ground-truth success and modes per sampler")
+    dst.add_argument("dir")
+    dst.add_argument("--gt-threshold", type=float, default=0.3)
+    dst.add_argument("--json", action="store_true")
+    dst.set_defaults(func=cmd_dataset_stats)
     sm = dss.add_parser("synthetic-modes", help="write a synthetic conditional mixture (for trying the mode selector)")
     sm.add_argument("--out", required=True)
     sm.add_argument("--n", type=int, default=2000)

@@ -65,6 +65,8 @@ OBS_KEYPOSES = "obs_keyposes"  # O_i at each key pose, camera keys with a stage 
 PRIMITIVE = "primitive"  # ("primitive", k): valid, reachable, reached, pos_error, rot_error, steps, grasped
 STAGE = "stage"          # [B] int, the next key pose to execute (stepwise env)
 SAMPLER_GRASP_FOUND = ("sampler", "grasp_found")  # [B] bool, the grasp heuristic found a handle
+SAMPLER_ID = ("sampler", "id")  # [B] long, which sampler wrote the action: an index into SAMPLER_NAMES
+SAMPLER_NAMES: tuple[str, ...] = ("random", "grasp", "gmm")
 
 # --- models (actaim2.modules) ---------------------------------------------------------------
 OBS_FEATURES = "obs_features"              # [B, V, D_o] frozen-encoder features of O_init, per view

@@ -1,10 +1,13 @@
 """Data collection: samplers (torchrl policies that write key poses), the success filter, collection loops."""
 
+from .dataset import DatasetError, TrajectoryDataset
+from .iterative import CollectionConfig, IterativeCollector, dataset_stats
 from .policies import UniformKeyPosePolicy, random_unit_quaternions, use_file_system_sharing
 from .samplers import (
     AntipodalGraspProposer,
     GMMAdaptiveSampler,
     GraspHeuristicSampler,
+    MixedSampler,
     RandomSampler,
     clearance,
     handle_segments,
@@ -12,9 +15,15 @@ from .samplers import (
 from .success import SuccessFilter, TaskEmbedder
 
 __all__ = [
+    "CollectionConfig",
+    "DatasetError",
+    "IterativeCollector",
+    "TrajectoryDataset",
+    "dataset_stats",
     "AntipodalGraspProposer",
     "GMMAdaptiveSampler",
     "GraspHeuristicSampler",
+    "MixedSampler",
     "RandomSampler",
     "SuccessFilter",
     "TaskEmbedder",

@@ -5,8 +5,10 @@ None reads ground truth: each sees only the observation (the fused point cloud).
 
 from __future__ import annotations
 
+import os
+
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase  # noqa: F401  (TensorDict: doctests)
 from tensordict.nn import TensorDictModuleBase
 
 from .. import keys
@@ -56,6 +58,10 @@ class RandomSampler(TensorDictModuleBase):
         self.min_clearance = min_clearance
         self.max_tries = max_tries
         self.generator = torch.Generator().manual_seed(seed) if seed is not None else None
+
+    def reseed(self, seed: int) -> None:
+        """Restart the sampler's random draws (each collector worker takes its own seed)."""
+        self.generator = torch.Generator().manual_seed(int(seed))
 
     def _draw(self, cloud: torch.Tensor, mask: torch.Tensor, T: int):
         B, N, _ = cloud.shape
@@ -143,39 +149,82 @@ class AntipodalGraspProposer:
 
 
 def handle_segments(points, *, plane_distance: float = 0.01, eps: float = 0.02, min_points: int = 10,
-                    max_extent: float = 0.3, max_offset: float = 0.15):
-    """Segments of a cloud that look like handles or buttons, and the dominant plane's normal.
+                    max_extent: float = 0.3, max_offset: float = 0.2, max_planes: int = 4,
+                    viewpoint=(0.0, 0.0, 0.6), top_depth: float = 0.04,
+                    min_plane_extent: float = 0.08):
+    """Segments of a cloud that look like handles, knobs, levers or buttons, each with its supporting face.
 
-    The dominant plane (a cabinet front, a wall, a door) is fitted with RANSAC and
-    removed; DBSCAN splits the rest into segments; a segment is kept when it is
-    small (largest extent below ``max_extent``) and stands off the plane by at
-    most ``max_offset``.
+    Up to ``max_planes`` planes are fitted with RANSAC and removed (a cabinet's
+    front, top and sides, a wall, a door, a base; a plane narrower than
+    ``min_plane_extent`` is a bar, not a face, and ends the search). A near-horizontal plane's
+    normal is taken upwards (a top); any other's is turned towards ``viewpoint``
+    (where the robot works from). DBSCAN splits the points off the planes into
+    segments; a segment is kept when it is small (largest extent below
+    ``max_extent``) and stands on the visible side of a plane (its median
+    offset at most ``max_offset``), over that plane's extent; it is paired with
+    the nearest such plane. A segment on a top is cut to its upper
+    ``top_depth`` (what a gripper coming from above can grasp: a lever, a knob).
 
-    Returns ``(segments: list of index arrays, normal [3] or None)``.
+    Returns a list of ``(indices, normal [3])``: a handle-like segment and the
+    normal of the face it stands on.
     """
     import numpy as np
     import open3d as o3d
 
     pts = np.asarray(points, dtype=np.float64)
     if len(pts) < 3 * min_points:
-        return [], None
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
-    plane, inliers = pcd.segment_plane(plane_distance, 3, 200)
-    normal = np.asarray(plane[:3]) / np.linalg.norm(plane[:3])
-    rest = np.setdiff1d(np.arange(len(pts)), np.asarray(inliers))
-    if len(rest) < min_points:
-        return [], normal
+        return []
+    view = np.asarray(viewpoint, dtype=np.float64)
+    rest = np.arange(len(pts))
+    planes = []
+    for _ in range(max_planes):
+        if len(rest) < 3 * min_points:
+            break
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts[rest]))
+        plane, inl = pcd.segment_plane(plane_distance, 3, 200)
+        inl = np.asarray(inl)
+        if len(inl) < max(3 * min_points, 0.03 * len(pts)):
+            break
+        n = np.asarray(plane[:3]) / np.linalg.norm(plane[:3])
+        d = plane[3] / np.linalg.norm(plane[:3])
+        members = rest[inl]
+        centroid = pts[members].mean(0)
+        flip = n[2] < 0 if abs(n[2]) > 0.7 else n @ (view - centroid) < 0
+        if flip:
+            n, d = -n, -d
+        u = np.cross(n, [0.0, 0.0, 1.0] if abs(n[2]) < 0.9 else [1.0, 0.0, 0.0])
+        u /= np.linalg.norm(u)
+        v = np.cross(n, u)
+        fu, fv = pts[members] @ u, pts[members] @ v
+        if min(np.ptp(fu), np.ptp(fv)) < min_plane_extent:  # a bar or a post, not a face
+            break
+        planes.append((n, d, u, v, (fu.min(), fu.max(), fv.min(), fv.max())))
+        rest = np.setdiff1d(rest, members)
+    if not planes or len(rest) < min_points:
+        return []
     labels = np.asarray(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts[rest])).cluster_dbscan(
         eps=eps, min_points=min_points))
-    segments = []
-    for lab in set(labels.tolist()) - {-1}:
+    out = []
+    for lab in sorted(set(labels.tolist()) - {-1}):
         idx = rest[labels == lab]
         seg = pts[idx]
-        extent = np.ptp(seg, axis=0).max()
-        offset = np.abs(seg @ normal + plane[3]).max()
-        if extent <= max_extent and offset <= max_offset:
-            segments.append(idx)
-    return segments, normal
+        ext = np.sort(np.ptp(seg, axis=0))
+        if ext[2] > max_extent or ext[0] < 0.003:  # too big, or a flat sliver of a surface
+            continue
+        best = None
+        for n, d, u, v, (u0, u1, v0, v1) in planes:
+            offset = seg @ n + d
+            c = seg.mean(0)
+            over = u0 - 0.02 <= c @ u <= u1 + 0.02 and v0 - 0.02 <= c @ v <= v1 + 0.02
+            med = float(np.median(offset))
+            if over and med >= 0.003 and med <= max_offset and (best is None or med < best[0]):
+                best = (med, n, offset)
+        if best is not None:
+            _, n, offset = best
+            if n[2] > 0.7:  # on a top, a gripper coming from above grasps the part's upper end
+                idx = idx[offset >= offset.max() - top_depth]
+            out.append((idx, n))
+    return out
 
 
 class GraspHeuristicSampler(RandomSampler):
@@ -186,37 +235,76 @@ class GraspHeuristicSampler(RandomSampler):
     grasps with a pluggable ``proposer`` (default :class:`AntipodalGraspProposer`,
     normals from open3d) and uses the best as p1 / R0; p0 and p2 are drawn as in
     :class:`RandomSampler`. With no handle-like segment it falls back to random sampling.
+
+    The move p1 -> p2 is the random sampler's with one change: with probability
+    ``along_normal`` its direction follows the face the handle stands on: on a
+    front (a drawer, a door) a pull or a push along the face's normal plus a
+    random sideways part of up to 0.3 of its length, on a top (a lever, a knob) a
+    random direction over the top. A fully random direction mostly drags a
+    grasped handle against its joint, which tears the grasp off; the faces are
+    the heuristic's own observation, not ground truth. ``along_normal=0`` gives
+    the paper's p2.
+
+    Args:
+        bounds: as :class:`RandomSampler`.
+        proposer: an object with ``propose(points, normals, approach_hint)`` (see
+            :class:`AntipodalGraspProposer`).
+        top_k: the grasp is drawn among the proposer's ``top_k`` best.
+        along_normal: share of moves drawn around the plane normal.
+        move_distance: ``(min, max)`` of |p2 - p1|; longer than the random sampler's
+            by default, since a grasped part moves by what the gripper moves.
+        viewpoint: where the robot works from (its base is at the origin); faces turned to it rank first.
+        top_tilt: a part on a top is approached from the robot's side, tilted down by
+            ``atan(top_tilt)`` (straight down is out of reach for most objects).
+        **kwargs: :class:`RandomSampler`'s options.
     """
 
-    def __init__(self, bounds: torch.Tensor, *, proposer=None, top_k: int = 3, **kwargs):
-        super().__init__(bounds, **kwargs)
+    def __init__(self, bounds: torch.Tensor, *, proposer=None, top_k: int = 3, along_normal: float = 0.75,
+                 viewpoint=(0.0, 0.0, 0.6), move_distance: tuple[float, float] = (0.15, 0.3),
+                 top_tilt: float = 0.5, **kwargs):
+        super().__init__(bounds, move_distance=move_distance, **kwargs)
         self.proposer = proposer or AntipodalGraspProposer(seed=0 if self.generator is None else
                                                            int(torch.randint(0, 2**31, (1,), generator=self.generator)))
         self.top_k = top_k
+        self.along_normal = float(along_normal)
+        self.viewpoint = tuple(viewpoint)
+        self.top_tilt = float(top_tilt)
+
+    def reseed(self, seed: int) -> None:
+        super().reseed(seed)
+        if hasattr(self.proposer, "rng"):
+            import numpy as np
+
+            self.proposer.rng = np.random.default_rng(int(seed) + 1)
 
     def _grasp(self, cloud, mask):
         import numpy as np
         import open3d as o3d
 
         pts = cloud[mask].double().cpu().numpy()
-        segments, normal = handle_segments(pts)
-        if not segments or normal is None:
-            return None
-        # the plane normal that points towards the robot (at the origin) is the approach's opposite
-        centre = pts.mean(0)
-        if normal @ (-centre) < 0:
-            normal = -normal
-        approach = -normal
         cands = []
-        for idx in segments:
+        for idx, normal in handle_segments(pts, viewpoint=self.viewpoint):
             seg = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts[idx]))
             seg.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.02, max_nn=20))
-            cands += self.proposer.propose(pts[idx], np.asarray(seg.normals), approach)
+            # approach into the face the segment stands on; faces turned to the robot first
+            centre = pts[idx].mean(0)
+            to_view = np.asarray(self.viewpoint) - centre
+            facing = max(0.0, float(normal @ to_view / np.linalg.norm(to_view)))
+            if normal[2] > 0.7:
+                # a part on a top (a lever, a knob): from above is out of the arm's reach past about
+                # 0.6 m, so come from the robot's side, tilted down
+                h = centre - np.asarray(self.viewpoint)
+                h[2] = 0.0
+                hint = h / max(np.linalg.norm(h), 1e-6) - self.top_tilt * normal
+            else:
+                hint = -normal
+            hint = hint / np.linalg.norm(hint)
+            cands += [(c[0], c[1], c[2], c[3] * (0.25 + 0.75 * facing), normal)
+                      for c in self.proposer.propose(pts[idx], np.asarray(seg.normals), hint)]
         if not cands:
             return None
         cands.sort(key=lambda c: -c[3])
-        pick = cands[int(torch.randint(0, min(self.top_k, len(cands)), (1,), generator=self.generator))]
-        return pick
+        return cands[int(torch.randint(0, min(self.top_k, len(cands)), (1,), generator=self.generator))]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         from ..envs.keypose import look_rotation
@@ -233,12 +321,24 @@ class GraspHeuristicSampler(RandomSampler):
             g = self._grasp(flat_cloud[b], m)
             if g is None:
                 continue
-            centre, approach, finger, _ = g
+            centre, approach, finger, _, face = g
             p1 = torch.as_tensor(centre, dtype=torch.float32, device=cloud.device)
             a = torch.as_tensor(approach, dtype=torch.float32, device=cloud.device)
             q = look_rotation(a, torch.as_tensor(finger, dtype=torch.float32, device=cloud.device))
             p0 = (p1 - self.approach_distance * a).clamp(lo, hi)
             move = flat_act[b, 3, :3] - flat_act[b, 1, :3]
+            gen = self.generator
+            if float(torch.rand((), generator=gen)) < self.along_normal:
+                n = torch.as_tensor(face, dtype=torch.float32, device=cloud.device)
+                side = torch.randn(3, generator=gen).to(a)
+                side = side - (side @ n) * n
+                side = side / side.norm().clamp_min(1e-6)
+                if abs(float(n[2])) > 0.7:  # on a top (a lever, a knob): turn it, sideways over the top
+                    d = side
+                else:  # on a front (a drawer, a door): pull or push along its normal, a little sideways
+                    sign = 1.0 if float(torch.rand((), generator=gen)) < 0.5 else -1.0
+                    d = sign * n + 0.3 * float(torch.rand((), generator=gen)) * side
+                move = d / d.norm() * move.norm()
             p2 = (p1 + move).clamp(lo, hi)
             flat_act[b, :, :3] = torch.stack([p0, p1, p1, p2])
             flat_act[b, :, 3:7] = q
@@ -257,8 +357,13 @@ class GMMAdaptiveSampler(TensorDictModuleBase):
     embeddings of the successful trajectories so far (reduced by PCA), labels each
     trajectory with its cluster, and fits a Gaussian mixture over the action
     vectors of each cluster. ``forward`` then draws an equal number of actions
-    from every cluster (round-robin over the batch) and writes them with their
+    from every cluster (round-robin over the clusters) and writes them with their
     ``cluster``.
+
+    The fitted action mixtures live in fixed-size buffers (``means``, ``stds``,
+    ``log_weights``, ``active``) and are sampled with torch, so a copy of the
+    sampler in a collector's worker process sees a refit made in the main process
+    once its buffers are shared (``share_memory()``), as torchrl shares policy weights.
 
     Args:
         bounds: ``[2, 3]`` box the sampled positions are clipped to.
@@ -266,6 +371,15 @@ class GMMAdaptiveSampler(TensorDictModuleBase):
         action_components: components of each cluster's action mixture (at most the cluster's size).
         pca_dim: embedding dimensions kept before clustering.
         seed: for the mixtures and the draws.
+
+    Examples:
+        >>> s = GMMAdaptiveSampler(torch.tensor([[0.0, -1, 0], [1.0, 1, 1]]), num_clusters=2)
+        >>> z = torch.cat([torch.zeros(5, 3), torch.ones(5, 3)]) + 0.01 * torch.randn(10, 3)
+        >>> a = torch.rand(10, 4, 8)
+        >>> s.fit(z, a).unique().numel(), s.fitted_clusters
+        (2, 2)
+        >>> s(TensorDict({}, [4]))["cluster"].tolist()
+        [0, 1, 0, 1]
     """
 
     def __init__(self, bounds: torch.Tensor, *, num_clusters: int = 8, action_components: int = 3,
@@ -274,10 +388,21 @@ class GMMAdaptiveSampler(TensorDictModuleBase):
         self.in_keys = []
         self.out_keys = [keys.ACTION, keys.CLUSTER]
         self.register_buffer("bounds", torch.as_tensor(bounds, dtype=torch.float32))
-        self.num_clusters, self.action_components, self.pca_dim, self.seed = num_clusters, action_components, pca_dim, seed
-        self.action_models: list = []
-        self._next = 0
+        self.num_clusters, self.action_components, self.pca_dim = num_clusters, action_components, pca_dim
+        K, C, D = num_clusters, action_components, NUM_STAGES * 8
+        self.register_buffer("means", torch.zeros(K, C, D))
+        self.register_buffer("stds", torch.ones(K, C, D))
+        self.register_buffer("log_weights", torch.full((K, C), -float("inf")))
+        self.register_buffer("active", torch.zeros(K, dtype=torch.bool))
+        self.reseed(seed)
 
+    def reseed(self, seed: int) -> None:
+        """Restart the sampler's random draws (each collector worker takes its own seed)."""
+        self.seed = int(seed)
+        self.generator = torch.Generator().manual_seed(self.seed)
+        self._next = self.seed % self.num_clusters
+
+    @torch.no_grad()
     def fit(self, embeddings: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Fit on successes: ``embeddings [M, ...]``, ``actions [M, 4, 8]``; returns each one's cluster ``[M]``."""
         import numpy as np
@@ -288,45 +413,146 @@ class GMMAdaptiveSampler(TensorDictModuleBase):
         M = X.shape[0]
         if M < 2:
             raise ValueError(f"GMMAdaptiveSampler.fit needs at least 2 successful trajectories, got {M}")
+        if actions.shape[0] != M:
+            raise ValueError(f"{M} embeddings but {actions.shape[0]} actions")
+        import warnings
+
+        from sklearn.exceptions import ConvergenceWarning
+
+        warnings.filterwarnings("ignore", category=ConvergenceWarning)  # tiny clusters converge loosely
         K = min(self.num_clusters, M)
         Z = PCA(min(self.pca_dim, M, X.shape[1]), random_state=self.seed).fit_transform(X)
         labels = GaussianMixture(K, covariance_type="diag", random_state=self.seed, reg_covar=1e-6).fit_predict(Z)
         A = actions.reshape(M, -1).double().cpu().numpy()
-        self.action_models = []
+        means, stds = torch.zeros_like(self.means), torch.ones_like(self.stds)
+        logw, active = torch.full_like(self.log_weights, -float("inf")), torch.zeros_like(self.active)
+        remap = {}
         for k in np.unique(labels):
             Ak = A[labels == k]
-            comps = max(1, min(self.action_components, len(Ak) - 1)) if len(Ak) > 1 else 1
+            slot = len(remap)
+            remap[int(k)] = slot
             if len(Ak) == 1:  # a single success: a tight Gaussian around it
-                Ak = np.concatenate([Ak, Ak + 1e-3 * np.random.default_rng(self.seed).standard_normal(Ak.shape)])
-            self.action_models.append(GaussianMixture(comps, covariance_type="diag", random_state=self.seed,
-                                                      reg_covar=1e-4).fit(Ak))
-        return torch.as_tensor(labels)
+                means[slot, 0] = torch.as_tensor(Ak[0], dtype=torch.float32)
+                stds[slot, 0] = 1e-2
+                logw[slot, 0] = 0.0
+            else:
+                comps = max(1, min(self.action_components, len(Ak) - 1))
+                g = GaussianMixture(comps, covariance_type="diag", random_state=self.seed, reg_covar=1e-4).fit(Ak)
+                means[slot, :comps] = torch.as_tensor(g.means_, dtype=torch.float32)
+                stds[slot, :comps] = torch.as_tensor(np.sqrt(g.covariances_), dtype=torch.float32)
+                logw[slot, :comps] = torch.as_tensor(np.log(g.weights_), dtype=torch.float32)
+            active[slot] = True
+        # in place, so shared copies (collector workers) see the refit
+        self.means.copy_(means)
+        self.stds.copy_(stds)
+        self.log_weights.copy_(logw)
+        self.active.copy_(active)
+        return torch.as_tensor([remap[int(k)] for k in labels])
 
     @property
     def fitted_clusters(self) -> int:
-        return len(self.action_models)
+        return int(self.active.sum())
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        if not self.action_models:
+    @torch.no_grad()
+    def sample(self, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """``n`` actions ``[n, 4, 8]`` and their clusters ``[n]``, the clusters taken in turn."""
+        K = self.fitted_clusters
+        if K == 0:
             raise RuntimeError("GMMAdaptiveSampler: call fit() on successful trajectories first")
-        shape = tensordict.batch_size
-        n = int(torch.Size(shape).numel())
-        K = len(self.action_models)
+        g = self.generator
         clusters = (torch.arange(n) + self._next) % K
         self._next = (self._next + n) % K
-        out = torch.zeros(n, NUM_STAGES * 8)
-        for k in range(K):
-            sel = (clusters == k).nonzero().squeeze(-1)
-            if len(sel):
-                samples, _ = self.action_models[k].sample(len(sel))
-                out[sel] = torch.as_tensor(samples, dtype=torch.float32)[torch.randperm(len(sel))]
-        act = out.reshape(n, NUM_STAGES, 8)
-        lo, hi = self.bounds[0], self.bounds[1]
+        comp = torch.multinomial(self.log_weights[clusters].exp(), 1, generator=g).squeeze(-1)
+        mu, sd = self.means[clusters, comp], self.stds[clusters, comp]
+        act = (mu + sd * torch.randn(mu.shape, generator=g)).reshape(n, NUM_STAGES, 8)
+        lo, hi = self.bounds[0].cpu(), self.bounds[1].cpu()
         act[..., :3] = act[..., :3].clamp(lo, hi)
         q = act[..., 3:7]
         act[..., 3:7] = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-6)
         act[..., 7] = torch.tensor([OPEN, OPEN, CLOSED, CLOSED])
+        return act, clusters
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        shape = tensordict.batch_size
+        act, clusters = self.sample(int(torch.Size(shape).numel()))
         device = tensordict.device or "cpu"
         tensordict.set(keys.ACTION, act.reshape(*shape, NUM_STAGES, 8).to(device))
         tensordict.set(keys.CLUSTER, clusters.reshape(shape).to(device))
+        return tensordict
+
+
+class MixedSampler(TensorDictModuleBase):
+    """Draw each sample from one of several samplers, with given probabilities (the loop's sampler mix).
+
+    Writes the chosen sampler's ``action``, ``("sampler", "id")`` (an index into
+    :data:`actaim2.keys.SAMPLER_NAMES`) and ``cluster`` (-1 unless the GMM sampler
+    drew it). The mix is a buffer, so a collector's worker copies follow
+    :meth:`set_mix` once it is shared (``share_memory()``).
+
+    Args:
+        samplers: ``{name: sampler}`` with names from :data:`~actaim2.keys.SAMPLER_NAMES`.
+        mix: ``{name: probability}`` (normalised; names absent get 0).
+        seed: for the choice of sampler.
+    """
+
+    def __init__(self, samplers: dict, mix: dict | None = None, *, seed: int = 0):
+        super().__init__()
+        unknown = set(samplers) - set(keys.SAMPLER_NAMES)
+        if unknown:
+            raise ValueError(f"unknown sampler names {sorted(unknown)}; use {keys.SAMPLER_NAMES}")
+        self.samplers = torch.nn.ModuleDict(samplers)
+        self.in_keys = sorted({k for s in samplers.values() for k in s.in_keys}, key=str)
+        self.out_keys = [keys.ACTION, keys.SAMPLER_ID, keys.CLUSTER]
+        keys.assert_no_validation_keys(self.in_keys, owner="MixedSampler")
+        self.register_buffer("mix", torch.zeros(len(keys.SAMPLER_NAMES)))
+        self.set_mix(mix or {name: 1.0 for name in samplers})
+        self.reseed(seed)
+
+    def set_mix(self, mix: dict) -> None:
+        """Set the sampler probabilities in place (``{name: weight}``)."""
+        w = torch.zeros(len(keys.SAMPLER_NAMES))
+        for name, p in mix.items():
+            if name not in self.samplers and p > 0:
+                raise ValueError(f"mix names sampler {name!r}, which this MixedSampler does not have")
+            w[keys.SAMPLER_NAMES.index(name)] = float(p)
+        if w.sum() <= 0:
+            raise ValueError(f"the sampler mix {mix} has no positive weight")
+        self.mix.copy_(w / w.sum())
+
+    def reseed(self, seed: int) -> None:
+        """Restart the random streams of this sampler and of the samplers it mixes."""
+        self.seed = int(seed)
+        self._pid = os.getpid()
+        self.generator = torch.Generator().manual_seed(self.seed)
+        for i, s in enumerate(self.samplers.values()):
+            if hasattr(s, "reseed"):
+                s.reseed(self.seed * 7919 + i)
+
+    def _own_streams(self) -> None:
+        # a copy in another process (a collector worker) takes streams of its own: copies that
+        # shared one generator state would draw the same key poses
+        if self._pid != os.getpid():
+            self.reseed(self.seed + os.getpid())
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        self._own_streams()
+        shape = tensordict.batch_size
+        flat = tensordict.reshape(-1)
+        n = flat.shape[0]
+        choice = torch.multinomial(self.mix, n, replacement=True, generator=self.generator)
+        act = torch.zeros(n, NUM_STAGES, 8)
+        cluster = torch.full((n,), -1, dtype=torch.long)
+        for name, sampler in self.samplers.items():
+            sid = keys.SAMPLER_NAMES.index(name)
+            sel = (choice == sid).nonzero().squeeze(-1)
+            if len(sel) == 0:
+                continue
+            sub = sampler(flat[sel].clone(False))
+            act[sel] = sub.get(keys.ACTION).reshape(len(sel), NUM_STAGES, 8).cpu()
+            if keys.CLUSTER in sub.keys():
+                cluster[sel] = sub.get(keys.CLUSTER).reshape(-1).cpu()
+        device = tensordict.device or "cpu"
+        tensordict.set(keys.ACTION, act.reshape(*shape, NUM_STAGES, 8).to(device))
+        tensordict.set(keys.SAMPLER_ID, choice.reshape(shape).to(device))
+        tensordict.set(keys.CLUSTER, cluster.reshape(shape).to(device))
         return tensordict

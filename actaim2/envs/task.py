@@ -75,6 +75,26 @@ def place_object(asset: ArticulatedObjectAsset, *, standoff: float = 0.42, targe
     return Placement((float(x), float(y), float(z)), lift, footprint, world)
 
 
+def object_workspace_bounds(assets, placements, *, margin: float = 0.1) -> torch.Tensor:
+    """``[2, 3]`` world box around placed objects over their whole range of motion, plus ``margin``."""
+    boxes = []
+    for asset, placement in zip(assets, placements, strict=True):
+        offset = np.asarray(placement.position)
+        for pick in ("lower", "middle", "upper"):
+            q = {j.name: getattr(j, pick) for j in asset.joints}
+            boxes.append(asset.bounds(q) + offset)
+    b = np.stack(boxes)
+    lo, hi = b[:, 0].min(0) - margin, b[:, 1].max(0) + margin
+    lo[2] = max(lo[2], -0.01)
+    return torch.tensor(np.stack([lo, hi]), dtype=torch.float32)
+
+
+def workspace_bounds_of(obj, *, margin: float = 0.1, standoff: float = 0.42) -> torch.Tensor:
+    """The task's :meth:`~ActAIM2ArticulatedEnv.workspace_bounds` for an object spec, without building a scene."""
+    asset = resolve_object(obj)
+    return object_workspace_bounds([asset], [place_object(asset, standoff=standoff)], margin=margin)
+
+
 def camera_poses(bounds: np.ndarray, *, num_cameras: int = 5, elevation_deg: float = 30.0,
                  azimuths_deg: Sequence[float] | None = None, fov: float = 1.0) -> list[sapien.Pose]:
     """Poses of cameras that encircle an object with world ``bounds``.
@@ -295,16 +315,7 @@ class ActAIM2ArticulatedEnv(BaseEnv):
         Derived from the object's geometry (as a crop to the object would be), not
         from its current joint values.
         """
-        boxes = []
-        for asset, placement in zip(self.assets, self.placements, strict=True):
-            offset = np.asarray(placement.position)
-            for pick in ("lower", "middle", "upper"):
-                q = {j.name: getattr(j, pick) for j in asset.joints}
-                boxes.append(asset.bounds(q) + offset)
-        b = np.stack(boxes)
-        lo, hi = b[:, 0].min(0) - margin, b[:, 1].max(0) + margin
-        lo[2] = max(lo[2], -0.01)
-        return torch.tensor(np.stack([lo, hi]), dtype=torch.float32)
+        return object_workspace_bounds(self.assets, self.placements, margin=margin)
 
     def object_segmentation_ids(self) -> list[int]:
         """Segmentation ids of the object's links (to crop a point cloud to the object)."""

@@ -77,10 +77,12 @@ def test_handle_segments_and_antipodal_grasps_find_the_bar():
     from actaim2.collectors import AntipodalGraspProposer, handle_segments
 
     pts = wall_with_bar().double().numpy()
-    segments, normal = handle_segments(pts)
-    assert abs(abs(normal[0]) - 1) < 1e-3  # the wall's normal is +-x
-    assert len(segments) == 1 and (segments[0] >= 3000).mean() > 0.95  # the bar, not the wall
-    bar = pts[segments[0]]
+    found = handle_segments(pts)
+    assert len(found) == 1
+    segment, normal = found[0]
+    assert normal[0] < -0.999  # the wall's normal, turned towards the robot (at the origin)
+    assert (segment >= 3000).mean() > 0.95  # the bar, not the wall
+    bar = pts[segment]
     radial = bar - np.array([0.66, 0.0, 0.6])
     radial[:, 1] = 0
     normals = radial / np.linalg.norm(radial, axis=1, keepdims=True)
@@ -132,3 +134,72 @@ def test_gmm_sampler_draws_equally_from_each_cluster_near_its_successes():
         assert d.min() < 0.05  # the cluster's samples sit on one group's successes
     with pytest.raises(RuntimeError, match="call fit"):
         GMMAdaptiveSampler(torch.zeros(2, 3))(TensorDict({}, [1]))
+
+
+def test_handle_segments_pairs_a_knob_on_a_top_with_the_top():
+    import numpy as np
+
+    from actaim2.collectors import handle_segments
+
+    g = np.random.default_rng(0)
+    top = np.c_[g.uniform(0.5, 0.9, 4000), g.uniform(-0.2, 0.2, 4000), np.full(4000, 0.5)]
+    ang, h = g.uniform(0, 2 * np.pi, 800), g.uniform(0.0, 0.1, 800)
+    post = np.c_[0.7 + 0.01 * np.cos(ang), 0.01 * np.sin(ang), 0.5 + h]  # a post 10 cm tall on the top
+    found = handle_segments(np.concatenate([top, post]))
+    assert len(found) == 1
+    segment, normal = found[0]
+    assert normal[2] > 0.999  # a top's normal points up
+    z = np.concatenate([top, post])[segment][:, 2]
+    assert z.min() > 0.555  # cut to the upper 4 cm a gripper from above can grasp
+
+
+def test_grasp_sampler_moves_along_the_front_normal():
+    from actaim2.collectors import GraspHeuristicSampler
+
+    pts = wall_with_bar()[None].expand(16, -1, -1)
+    td = TensorDict({keys.POINTS: pts, keys.POINT_MASK: torch.ones(pts.shape[:2], dtype=torch.bool)}, [16])
+    bounds = torch.tensor([[0.3, -0.5, 0.2], [1.0, 0.5, 1.0]])
+    out = GraspHeuristicSampler(bounds, seed=0, along_normal=1.0)(td)
+    kp = KeyPoses.from_action(out[keys.ACTION])
+    move = kp.position[:, 3] - kp.position[:, 1]
+    cos = (move[:, 0].abs() / move.norm(dim=-1))
+    assert (cos > 0.95).all()  # pulls and pushes, at most 0.3 as much sideways
+    assert (move[:, 0] < 0).any() and (move[:, 0] > 0).any()
+
+
+def test_gmm_sampler_refit_reaches_a_shared_copy():
+    import pickle
+
+    from actaim2.collectors import GMMAdaptiveSampler, MixedSampler, RandomSampler
+
+    bounds = torch.tensor([[0.0, -1, 0], [1.5, 1, 1.5]])
+    mixed = MixedSampler({"random": RandomSampler(bounds, seed=0),
+                          "gmm": GMMAdaptiveSampler(bounds, num_clusters=2, seed=0)}, {"random": 1.0})
+    mixed.share_memory()
+    copy = pickle.loads(pickle.dumps(mixed))  # as a worker would hold it (there through shared memory)
+    assert copy.samplers["gmm"].fitted_clusters == 0
+    emb = torch.cat([torch.zeros(5, 2, 4), torch.ones(5, 2, 4)]) + 0.01 * torch.randn(10, 2, 4)
+    act = torch.rand(10, 4, 8)
+    mixed.samplers["gmm"].fit(emb, act)
+    mixed.set_mix({"gmm": 1.0})
+    assert mixed.samplers["gmm"].fitted_clusters == 2 and mixed.mix[keys.SAMPLER_NAMES.index("gmm")] == 1.0
+    with pytest.raises(ValueError, match="does not have"):
+        mixed.set_mix({"grasp": 1.0})
+
+
+def test_mixed_sampler_labels_each_draw_and_reseeds_per_worker():
+    from actaim2.collectors import MixedSampler, RandomSampler
+
+    bounds = torch.tensor([[0.2, -0.5, 0.0], [1.0, 0.5, 1.0]])
+    samplers = {"random": RandomSampler(bounds, seed=0), "grasp": RandomSampler(bounds, seed=1)}
+    m = MixedSampler(samplers, {"random": 0.5, "grasp": 0.5}, seed=0)
+    td = m(plane_cloud(batch=64))
+    ids = td[keys.SAMPLER_ID]
+    assert set(ids.unique().tolist()) == {0, 1} and (td[keys.CLUSTER] == -1).all()
+    assert bool(KeyPoses.from_action(td[keys.ACTION]).validate(bounds=bounds).all())
+    a = m(plane_cloud(batch=4))[keys.ACTION]
+    m.reseed(1)
+    b = m(plane_cloud(batch=4))[keys.ACTION]
+    assert not torch.allclose(a, b)  # two workers, two streams
+    with pytest.raises(ValueError, match="unknown sampler"):
+        MixedSampler({"mystery": RandomSampler(bounds)})

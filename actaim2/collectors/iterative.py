@@ -1,0 +1,370 @@
+"""ActAIM2's iterative data collection (the paper's Algorithm 1), resumable, over torchrl collectors.
+
+For each object, rounds of ``round_size`` trajectories are collected:
+
+1. the first round draws from the exploration samplers (random and heuristic
+   grasp sampling, ``explore_mix``);
+2. after each round the success threshold is (re)calibrated without labels on
+   every score so far (unless one is given), the task embeddings of the
+   object's successes are clustered by a GMM and a GMM over each cluster's
+   actions drives ``gmm_share`` of the next round (the rest keeps exploring);
+3. this repeats until the object has ``per_object`` successes (by the visual
+   filter) or ``max_rounds`` rounds were run.
+
+Trajectories come from a torchrl collector over a :class:`~actaim2.envs.KeyPoseEnv`
+with a :class:`~actaim2.envs.FusedPointCloud` on the robot-hidden O_init:
+an in-process :class:`~torchrl.collectors.Collector` for one worker, a
+:class:`~torchrl.collectors.MultiSyncCollector` for several. Every trajectory
+is written atomically to a :class:`~actaim2.collectors.dataset.TrajectoryDataset`
+the moment it arrives; the loop's progress (rounds, successes) is derived from
+the records on disk, so a killed collection resumes where it stopped, with no
+trajectory lost or written twice. Nothing here reads ground truth: the
+``validation`` entries are stored for :func:`dataset_stats` only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+from collections import Counter, defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+from tqdm import tqdm
+
+from .. import keys
+from .dataset import TrajectoryDataset
+from .samplers import GMMAdaptiveSampler, GraspHeuristicSampler, MixedSampler, RandomSampler
+from .success import TaskEmbedder, unsupervised_threshold
+
+
+@dataclass
+class CollectionConfig:
+    """Settings of :class:`IterativeCollector`.
+
+    Attributes:
+        per_object: successful trajectories wanted per object (the paper: 150).
+        round_size: trajectories per round and object.
+        max_rounds: rounds per object before giving up on reaching ``per_object``.
+        explore_mix: ``{sampler: weight}`` of the exploration samplers.
+        gmm_share: share of GMM-sampled trajectories in the rounds after the first.
+        num_clusters: K of the GMM over task embeddings.
+        workers: collector worker processes (1: in the calling process).
+        camera_size, num_cameras: the task's cameras. At 64 px a 3 cm handle covers
+            about two pixels per camera and the grasp heuristic rarely finds it; 128 px
+            costs no more time on the CPU (a capture's cost is per camera) but 4x the disk.
+        num_points: points of the fused cloud the samplers see.
+        threshold: a fixed success threshold; None calibrates one without labels.
+        min_calibration: scores needed before the first calibration (at the end of a
+            collection, 4 are enough when there is no threshold yet).
+        seed: base seed of the samplers (each worker and object derives its own).
+        gt_threshold: |Δq| / range of a ground-truth success (validation statistics only).
+    """
+
+    per_object: int = 150
+    round_size: int = 32
+    max_rounds: int = 12
+    explore_mix: dict = field(default_factory=lambda: {"random": 0.5, "grasp": 0.5})
+    gmm_share: float = 0.5
+    num_clusters: int = 8
+    workers: int = 1
+    camera_size: int = 128
+    num_cameras: int = 5
+    num_points: int = 16384
+    threshold: float | None = None
+    min_calibration: int = 16
+    seed: int = 0
+    gt_threshold: float = 0.3
+
+    def dataset_meta(self) -> dict:
+        """The settings a dataset must keep across resumes."""
+        return {"camera_size": self.camera_size, "num_cameras": self.num_cameras}
+
+
+def make_collection_env(obj: str, *, camera_size: int = 128, num_cameras: int = 5, num_points: int = 16384,
+                        stepwise: bool = False):
+    """The env the loop collects from: :class:`~actaim2.envs.KeyPoseEnv` plus a fused cloud of O_init.
+
+    The cloud (``points``, ``point_colors``, ``point_mask``) is fused from the
+    robot-hidden O_init and cropped to the object's box, so samplers see the
+    object and not the arm. ``stepwise`` makes one key pose a step (closed-loop evaluation).
+    """
+    from torchrl.envs import TransformedEnv
+
+    from ..envs import FusedPointCloud, KeyPoseEnv
+
+    base = KeyPoseEnv(obj, camera_width=camera_size, camera_height=camera_size, num_cameras=num_cameras,
+                      stepwise=stepwise)
+    in_keys = [(keys.OBS_INIT, k) for k in (keys.RGB, keys.DEPTH, keys.INTRINSICS, keys.CAM2WORLD)]
+    cloud = FusedPointCloud(num_points=num_points, bounds=base.base_env.workspace_bounds(margin=0.02), in_keys=in_keys)
+    return TransformedEnv(base, cloud)
+
+
+def sampler_bounds(env) -> torch.Tensor:
+    """The box samplers draw p1 and p2 in: the object's box over its range of motion plus 5 cm."""
+    return env.base_env.workspace_bounds(margin=0.05)
+
+
+def make_sampler(bounds: torch.Tensor, config: CollectionConfig, *, seed: int) -> MixedSampler:
+    """The loop's policy: random, grasp-heuristic and GMM samplers behind one :class:`MixedSampler`."""
+    samplers = {"random": RandomSampler(bounds, seed=seed), "grasp": GraspHeuristicSampler(bounds, seed=seed + 1),
+                "gmm": GMMAdaptiveSampler(bounds, num_clusters=config.num_clusters, seed=seed + 2)}
+    return MixedSampler(samplers, config.explore_mix, seed=seed)
+
+
+def _worker_policy(policy: MixedSampler, seed: int) -> MixedSampler:
+    """A collector worker's copy of the shared policy, with its own random streams."""
+    policy.reseed(seed)
+    return policy
+
+
+def _record(frame: TensorDict) -> TensorDict:
+    """One stored trajectory from one collector frame (batch ``[]``)."""
+    nxt = frame.get("next")
+    return TensorDict({
+        keys.OBS_INIT: frame.get(keys.OBS_INIT),
+        keys.OBS_KEYPOSES: nxt.get(keys.OBS_KEYPOSES),
+        keys.OBS_FINAL: nxt.get(keys.OBS_FINAL),
+        keys.ACTION: frame.get(keys.ACTION),
+        keys.PRIMITIVE: nxt.get(keys.PRIMITIVE),
+        keys.VALIDATION: nxt.get(keys.VALIDATION),
+    }, batch_size=[])
+
+
+class IterativeCollector:
+    """Collect a dataset with ActAIM2's Algorithm 1 (see the module docstring).
+
+    Args:
+        objects: object specs (``"category:index"`` or folders).
+        out: the dataset folder (created, or resumed when it exists).
+        config: a :class:`CollectionConfig`.
+        embedder: the :class:`~actaim2.collectors.success.TaskEmbedder` (default: the pixel encoder).
+        progress: show a progress bar.
+
+    Examples:
+        >>> cfg = CollectionConfig(per_object=2, round_size=4, camera_size=64)
+        >>> summary = IterativeCollector(["storage_furniture:0"], "data/demo", cfg).run()  # doctest: +SKIP
+        >>> summary["objects"]["storage_furniture:0"]["successes"] >= 2  # doctest: +SKIP
+        True
+    """
+
+    def __init__(self, objects, out: str | Path, config: CollectionConfig | None = None, *,
+                 embedder: TaskEmbedder | None = None, progress: bool = True):
+        if not objects:
+            raise ValueError("IterativeCollector needs at least one object")
+        self.objects = list(objects)
+        self.config = config or CollectionConfig()
+        self.embedder = embedder or TaskEmbedder()
+        encoder = getattr(self.embedder.encoder.image_encoder, "source", type(self.embedder.encoder.image_encoder).__name__)
+        self.dataset = TrajectoryDataset(out, meta={**self.config.dataset_meta(), "encoder": encoder})
+        self.progress = progress
+        st = self.dataset.state
+        self.threshold: float | None = self.config.threshold if self.config.threshold is not None else st.get("threshold")
+
+    # --- progress, derived from the records -------------------------------------------
+    def successes(self, obj: str) -> list[dict]:
+        if self.threshold is None:
+            return []
+        return [r for r in self.dataset.infos(object=obj) if r["score"] >= self.threshold]
+
+    def _round_position(self, obj: str) -> tuple[int, int]:
+        """(current round, trajectories already in it) for ``obj``."""
+        recs = self.dataset.infos(object=obj)
+        if not recs:
+            return 0, 0
+        r = max(x["round"] for x in recs)
+        return r, sum(1 for x in recs if x["round"] == r)
+
+    def _calibrate(self, *, final: bool = False) -> None:
+        if self.config.threshold is not None:
+            return
+        scores = [r["score"] for r in self.dataset.infos()]
+        if len(scores) >= (4 if final and self.threshold is None else self.config.min_calibration):
+            self.threshold = unsupervised_threshold(scores, seed=self.config.seed)
+            self.dataset.save_state({**self.dataset.state, "threshold": self.threshold,
+                                     "threshold_calibrated_on": len(scores)})
+
+    def _configure_round(self, policy: MixedSampler, obj: str, rnd: int) -> dict:
+        """Fit the GMM sampler on the object's successes and set the round's mix; returns the mix."""
+        cfg = self.config
+        succ = self.successes(obj)
+        mix = dict(cfg.explore_mix)
+        if rnd > 0 and len(succ) >= 2 and cfg.gmm_share > 0:
+            td = self.dataset.stack([r["id"] for r in succ], select=[keys.TASK_EMBEDDING, keys.ACTION])
+            policy.samplers["gmm"].fit(td.get(keys.TASK_EMBEDDING), td.get(keys.ACTION))
+            total = sum(mix.values())
+            mix = {k: (1 - cfg.gmm_share) * v / total for k, v in mix.items()}
+            mix["gmm"] = cfg.gmm_share
+        policy.set_mix(mix)
+        return mix
+
+    def _done(self, obj: str) -> bool:
+        rnd, n = self._round_position(obj)
+        finished_rounds = rnd + (1 if n >= self.config.round_size else 0)
+        return len(self.successes(obj)) >= self.config.per_object or finished_rounds >= self.config.max_rounds
+
+    # --- the loop ----------------------------------------------------------------------
+    def _collector(self, obj: str, policy: MixedSampler, env_fn):
+        from torchrl.collectors import Collector, MultiSyncCollector
+
+        w = self.config.workers
+        if w <= 1:
+            return Collector(env_fn(), _worker_policy(policy, self.config.seed), frames_per_batch=1, total_frames=-1,
+                             auto_register_policy_transforms=False)
+        from .policies import use_file_system_sharing
+
+        use_file_system_sharing()
+        # torchrl shares the policy's weights and buffers with the workers; update_policy_weights_()
+        # after a refit or a new mix sends them (each worker's copy reseeds itself, see MixedSampler)
+        return MultiSyncCollector([env_fn] * w, policy, frames_per_batch=w, total_frames=-1,
+                                  auto_register_policy_transforms=False)
+
+    def run(self) -> dict:
+        """Collect until every object is done; returns a summary (also stored in ``state.json``)."""
+        cfg = self.config
+        target = len(self.objects) * cfg.per_object
+        bar = tqdm(total=target, desc="collect (successes)", disable=not self.progress, unit="traj")
+        bar.update(min(target, sum(min(len(self.successes(o)), cfg.per_object) for o in self.objects)))
+        t0 = time.perf_counter()
+        new = 0
+        for oi, obj in enumerate(self.objects):
+            if self._done(obj):
+                continue
+            env_fn = functools.partial(make_collection_env, obj, camera_size=cfg.camera_size,
+                                       num_cameras=cfg.num_cameras, num_points=cfg.num_points)
+            probe = None
+            if cfg.workers <= 1:
+                probe = env_fn()
+                env_fn = functools.partial(lambda e: e, probe)
+                bounds = sampler_bounds(probe.base_env)
+            else:  # the same box, without building a simulator in this process
+                from ..envs.task import workspace_bounds_of
+
+                bounds = workspace_bounds_of(obj, margin=0.05)
+            policy = make_sampler(bounds, cfg, seed=cfg.seed + 7 * oi)
+            rnd, _ = self._round_position(obj)
+            mix = self._configure_round(policy, obj, rnd)
+            collector = self._collector(obj, policy, env_fn)
+            collector.update_policy_weights_()
+            try:
+                for batch in collector:
+                    frames = batch.reshape(-1)
+                    scored = self.embedder(frames.select((keys.OBS_INIT,), ("next", keys.OBS_FINAL)).clone(False)
+                                           .set(keys.OBS_FINAL, frames.get(("next", keys.OBS_FINAL))))
+                    before = len(self.successes(obj))
+                    for i in range(frames.shape[0]):
+                        f = frames[i]
+                        rec = _record(f)
+                        for k in (keys.TASK_EMBEDDING, keys.OBS_FEATURES, keys.SUCCESS_SCORE):
+                            rec.set(k, scored.get(k)[i])
+                        rnd, n = self._round_position(obj)
+                        if n >= cfg.round_size:
+                            rnd += 1
+                        self.dataset.append(rec, self._info(obj, f, rec, rnd, mix))
+                        new += 1
+                    rnd, n = self._round_position(obj)
+                    if n >= cfg.round_size:  # the round is complete: calibrate, refit, next mix
+                        self._calibrate()
+                        if self._done(obj):
+                            break
+                        mix = self._configure_round(policy, obj, rnd + 1)
+                        collector.update_policy_weights_()
+                    gained = len(self.successes(obj)) - before
+                    bar.update(max(0, min(gained, cfg.per_object - before)))
+                    bar.set_postfix(object=obj, round=rnd, attempts=len(self.dataset.infos(object=obj)))
+            finally:
+                collector.shutdown()
+                if probe is not None and not probe.is_closed:
+                    probe.close()
+        bar.close()
+        self._calibrate(final=True)
+        summary = self.summary()
+        summary["new_trajectories"] = new
+        summary["seconds"] = round(time.perf_counter() - t0, 2)
+        return summary
+
+    def _info(self, obj: str, frame: TensorDict, rec: TensorDict, rnd: int, mix: dict) -> dict:
+        nxt = frame.get("next")
+        mask = nxt.get(keys.GT_DOF_MASK).reshape(-1).bool()
+        delta = nxt.get(keys.GT_DELTA).reshape(-1)[mask]
+        sid = int(frame.get(keys.SAMPLER_ID))
+        return {
+            "object": obj, "round": int(rnd), "sampler": keys.SAMPLER_NAMES[sid], "cluster": int(frame.get(keys.CLUSTER)),
+            "mix": {k: round(float(v), 4) for k, v in mix.items()},
+            "score": float(rec.get(keys.SUCCESS_SCORE)), "valid": bool(rec.get((keys.PRIMITIVE, "valid"))),
+            "grasped": bool(rec.get((keys.PRIMITIVE, "grasped"))),
+            "validation": {"delta": [round(float(d), 5) for d in delta]},
+        }
+
+    def summary(self) -> dict:
+        out = {"threshold": self.threshold, "config": dataclasses.asdict(self.config), "objects": {}}
+        for obj in self.objects:
+            recs = self.dataset.infos(object=obj)
+            out["objects"][obj] = {"attempts": len(recs), "successes": len(self.successes(obj)),
+                                   "rounds": 1 + max((r["round"] for r in recs), default=-1)}
+        return out
+
+
+# --- statistics ------------------------------------------------------------------------------
+
+def gt_mode(delta, threshold: float = 0.3) -> str:
+    """A trajectory's ground-truth mode: the joints that moved by ``threshold`` of their range, with the sign.
+
+    ``""`` when nothing moved that much; e.g. ``"0+"`` (joint 0 opened) or ``"0-,2+"``.
+    """
+    return ",".join(f"{j}{'+' if d > 0 else '-'}" for j, d in enumerate(delta) if abs(d) >= threshold)
+
+
+def _group_stats(recs: list[dict], threshold: float | None, gt_threshold: float) -> dict:
+    n = len(recs)
+    passed = sum(1 for r in recs if threshold is not None and r["score"] >= threshold)
+    modes = [gt_mode(r["validation"]["delta"], gt_threshold) for r in recs]
+    gt = sum(1 for m in modes if m)
+    found = sorted({a for m in modes if m for a in m.split(",")})  # each (joint, direction) reached
+    return {"attempts": n, "filter_passed": passed, "filter_pass_rate": round(passed / n, 4) if n else None,
+            "gt_successes": gt, "gt_success_rate": round(gt / n, 4) if n else None,
+            "attempts_per_gt_success": round(n / gt, 3) if gt else None,
+            "attempts_per_filter_success": round(n / passed, 3) if passed else None,
+            "gt_modes": found, "gt_modes_found": len(found)}
+
+
+def dataset_stats(dataset: TrajectoryDataset | str | Path, *, gt_threshold: float = 0.3) -> dict:
+    """Per sampler, per object and per category: attempts, the filter's pass rate, and (validation only)
+    the ground-truth success rate and the distinct ground-truth modes found.
+
+    A mode is one joint moved in one direction by at least ``gt_threshold`` of its
+    range (an object with J joints has ``modes_total = 2 J``); a trajectory that
+    moves two joints reaches two modes.
+
+    Per object it also compares the first round (exploration only) with the
+    GMM-sampled trajectories of the later rounds.
+    """
+    ds = dataset if isinstance(dataset, TrajectoryDataset) else TrajectoryDataset(dataset, create=False)
+    thr = ds.state.get("threshold")
+    recs = ds.infos()
+    by_sampler, by_object, by_cat_sampler = defaultdict(list), defaultdict(list), defaultdict(list)
+    for r in recs:
+        by_sampler[r["sampler"]].append(r)
+        by_object[r["object"]].append(r)
+        by_cat_sampler[(r["object"].split(":")[0], r["sampler"])].append(r)
+    objects = {}
+    for obj, rs in by_object.items():
+        dof = max((len(r["validation"]["delta"]) for r in rs), default=0)
+        objects[obj] = {
+            "all": _group_stats(rs, thr, gt_threshold),
+            "by_sampler": {s: _group_stats([r for r in rs if r["sampler"] == s], thr, gt_threshold)
+                           for s in sorted({r["sampler"] for r in rs})},
+            "first_round": _group_stats([r for r in rs if r["round"] == 0], thr, gt_threshold),
+            "gmm_rounds": _group_stats([r for r in rs if r["sampler"] == "gmm"], thr, gt_threshold),
+            "rounds": 1 + max(r["round"] for r in rs), "modes_total": 2 * dof,
+        }
+    categories = defaultdict(dict)
+    for (cat, s), rs in sorted(by_cat_sampler.items()):
+        categories[cat][s] = _group_stats(rs, thr, gt_threshold)
+    return {"n": len(recs), "threshold": thr, "gt_threshold": gt_threshold,
+            "by_sampler": {s: _group_stats(rs, thr, gt_threshold) for s, rs in sorted(by_sampler.items())},
+            "by_category_sampler": dict(categories), "objects": objects,
+            "rounds": dict(Counter(r["round"] for r in recs))}

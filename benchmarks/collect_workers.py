@@ -1,0 +1,72 @@
+"""Trajectories per second of the collection loop's collectors with 1 and with 2 workers.
+
+Both runs use what ``actaim2 collect`` uses: :func:`~actaim2.collectors.iterative.make_collection_env`
+and the loop's :class:`~actaim2.collectors.MixedSampler` (random + grasp heuristic), through an
+in-process torchrl ``Collector`` for one worker and a ``MultiSyncCollector`` for two. Throughput is
+measured after the first batch (start-up, shader warm-up and process spawning are reported apart).
+``speedup = traj_per_s(2) / traj_per_s(1)``, both measured in this process' run.
+
+    .venv/bin/python benchmarks/collect_workers.py --json --trajectories 16
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import time
+
+
+def _run(workers: int, n: int, args) -> dict:
+    from torchrl.collectors import Collector, MultiSyncCollector
+
+    from actaim2.collectors import use_file_system_sharing
+    from actaim2.collectors.iterative import CollectionConfig, make_collection_env, make_sampler
+    from actaim2.envs.task import workspace_bounds_of
+
+    cfg = CollectionConfig(camera_size=args.size, num_cameras=args.cameras, num_points=args.points)
+    env_fn = functools.partial(make_collection_env, args.object, camera_size=args.size, num_cameras=args.cameras,
+                               num_points=args.points)
+    policy = make_sampler(workspace_bounds_of(args.object, margin=0.05), cfg, seed=args.seed)
+    t0 = time.perf_counter()
+    if workers == 1:
+        col = Collector(env_fn(), policy, frames_per_batch=1, total_frames=-1)
+    else:
+        use_file_system_sharing()
+        col = MultiSyncCollector([env_fn] * workers, policy, frames_per_batch=workers, total_frames=-1)
+    it = iter(col)
+    next(it)
+    t1 = time.perf_counter()
+    got = 0
+    while got < n:
+        got += next(it).numel()
+    t2 = time.perf_counter()
+    col.shutdown()
+    return {"workers": workers, "trajectories": got, "startup_s": round(t1 - t0, 2),
+            "traj_per_s": round(got / (t2 - t1), 4)}
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--trajectories", type=int, default=16, help="timed trajectories per run (after the first batch)")
+    p.add_argument("--object", default="storage_furniture:0")
+    p.add_argument("--size", type=int, default=128)
+    p.add_argument("--cameras", type=int, default=5)
+    p.add_argument("--points", type=int, default=16384)
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args(argv)
+
+    one = _run(1, args.trajectories, args)
+    two = _run(2, args.trajectories, args)
+    import os
+
+    res = {"benchmark": "collect_workers", "object": args.object, "camera_size": args.size, "cameras": args.cameras,
+           "cpu_count": os.cpu_count(), "one_worker": one, "two_workers": two,
+           "speedup": round(two["traj_per_s"] / one["traj_per_s"], 3), "goal_speedup": 1.7}
+    print(json.dumps(res, indent=None if args.json else 2))
+    return res
+
+
+if __name__ == "__main__":
+    main()

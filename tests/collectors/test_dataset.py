@@ -1,0 +1,109 @@
+"""The on-disk dataset: atomic appends, clear errors, statistics; collection killed and resumed."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from actaim2 import keys
+from actaim2.collectors.dataset import DatasetError, TrajectoryDataset
+from actaim2.collectors.iterative import dataset_stats, gt_mode
+
+
+def _rec(i):
+    return TensorDict({keys.ACTION: torch.full((4, 8), float(i)), keys.TASK_EMBEDDING: torch.randn(3, 5)}, [])
+
+
+def _info(i, obj="door:0", sampler="random", rnd=0, score=0.0, delta=(0.0,)):
+    return {"object": obj, "sampler": sampler, "round": rnd, "cluster": -1, "score": score,
+            "validation": {"delta": list(delta)}}
+
+
+def test_append_is_atomic_and_survives_a_killed_writer(tmp_path):
+    ds = TrajectoryDataset(tmp_path / "d", meta={"camera_size": 64})
+    ids = [ds.append(_rec(i), _info(i)) for i in range(3)]
+    assert ids == ["0000000", "0000001", "0000002"]
+    # a writer killed mid-record leaves only a folder under .tmp, which is never read
+    half = tmp_path / "d" / ".tmp" / "0000003-dead"
+    half.mkdir(parents=True)
+    (half / "action.memmap").write_bytes(b"\0" * 10)
+    again = TrajectoryDataset(tmp_path / "d", meta={"camera_size": 64})
+    assert len(again) == 3 and not (tmp_path / "d" / ".tmp").exists()
+    assert again.append(_rec(3), _info(3)) == "0000003"
+    assert torch.equal(again.load("0000001")[keys.ACTION], torch.full((4, 8), 1.0))
+    st = again.stack(again.ids(), select=[keys.ACTION])
+    assert st.shape == (4,) and st[keys.ACTION][:, 0, 0].tolist() == [0.0, 1.0, 2.0, 3.0]
+    again.save_state({"threshold": 0.1})
+    assert TrajectoryDataset(tmp_path / "d").state == {"threshold": 0.1}
+
+
+def test_dataset_errors_name_the_problem(tmp_path):
+    with pytest.raises(DatasetError, match="not an actaim2 dataset"):
+        TrajectoryDataset(tmp_path / "none", create=False)
+    (tmp_path / "busy").mkdir()
+    (tmp_path / "busy" / "notes.txt").write_text("x")
+    with pytest.raises(DatasetError, match="not empty"):
+        TrajectoryDataset(tmp_path / "busy")
+    TrajectoryDataset(tmp_path / "d", meta={"camera_size": 64})
+    with pytest.raises(DatasetError, match="camera_size=64"):
+        TrajectoryDataset(tmp_path / "d", meta={"camera_size": 128})
+    ds = TrajectoryDataset(tmp_path / "d")
+    with pytest.raises(ValueError, match="one trajectory"):
+        ds.append(TensorDict({"a": torch.zeros(2, 3)}, [2]), _info(0))
+    with pytest.raises(KeyError, match="no record"):
+        ds.load("0000099")
+
+
+def test_stats_count_modes_per_joint_and_direction(tmp_path):
+    assert gt_mode([0.4, -0.05, -0.31]) == "0+,2-" and gt_mode([0.1]) == ""
+    ds = TrajectoryDataset(tmp_path / "d")
+    ds.save_state({"threshold": 0.5})
+    rows = [("random", 0, 0.9, (0.4, 0.0)), ("random", 0, 0.1, (0.0, 0.0)), ("grasp", 0, 0.8, (0.0, -0.5)),
+            ("gmm", 1, 0.7, (0.35, 0.0)), ("gmm", 1, 0.9, (0.0, 0.45))]
+    for i, (s, r, score, delta) in enumerate(rows):
+        ds.append(_rec(i), _info(i, sampler=s, rnd=r, score=score, delta=delta))
+    st = dataset_stats(ds)
+    assert st["by_sampler"]["random"]["attempts"] == 2 and st["by_sampler"]["random"]["filter_pass_rate"] == 0.5
+    obj = st["objects"]["door:0"]
+    assert obj["modes_total"] == 4 and obj["all"]["gt_modes"] == ["0+", "1+", "1-"]
+    assert obj["first_round"]["attempts_per_gt_success"] == 1.5 and obj["gmm_rounds"]["attempts_per_gt_success"] == 1.0
+
+
+@pytest.mark.slow
+def test_collection_killed_midway_resumes_without_loss_or_duplicates(tmp_path):
+    out = tmp_path / "data"
+    cmd = [sys.executable, "-m", "actaim2.cli", "collect", "--objects", "storage_furniture:0", "--out", str(out),
+           "--per-object", "100", "--round-size", "3", "--max-rounds", "2", "--threshold", "0",
+           "--camera-size", "64", "--cameras", "3", "--points", "2048", "--no-progress", "--json"]
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    records = out / "records"
+    deadline = time.time() + 300
+    while time.time() < deadline and (not records.exists() or len(list(records.iterdir())) < 2):
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    before = TrajectoryDataset(out, create=False)
+    n_before = len(before)
+    assert 2 <= n_before < 6, "the collection should have been killed midway"
+    saved = {i: (before.infos()[k], before.load(i)[keys.ACTION].clone()) for k, i in enumerate(before.ids())}
+
+    res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    summary = json.loads(res.stdout.strip().splitlines()[-1])
+    after = TrajectoryDataset(out, create=False)
+    # 2 rounds of 3: every trajectory once, none lost, none written twice
+    assert len(after) == 6 and summary["new_trajectories"] == 6 - n_before
+    assert [r["round"] for r in after.infos()] == [0, 0, 0, 1, 1, 1]
+    for i, (info, action) in saved.items():
+        assert after.infos()[int(i)] == info and torch.equal(after.load(i)[keys.ACTION], action)
+    # the second round drew from the GMM fitted on the first round's successes
+    assert {r["sampler"] for r in after.infos(round=1)} & {"gmm"}
+    stats = dataset_stats(out)
+    assert stats["n"] == 6 and stats["objects"]["storage_furniture:0"]["rounds"] == 2
