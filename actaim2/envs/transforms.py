@@ -12,6 +12,7 @@ from collections.abc import Sequence
 
 import torch
 from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
@@ -160,3 +161,44 @@ class OrthographicViews(Transform):
             shape=(*observation_spec.shape, V, len(VIEW_CHANNELS), S, S), dtype=torch.float32,
             device=observation_spec.device)
         return observation_spec
+
+
+class ObservationViews(TensorDictModuleBase):
+    """Camera keys (under ``prefix``) -> RVT orthographic views of the fused point cloud.
+
+    The cloud is fused from every camera, cropped to the views' workspace cube
+    and splatted into the views of ``views`` (an
+    :class:`~actaim2.envs.geometry.OrthoViews`, e.g. ``ActionPredictorConfig.ortho_views()``).
+
+    Args:
+        views: the orthographic views.
+        prefix: where the camera keys are (``()`` for the root, ``"obs_init"``, ...).
+        num_points: points of the fused cloud.
+        seed: of the point sampling (reproducible views).
+    """
+
+    def __init__(self, views: OrthoViews, *, prefix=(), num_points: int = 8192, seed: int = 0):
+        super().__init__()
+        prefix = (prefix,) if isinstance(prefix, str) else tuple(prefix)
+        self.in_keys = [(*prefix, k) if prefix else k for k in (keys.RGB, keys.DEPTH, keys.INTRINSICS, keys.CAM2WORLD)]
+        self.out_keys = [keys.ORTHO_VIEWS]
+        self.views = views
+        self.num_points = num_points
+        self.seed = seed
+        c, h = views.center, views.half_size
+        self.register_buffer("bounds", torch.stack([c - h, c + h]).float())
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        missing = [k for k in self.in_keys if tensordict.get(k, None) is None]
+        if missing:
+            raise KeyError(f"ObservationViews needs the camera keys {missing}")
+        bs = tensordict.batch_size
+        rgb, depth, intr, c2w = (tensordict.get(k) for k in self.in_keys)
+        lead = rgb.shape[: len(bs)]
+        flat = lambda x: x.reshape(-1, *x.shape[len(bs):])  # noqa: E731
+        g = torch.Generator(device=rgb.device).manual_seed(self.seed)
+        pts, col, mask = fuse_point_cloud(flat(rgb), flat(depth), flat(intr), flat(c2w), num_points=self.num_points,
+                                          bounds=self.bounds.to(rgb.device), voxel_size=0.005, generator=g)
+        v = self.views.render(pts, col, mask)
+        tensordict.set(keys.ORTHO_VIEWS, v.reshape(*lead, *v.shape[1:]))
+        return tensordict

@@ -1,0 +1,204 @@
+"""Closed-loop evaluation in simulation: execute each method on each object and score the modes it reaches.
+
+Every method runs the same number of episodes on the same objects in the same
+stepwise :class:`~actaim2.envs.KeyPoseEnv` (one key pose per step, O_i after
+each). Policies conditioned on a cluster (ActAIM2, the VQ-VAE variant) run
+``samples`` episodes per cluster; the others run as many episodes in all.
+
+Scores (ground truth, read after the episode for scoring only):
+
+- ``ssr``: sample success rate, the share of episodes that moved some joint by
+  at least ``gt_threshold`` of its range;
+- ``modes_found`` of ``modes_total``: distinct (joint, direction) pairs reached
+  by successful episodes, out of two per joint;
+- ``normalized_entropy``: entropy of the successful episodes' modes (the
+  largest joint change of each) divided by ``log(modes_total)``; 1 when the
+  successes spread evenly over every mode, 0 when they all do the same thing.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter, defaultdict
+from collections.abc import Callable
+
+import numpy as np
+import torch
+from torchrl.envs.utils import step_mdp
+from tqdm import tqdm
+
+from .. import keys
+from ..collectors.iterative import gt_mode
+from ..envs.keypose import NUM_STAGES
+
+
+def run_episode(env, *, policy=None, trajectory: torch.Tensor | None = None, cluster: int | None = None,
+                frames: list | None = None) -> list[float]:
+    """One stepwise episode; returns the joints' changes (share of range, validation only).
+
+    Either ``policy`` (a stepwise policy writing one key pose per step, e.g.
+    :class:`~actaim2.modules.policy.ActAIM2Policy`) or ``trajectory``, a callable
+    that maps the reset observation to key poses ``[1, 4, 8]`` (a sampler).
+    ``frames`` collects the first camera's RGB after reset and each key pose.
+    """
+    td = env.reset()
+    if cluster is not None:
+        td.set(keys.CLUSTER, torch.tensor([int(cluster)]))
+    plan = trajectory(td.clone()) if trajectory is not None else None
+    if frames is not None:
+        frames.append(td.get(keys.RGB)[0, 0].cpu().numpy())
+    out = None
+    for i in range(NUM_STAGES):
+        if plan is not None:
+            td.set(keys.ACTION, plan[:, i])
+        else:
+            policy(td)
+        out = env.step(td)
+        if frames is not None:
+            frames.append(out.get(("next", keys.RGB))[0, 0].cpu().numpy())
+        td = step_mdp(out)
+    nxt = out.get("next")
+    mask = nxt.get(keys.GT_DOF_MASK).reshape(-1).bool()
+    return [float(d) for d in nxt.get(keys.GT_DELTA).reshape(-1)[mask]]
+
+
+def mode_metrics(deltas: list[list[float]], *, gt_threshold: float = 0.3) -> dict:
+    """``ssr``, ``modes_found``, ``modes_total``, ``normalized_entropy`` of a list of episodes' joint changes."""
+    if not deltas:
+        raise ValueError("mode_metrics needs at least one episode")
+    J = len(deltas[0])
+    succ = [d for d in deltas if gt_mode(d, gt_threshold)]
+    found = {a for d in succ for a in gt_mode(d, gt_threshold).split(",")}
+    primary = Counter()
+    for d in succ:
+        j = int(np.argmax(np.abs(d)))
+        primary[(j, d[j] > 0)] += 1
+    total = 2 * J
+    if primary and total > 1:
+        p = np.array(list(primary.values()), dtype=np.float64) / sum(primary.values())
+        ent = max(0.0, float(-(p * np.log(p)).sum() / math.log(total)))
+    else:
+        ent = 0.0
+    return {"n": len(deltas), "ssr": round(len(succ) / len(deltas), 4), "modes_found": len(found),
+            "modes_total": total, "normalized_entropy": round(ent, 4), "modes": sorted(found)}
+
+
+def _mean(rows: list[dict], key: str) -> float:
+    return round(float(np.mean([r[key] for r in rows])), 4)
+
+
+def evaluate_methods(objects, methods: dict[str, dict], *, env_fn: Callable, num_clusters: int, samples: int = 2,
+                     gt_threshold: float = 0.3, video_object: str | None = None, progress: bool = True) -> dict:
+    """Run every method on every object; returns per object and per category metrics.
+
+    Args:
+        objects: object specs.
+        methods: ``{name: {"policy": stepwise policy, "conditioned": bool}}`` or
+            ``{name: {"sampler": factory(env) -> module writing [B, 4, 8] actions}}``.
+        env_fn: ``env_fn(obj)`` -> a stepwise env (with the fused cloud samplers read).
+        num_clusters: K; conditioned policies run ``samples`` episodes per cluster,
+            the others ``K * samples`` episodes.
+        video_object: record per-cluster frames of the conditioned methods on this object.
+
+    Returns:
+        ``{"objects": {obj: {method: metrics}}, "categories": {cat: {method: means}},
+        "frames": {method: {cluster: [frames]}}}``.
+    """
+    per_object: dict = {}
+    frames: dict = defaultdict(dict)
+    total = len(objects) * len(methods) * num_clusters * samples
+    bar = tqdm(total=total, desc="closed-loop episodes", disable=not progress, unit="ep")
+    for obj in objects:
+        env = env_fn(obj)
+        try:
+            per_object[obj] = {}
+            for name, m in methods.items():
+                deltas = []
+                sampler = m["sampler"](env) if "sampler" in m else None
+                for k in range(num_clusters):
+                    for s in range(samples):
+                        fr = [] if (obj == video_object and s == 0 and m.get("conditioned")) else None
+                        if sampler is not None:
+                            d = run_episode(env, trajectory=lambda td, smp=sampler: smp(td).get(keys.ACTION))
+                        else:
+                            d = run_episode(env, policy=m["policy"], cluster=k if m.get("conditioned") else 0,
+                                            frames=fr)
+                        if fr is not None:
+                            frames[name][k] = fr
+                        deltas.append(d)
+                        bar.update(1)
+                per_object[obj][name] = mode_metrics(deltas, gt_threshold=gt_threshold)
+        finally:
+            env.close()
+    bar.close()
+    cats: dict = defaultdict(lambda: defaultdict(list))
+    for obj, res in per_object.items():
+        for name, r in res.items():
+            cats[obj.split(":")[0]][name].append(r)
+    categories = {c: {name: {k: _mean(rows, k) for k in ("ssr", "modes_found", "modes_total", "normalized_entropy")}
+                      for name, rows in ms.items()} for c, ms in cats.items()}
+    overall = {name: {k: _mean([r[name] for r in per_object.values()], k)
+                      for k in ("ssr", "modes_found", "modes_total", "normalized_entropy")} for name in methods}
+    return {"objects": per_object, "categories": categories, "overall": overall, "frames": dict(frames)}
+
+
+def markdown_tables(result: dict) -> str:
+    """One markdown table per category (methods as rows), then the overall means."""
+    lines = []
+    blocks = list(result["categories"].items()) + [("all objects", result["overall"])]
+    for cat, ms in blocks:
+        lines += [f"### {cat}", "", "| method | ssr | modes found | modes total | normalised entropy |",
+                  "|---|---|---|---|---|"]
+        for name, r in ms.items():
+            lines.append(f"| {name} | {r['ssr']:.3f} | {r['modes_found']:.2f} | {r['modes_total']:.2f} | "
+                         f"{r['normalized_entropy']:.3f} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def methods_figure(result: dict, path) -> str:
+    """Bar charts of ssr, modes found / total and normalised entropy per method (all objects)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ov = result["overall"]
+    names = list(ov)
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.4))
+    for ax, (key, title) in zip(axes, [("ssr", "sample success rate"), ("modes_found", "modes found"),
+                                       ("normalized_entropy", "normalised entropy")], strict=True):
+        vals = [ov[n][key] for n in names]
+        ax.bar(range(len(names)), vals, color=[f"C{i}" for i in range(len(names))])
+        if key == "modes_found":
+            ax.axhline(np.mean([ov[n]["modes_total"] for n in names]), color="k", ls="--", lw=1, label="possible")
+            ax.legend(fontsize=8)
+        ax.set_xticks(range(len(names)), names, rotation=30, ha="right", fontsize=8)
+        ax.set_title(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return str(path)
+
+
+def cluster_video(frames: dict, path, *, fps: float = 1.5) -> str:
+    """An animated GIF: each cluster's episode side by side, one frame per key pose."""
+    from PIL import Image, ImageDraw
+
+    ks = sorted(frames)
+    n = max(len(frames[k]) for k in ks)
+    out = []
+    for t in range(n):
+        tiles = []
+        for k in ks:
+            f = frames[k][min(t, len(frames[k]) - 1)]
+            im = Image.fromarray(np.asarray(f, dtype=np.uint8))
+            ImageDraw.Draw(im).text((2, 2), f"c{k} s{t}", fill=(255, 255, 0))
+            tiles.append(im)
+        w, h = tiles[0].size
+        sheet = Image.new("RGB", (w * len(tiles), h))
+        for i, im in enumerate(tiles):
+            sheet.paste(im, (i * w, 0))
+        out.append(sheet)
+    out[0].save(path, save_all=True, append_images=out[1:], duration=int(1000 / fps), loop=0)
+    return str(path)

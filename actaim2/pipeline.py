@@ -1,0 +1,253 @@
+"""The whole ActAIM2 pipeline: collect, train both models (and the baselines' models), evaluate, report.
+
+:func:`run_pipeline` is what ``make demo`` and ``actaim2 pipeline`` run. Each
+stage writes into ``out`` and is skipped when its output is already there, so
+an interrupted run resumes (collection itself resumes trajectory by
+trajectory). The report, ``out/report.md``, holds the closed-loop table per
+category, the t-SNE of real and generated task embeddings, the action
+predictor's heatmaps and a GIF of each cluster's execution on one object.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+from . import keys
+
+
+@dataclass
+class PipelineConfig:
+    """Sizes of a pipeline run (defaults: the CPU demo, about 15 minutes on 2 cores)."""
+
+    objects: list = field(default_factory=lambda: ["storage_furniture:2", "storage_furniture:3", "faucet:1"])
+    heldout: list = field(default_factory=lambda: ["storage_furniture:5"])
+    per_object: int = 12
+    round_size: int = 12
+    max_rounds: int = 3
+    workers: int = 2
+    camera_size: int = 128
+    clusters: int = 4
+    samples: int = 2
+    mode_selector_steps: int = 600
+    action_predictor_steps: int = 500
+    action_predictor_batch: int = 8
+    action_predictor_dim: int = 96
+    gt_threshold: float = 0.3
+    seed: int = 0
+    progress: bool = True
+
+
+def _log(msg: str) -> None:
+    print(f"[actaim2 pipeline] {msg}", flush=True)
+
+
+def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
+    """Run every stage into ``out``; returns the summary written to ``out/summary.json``."""
+    from .collectors import TaskEmbedder, dataset_stats
+    from .collectors.iterative import CollectionConfig, IterativeCollector, make_collection_env
+    from .collectors.training_data import action_predictor_data, mode_selector_data
+    from .evaluation.closed_loop import (
+        cluster_video,
+        evaluate_methods,
+        methods_figure,
+    )
+    from .evaluation.figures import heatmap_figure, tsne_figure
+    from .modules.action_predictor import (
+        ActionPredictorConfig,
+        load_action_predictor,
+        train_action_predictor,
+    )
+    from .modules.encoders import MultiViewEncoder, make_image_encoder
+    from .modules.mode_selector import (
+        ModeSelectorConfig,
+        evaluate_mode_selector,
+        load_mode_selector,
+        train_mode_selector,
+    )
+    from .modules.vqvae import load_vqvae_mode_selector, train_vqvae_mode_selector
+    from .training import TrainConfig
+
+    cfg = config or PipelineConfig()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    timings: dict = {}
+    t = time.perf_counter()
+    encoder = MultiViewEncoder(make_image_encoder("pixels"))
+
+    # 1. collection (Algorithm 1)
+    _log(f"collecting on {cfg.objects} ({cfg.per_object} successes per object, {cfg.workers} workers)")
+    col = CollectionConfig(per_object=cfg.per_object, round_size=cfg.round_size, max_rounds=cfg.max_rounds,
+                           workers=cfg.workers, camera_size=cfg.camera_size, num_clusters=cfg.clusters,
+                           seed=cfg.seed, gt_threshold=cfg.gt_threshold)
+    collector = IterativeCollector(cfg.objects, out / "data", col, embedder=TaskEmbedder(encoder),
+                                   progress=cfg.progress)
+    collector.run()
+    stats = dataset_stats(collector.dataset, gt_threshold=cfg.gt_threshold)
+    (out / "dataset_stats.json").write_text(json.dumps(stats, indent=1))
+    timings["collect_s"] = round(time.perf_counter() - t, 1)
+
+    # 2. mode selectors: the CGMVAE and the VQ-VAE baseline
+    t = time.perf_counter()
+    ms_data = mode_selector_data(collector.dataset, gt_threshold=cfg.gt_threshold)
+    V, Do = ms_data.get(keys.OBS_FEATURES).shape[-2:]
+    De = ms_data.get(keys.TASK_EMBEDDING).shape[-1]
+    train_ms = TrainConfig(steps=cfg.mode_selector_steps, batch_size=64, lr=1e-3, seed=cfg.seed,
+                           progress=cfg.progress, device="cpu")
+    ms_path, vq_path = out / "mode_selector.pt", out / "vqvae.pt"
+    if not ms_path.exists():
+        _log(f"training the mode selector on {ms_data.shape[0]} successes, K={cfg.clusters}")
+        train_mode_selector(ms_data, config=ModeSelectorConfig(num_views=V, obs_dim=Do, embedding_dim=De,
+                                                               num_clusters=cfg.clusters),
+                            train=train_ms, checkpoint=ms_path)
+    mode_selector = load_mode_selector(ms_path)
+    if not vq_path.exists():
+        _log("training the VQ-VAE mode selector (baseline)")
+        from .modules.vqvae import VQVAEConfig
+
+        train_vqvae_mode_selector(ms_data, config=VQVAEConfig(num_views=V, obs_dim=Do, embedding_dim=De,
+                                                              num_clusters=cfg.clusters),
+                                  train=train_ms, checkpoint=vq_path)
+    vqvae = load_vqvae_mode_selector(vq_path)
+    ms_eval = {"cgmvae": evaluate_mode_selector(mode_selector, ms_data), "vqvae": _vq_eval(vqvae, ms_data)}
+    gen = mode_selector.generate_all(ms_data.get(keys.OBS_FEATURES)[: max(1, 64 // cfg.clusters)]).detach()
+    tsne = tsne_figure(ms_data.get(keys.TASK_EMBEDDING), gen.flatten(0, 1),
+                       real_modes=ms_data.get((keys.VALIDATION, "mode")), real_clusters=mode_selector.assign(ms_data),
+                       generated_clusters=torch.arange(cfg.clusters).repeat(gen.shape[0]), path=out / "tsne.png")
+    timings["mode_selectors_s"] = round(time.perf_counter() - t, 1)
+
+    # 3. action predictors: conditioned on z, and the unconditioned baseline (z = 0)
+    t = time.perf_counter()
+    ap_cfg = ActionPredictorConfig(embedding_dim=V * De, dim=cfg.action_predictor_dim, view_layers=1, joint_layers=3,
+                                   cond_layers=2)
+    ap_data = action_predictor_data(collector.dataset, ap_cfg.ortho_views(), progress=cfg.progress)
+    train_ap = TrainConfig(steps=cfg.action_predictor_steps, batch_size=cfg.action_predictor_batch, lr=5e-4,
+                           seed=cfg.seed, progress=cfg.progress, device="cpu")
+    ap_path, ap0_path = out / "action_predictor.pt", out / "action_predictor_no_mode.pt"
+    if not ap_path.exists():
+        _log(f"training the action predictor on {ap_data.shape[0]} key-pose samples")
+        train_action_predictor(ap_data, config=ap_cfg, train=train_ap, checkpoint=ap_path)
+    if not ap0_path.exists():
+        _log("training the action predictor without mode conditioning (baseline)")
+        blind = ap_data.clone()
+        blind.set(keys.TASK_EMBEDDING, torch.zeros_like(blind.get(keys.TASK_EMBEDDING)))
+        train_action_predictor(blind, config=ap_cfg, train=train_ap, checkpoint=ap0_path)
+    ap = load_action_predictor(ap_path)
+    with torch.no_grad():  # one observation, one generated embedding per cluster (the paper's figure 11)
+        per_cluster = mode_selector.generate_all(ap_data[:1].get(keys.OBS_FEATURES), sample=False)[0]
+    heat = heatmap_figure(ap, ap_data[0].get(keys.ORTHO_VIEWS), per_cluster.flatten(1), path=out / "heatmaps.png",
+                          stage=1)
+    timings["action_predictors_s"] = round(time.perf_counter() - t, 1)
+
+    # 4. closed-loop evaluation against the baselines, on training and held-out instances
+    t = time.perf_counter()
+    methods = build_methods(out, encoder=encoder, seed=cfg.seed)
+
+    def env_fn(obj):
+        return make_collection_env(obj, camera_size=cfg.camera_size, stepwise=True)
+
+    results = {}
+    for split, objs in (("train", cfg.objects), ("heldout", cfg.heldout)):
+        if not objs:
+            continue
+        _log(f"closed-loop evaluation on {split} objects {objs}")
+        results[split] = evaluate_methods(objs, methods, env_fn=env_fn, num_clusters=cfg.clusters,
+                                          samples=cfg.samples, gt_threshold=cfg.gt_threshold,
+                                          video_object=objs[0] if split == "train" else None, progress=cfg.progress)
+    timings["evaluate_s"] = round(time.perf_counter() - t, 1)
+    frames = results["train"].pop("frames")
+    video = cluster_video(frames["actaim2"], out / "clusters.gif") if frames.get("actaim2") else None
+    for r in results.values():
+        r.pop("frames", None)
+    fig = methods_figure(results["train"], out / "methods.png")
+
+    summary = {"objects": cfg.objects, "heldout": cfg.heldout, "config": dataclasses.asdict(cfg),
+               "dataset": {"n": stats["n"], "by_sampler": stats["by_sampler"]},
+               "mode_selector": ms_eval, "evaluation": results, "timings": timings,
+               "figures": {"tsne": tsne, "heatmaps": heat, "methods": fig, "video": video}}
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    write_report(out / "report.md", summary)
+    return summary
+
+
+def _vq_eval(model, data) -> dict:
+    """The VQ-VAE's clusters against the ground-truth modes (validation only), as the CGMVAE's."""
+    from sklearn.metrics import adjusted_rand_score, normalized_mutual_info_score
+
+    c = model.assign(data).numpy()
+    m = data.get((keys.VALIDATION, "mode")).numpy()
+    return {"n": int(len(c)), "clusters_used": int(len(set(c.tolist()))),
+            "nmi": float(normalized_mutual_info_score(m, c)), "ari": float(adjusted_rand_score(m, c))}
+
+
+METHODS = ("actaim2", "vqvae", "ap_no_mode", "random", "grasp")
+
+
+def build_methods(run_dir: str | Path, *, encoder=None, seed: int = 0) -> dict:
+    """ActAIM2 and its baselines from a pipeline run's checkpoints, for :func:`~actaim2.evaluation.closed_loop.evaluate_methods`.
+
+    ``actaim2``: the CGMVAE mode selector plus the action predictor; ``vqvae``: the
+    VQ-VAE mode selector plus the same action predictor; ``ap_no_mode``: an action
+    predictor trained with no mode conditioning; ``random`` and ``grasp``: the
+    collection samplers.
+    """
+    from .collectors.samplers import GraspHeuristicSampler, RandomSampler
+    from .modules.action_predictor import load_action_predictor
+    from .modules.encoders import MultiViewEncoder, make_image_encoder
+    from .modules.mode_selector import load_mode_selector
+    from .modules.policy import ActAIM2Policy
+    from .modules.vqvae import load_vqvae_mode_selector
+
+    run_dir = Path(run_dir)
+    need = ["mode_selector.pt", "vqvae.pt", "action_predictor.pt", "action_predictor_no_mode.pt"]
+    missing = [n for n in need if not (run_dir / n).exists()]
+    if missing:
+        raise FileNotFoundError(f"{run_dir} lacks {missing}: run `actaim2 pipeline --out {run_dir}` first")
+    encoder = encoder or MultiViewEncoder(make_image_encoder("pixels"))
+    ap, ap0 = load_action_predictor(run_dir / "action_predictor.pt"), load_action_predictor(
+        run_dir / "action_predictor_no_mode.pt")
+
+    def bounds(env):
+        return env.base_env.base_env.workspace_bounds(margin=0.05)
+
+    return {
+        "actaim2": {"policy": ActAIM2Policy(ap, encoder, load_mode_selector(run_dir / "mode_selector.pt")),
+                    "conditioned": True},
+        "vqvae": {"policy": ActAIM2Policy(ap, encoder, load_vqvae_mode_selector(run_dir / "vqvae.pt")),
+                  "conditioned": True},
+        "ap_no_mode": {"policy": ActAIM2Policy(ap0, encoder, None)},
+        "random": {"sampler": lambda env: RandomSampler(bounds(env), seed=seed)},
+        "grasp": {"sampler": lambda env: GraspHeuristicSampler(bounds(env), seed=seed)},
+    }
+
+
+def write_report(path: Path, summary: dict) -> None:
+    """The markdown report of a pipeline run."""
+    from .evaluation.closed_loop import markdown_tables
+
+    ds = summary["dataset"]
+    lines = ["# ActAIM2 pipeline report", "",
+             f"Objects: {', '.join(summary['objects'])}; held out: {', '.join(summary['heldout']) or 'none'}.", "",
+             "## Data collection", "", "| sampler | attempts | filter pass rate | gt success rate | gt modes |",
+             "|---|---|---|---|---|"]
+    for s, v in ds["by_sampler"].items():
+        lines.append(f"| {s} | {v['attempts']} | {v['filter_pass_rate']} | {v['gt_success_rate']} | "
+                     f"{v['gt_modes_found']} |")
+    ms = summary["mode_selector"]
+    lines += ["", "## Mode selector", "", "```", json.dumps(ms, indent=1), "```", "",
+              f"![t-SNE of real and generated task embeddings]({Path(summary['figures']['tsne']).name})", "",
+              "## Action predictor", "", f"![heatmaps]({Path(summary['figures']['heatmaps']).name})", "",
+              "## Closed-loop evaluation", ""]
+    for split, res in summary["evaluation"].items():
+        lines += [f"### {split} instances", "", markdown_tables(res)]
+    lines += [f"![methods]({Path(summary['figures']['methods']).name})", ""]
+    if summary["figures"].get("video"):
+        lines += ["Each cluster's execution on the first object (one frame per key pose):", "",
+                  f"![clusters]({Path(summary['figures']['video']).name})", ""]
+    lines += ["## Timings (s)", "", "```", json.dumps(summary["timings"]), "```", ""]
+    path.write_text("\n".join(lines))

@@ -1,0 +1,110 @@
+"""Closed-loop metrics, the VQ-VAE baseline, the policy module, and the pipeline end to end."""
+
+import json
+import math
+import subprocess
+import sys
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from actaim2 import keys
+from actaim2.evaluation.closed_loop import markdown_tables, mode_metrics
+
+
+def test_mode_metrics():
+    eps = [[0.4, 0.0], [-0.35, 0.0], [0.0, 0.5], [0.0, -0.6], [0.1, 0.0]]
+    m = mode_metrics(eps)
+    assert m["n"] == 5 and m["ssr"] == 0.8 and m["modes_total"] == 4
+    assert m["modes_found"] == 4 and m["normalized_entropy"] == 1.0  # every mode once: maximal spread
+    one = mode_metrics([[0.4, 0.0]] * 3 + [[0.0, 0.0]])
+    assert one["modes_found"] == 1 and one["normalized_entropy"] == 0.0 and one["ssr"] == 0.75
+    two = mode_metrics([[0.4, 0.0], [0.0, 0.4]])
+    assert math.isclose(two["normalized_entropy"], math.log(2) / math.log(4), abs_tol=1e-4)
+    with pytest.raises(ValueError, match="at least one"):
+        mode_metrics([])
+    res = {"categories": {"door": {"actaim2": {**m}}}, "overall": {"actaim2": {**m}}}
+    assert "| actaim2 | 0.800 | 4.00 | 4.00 | 1.000 |" in markdown_tables(res)
+
+
+def test_vqvae_mode_selector_separates_synthetic_modes():
+    from sklearn.metrics import normalized_mutual_info_score
+
+    from actaim2.modules.mode_selector import synthetic_modes
+    from actaim2.modules.vqvae import VQVAEConfig, train_vqvae_mode_selector
+    from actaim2.training import TrainConfig
+
+    data = synthetic_modes(600, num_modes=3, num_views=2, seed=0)
+    V, Do = data["obs_features"].shape[-2:]
+    cfg = VQVAEConfig(num_views=V, obs_dim=Do, embedding_dim=data["task_embedding"].shape[-1], num_clusters=3,
+                      hidden=64)
+    model, hist = train_vqvae_mode_selector(data, config=cfg, train=TrainConfig(steps=600, batch_size=64, lr=2e-3,
+                                                                               progress=False))
+    nmi = normalized_mutual_info_score(data[keys.VALIDATION, "mode"].numpy(), model.assign(data).numpy())
+    assert nmi > 0.7
+    assert hist[-1]["loss_reconstruction"] < hist[0]["loss_reconstruction"]
+    gen = model.generate_all(data["obs_features"][:4], sample=False)
+    assert gen.shape == (4, 3, V, cfg.embedding_dim) and torch.isfinite(gen).all()
+
+
+def _obs(B=2, V=3, S=16):
+    cams = {keys.RGB: torch.randint(0, 255, (B, V, S, S, 3), dtype=torch.uint8),
+            keys.DEPTH: torch.full((B, V, S, S, 1), 800, dtype=torch.int16),
+            keys.INTRINSICS: torch.tensor([[S, 0, S / 2], [0, S, S / 2], [0, 0, 1.0]]).expand(B, V, 3, 3).clone(),
+            keys.CAM2WORLD: torch.eye(4).expand(B, V, 4, 4).clone()}
+    td = TensorDict(cams, [B])
+    td.set(keys.OBS_INIT, TensorDict(cams, [B]).clone())
+    td.set(keys.STAGE, torch.zeros(B, dtype=torch.long))
+    td.set(keys.CLUSTER, torch.tensor([0, 1]))
+    return td
+
+
+def test_policy_keeps_one_embedding_per_episode_and_writes_a_keypose():
+    from actaim2.modules.action_predictor import ActionPredictor, ActionPredictorConfig
+    from actaim2.modules.encoders import MultiViewEncoder, PixelEncoder
+    from actaim2.modules.policy import ActAIM2Policy
+    from actaim2.modules.vqvae import VQVAEConfig, VQVAEModeSelector
+
+    enc = MultiViewEncoder(PixelEncoder(size=4))
+    V, D = 3, 4 * 4 * 4
+    ms = VQVAEModeSelector(VQVAEConfig(num_views=V, obs_dim=D, embedding_dim=D, num_clusters=2, hidden=16))
+    ap = ActionPredictor(ActionPredictorConfig(image_size=16, patch_size=8, embedding_dim=V * D, dim=16,
+                                               view_layers=1, joint_layers=1, cond_layers=1))
+    policy = ActAIM2Policy(ap, enc, ms, sample=True, num_points=256)
+    td = policy(_obs())
+    assert td[keys.ACTION].shape == (2, 8) and td[keys.GENERATED_EMBEDDING].shape == (2, V, D)
+    first = td[keys.GENERATED_EMBEDDING].clone()
+    td.set(keys.STAGE, torch.ones(2, dtype=torch.long))
+    assert torch.equal(policy(td)[keys.GENERATED_EMBEDDING], first)  # sampled once, kept for the episode
+    td.set(keys.STAGE, torch.zeros(2, dtype=torch.long))
+    assert not torch.equal(policy(td)[keys.GENERATED_EMBEDDING], first)  # a new episode draws anew
+    blind = ActAIM2Policy(ap, enc, None, num_points=256)(_obs())
+    assert (blind[keys.GENERATED_EMBEDDING] == 0).all()
+    with pytest.raises(KeyError, match="stepwise KeyPoseEnv"):
+        policy(TensorDict({}, [1]))
+
+
+@pytest.mark.slow
+def test_pipeline_quick_run_writes_the_report(tmp_path):
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "actaim2.cli", "pipeline", "--out", str(out), "--quick", "--objects",
+           "storage_furniture:2", "--heldout", "--json"]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    assert res.returncode == 0, res.stderr[-3000:]
+    report = (out / "report.md").read_text()
+    for method in ("actaim2", "vqvae", "ap_no_mode", "random", "grasp"):
+        assert f"| {method} |" in report
+    for fig in ("tsne.png", "heatmaps.png", "methods.png", "clusters.gif"):
+        assert (out / fig).stat().st_size > 1000
+    summary = json.loads((out / "summary.json").read_text())
+    cat = summary["evaluation"]["train"]["categories"]["storage_furniture"]
+    assert set(cat) == {"actaim2", "vqvae", "ap_no_mode", "random", "grasp"}
+    for r in cat.values():
+        assert 0.0 <= r["ssr"] <= 1.0 and 0 <= r["modes_found"] <= r["modes_total"]
+    # evaluate policy reuses the run's checkpoints
+    ev = subprocess.run([sys.executable, "-m", "actaim2.cli", "evaluate", "policy", "--run", str(out), "--samples", "1",
+                         "--camera-size", "64", "--json"], capture_output=True, text=True, timeout=900)
+    assert ev.returncode == 0, ev.stderr[-3000:]
+    got = json.loads(ev.stdout.strip().splitlines()[-1])
+    assert set(got["categories"]["storage_furniture"]) == set(cat)
