@@ -91,27 +91,20 @@ def cmd_objects_render(args) -> int:
 
 
 def cmd_demo(args) -> int:
+    """The whole pipeline on the embedded default (CPU, procedural objects), into OUT/demo."""
     _quiet_sapien()
-    from tqdm import tqdm
+    from .evaluation.closed_loop import markdown_tables
+    from .pipeline import run_pipeline
 
-    from .envs.objects import CATEGORIES
-    from .envs.render import contact_sheet, render_object
-
-    out = Path(args.out) / "scenes"
-    objects = args.objects or [f"{c}:0" for c in CATEGORIES]
-    results = []
-    for obj in tqdm(objects, desc="rendering scenes", unit="scene"):
-        results.append(render_object(obj, out / obj.replace(":", "_"), width=args.width, height=args.height))
-    import numpy as np
-    from PIL import Image
-
-    rows = [[np.asarray(Image.open(p).convert("RGB")) for p in r["images"]] for r in results]
-    sheet = contact_sheet(rows, labels=[r["object"] for r in results],
-                          col_labels=[Path(p).stem.replace("_rgb", "") for p in results[0]["images"]])
-    path = Path(args.out) / "contact_sheet.png"
-    sheet.save(path)
-    print(json.dumps({"scenes": results, "contact_sheet": str(path)}, indent=2))
-    print(f"wrote {len(results)} scenes and {path}")
+    out = Path(args.out) / "demo"
+    summary = run_pipeline(out, _pipeline_config(args))
+    print()
+    print("# ActAIM2 demo: closed-loop evaluation")
+    for split, res in summary["evaluation"].items():
+        print(f"\n## {split} instances\n")
+        print(markdown_tables(res))
+    print(f"timings (s): {json.dumps(summary['timings'])}")
+    print(f"report: {out / 'report.md'}")
     return 0
 
 
@@ -470,11 +463,12 @@ def build_parser() -> argparse.ArgumentParser:
     sm.add_argument("--seed", type=int, default=0)
     sm.set_defaults(func=cmd_dataset_synthetic_modes)
 
-    dm = sub.add_parser("demo", help="the main job on the embedded default")
-    dm.add_argument("--out", default="outputs")
-    dm.add_argument("--objects", nargs="*", help="object specs (default: instance 0 of each category)")
-    dm.add_argument("--width", type=int, default=128)
-    dm.add_argument("--height", type=int, default=128)
+    dm = sub.add_parser("demo", help="the whole pipeline on the embedded default (about 15 minutes on a CPU)")
+    dm.add_argument("--out", default="outputs", help="the report goes to OUT/demo/report.md")
+    dm.add_argument("--objects", nargs="+", default=None, help="training objects (default: the demo's three)")
+    dm.add_argument("--heldout", nargs="*", default=None)
+    dm.add_argument("--workers", type=int, default=None)
+    dm.add_argument("--quick", action="store_true", help="smoke-test sizes (about two minutes)")
     dm.set_defaults(func=cmd_demo)
     return p
 

@@ -225,6 +225,8 @@ class IterativeCollector:
     def run(self) -> dict:
         """Collect until every object is done; returns a summary (also stored in ``state.json``)."""
         cfg = self.config
+        if cfg.threshold is not None:  # readers of the dataset (training sets, stats) use the threshold in force
+            self.dataset.save_state({**self.dataset.state, "threshold": cfg.threshold, "threshold_source": "given"})
         target = len(self.objects) * cfg.per_object
         bar = tqdm(total=target, desc="collect (successes)", disable=not self.progress, unit="traj")
         bar.update(min(target, sum(min(len(self.successes(o)), cfg.per_object) for o in self.objects)))

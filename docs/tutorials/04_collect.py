@@ -1,0 +1,80 @@
+"""
+Collecting data: samplers, the visual success filter and ActAIM2's iterative loop
+================================================================================
+
+Three samplers propose key-pose trajectories from the observed point cloud: uniform random,
+a grasp heuristic (planes, DBSCAN segments, antipodal grasps) and, once some trajectories
+succeeded, a GMM over the actions of each cluster of task embeddings. The visual success
+filter keeps a trajectory when its task embedding z = E(O_init) - E(O_final) is large.
+:class:`~actaim2.collectors.IterativeCollector` alternates them round by round and writes every
+trajectory atomically to a resumable dataset folder.
+"""
+
+# %%
+import os
+from pathlib import Path
+
+import torch
+
+from actaim2 import keys
+from actaim2.collectors import (
+    CollectionConfig,
+    GraspHeuristicSampler,
+    IterativeCollector,
+    TrajectoryDataset,
+    dataset_stats,
+)
+from actaim2.collectors.iterative import make_collection_env, sampler_bounds
+
+SMALL = os.environ.get("ACTAIM2_DOCS_SMALL") == "1"
+OUT = Path(os.environ.get("ACTAIM2_DOCS_OUT", "outputs/docs"))
+OUT.mkdir(parents=True, exist_ok=True)
+
+# %%
+# One sampler on its own: the env fuses the robot-hidden O_init into a point cloud the sampler reads.
+env = make_collection_env("storage_furniture:2", camera_size=64 if SMALL else 128,
+                          num_points=4096 if SMALL else 16384)
+sampler = GraspHeuristicSampler(sampler_bounds(env.base_env), seed=0)
+td = sampler(env.reset())
+print("grasp found:", bool(td[keys.SAMPLER_GRASP_FOUND]), "p1:", td[keys.ACTION][0, 1, :3].tolist())
+out = env.step(td)["next"]
+print("primitive reached each key pose:", out[keys.PRIMITIVE, "reached"][0].tolist())
+env.close()
+
+# %%
+# The iterative loop (the paper's Algorithm 1). Killing it and running it again resumes: progress
+# is read back from the records on disk.
+cfg = CollectionConfig(per_object=3 if SMALL else 20, round_size=3 if SMALL else 16, max_rounds=2 if SMALL else 4,
+                       camera_size=64 if SMALL else 128, num_cameras=3 if SMALL else 5,
+                       num_points=2048 if SMALL else 16384, threshold=0.0 if SMALL else None)
+summary = IterativeCollector(["storage_furniture:2"], OUT / "04_data", cfg, progress=not SMALL).run()
+print({k: v for k, v in summary.items() if k != "config"})
+
+# %%
+# Statistics per sampler: attempts, the filter's pass rate and (validation only) the ground-truth
+# success rate and modes found.
+stats = dataset_stats(OUT / "04_data")
+ds = TrajectoryDataset(OUT / "04_data", create=False)
+first = ds.load(ds.ids()[0])
+print("one record:", sorted(str(k) for k in first.keys()))
+print("task embedding", tuple(first[keys.TASK_EMBEDDING].shape), "action", tuple(first[keys.ACTION].shape))
+
+import matplotlib  # noqa: E402
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+names = list(stats["by_sampler"])
+fig, ax = plt.subplots(figsize=(5, 3))
+w = 0.38
+ax.bar([i - w / 2 for i in range(len(names))], [stats["by_sampler"][n]["filter_pass_rate"] for n in names], w,
+       label="success filter pass rate")
+ax.bar([i + w / 2 for i in range(len(names))], [stats["by_sampler"][n]["gt_success_rate"] for n in names], w,
+       label="ground-truth success rate")
+ax.set_xticks(range(len(names)), names)
+ax.set_ylim(0, 1)
+ax.legend(fontsize=7)
+fig.tight_layout()
+fig.savefig(OUT / "04_samplers.png", dpi=110)
+print("wrote", OUT / "04_samplers.png")
+assert torch.isfinite(first[keys.TASK_EMBEDDING]).all()

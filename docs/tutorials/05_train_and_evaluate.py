@@ -1,0 +1,75 @@
+"""
+Training on collected data and evaluating in closed loop
+========================================================
+
+From a collected dataset to the two models and a closed-loop comparison:
+
+1. :func:`~actaim2.collectors.training_data.mode_selector_data` gives (E(O_init), z) of every
+   success; the conditional GMVAE learns clusters of z given the observation;
+2. :func:`~actaim2.collectors.training_data.action_predictor_data` renders the orthographic views
+   the policy sees before each key pose; the action predictor learns a_i from them and z;
+3. :class:`~actaim2.modules.policy.ActAIM2Policy` chains encoder, mode selector and action
+   predictor into a stepwise torchrl policy, and
+   :func:`~actaim2.evaluation.closed_loop.evaluate_methods` executes it per cluster, next to
+   baselines, and scores success rate, modes found and the normalised entropy of the modes.
+
+:func:`actaim2.pipeline.run_pipeline` (``actaim2 pipeline`` / ``make demo``) runs all of it.
+"""
+
+# %%
+import os
+from pathlib import Path
+
+from actaim2 import keys
+from actaim2.collectors import CollectionConfig, IterativeCollector, RandomSampler
+from actaim2.collectors.iterative import make_collection_env
+from actaim2.collectors.training_data import action_predictor_data, mode_selector_data
+from actaim2.evaluation.closed_loop import evaluate_methods, markdown_tables, methods_figure
+from actaim2.modules.action_predictor import ActionPredictorConfig, train_action_predictor
+from actaim2.modules.encoders import MultiViewEncoder, make_image_encoder
+from actaim2.modules.mode_selector import ModeSelectorConfig, evaluate_mode_selector, train_mode_selector
+from actaim2.modules.policy import ActAIM2Policy
+from actaim2.training import TrainConfig
+
+SMALL = os.environ.get("ACTAIM2_DOCS_SMALL") == "1"
+OUT = Path(os.environ.get("ACTAIM2_DOCS_OUT", "outputs/docs"))
+OUT.mkdir(parents=True, exist_ok=True)
+OBJ = "storage_furniture:2"
+SIZE = 64 if SMALL else 128
+
+# %%
+# A small dataset (see the collection tutorial).
+cfg = CollectionConfig(per_object=3 if SMALL else 20, round_size=3 if SMALL else 16, max_rounds=2 if SMALL else 4,
+                       camera_size=SIZE, num_points=4096 if SMALL else 16384, threshold=0.0 if SMALL else None)
+collector = IterativeCollector([OBJ], OUT / "05_data", cfg, progress=not SMALL)
+collector.run()
+
+# %%
+# The mode selector on the successes' (E(O_init), z).
+ms_data = mode_selector_data(collector.dataset)
+V, D = ms_data[keys.OBS_FEATURES].shape[-2:]
+K = 2 if SMALL else 4
+ms, _ = train_mode_selector(ms_data, config=ModeSelectorConfig(num_views=V, obs_dim=D, embedding_dim=D, num_clusters=K),
+                            train=TrainConfig(steps=40 if SMALL else 800, batch_size=64, progress=False))
+print("mode selector:", evaluate_mode_selector(ms, ms_data))
+
+# %%
+# The action predictor on the key-pose samples (views of what the robot sees before each key pose).
+apc = ActionPredictorConfig(embedding_dim=V * D, dim=32 if SMALL else 96, view_layers=1, joint_layers=2)
+ap_data = action_predictor_data(collector.dataset, apc.ortho_views(), progress=not SMALL)
+print("key-pose samples:", ap_data.shape, "views", tuple(ap_data[keys.ORTHO_VIEWS].shape[1:]))
+ap, _ = train_action_predictor(ap_data, config=apc, train=TrainConfig(steps=10 if SMALL else 600, batch_size=8,
+                                                                      lr=5e-4, progress=False))
+
+# %%
+# Closed loop: the policy per cluster against the random sampler, on the same object.
+encoder = MultiViewEncoder(make_image_encoder("pixels"))
+methods = {
+    "actaim2": {"policy": ActAIM2Policy(ap, encoder, ms), "conditioned": True},
+    "random": {"sampler": lambda env: RandomSampler(env.base_env.base_env.workspace_bounds(margin=0.05), seed=0)},
+}
+res = evaluate_methods([OBJ], methods, num_clusters=K, samples=1 if SMALL else 2, progress=not SMALL,
+                       env_fn=lambda o: make_collection_env(o, camera_size=SIZE, stepwise=True))
+res.pop("frames")
+print(markdown_tables(res))
+print("wrote", methods_figure(res, OUT / "05_methods.png"))
