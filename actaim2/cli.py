@@ -253,7 +253,8 @@ def cmd_dataset_stats(args) -> int:
     if args.json:
         print(json.dumps(st))
         return 0
-    print(f"{st['n']} trajectories, success threshold {st['threshold']}")
+    own = ", ".join(f"{o} {t:.4g}" for o, t in st["thresholds"].items())
+    print(f"{st['n']} trajectories, success threshold {st['threshold']}" + (f" (per object: {own})" if own else ""))
     print(f"{'sampler':8s} {'attempts':>8s} {'filter pass':>11s} {'gt success':>10s} {'gt modes':>8s}")
     for s, v in st["by_sampler"].items():
         print(f"{s:8s} {v['attempts']:8d} {v['filter_pass_rate']:11.3f} {v['gt_success_rate']:10.3f} "

@@ -138,6 +138,16 @@ class TrajectoryDataset:
         p = self.root / "state.json"
         return json.loads(p.read_text()) if p.exists() else {}
 
+    def threshold_for(self, obj: str) -> float | None:
+        """The success threshold in force for ``obj``: its own calibration, else the dataset's, else None."""
+        st = self.state
+        return st.get("thresholds", {}).get(obj, st.get("threshold"))
+
+    def passed(self, info: dict) -> bool:
+        """Whether a record passed the visual success filter (its object's threshold)."""
+        t = self.threshold_for(info["object"])
+        return t is not None and info["score"] >= t
+
     def save_state(self, state: dict) -> None:
         write_json_atomic(self.root / "state.json", state)
 

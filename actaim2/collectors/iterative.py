@@ -58,6 +58,10 @@ class CollectionConfig:
             costs no more time on the CPU (a capture's cost is per camera) but 4x the disk.
         num_points: points of the fused cloud the samplers see.
         threshold: a fixed success threshold; None calibrates one without labels.
+        threshold_scope: ``"object"`` calibrates each object on its own scores once it has
+            ``min_calibration`` of them (the scores' scale follows the moving part's size:
+            a switch's flip scores a hundredth of a door's swing), ``"global"`` one
+            threshold on every score.
         min_calibration: scores needed before the first calibration (at the end of a
             collection, 4 are enough when there is no threshold yet).
         seed: base seed of the samplers (each worker and object derives its own).
@@ -75,6 +79,7 @@ class CollectionConfig:
     num_cameras: int = 5
     num_points: int = 16384
     threshold: float | None = None
+    threshold_scope: str = "object"
     min_calibration: int = 16
     seed: int = 0
     gt_threshold: float = 0.3
@@ -163,12 +168,19 @@ class IterativeCollector:
         self.progress = progress
         st = self.dataset.state
         self.threshold: float | None = self.config.threshold if self.config.threshold is not None else st.get("threshold")
+        self.thresholds: dict[str, float] = {} if self.config.threshold is not None else dict(st.get("thresholds", {}))
+        if self.config.threshold_scope not in ("object", "global"):
+            raise ValueError(f"threshold_scope must be 'object' or 'global', not {self.config.threshold_scope!r}")
 
     # --- progress, derived from the records -------------------------------------------
+    def threshold_for(self, obj: str) -> float | None:
+        return self.thresholds.get(obj, self.threshold)
+
     def successes(self, obj: str) -> list[dict]:
-        if self.threshold is None:
+        t = self.threshold_for(obj)
+        if t is None:
             return []
-        return [r for r in self.dataset.infos(object=obj) if r["score"] >= self.threshold]
+        return [r for r in self.dataset.infos(object=obj) if r["score"] >= t]
 
     def _round_position(self, obj: str) -> tuple[int, int]:
         """(current round, trajectories already in it) for ``obj``."""
@@ -179,13 +191,22 @@ class IterativeCollector:
         return r, sum(1 for x in recs if x["round"] == r)
 
     def _calibrate(self, *, final: bool = False) -> None:
+        """Recalibrate the threshold(s) without labels on every score so far (state.json keeps them)."""
         if self.config.threshold is not None:
             return
-        scores = [r["score"] for r in self.dataset.infos()]
-        if len(scores) >= (4 if final and self.threshold is None else self.config.min_calibration):
-            self.threshold = unsupervised_threshold(scores, seed=self.config.seed)
-            self.dataset.save_state({**self.dataset.state, "threshold": self.threshold,
-                                     "threshold_calibrated_on": len(scores)})
+        infos = self.dataset.infos()
+        scores = [r["score"] for r in infos]
+        need = 4 if final and self.threshold is None else self.config.min_calibration
+        if len(scores) < need:
+            return
+        self.threshold = unsupervised_threshold(scores, seed=self.config.seed)
+        if self.config.threshold_scope == "object":
+            for obj in {r["object"] for r in infos}:
+                own = [r["score"] for r in infos if r["object"] == obj]
+                if len(own) >= self.config.min_calibration:
+                    self.thresholds[obj] = unsupervised_threshold(own, seed=self.config.seed)
+        self.dataset.save_state({**self.dataset.state, "threshold": self.threshold, "thresholds": self.thresholds,
+                                 "threshold_calibrated_on": len(scores), "threshold_scope": self.config.threshold_scope})
 
     def _configure_round(self, policy: MixedSampler, obj: str, rnd: int) -> dict:
         """Fit the GMM sampler on the object's successes and set the round's mix; returns the mix."""
@@ -302,7 +323,7 @@ class IterativeCollector:
         }
 
     def summary(self) -> dict:
-        out = {"threshold": self.threshold, "config": dataclasses.asdict(self.config), "objects": {}}
+        out = {"threshold": self.threshold, "thresholds": dict(self.thresholds), "config": dataclasses.asdict(self.config), "objects": {}}
         for obj in self.objects:
             recs = self.dataset.infos(object=obj)
             out["objects"][obj] = {"attempts": len(recs), "successes": len(self.successes(obj)),
@@ -320,9 +341,9 @@ def gt_mode(delta, threshold: float = 0.3) -> str:
     return ",".join(f"{j}{'+' if d > 0 else '-'}" for j, d in enumerate(delta) if abs(d) >= threshold)
 
 
-def _group_stats(recs: list[dict], threshold: float | None, gt_threshold: float) -> dict:
+def _group_stats(recs: list[dict], passed_fn, gt_threshold: float) -> dict:
     n = len(recs)
-    passed = sum(1 for r in recs if threshold is not None and r["score"] >= threshold)
+    passed = sum(1 for r in recs if passed_fn(r))
     modes = [gt_mode(r["validation"]["delta"], gt_threshold) for r in recs]
     gt = sum(1 for m in modes if m)
     found = sorted({a for m in modes if m for a in m.split(",")})  # each (joint, direction) reached
@@ -345,7 +366,13 @@ def dataset_stats(dataset: TrajectoryDataset | str | Path, *, gt_threshold: floa
     GMM-sampled trajectories of the later rounds.
     """
     ds = dataset if isinstance(dataset, TrajectoryDataset) else TrajectoryDataset(dataset, create=False)
-    thr = ds.state.get("threshold")
+    st = ds.state
+    per_object, default = st.get("thresholds", {}), st.get("threshold")
+
+    def thr(r):
+        t = per_object.get(r["object"], default)
+        return t is not None and r["score"] >= t
+
     recs = ds.infos()
     by_sampler, by_object, by_cat_sampler = defaultdict(list), defaultdict(list), defaultdict(list)
     for r in recs:
@@ -366,7 +393,8 @@ def dataset_stats(dataset: TrajectoryDataset | str | Path, *, gt_threshold: floa
     categories = defaultdict(dict)
     for (cat, s), rs in sorted(by_cat_sampler.items()):
         categories[cat][s] = _group_stats(rs, thr, gt_threshold)
-    return {"n": len(recs), "threshold": thr, "gt_threshold": gt_threshold,
+    return {"n": len(recs), "threshold": default, "thresholds": per_object,
+            "gt_threshold": gt_threshold,
             "by_sampler": {s: _group_stats(rs, thr, gt_threshold) for s, rs in sorted(by_sampler.items())},
             "by_category_sampler": dict(categories), "objects": objects,
             "rounds": dict(Counter(r["round"] for r in recs))}

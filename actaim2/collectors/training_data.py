@@ -27,11 +27,12 @@ from .iterative import gt_mode
 
 
 def successful_records(ds: TrajectoryDataset, threshold: float | None = None) -> list[dict]:
-    """Infos of the trajectories the visual filter kept (the dataset's calibrated threshold by default)."""
-    t = ds.state.get("threshold") if threshold is None else threshold
-    if t is None:
+    """Infos of the trajectories the visual filter kept (each object's calibrated threshold by default)."""
+    if threshold is None and ds.state.get("threshold") is None:
         raise ValueError(f"{ds.root} has no success threshold yet (collect a round first, or pass threshold=)")
-    return [r for r in ds.infos() if r["score"] >= t]
+    if threshold is not None:
+        return [r for r in ds.infos() if r["score"] >= threshold]
+    return [r for r in ds.infos() if ds.passed(r)]
 
 
 def _primary_mode(delta, gt_threshold: float) -> int:

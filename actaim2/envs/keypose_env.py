@@ -72,6 +72,8 @@ class KeyPoseEnv(EnvBase):
         gpu = sim_backend in ("physx_cuda", "gpu") or (sim_backend == "auto" and num_envs > 1)
         control_mode = "pd_ee_pose" if gpu else "pd_joint_pos"
         obs_mode = "state"  # physics steps render nothing; cameras are captured at key poses only
+        # render on the CPU when there is no CUDA, rather than ask for CUDA and fall back with a warning
+        task_kwargs.setdefault("render_backend", "gpu" if torch.cuda.is_available() else "cpu")
         self._gym = gym.make(ENV_ID, object=object, num_envs=num_envs, obs_mode=obs_mode,
                              control_mode=control_mode, sim_backend=sim_backend, camera_width=camera_width,
                              camera_height=camera_height, num_cameras=num_cameras, reconfiguration_freq=0,
