@@ -234,7 +234,8 @@ def cmd_collect(args) -> int:
             raise SystemExit(f"actaim2 collect: --mix takes NAME=WEIGHT (random=0.5 grasp=0.5), got {item!r}") from None
     cfg = CollectionConfig(per_object=args.per_object, round_size=args.round_size, max_rounds=args.max_rounds,
                            explore_mix=mix, gmm_share=args.gmm_share, num_clusters=args.clusters,
-                           workers=args.workers, camera_size=args.camera_size, num_cameras=args.cameras,
+                           workers=args.workers, num_envs=args.num_envs, camera_size=args.camera_size,
+                           num_cameras=args.cameras,
                            num_points=args.points, threshold=args.threshold, seed=args.seed)
     embedder = TaskEmbedder(MultiViewEncoder(make_image_encoder(args.encoder)))
     summary = IterativeCollector(args.objects, args.out, cfg, embedder=embedder, progress=not args.no_progress).run()
@@ -439,6 +440,7 @@ def build_parser() -> argparse.ArgumentParser:
     co.add_argument("--gmm-share", type=float, default=0.5, help="GMM-sampled share of the later rounds")
     co.add_argument("--clusters", type=int, default=8)
     co.add_argument("--workers", type=int, default=1, help="collector worker processes")
+    co.add_argument("--num-envs", type=int, default=1, help="batched envs on ManiSkill's GPU simulation (CUDA)")
     co.add_argument("--camera-size", type=int, default=128)
     co.add_argument("--cameras", type=int, default=5)
     co.add_argument("--points", type=int, default=16384)

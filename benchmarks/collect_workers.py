@@ -2,7 +2,8 @@
 
 Both runs use what ``actaim2 collect`` uses: :func:`~actaim2.collectors.iterative.make_collection_env`
 and the loop's :class:`~actaim2.collectors.MixedSampler` (random + grasp heuristic), through an
-in-process torchrl ``Collector`` for one worker and a ``MultiSyncCollector`` for two. Throughput is
+in-process torchrl ``Collector`` for one worker and a ``MultiSyncCollector`` for two (each
+worker rendering on its share of the cores, as ``collect`` does). Throughput is
 measured after the first batch (start-up, shader warm-up and process spawning are reported apart).
 ``speedup = traj_per_s(2) / traj_per_s(1)``, both measured in this process' run.
 
@@ -21,12 +22,17 @@ def _run(workers: int, n: int, args) -> dict:
     from torchrl.collectors import Collector, MultiSyncCollector
 
     from actaim2.collectors import use_file_system_sharing
-    from actaim2.collectors.iterative import CollectionConfig, make_collection_env, make_sampler
+    from actaim2.collectors.iterative import (
+        CollectionConfig,
+        make_collection_env,
+        make_sampler,
+        render_threads,
+    )
     from actaim2.envs.task import workspace_bounds_of
 
     cfg = CollectionConfig(camera_size=args.size, num_cameras=args.cameras, num_points=args.points)
     env_fn = functools.partial(make_collection_env, args.object, camera_size=args.size, num_cameras=args.cameras,
-                               num_points=args.points)
+                               num_points=args.points, render_threads=render_threads(workers))
     policy = make_sampler(workspace_bounds_of(args.object, margin=0.05), cfg, seed=args.seed)
     t0 = time.perf_counter()
     if workers == 1:

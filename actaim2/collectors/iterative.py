@@ -53,6 +53,8 @@ class CollectionConfig:
         gmm_share: share of GMM-sampled trajectories in the rounds after the first.
         num_clusters: K of the GMM over task embeddings.
         workers: collector worker processes (1: in the calling process).
+        num_envs: parallel envs in one process, on ManiSkill's GPU simulation (needs CUDA;
+            with ``workers=1``). Not exercised on a CPU-only machine.
         camera_size, num_cameras: the task's cameras. At 64 px a 3 cm handle covers
             about two pixels per camera and the grasp heuristic rarely finds it; 128 px
             costs no more time on the CPU (a capture's cost is per camera) but 4x the disk.
@@ -75,6 +77,7 @@ class CollectionConfig:
     gmm_share: float = 0.5
     num_clusters: int = 8
     workers: int = 1
+    num_envs: int = 1
     camera_size: int = 128
     num_cameras: int = 5
     num_points: int = 16384
@@ -90,22 +93,38 @@ class CollectionConfig:
 
 
 def make_collection_env(obj: str, *, camera_size: int = 128, num_cameras: int = 5, num_points: int = 16384,
-                        stepwise: bool = False):
+                        stepwise: bool = False, num_envs: int = 1, render_threads: int | None = None):
     """The env the loop collects from: :class:`~actaim2.envs.KeyPoseEnv` plus a fused cloud of O_init.
 
     The cloud (``points``, ``point_colors``, ``point_mask``) is fused from the
     robot-hidden O_init and cropped to the object's box, so samplers see the
     object and not the arm. ``stepwise`` makes one key pose a step (closed-loop evaluation).
+    ``render_threads`` caps the threads of the CPU rasteriser (Mesa lavapipe's
+    ``LP_NUM_THREADS``) and of open3d's OpenMP loops in this process, unless the user set
+    them: with one worker process per core, each should work on its own core rather than
+    all of them competing for every core.
     """
+    import os
+
+    if render_threads is not None:
+        for var in ("LP_NUM_THREADS", "OMP_NUM_THREADS"):
+            os.environ.setdefault(var, str(int(render_threads)))
     from torchrl.envs import TransformedEnv
 
     from ..envs import FusedPointCloud, KeyPoseEnv
 
     base = KeyPoseEnv(obj, camera_width=camera_size, camera_height=camera_size, num_cameras=num_cameras,
-                      stepwise=stepwise)
+                      stepwise=stepwise, num_envs=num_envs)
     in_keys = [(keys.OBS_INIT, k) for k in (keys.RGB, keys.DEPTH, keys.INTRINSICS, keys.CAM2WORLD)]
     cloud = FusedPointCloud(num_points=num_points, bounds=base.base_env.workspace_bounds(margin=0.02), in_keys=in_keys)
     return TransformedEnv(base, cloud)
+
+
+def render_threads(workers: int) -> int | None:
+    """Rasteriser threads per collector worker: the cores shared out (None, all of them, for one worker)."""
+    import os
+
+    return None if workers <= 1 else max(1, (os.cpu_count() or 1) // workers)
 
 
 def sampler_bounds(env) -> torch.Tensor:
@@ -160,6 +179,8 @@ class IterativeCollector:
                  embedder: TaskEmbedder | None = None, progress: bool = True):
         if not objects:
             raise ValueError("IterativeCollector needs at least one object")
+        if config is not None and config.num_envs > 1 and config.workers > 1:
+            raise ValueError("num_envs > 1 (GPU simulation) runs in one process: use workers=1")
         self.objects = list(objects)
         self.config = config or CollectionConfig()
         self.embedder = embedder or TaskEmbedder()
@@ -232,9 +253,9 @@ class IterativeCollector:
         from torchrl.collectors import Collector, MultiSyncCollector
 
         w = self.config.workers
-        if w <= 1:
-            return Collector(env_fn(), _worker_policy(policy, self.config.seed), frames_per_batch=1, total_frames=-1,
-                             auto_register_policy_transforms=False)
+        if w <= 1:  # one process; num_envs > 1 batches envs on the GPU simulation
+            return Collector(env_fn(), _worker_policy(policy, self.config.seed), frames_per_batch=self.config.num_envs,
+                             total_frames=-1, auto_register_policy_transforms=False)
         from .policies import use_file_system_sharing
 
         use_file_system_sharing()
@@ -257,7 +278,8 @@ class IterativeCollector:
             if self._done(obj):
                 continue
             env_fn = functools.partial(make_collection_env, obj, camera_size=cfg.camera_size,
-                                       num_cameras=cfg.num_cameras, num_points=cfg.num_points)
+                                       num_cameras=cfg.num_cameras, num_points=cfg.num_points,
+                                       num_envs=cfg.num_envs, render_threads=render_threads(cfg.workers))
             probe = None
             if cfg.workers <= 1:
                 probe = env_fn()

@@ -27,7 +27,11 @@ from actaim2.collectors.training_data import action_predictor_data, mode_selecto
 from actaim2.evaluation.closed_loop import evaluate_methods, markdown_tables, methods_figure
 from actaim2.modules.action_predictor import ActionPredictorConfig, train_action_predictor
 from actaim2.modules.encoders import MultiViewEncoder, make_image_encoder
-from actaim2.modules.mode_selector import ModeSelectorConfig, evaluate_mode_selector, train_mode_selector
+from actaim2.modules.mode_selector import (
+                       ModeSelectorConfig,
+                       evaluate_mode_selector,
+                       train_mode_selector,
+)
 from actaim2.modules.policy import ActAIM2Policy
 from actaim2.training import TrainConfig
 

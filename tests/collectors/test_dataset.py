@@ -107,3 +107,16 @@ def test_collection_killed_midway_resumes_without_loss_or_duplicates(tmp_path):
     assert {r["sampler"] for r in after.infos(round=1)} & {"gmm"}
     stats = dataset_stats(out)
     assert stats["n"] == 6 and stats["objects"]["storage_furniture:0"]["rounds"] == 2
+
+
+@pytest.mark.gpu
+@pytest.mark.slow
+def test_collection_batches_envs_on_the_gpu_simulation(tmp_path):
+    from actaim2.collectors import CollectionConfig, IterativeCollector
+
+    cfg = CollectionConfig(per_object=100, round_size=8, max_rounds=1, num_envs=4, threshold=0.0, camera_size=64,
+                           num_cameras=3, num_points=2048)
+    summary = IterativeCollector(["storage_furniture:0"], tmp_path / "gpu", cfg, progress=False).run()
+    ds = TrajectoryDataset(tmp_path / "gpu", create=False)
+    assert summary["objects"]["storage_furniture:0"]["attempts"] == len(ds) >= 8
+    assert all(r["round"] == 0 for r in ds.infos())
