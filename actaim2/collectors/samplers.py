@@ -24,6 +24,27 @@ def clearance(points: torch.Tensor, cloud: torch.Tensor, mask: torch.Tensor | No
     return d.min(-1).values
 
 
+def behind_observed_surface(points: torch.Tensor, depth: torch.Tensor, intrinsics: torch.Tensor,
+                            cam2world: torch.Tensor, *, margin: float = 0.02) -> torch.Tensor:
+    """Whether each of ``points`` ``[B, P, 3]`` lies inside the observed geometry: behind the surface seen by
+    every camera whose image it falls in (by more than ``margin``), and in at least one image.
+
+    ``depth`` ``[B, V, H, W, 1]`` metres (0: no return), ``intrinsics`` ``[B, V, 3, 3]``,
+    ``cam2world`` ``[B, V, 4, 4]``. A point in front of any observed surface, or where a
+    camera sees nothing, is outside. Returns ``[B, P]`` bool.
+    """
+    from ..envs.geometry import project_points
+
+    B, V, H, W = depth.shape[:4]
+    uvz = project_points(points[:, None].expand(B, V, *points.shape[1:]), intrinsics, cam2world)  # [B, V, P, 3]
+    u, v, z = uvz[..., 0].floor().long(), uvz[..., 1].floor().long(), uvz[..., 2]
+    in_img = (u >= 0) & (u < W) & (v >= 0) & (v < H) & (z > 0)
+    flat = depth.reshape(B, V, H * W)
+    seen = flat.gather(2, (v.clamp(0, H - 1) * W + u.clamp(0, W - 1)))  # [B, V, P]
+    behind = in_img & (seen > 0) & (z > seen + margin)
+    return ((behind | ~in_img).all(1)) & in_img.any(1)
+
+
 class RandomSampler(TensorDictModuleBase):
     """ActAIM2's random sampling on the observed point cloud.
 
@@ -41,15 +62,19 @@ class RandomSampler(TensorDictModuleBase):
         min_clearance: how far p0 and p2 must stay from the observed geometry.
         max_tries: draws per sample before keeping the best one.
         seed: the sampler's own generator.
+        occlusion_prefix: where the cameras for the inside test are (None: no inside test).
 
-    Keys: reads ``points`` and ``point_mask``; writes ``action`` ``[B, 4, 8]``.
+    Keys: reads ``points`` and ``point_mask`` (and, when present, the depth,
+    intrinsics and cam2world under ``occlusion_prefix``); writes ``action`` ``[B, 4, 8]``.
     """
 
     def __init__(self, bounds: torch.Tensor, *, approach_distance: float = 0.1,
                  move_distance: tuple[float, float] = (0.05, 0.25), min_clearance: float = 0.02,
-                 max_tries: int = 16, seed: int | None = None):
+                 max_tries: int = 32, seed: int | None = None, occlusion_prefix: str | None = keys.OBS_INIT):
         super().__init__()
         self.in_keys = [keys.POINTS, keys.POINT_MASK]
+        self.occlusion_keys = None if occlusion_prefix is None else [
+            (occlusion_prefix, k) for k in (keys.DEPTH, keys.INTRINSICS, keys.CAM2WORLD)]
         self.out_keys = [keys.ACTION]
         keys.assert_no_validation_keys(self.in_keys, owner="RandomSampler")
         self.register_buffer("bounds", torch.as_tensor(bounds, dtype=torch.float32))
@@ -88,6 +113,14 @@ class RandomSampler(TensorDictModuleBase):
         inside_box = ((p0 >= lo) & (p0 <= hi)).all(-1)
         score = torch.where(inside_box, clear, clear - 1.0)
         ok = (clear >= self.min_clearance) & inside_box
+        cams = None if self.occlusion_keys is None else [tensordict.get(k, None) for k in self.occlusion_keys]
+        if cams is not None and all(c is not None for c in cams):
+            depth, intr, c2w = (c.reshape(-1, *c.shape[len(lead):]).to(cloud) for c in cams)
+            T = p0.shape[1]
+            hidden = behind_observed_surface(torch.cat([p0, p2], 1), depth, intr, c2w)
+            hidden = hidden[:, :T] | hidden[:, T:]
+            ok &= ~hidden
+            score = torch.where(hidden, score - 2.0, score)
         # the first draw that passes, else the one with the most clearance
         pick = torch.where(ok.any(1), ok.float().argmax(1), score.argmax(1))
         sel = lambda x: x.gather(1, pick[:, None, None].expand(-1, 1, x.shape[-1])).squeeze(1)  # noqa: E731

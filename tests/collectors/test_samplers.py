@@ -203,3 +203,40 @@ def test_mixed_sampler_labels_each_draw_and_reseeds_per_worker():
     assert not torch.allclose(a, b)  # two workers, two streams
     with pytest.raises(ValueError, match="unknown sampler"):
         MixedSampler({"mystery": RandomSampler(bounds)})
+
+
+def _wall_camera(S=32, wall_x=0.6, f=None):
+    """One wide camera at the origin looking along +x (OpenCV frame) at a wall x = wall_x filling the image."""
+    c2w = torch.eye(4)
+    c2w[:3, :3] = torch.tensor([[0.0, 0, 1], [-1, 0, 0], [0, -1, 0]])  # columns: camera x, y, z in the world
+    f = S / 8 if f is None else f  # about 150 degrees across
+    intr = torch.tensor([[f, 0, S / 2], [0, f, S / 2], [0, 0, 1.0]])
+    depth = torch.full((1, 1, S, S, 1), wall_x)
+    return depth, intr[None, None], c2w[None, None]
+
+
+def test_points_behind_the_observed_surface_are_inside():
+    from actaim2.collectors.samplers import behind_observed_surface
+
+    depth, intr, c2w = _wall_camera()
+    pts = torch.tensor([[[0.8, 0.0, 0.0], [0.4, 0.05, 0.0], [0.61, 0.0, 0.0], [0.8, 9.0, 0.0]]])
+    inside = behind_observed_surface(pts, depth, intr, c2w)
+    # behind the wall; in front; on it (within the margin); outside every image
+    assert inside.tolist() == [[True, False, False, False]]
+    depth[..., :] = 0.0  # the camera sees nothing: nothing is known to be solid
+    assert not behind_observed_surface(pts, depth, intr, c2w).any()
+
+
+def test_random_sampler_rejects_poses_behind_the_wall():
+    from actaim2.collectors import RandomSampler
+
+    depth, intr, c2w = _wall_camera()
+    td = plane_cloud(batch=32)
+    td.set((keys.OBS_INIT, keys.DEPTH), depth.expand(32, -1, -1, -1, -1).clone())
+    td.set((keys.OBS_INIT, keys.INTRINSICS), intr.expand(32, -1, -1, -1).clone())
+    td.set((keys.OBS_INIT, keys.CAM2WORLD), c2w.expand(32, -1, -1, -1).clone())
+    bounds = torch.tensor([[0.2, -0.5, 0.0], [1.0, 0.5, 1.0]])
+    kp = KeyPoses.from_action(RandomSampler(bounds, seed=0)(td)[keys.ACTION])
+    assert (kp.position[:, [0, 3], 0] <= 0.62).all()  # p0 and p2 on the camera's side of the wall
+    blind = KeyPoses.from_action(RandomSampler(bounds, seed=0, occlusion_prefix=None)(td.clone())[keys.ACTION])
+    assert (blind.position[:, [0, 3], 0] > 0.62).any()  # without the cameras, only the clearance is checked
