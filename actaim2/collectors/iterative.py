@@ -290,8 +290,8 @@ class IterativeCollector:
 
                 bounds = workspace_bounds_of(obj, margin=0.05)
             policy = make_sampler(bounds, cfg, seed=cfg.seed + 7 * oi)
-            rnd, _ = self._round_position(obj)
-            mix = self._configure_round(policy, obj, rnd)
+            rnd, n = self._round_position(obj)
+            mix = self._configure_round(policy, obj, rnd + (1 if n >= cfg.round_size else 0))  # resumes mid-loop
             collector = self._collector(obj, policy, env_fn)
             collector.update_policy_weights_()
             try:
@@ -300,22 +300,23 @@ class IterativeCollector:
                     scored = self.embedder(frames.select((keys.OBS_INIT,), ("next", keys.OBS_FINAL)).clone(False)
                                            .set(keys.OBS_FINAL, frames.get(("next", keys.OBS_FINAL))))
                     before = len(self.successes(obj))
+                    crossed = False  # a record of this batch opened a new round
                     for i in range(frames.shape[0]):
                         f = frames[i]
                         rec = _record(f)
                         for k in (keys.TASK_EMBEDDING, keys.OBS_FEATURES, keys.SUCCESS_SCORE):
                             rec.set(k, scored.get(k)[i])
                         rnd, n = self._round_position(obj)
-                        if n >= cfg.round_size:
-                            rnd += 1
+                        if n >= cfg.round_size and rnd + 1 < cfg.max_rounds:  # (the last round keeps a batch's overflow)
+                            rnd, crossed = rnd + 1, True
                         self.dataset.append(rec, self._info(obj, f, rec, rnd, mix))
                         new += 1
                     rnd, n = self._round_position(obj)
-                    if n >= cfg.round_size:  # the round is complete: calibrate, refit, next mix
+                    if n >= cfg.round_size or crossed:  # a round is complete: calibrate, refit, next mix
                         self._calibrate()
                         if self._done(obj):
                             break
-                        mix = self._configure_round(policy, obj, rnd + 1)
+                        mix = self._configure_round(policy, obj, rnd + 1 if n >= cfg.round_size else rnd)
                         collector.update_policy_weights_()
                     gained = len(self.successes(obj)) - before
                     bar.update(max(0, min(gained, cfg.per_object - before)))
