@@ -289,12 +289,15 @@ class GraspHeuristicSampler(RandomSampler):
         viewpoint: where the robot works from (its base is at the origin); faces turned to it rank first.
         top_tilt: a part on a top is approached from the robot's side, tilted down by
             ``atan(top_tilt)`` (straight down is out of reach for most objects).
+        side_reach: heights (world z) between which the arm can approach horizontally;
+            handles on a front outside them are skipped (the robot's own kinematics: a
+            Panda at the origin has no horizontal IK solution below about 0.48 m).
         **kwargs: :class:`RandomSampler`'s options.
     """
 
     def __init__(self, bounds: torch.Tensor, *, proposer=None, top_k: int = 3, along_normal: float = 0.75,
                  viewpoint=(0.0, 0.0, 0.6), move_distance: tuple[float, float] = (0.15, 0.3),
-                 top_tilt: float = 0.5, **kwargs):
+                 top_tilt: float = 0.5, side_reach: tuple[float, float] = (0.48, 0.95), **kwargs):
         super().__init__(bounds, move_distance=move_distance, **kwargs)
         self.proposer = proposer or AntipodalGraspProposer(seed=0 if self.generator is None else
                                                            int(torch.randint(0, 2**31, (1,), generator=self.generator)))
@@ -302,6 +305,7 @@ class GraspHeuristicSampler(RandomSampler):
         self.along_normal = float(along_normal)
         self.viewpoint = tuple(viewpoint)
         self.top_tilt = float(top_tilt)
+        self.side_reach = tuple(side_reach)
 
     def reseed(self, seed: int) -> None:
         super().reseed(seed)
@@ -331,6 +335,8 @@ class GraspHeuristicSampler(RandomSampler):
                 hint = h / max(np.linalg.norm(h), 1e-6) - self.top_tilt * normal
             else:
                 hint = -normal
+                if not self.side_reach[0] <= centre[2] <= self.side_reach[1]:
+                    continue  # the arm has no horizontal approach at this height: try another handle
             hint = hint / np.linalg.norm(hint)
             cands += [(c[0], c[1], c[2], c[3] * (0.25 + 0.75 * facing), normal)
                       for c in self.proposer.propose(pts[idx], np.asarray(seg.normals), hint)]
