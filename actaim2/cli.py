@@ -304,9 +304,7 @@ def cmd_evaluate_policy(args) -> int:
         methods = build_methods(args.run, seed=args.seed)
     except FileNotFoundError as e:
         raise SystemExit(f"actaim2 evaluate policy: {e}") from None
-    from .modules.mode_selector import load_mode_selector
-
-    K = load_mode_selector(Path(args.run) / "mode_selector.pt").config.num_clusters
+    K = methods["actaim2"]["policy"].mode_selector.config.num_clusters
     objects = args.objects or json.loads((Path(args.run) / "summary.json").read_text())["objects"]
     res = evaluate_methods(objects, methods, num_clusters=K, samples=args.samples, gt_threshold=args.gt_threshold,
                            env_fn=lambda o: make_collection_env(o, camera_size=args.camera_size, stepwise=True))

@@ -185,9 +185,6 @@ def _vq_eval(model, data) -> dict:
             "nmi": float(normalized_mutual_info_score(m, c)), "ari": float(adjusted_rand_score(m, c))}
 
 
-METHODS = ("actaim2", "vqvae", "ap_no_mode", "random", "grasp")
-
-
 def build_methods(run_dir: str | Path, *, encoder=None, seed: int = 0) -> dict:
     """ActAIM2 and its baselines from a pipeline run's checkpoints, for :func:`~actaim2.evaluation.closed_loop.evaluate_methods`.
 

@@ -108,12 +108,12 @@ class TrajectoryDataset:
         return len(self._infos)
 
     def ids(self) -> list[str]:
-        return sorted(self._infos)
+        """Record ids in write order (the scan reads them sorted; appends come in order)."""
+        return list(self._infos)
 
     def infos(self, **match) -> list[dict]:
         """Metadata of every record (in write order), optionally those whose fields equal ``match``."""
-        out = [self._infos[i] for i in self.ids()]
-        return [r for r in out if all(r.get(k) == v for k, v in match.items())]
+        return [r for r in self._infos.values() if all(r.get(k) == v for k, v in match.items())]
 
     def load(self, record_id: str) -> TensorDict:
         """One record as a (memory-mapped, read-only) TensorDict with batch size ``[]``."""
@@ -138,15 +138,20 @@ class TrajectoryDataset:
         p = self.root / "state.json"
         return json.loads(p.read_text()) if p.exists() else {}
 
-    def threshold_for(self, obj: str) -> float | None:
-        """The success threshold in force for ``obj``: its own calibration, else the dataset's, else None."""
-        st = self.state
-        return st.get("thresholds", {}).get(obj, st.get("threshold"))
+    def success_test(self):
+        """``passed(info) -> bool``: whether a record passed the visual success filter.
 
-    def passed(self, info: dict) -> bool:
-        """Whether a record passed the visual success filter (its object's threshold)."""
-        t = self.threshold_for(info["object"])
-        return t is not None and info["score"] >= t
+        Each object's own calibrated threshold applies, else the dataset's; with no
+        threshold yet nothing passes. The state is read once, when this is called.
+        """
+        st = self.state
+        per_object, default = st.get("thresholds", {}), st.get("threshold")
+
+        def passed(info: dict) -> bool:
+            t = per_object.get(info["object"], default)
+            return t is not None and info["score"] >= t
+
+        return passed
 
     def save_state(self, state: dict) -> None:
         write_json_atomic(self.root / "state.json", state)

@@ -297,8 +297,9 @@ class IterativeCollector:
             try:
                 for batch in collector:
                     frames = batch.reshape(-1)
-                    scored = self.embedder(frames.select((keys.OBS_INIT,), ("next", keys.OBS_FINAL)).clone(False)
-                                           .set(keys.OBS_FINAL, frames.get(("next", keys.OBS_FINAL))))
+                    scored = self.embedder(TensorDict({keys.OBS_INIT: frames.get(keys.OBS_INIT),
+                                                       keys.OBS_FINAL: frames.get(("next", keys.OBS_FINAL))},
+                                                      frames.batch_size))
                     before = len(self.successes(obj))
                     crossed = False  # a record of this batch opened a new round
                     for i in range(frames.shape[0]):
@@ -389,13 +390,8 @@ def dataset_stats(dataset: TrajectoryDataset | str | Path, *, gt_threshold: floa
     GMM-sampled trajectories of the later rounds.
     """
     ds = dataset if isinstance(dataset, TrajectoryDataset) else TrajectoryDataset(dataset, create=False)
+    thr = ds.success_test()
     st = ds.state
-    per_object, default = st.get("thresholds", {}), st.get("threshold")
-
-    def thr(r):
-        t = per_object.get(r["object"], default)
-        return t is not None and r["score"] >= t
-
     recs = ds.infos()
     by_sampler, by_object, by_cat_sampler = defaultdict(list), defaultdict(list), defaultdict(list)
     for r in recs:
@@ -416,7 +412,7 @@ def dataset_stats(dataset: TrajectoryDataset | str | Path, *, gt_threshold: floa
     categories = defaultdict(dict)
     for (cat, s), rs in sorted(by_cat_sampler.items()):
         categories[cat][s] = _group_stats(rs, thr, gt_threshold)
-    return {"n": len(recs), "threshold": default, "thresholds": per_object,
+    return {"n": len(recs), "threshold": st.get("threshold"), "thresholds": st.get("thresholds", {}),
             "gt_threshold": gt_threshold,
             "by_sampler": {s: _group_stats(rs, thr, gt_threshold) for s, rs in sorted(by_sampler.items())},
             "by_category_sampler": dict(categories), "objects": objects,

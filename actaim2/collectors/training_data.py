@@ -32,7 +32,8 @@ def successful_records(ds: TrajectoryDataset, threshold: float | None = None) ->
         raise ValueError(f"{ds.root} has no success threshold yet (collect a round first, or pass threshold=)")
     if threshold is not None:
         return [r for r in ds.infos() if r["score"] >= threshold]
-    return [r for r in ds.infos() if ds.passed(r)]
+    passed = ds.success_test()
+    return [r for r in ds.infos() if passed(r)]
 
 
 def _primary_mode(delta, gt_threshold: float) -> int:

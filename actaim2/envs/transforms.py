@@ -189,16 +189,12 @@ class ObservationViews(TensorDictModuleBase):
         self.register_buffer("bounds", torch.stack([c - h, c + h]).float())
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        missing = [k for k in self.in_keys if tensordict.get(k, None) is None]
-        if missing:
-            raise KeyError(f"ObservationViews needs the camera keys {missing}")
-        bs = tensordict.batch_size
-        rgb, depth, intr, c2w = (tensordict.get(k) for k in self.in_keys)
-        lead = rgb.shape[: len(bs)]
-        flat = lambda x: x.reshape(-1, *x.shape[len(bs):])  # noqa: E731
+        _require(tensordict, self.in_keys, type(self).__name__)
+        (rgb, bs), (depth, _), (intr, _), (c2w, _) = (_flat(tensordict, k) for k in self.in_keys)
+        # a fresh generator per call: the same observation always gives the same views
         g = torch.Generator(device=rgb.device).manual_seed(self.seed)
-        pts, col, mask = fuse_point_cloud(flat(rgb), flat(depth), flat(intr), flat(c2w), num_points=self.num_points,
+        pts, col, mask = fuse_point_cloud(rgb, depth, intr, c2w, num_points=self.num_points,
                                           bounds=self.bounds.to(rgb.device), voxel_size=0.005, generator=g)
         v = self.views.render(pts, col, mask)
-        tensordict.set(keys.ORTHO_VIEWS, v.reshape(*lead, *v.shape[1:]))
+        tensordict.set(keys.ORTHO_VIEWS, v.reshape(*bs, *v.shape[1:]))
         return tensordict

@@ -16,7 +16,7 @@ step) keeps one embedding per episode.
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from .. import keys
@@ -85,12 +85,11 @@ class ActAIM2Policy(TensorDictModuleBase):
         tensordict.set(keys.GENERATED_EMBEDDING, emb)
         stage = tensordict.get(keys.STAGE).reshape(-1)
         sub = tensordict.select(*self.views_now.in_keys, *self.views_init.in_keys).reshape(-1)
-        views = self.views_now(sub.clone(False)).get(keys.ORTHO_VIEWS)
-        if bool((stage == 0).any()):
-            v0 = self.views_init(sub.clone(False)).get(keys.ORTHO_VIEWS)
-            views = torch.where((stage == 0).reshape(-1, 1, 1, 1, 1), v0, views)
-        from tensordict import TensorDict
-
+        first = stage == 0  # before the first key pose the robot sees O_init; after, its cameras now
+        render = [r for r, use in ((self.views_init, bool(first.any())), (self.views_now, not bool(first.all())))
+                  if use]
+        views = [r(sub.clone(False)).get(keys.ORTHO_VIEWS) for r in render]
+        views = views[0] if len(views) == 1 else torch.where(first.reshape(-1, 1, 1, 1, 1), *views)
         inp = TensorDict({keys.ORTHO_VIEWS: views, keys.TASK_EMBEDDING: emb.reshape(views.shape[0], -1),
                           keys.STAGE: stage.clamp(0, 3)}, [views.shape[0]])
         act = self.action_predictor.predict_keypose(inp)
