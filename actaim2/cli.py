@@ -234,9 +234,9 @@ def cmd_collect(args) -> int:
             raise SystemExit(f"actaim2 collect: --mix takes NAME=WEIGHT (random=0.5 grasp=0.5), got {item!r}") from None
     cfg = CollectionConfig(per_object=args.per_object, round_size=args.round_size, max_rounds=args.max_rounds,
                            explore_mix=mix, gmm_share=args.gmm_share, num_clusters=args.clusters,
-                           workers=args.workers, num_envs=args.num_envs, camera_size=args.camera_size,
-                           num_cameras=args.cameras,
-                           num_points=args.points, threshold=args.threshold, seed=args.seed)
+                           workers=args.workers, backend=args.backend, num_envs=args.num_envs,
+                           camera_size=args.camera_size, num_cameras=args.cameras, num_points=args.points,
+                           threshold=args.threshold, seed=args.seed)
     embedder = TaskEmbedder(MultiViewEncoder(make_image_encoder(args.encoder)))
     summary = IterativeCollector(args.objects, args.out, cfg, embedder=embedder, progress=not args.no_progress).run()
     print(json.dumps(summary, indent=None if args.json else 2))
@@ -273,7 +273,8 @@ def _pipeline_config(args):
     from .pipeline import PipelineConfig
 
     cfg = PipelineConfig()
-    for name in ("objects", "heldout", "per_object", "workers", "clusters", "samples", "camera_size"):
+    for name in ("objects", "heldout", "per_object", "round_size", "max_rounds", "workers", "clusters", "samples",
+                 "camera_size", "mode_selector_steps", "action_predictor_steps"):
         v = getattr(args, name, None)
         if v is not None:
             setattr(cfg, name, v)
@@ -403,8 +404,12 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--out", required=True)
     pl.add_argument("--objects", nargs="+", default=None)
     pl.add_argument("--heldout", nargs="*", default=None)
-    pl.add_argument("--per-object", type=int, default=None)
+    pl.add_argument("--per-object", type=int, default=None, help="successful trajectories wanted per object")
+    pl.add_argument("--round-size", type=int, default=None)
+    pl.add_argument("--max-rounds", type=int, default=None)
     pl.add_argument("--workers", type=int, default=None)
+    pl.add_argument("--mode-selector-steps", type=int, default=None, help="training steps of each mode selector")
+    pl.add_argument("--action-predictor-steps", type=int, default=None, help="training steps of each action predictor")
     pl.add_argument("--clusters", type=int, default=None)
     pl.add_argument("--samples", type=int, default=None)
     pl.add_argument("--camera-size", type=int, default=None)
@@ -438,6 +443,9 @@ def build_parser() -> argparse.ArgumentParser:
     co.add_argument("--gmm-share", type=float, default=0.5, help="GMM-sampled share of the later rounds")
     co.add_argument("--clusters", type=int, default=8)
     co.add_argument("--workers", type=int, default=1, help="collector worker processes")
+    co.add_argument("--backend", choices=["multiprocess", "distributed"], default="multiprocess",
+                    help="how several workers run: torchrl MultiSyncCollector, or DistributedSyncCollector "
+                         "(torch.distributed; workers launched on this machine)")
     co.add_argument("--num-envs", type=int, default=1, help="batched envs on ManiSkill's GPU simulation (CUDA)")
     co.add_argument("--camera-size", type=int, default=128)
     co.add_argument("--cameras", type=int, default=5)

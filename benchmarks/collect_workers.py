@@ -3,7 +3,9 @@
 Both runs use what ``actaim2 collect`` uses: :func:`~actaim2.collectors.iterative.make_collection_env`
 and the loop's :class:`~actaim2.collectors.MixedSampler` (random + grasp heuristic), through an
 in-process torchrl ``Collector`` for one worker and a ``MultiSyncCollector`` for two (each
-worker rendering on its share of the cores, as ``collect`` does). Throughput is
+worker rendering on its share of the cores, as ``collect`` does). ``--distributed`` adds a
+run of two workers behind torchrl's ``DistributedSyncCollector`` (``collect --backend
+distributed``), reported as ``speedup_distributed``. Throughput is
 measured after the first batch (start-up, shader warm-up and process spawning are reported apart).
 ``speedup = traj_per_s(2) / traj_per_s(1)``, both measured in this process' run.
 
@@ -18,12 +20,13 @@ import json
 import time
 
 
-def _run(workers: int, n: int, args) -> dict:
+def _run(workers: int, n: int, args, backend: str = "multiprocess") -> dict:
     from torchrl.collectors import Collector, MultiSyncCollector
 
     from actaim2.collectors import use_file_system_sharing
     from actaim2.collectors.iterative import (
         CollectionConfig,
+        distributed_collector,
         make_collection_env,
         make_sampler,
         render_threads,
@@ -37,6 +40,8 @@ def _run(workers: int, n: int, args) -> dict:
     t0 = time.perf_counter()
     if workers == 1:
         col = Collector(env_fn(), policy, frames_per_batch=1, total_frames=-1)
+    elif backend == "distributed":
+        col = distributed_collector(env_fn, policy, workers=workers, total_frames=workers * (n // workers + 3))
     else:
         use_file_system_sharing()
         col = MultiSyncCollector([env_fn] * workers, policy, frames_per_batch=workers, total_frames=-1)
@@ -47,8 +52,13 @@ def _run(workers: int, n: int, args) -> dict:
     while got < n:
         got += next(it).numel()
     t2 = time.perf_counter()
-    col.shutdown()
-    return {"workers": workers, "trajectories": got, "startup_s": round(t1 - t0, 2),
+    if backend == "distributed":
+        from actaim2.collectors.iterative import stop_distributed_collector
+
+        stop_distributed_collector(col)
+    else:
+        col.shutdown()
+    return {"workers": workers, "backend": backend, "trajectories": got, "startup_s": round(t1 - t0, 2),
             "traj_per_s": round(got / (t2 - t1), 4)}
 
 
@@ -61,6 +71,7 @@ def main(argv=None) -> dict:
     p.add_argument("--cameras", type=int, default=5)
     p.add_argument("--points", type=int, default=16384)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--distributed", action="store_true", help="also time 2 workers behind DistributedSyncCollector")
     args = p.parse_args(argv)
 
     one = _run(1, args.trajectories, args)
@@ -70,6 +81,9 @@ def main(argv=None) -> dict:
     res = {"benchmark": "collect_workers", "object": args.object, "camera_size": args.size, "cameras": args.cameras,
            "cpu_count": os.cpu_count(), "one_worker": one, "two_workers": two,
            "speedup": round(two["traj_per_s"] / one["traj_per_s"], 3), "goal_speedup": 1.7}
+    if args.distributed:
+        dist = _run(2, args.trajectories, args, backend="distributed")
+        res.update(two_workers_distributed=dist, speedup_distributed=round(dist["traj_per_s"] / one["traj_per_s"], 3))
     print(json.dumps(res, indent=None if args.json else 2))
     return res
 

@@ -53,6 +53,12 @@ class CollectionConfig:
         gmm_share: share of GMM-sampled trajectories in the rounds after the first.
         num_clusters: K of the GMM over task embeddings.
         workers: collector worker processes (1: in the calling process).
+        backend: how several workers run: ``"multiprocess"`` (torchrl's
+            :class:`~torchrl.collectors.MultiSyncCollector`, one machine) or
+            ``"distributed"`` (torchrl's
+            :class:`~torchrl.collectors.distributed.DistributedSyncCollector` over
+            ``torch.distributed``, the path that spans machines; here its workers are
+            launched on this machine with ``launcher="mp"``).
         num_envs: parallel envs in one process, on ManiSkill's GPU simulation (needs CUDA;
             with ``workers=1``). Not exercised on a CPU-only machine.
         camera_size, num_cameras: the task's cameras. At 64 px a 3 cm handle covers
@@ -77,6 +83,7 @@ class CollectionConfig:
     gmm_share: float = 0.5
     num_clusters: int = 8
     workers: int = 1
+    backend: str = "multiprocess"
     num_envs: int = 1
     camera_size: int = 128
     num_cameras: int = 5
@@ -118,6 +125,55 @@ def make_collection_env(obj: str, *, camera_size: int = 128, num_cameras: int = 
     in_keys = [(keys.OBS_INIT, k) for k in (keys.RGB, keys.DEPTH, keys.INTRINSICS, keys.CAM2WORLD)]
     cloud = FusedPointCloud(num_points=num_points, bounds=base.base_env.workspace_bounds(margin=0.02), in_keys=in_keys)
     return TransformedEnv(base, cloud)
+
+
+BACKENDS = ("multiprocess", "distributed")
+
+
+def distributed_collector(env_fn, policy, *, workers: int, total_frames: int):
+    """The loop's collector over ``torch.distributed``: ``workers`` processes, one trajectory each per batch.
+
+    torchrl's :class:`~torchrl.collectors.distributed.DistributedSyncCollector`, its
+    workers launched on this machine (``launcher="mp"``, gloo, a free TCP port); the
+    policy's weights and buffers are sent to them before each batch. One change: in
+    torchrl 0.15 its receive buffer is one worker's batch ``expand``-ed over the
+    workers, so every worker's batch lands in the same memory and a batch holds one
+    worker's frames ``workers`` times; here that buffer is materialised first.
+    """
+    from torchrl.collectors.distributed import DistributedSyncCollector
+
+    class _Collector(DistributedSyncCollector):
+        def _make_container(self):
+            super()._make_container()
+            self._tensordict_out = self._tensordict_out.unlock_().clone()
+            self._single_tds = self._tensordict_out.unbind(0)
+            self._tensordict_out.lock_()
+
+    return _Collector([env_fn] * workers, policy, frames_per_batch=workers, total_frames=total_frames,
+                      launcher="mp", tcp_port=str(_free_port()),
+                      collector_kwargs={"auto_register_policy_transforms": False})
+
+
+def stop_distributed_collector(collector) -> None:
+    """Stop a :func:`distributed_collector` before its frame budget is spent.
+
+    Its workers run to their budget; once the caller has what it needs they would
+    block sending batches nobody receives, so they are terminated, then the
+    collector is shut down (an in-flight trajectory is dropped, never half-stored).
+    """
+    for job in getattr(collector, "jobs", []):
+        if job.is_alive():
+            job.terminate()
+    collector.shutdown()
+
+
+def _free_port() -> int:
+    """A TCP port nobody listens on now (for the distributed collector's rendezvous)."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("", 0))
+        return s.getsockname()[1]
 
 
 def render_threads(workers: int) -> int | None:
@@ -181,6 +237,8 @@ class IterativeCollector:
             raise ValueError("IterativeCollector needs at least one object")
         if config is not None and config.num_envs > 1 and config.workers > 1:
             raise ValueError("num_envs > 1 (GPU simulation) runs in one process: use workers=1")
+        if config is not None and config.backend not in BACKENDS:
+            raise ValueError(f"unknown collection backend {config.backend!r}; choose one of {BACKENDS}")
         self.objects = list(objects)
         self.config = config or CollectionConfig()
         self.embedder = embedder or TaskEmbedder()
@@ -259,10 +317,29 @@ class IterativeCollector:
         from .policies import use_file_system_sharing
 
         use_file_system_sharing()
+        if self.config.backend == "distributed":
+            # it needs a finite length: the object's whole budget, a batch more than is left
+            budget = self.config.max_rounds * self.config.round_size - len(self.dataset.infos(object=obj))
+            total = w * (max(budget, 0) // w + 1)
+            # the policy (its weights and buffers) is sent to the workers before each batch; a worker
+            # takes it up in the background, so a new mix or refit may reach it a batch late (each
+            # record stores the sampler that drew it)
+            return distributed_collector(env_fn, policy, workers=w, total_frames=total)
         # torchrl shares the policy's weights and buffers with the workers; update_policy_weights_()
         # after a refit or a new mix sends them (each worker's copy reseeds itself, see MixedSampler)
         return MultiSyncCollector([env_fn] * w, policy, frames_per_batch=w, total_frames=-1,
                                   auto_register_policy_transforms=False)
+
+    def _shutdown(self, collector) -> None:
+        if self.config.workers > 1 and self.config.backend == "distributed":
+            stop_distributed_collector(collector)
+        else:
+            collector.shutdown()
+
+    def _sync_policy(self, collector) -> None:
+        """Send a refit or a new mix to the workers (the distributed collector sends it before each batch)."""
+        if self.config.workers <= 1 or self.config.backend != "distributed":
+            collector.update_policy_weights_()
 
     def run(self) -> dict:
         """Collect until every object is done; returns a summary (also stored in ``state.json``)."""
@@ -293,7 +370,7 @@ class IterativeCollector:
             rnd, n = self._round_position(obj)
             mix = self._configure_round(policy, obj, rnd + (1 if n >= cfg.round_size else 0))  # resumes mid-loop
             collector = self._collector(obj, policy, env_fn)
-            collector.update_policy_weights_()
+            self._sync_policy(collector)
             try:
                 for batch in collector:
                     frames = batch.reshape(-1)
@@ -318,12 +395,12 @@ class IterativeCollector:
                         if self._done(obj):
                             break
                         mix = self._configure_round(policy, obj, rnd + 1 if n >= cfg.round_size else rnd)
-                        collector.update_policy_weights_()
+                        self._sync_policy(collector)
                     gained = len(self.successes(obj)) - before
                     bar.update(max(0, min(gained, cfg.per_object - before)))
                     bar.set_postfix(object=obj, round=rnd, attempts=len(self.dataset.infos(object=obj)))
             finally:
-                collector.shutdown()
+                self._shutdown(collector)
                 if probe is not None and not probe.is_closed:
                     probe.close()
         bar.close()

@@ -5,8 +5,11 @@ None reads ground truth: each sees only the observation (the fused point cloud).
 
 from __future__ import annotations
 
+import math
 import os
+from typing import NamedTuple
 
+import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase  # noqa: F401  (TensorDict: doctests)
 from tensordict.nn import TensorDictModuleBase
@@ -147,14 +150,10 @@ class AntipodalGraspProposer:
     """
 
     def __init__(self, *, max_width: float = 0.075, min_width: float = 0.004, pairs: int = 2000, seed: int = 0):
-        import numpy as np
-
         self.max_width, self.min_width, self.pairs = max_width, min_width, pairs
         self.rng = np.random.default_rng(seed)
 
     def propose(self, points, normals, approach_hint):
-        import numpy as np
-
         n = len(points)
         if n < 2:
             return []
@@ -181,27 +180,54 @@ class AntipodalGraspProposer:
         return out
 
 
+class HandleSegment(NamedTuple):
+    """A handle-like segment found by :func:`handle_segments`.
+
+    Attributes:
+        indices: the segment's points (indices into the cloud).
+        normal: ``[3]`` normal of the face it stands on, turned to the robot (up for a top).
+        hinge: ``[3]`` unit vector, horizontal in the face, from the handle towards the face's
+            far vertical edge when the handle sits off-centre on a front (as on a hinged door,
+            whose hinge is the edge away from the handle); zeros when there is no such edge.
+        lever: distance from the handle to that edge (0 when ``hinge`` is zeros).
+    """
+
+    indices: np.ndarray
+    normal: np.ndarray
+    hinge: np.ndarray
+    lever: float
+
+
 def handle_segments(points, *, plane_distance: float = 0.01, eps: float = 0.02, min_points: int = 10,
                     max_extent: float = 0.3, max_offset: float = 0.2, max_planes: int = 4,
                     viewpoint=(0.0, 0.0, 0.6), top_depth: float = 0.04,
-                    min_plane_extent: float = 0.08):
+                    min_plane_extent: float = 0.08, off_centre: float = 0.25,
+                    flat_patch: float = 0.015, face_cell: float = 0.02,
+                    min_face_fill: float = 0.4) -> list[HandleSegment]:
     """Segments of a cloud that look like handles, knobs, levers or buttons, each with its supporting face.
 
     Up to ``max_planes`` planes are fitted with RANSAC and removed (a cabinet's
-    front, top and sides, a wall, a door, a base; a plane narrower than
-    ``min_plane_extent`` is a bar, not a face, and ends the search). A near-horizontal plane's
+    front, top and sides, a wall, a door, a base). A near-horizontal plane's
     normal is taken upwards (a top); any other's is turned towards ``viewpoint``
-    (where the robot works from). DBSCAN splits the points off the planes into
-    segments; a segment is kept when it is small (largest extent below
-    ``max_extent``) and stands on the visible side of a plane (its median
-    offset at most ``max_offset``), over that plane's extent; it is paired with
-    the nearest such plane. A segment on a top is cut to its upper
-    ``top_depth`` (what a gripper coming from above can grasp: a lever, a knob).
+    (where the robot works from). The search ends at a plane that is not a face:
+    one narrower than ``min_plane_extent`` (a bar, a post), or one whose points
+    fill less than ``min_face_fill`` of its bounding box in ``face_cell`` cells
+    (coplanar pieces, such as a row of drawer handles).
 
-    Returns a list of ``(indices, normal [3])``: a handle-like segment and the
-    normal of the face it stands on.
+    DBSCAN splits the points off the planes into segments. A segment is kept when
+    it is small (largest extent below ``max_extent``), is not a flat patch (spread
+    by more than ``flat_patch``, a standard deviation in metres, in two directions
+    and under a third of that in the third: a piece of a face seen past an
+    occluder), and stands on the visible side of a plane (its median offset at
+    most ``max_offset``) over that plane's extent; it is paired with the nearest
+    such plane. A segment on a top is cut to its upper ``top_depth`` (what a
+    gripper coming from above can grasp: a lever, a knob). A segment on a front
+    whose centre is off the face's centre by at least ``off_centre`` of the
+    face's width gets the face's far edge as its likely hinge
+    (:class:`HandleSegment`).
+
+    Returns a list of :class:`HandleSegment`.
     """
-    import numpy as np
     import open3d as o3d
 
     pts = np.asarray(points, dtype=np.float64)
@@ -231,6 +257,10 @@ def handle_segments(points, *, plane_distance: float = 0.01, eps: float = 0.02, 
         fu, fv = pts[members] @ u, pts[members] @ v
         if min(np.ptp(fu), np.ptp(fv)) < min_plane_extent:  # a bar or a post, not a face
             break
+        cells = np.unique(np.c_[(fu - fu.min()) // face_cell, (fv - fv.min()) // face_cell], axis=0)
+        box = (np.ptp(fu) // face_cell + 1) * (np.ptp(fv) // face_cell + 1)
+        if len(cells) < min_face_fill * box:
+            break  # coplanar bits spread apart (a row of handles, a handle and a part): not a face
         planes.append((n, d, u, v, (fu.min(), fu.max(), fv.min(), fv.max())))
         rest = np.setdiff1d(rest, members)
     if not planes or len(rest) < min_points:
@@ -242,8 +272,13 @@ def handle_segments(points, *, plane_distance: float = 0.01, eps: float = 0.02, 
         idx = rest[labels == lab]
         seg = pts[idx]
         ext = np.sort(np.ptp(seg, axis=0))
-        if ext[2] > max_extent or ext[0] < 0.003:  # too big, or a flat sliver of a surface
+        if ext[2] > max_extent:  # too big
             continue
+        sd = np.sqrt(np.maximum(np.linalg.eigvalsh(np.cov((seg - seg.mean(0)).T)), 0.0))  # ascending
+        if ext[0] < 0.003 or sd[0] < 0.001:
+            continue  # a sliver of a surface, in any orientation
+        if sd[1] > flat_patch and sd[0] < 0.35 * sd[1]:
+            continue  # a flat patch (a piece of a face seen past an occluder), not a part standing out of one
         best = None
         for n, d, u, v, (u0, u1, v0, v1) in planes:
             offset = seg @ n + d
@@ -251,12 +286,16 @@ def handle_segments(points, *, plane_distance: float = 0.01, eps: float = 0.02, 
             over = u0 - 0.02 <= c @ u <= u1 + 0.02 and v0 - 0.02 <= c @ v <= v1 + 0.02
             med = float(np.median(offset))
             if over and med >= 0.003 and med <= max_offset and (best is None or med < best[0]):
-                best = (med, n, offset)
+                best = (med, n, offset, u, u0, u1, float(c @ u))
         if best is not None:
-            _, n, offset = best
+            _, n, offset, u, u0, u1, cu = best
+            hinge, lever = np.zeros(3), 0.0
             if n[2] > 0.7:  # on a top, a gripper coming from above grasps the part's upper end
                 idx = idx[offset >= offset.max() - top_depth]
-            out.append((idx, n))
+            elif abs(cu - (u0 + u1) / 2) >= off_centre * (u1 - u0):
+                far = u0 if cu > (u0 + u1) / 2 else u1
+                hinge, lever = np.sign(far - cu) * u, abs(far - cu)
+            out.append(HandleSegment(idx, n, hinge, float(lever)))
     return out
 
 
@@ -271,9 +310,12 @@ class GraspHeuristicSampler(RandomSampler):
 
     The move p1 -> p2 is the random sampler's with one change: with probability
     ``along_normal`` its direction follows the face the handle stands on: on a
-    front (a drawer, a door) a pull or a push along the face's normal plus a
-    random sideways part of up to 0.3 of its length, on a top (a lever, a knob) a
-    random direction over the top. A fully random direction mostly drags a
+    front, a pull or a push along the face's normal; on a top (a lever, a knob),
+    a random direction over the top. A handle centred on its front (a drawer's)
+    moves straight, with a random sideways part of up to 0.3 of the move; one
+    off-centre (a door's, see :class:`HandleSegment`) moves along the chord of
+    the arc it would follow about the face's far edge, so a grasped door handle
+    is not dragged off its circle. A fully random direction mostly drags a
     grasped handle against its joint, which tears the grasp off; the faces are
     the heuristic's own observation, not ground truth. ``along_normal=0`` gives
     the paper's p2.
@@ -292,12 +334,16 @@ class GraspHeuristicSampler(RandomSampler):
         side_reach: heights (world z) between which the arm can approach horizontally;
             handles on a front outside them are skipped (the robot's own kinematics: a
             Panda at the origin has no horizontal IK solution below about 0.48 m).
+        door_turn: ``(min, max)`` angle (radians) an off-centre handle is turned about its
+            likely hinge; the move's length follows from the handle's distance to the hinge.
+        max_door_move: longest such move (metres).
         **kwargs: :class:`RandomSampler`'s options.
     """
 
     def __init__(self, bounds: torch.Tensor, *, proposer=None, top_k: int = 3, along_normal: float = 0.75,
                  viewpoint=(0.0, 0.0, 0.6), move_distance: tuple[float, float] = (0.15, 0.3),
-                 top_tilt: float = 0.5, side_reach: tuple[float, float] = (0.48, 0.95), **kwargs):
+                 top_tilt: float = 0.5, side_reach: tuple[float, float] = (0.48, 0.95),
+                 door_turn: tuple[float, float] = (0.6, 1.0), max_door_move: float = 0.45, **kwargs):
         super().__init__(bounds, move_distance=move_distance, **kwargs)
         self.proposer = proposer or AntipodalGraspProposer(seed=0 if self.generator is None else
                                                            int(torch.randint(0, 2**31, (1,), generator=self.generator)))
@@ -306,21 +352,20 @@ class GraspHeuristicSampler(RandomSampler):
         self.viewpoint = tuple(viewpoint)
         self.top_tilt = float(top_tilt)
         self.side_reach = tuple(side_reach)
+        self.door_turn = tuple(door_turn)
+        self.max_door_move = float(max_door_move)
 
     def reseed(self, seed: int) -> None:
         super().reseed(seed)
         if hasattr(self.proposer, "rng"):
-            import numpy as np
-
             self.proposer.rng = np.random.default_rng(int(seed) + 1)
 
     def _grasp(self, cloud, mask):
-        import numpy as np
         import open3d as o3d
 
         pts = cloud[mask].double().cpu().numpy()
         cands = []
-        for idx, normal in handle_segments(pts, viewpoint=self.viewpoint):
+        for idx, normal, hinge, lever in handle_segments(pts, viewpoint=self.viewpoint):
             seg = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts[idx]))
             seg.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.02, max_nn=20))
             # approach into the face the segment stands on; faces turned to the robot first
@@ -338,7 +383,7 @@ class GraspHeuristicSampler(RandomSampler):
                 if not self.side_reach[0] <= centre[2] <= self.side_reach[1]:
                     continue  # the arm has no horizontal approach at this height: try another handle
             hint = hint / np.linalg.norm(hint)
-            cands += [(c[0], c[1], c[2], c[3] * (0.25 + 0.75 * facing), normal)
+            cands += [(c[0], c[1], c[2], c[3] * (0.25 + 0.75 * facing), normal, hinge, lever)
                       for c in self.proposer.propose(pts[idx], np.asarray(seg.normals), hint)]
         if not cands:
             return None
@@ -360,7 +405,7 @@ class GraspHeuristicSampler(RandomSampler):
             g = self._grasp(flat_cloud[b], m)
             if g is None:
                 continue
-            centre, approach, finger, _, face = g
+            centre, approach, finger, _, face, hinge, lever = g
             p1 = torch.as_tensor(centre, dtype=torch.float32, device=cloud.device)
             a = torch.as_tensor(approach, dtype=torch.float32, device=cloud.device)
             q = look_rotation(a, torch.as_tensor(finger, dtype=torch.float32, device=cloud.device))
@@ -373,11 +418,25 @@ class GraspHeuristicSampler(RandomSampler):
                 side = side - (side @ n) * n
                 side = side / side.norm().clamp_min(1e-6)
                 if abs(float(n[2])) > 0.7:  # on a top (a lever, a knob): turn it, sideways over the top
-                    d = side
-                else:  # on a front (a drawer, a door): pull or push along its normal, a little sideways
+                    move = side * move.norm()
+                elif lever > 0:
+                    # an off-centre handle, likely on a hinged door: turn it by an angle drawn in
+                    # ``door_turn`` about the face's far edge, moving along the chord of that arc
+                    # (a pull and a push both bend towards the hinge)
+                    sign = 1.0 if float(torch.rand((), generator=gen)) < 0.5 else -1.0
+                    lo_t, hi_t = self.door_turn
+                    turn = lo_t + (hi_t - lo_t) * float(torch.rand((), generator=gen))
+                    length = min(2 * lever * math.sin(turn / 2), self.max_door_move)
+                    turn = 2 * math.asin(length / (2 * lever))
+                    h = torch.as_tensor(hinge, dtype=torch.float32, device=cloud.device)
+                    along_axis = torch.linalg.cross(n, h)  # the hinge's axis: no change of radius
+                    d = (sign * math.cos(turn / 2) * n + math.sin(turn / 2) * h
+                         + 0.1 * float(2 * torch.rand((), generator=gen) - 1) * along_axis)
+                    move = d / d.norm() * length
+                else:  # a centred handle (a drawer's): pull or push along the normal, a little sideways
                     sign = 1.0 if float(torch.rand((), generator=gen)) < 0.5 else -1.0
                     d = sign * n + 0.3 * float(torch.rand((), generator=gen)) * side
-                move = d / d.norm() * move.norm()
+                    move = d / d.norm() * move.norm()
             p2 = (p1 + move).clamp(lo, hi)
             flat_act[b, :, :3] = torch.stack([p0, p1, p1, p2])
             flat_act[b, :, 3:7] = q
@@ -444,7 +503,6 @@ class GMMAdaptiveSampler(TensorDictModuleBase):
     @torch.no_grad()
     def fit(self, embeddings: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Fit on successes: ``embeddings [M, ...]``, ``actions [M, 4, 8]``; returns each one's cluster ``[M]``."""
-        import numpy as np
         from sklearn.decomposition import PCA
         from sklearn.mixture import GaussianMixture
 

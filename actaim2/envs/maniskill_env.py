@@ -79,7 +79,7 @@ def stack_cameras(sensor_data: Mapping, sensor_param: Mapping, *, names=None) ->
     world2cam[..., 3, 3] = 1.0
     out[keys.INTRINSICS] = intr
     out[keys.EXTRINSICS] = extr
-    out[keys.CAM2WORLD] = torch.linalg.inv(world2cam.double()).float()
+    out[keys.CAM2WORLD] = torch.linalg.inv(world2cam.double()).float().contiguous()  # (inv returns column-major)
     return out
 
 

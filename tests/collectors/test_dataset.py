@@ -120,3 +120,27 @@ def test_collection_batches_envs_on_the_gpu_simulation(tmp_path):
     ds = TrajectoryDataset(tmp_path / "gpu", create=False)
     assert summary["objects"]["storage_furniture:0"]["attempts"] == len(ds) >= 8
     assert all(r["round"] == 0 for r in ds.infos())
+
+
+@pytest.mark.slow
+def test_collection_over_torchrl_distributed_collector(tmp_path):
+    """Two workers behind DistributedSyncCollector (torch.distributed, launched locally): the same loop."""
+    out = tmp_path / "dist"
+    objects = ["storage_furniture:0", "faucet:1"]  # a collector (and a process group) per object, one after another
+    cmd = [sys.executable, "-m", "actaim2.cli", "collect", "--objects", *objects, "--out", str(out),
+           "--per-object", "100", "--round-size", "4", "--max-rounds", "2", "--threshold", "0",
+           "--workers", "2", "--backend", "distributed", "--gmm-share", "1.0",
+           "--camera-size", "64", "--cameras", "3", "--points", "2048", "--no-progress", "--json"]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert "Traceback" not in res.stderr  # the workers are stopped cleanly once the loop has its trajectories
+    ds = TrajectoryDataset(out, create=False)
+    for obj in objects:
+        infos = ds.infos(object=obj)
+        assert [r["round"] for r in infos] == [0, 0, 0, 0, 1, 1, 1, 1]
+        assert {r["sampler"] for r in infos[:4]} <= {"random", "grasp"}
+        # round 1 is all GMM: the refit and the new mix reached the worker processes (a worker takes
+        # an update up in the background, so the batch it was already drawing may keep the old mix)
+        assert [r["sampler"] for r in infos[-2:]] == ["gmm", "gmm"]
+    actions = torch.stack([ds.load(i)[keys.ACTION] for i in ds.ids()])
+    assert len({tuple(a.flatten().tolist()) for a in actions}) == len(ds)  # each worker draws its own key poses

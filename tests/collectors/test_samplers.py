@@ -79,7 +79,7 @@ def test_handle_segments_and_antipodal_grasps_find_the_bar():
     pts = wall_with_bar().double().numpy()
     found = handle_segments(pts)
     assert len(found) == 1
-    segment, normal = found[0]
+    segment, normal, _, _ = found[0]
     assert normal[0] < -0.999  # the wall's normal, turned towards the robot (at the origin)
     assert (segment >= 3000).mean() > 0.95  # the bar, not the wall
     bar = pts[segment]
@@ -147,7 +147,7 @@ def test_handle_segments_pairs_a_knob_on_a_top_with_the_top():
     post = np.c_[0.7 + 0.01 * np.cos(ang), 0.01 * np.sin(ang), 0.5 + h]  # a post 10 cm tall on the top
     found = handle_segments(np.concatenate([top, post]))
     assert len(found) == 1
-    segment, normal = found[0]
+    segment, normal, _, _ = found[0]
     assert normal[2] > 0.999  # a top's normal points up
     z = np.concatenate([top, post])[segment][:, 2]
     assert z.min() > 0.555  # cut to the upper 4 cm a gripper from above can grasp
@@ -240,3 +240,54 @@ def test_random_sampler_rejects_poses_behind_the_wall():
     assert (kp.position[:, [0, 3], 0] <= 0.62).all()  # p0 and p2 on the camera's side of the wall
     blind = KeyPoses.from_action(RandomSampler(bounds, seed=0, occlusion_prefix=None)(td.clone())[keys.ACTION])
     assert (blind.position[:, [0, 3], 0] > 0.62).any()  # without the cameras, only the clearance is checked
+
+
+def door_with_handle(seed=0):
+    """A door face (x = 0.7, y in [-0.3, 0.3]) with a vertical bar handle 5 cm from its +y edge."""
+    g = torch.Generator().manual_seed(seed)
+    face = torch.rand(3000, 3, generator=g) * torch.tensor([0.0, 0.6, 0.6]) + torch.tensor([0.7, -0.3, 0.3])
+    t = torch.rand(600, generator=g) * 0.16 + 0.52
+    ang = torch.rand(600, generator=g) * 2 * torch.pi
+    bar = torch.stack([0.66 + 0.007 * torch.cos(ang), 0.25 + 0.007 * torch.sin(ang), t], -1)
+    return torch.cat([face, bar])
+
+
+def test_an_off_centre_handle_gets_the_far_edge_as_hinge_and_moves_along_its_arc():
+    from actaim2.collectors import GraspHeuristicSampler, handle_segments
+
+    found = handle_segments(door_with_handle().double().numpy())
+    assert len(found) == 1
+    seg = found[0]
+    assert seg.hinge[1] < -0.99 and abs(seg.lever - 0.55) < 0.03  # hinge at the -y edge, 55 cm away
+    centred = handle_segments(wall_with_bar().double().numpy())[0]
+    assert centred.lever == 0.0 and not centred.hinge.any()  # a centred handle (a drawer's) has none
+
+    pts = door_with_handle()[None].expand(16, -1, -1)
+    td = TensorDict({keys.POINTS: pts, keys.POINT_MASK: torch.ones(pts.shape[:2], dtype=torch.bool)}, [16])
+    bounds = torch.tensor([[0.3, -0.5, 0.2], [1.0, 0.5, 1.0]])
+    out = GraspHeuristicSampler(bounds, seed=0, along_normal=1.0)(td)
+    kp = KeyPoses.from_action(out[keys.ACTION])
+    start, move = kp.position[:, 1], kp.position[:, 3] - kp.position[:, 1]
+    assert (start[:, 1] > 0.2).all()  # the handle is grasped
+    assert (move[:, 1] < 0).all()  # pulls and pushes both bend towards the hinge
+    assert (move[:, 0] < 0).any() and (move[:, 0] > 0).any()
+    # each end point stays near the circle about the hinge edge (a straight pull would leave it)
+    hinge = torch.tensor([0.66, -0.3])
+    r0 = (start[:, [0, 1]] - hinge).norm(dim=-1)
+    r1 = (kp.position[:, 3, [0, 1]] - hinge).norm(dim=-1)
+    straight = (r0**2 + move.norm(dim=-1) ** 2).sqrt()
+    assert ((r1 - r0).abs() < 0.5 * (straight - r0)).all()
+
+
+def test_a_flat_patch_in_front_of_a_face_is_not_a_handle():
+    import numpy as np
+
+    from actaim2.collectors import handle_segments
+
+    g = np.random.default_rng(0)
+    # a 10 x 10 cm piece of another face 5 cm in front of the wall (as a cabinet's front seen past an
+    # open door), its depth noisy by 2 mm
+    patch = np.c_[0.65 + 0.002 * g.standard_normal(400), g.uniform(0.1, 0.2, 400), g.uniform(0.3, 0.4, 400)]
+    pts = np.concatenate([wall_with_bar().double().numpy(), patch])
+    found = handle_segments(pts)
+    assert len(found) == 1 and (found[0].indices < 3600).all()  # the bar only
