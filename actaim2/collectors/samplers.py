@@ -454,9 +454,11 @@ class GMMAdaptiveSampler(TensorDictModuleBase):
     :meth:`fit` fits a K-component Gaussian mixture (scikit-learn) to the task
     embeddings of the successful trajectories so far (reduced by PCA), labels each
     trajectory with its cluster, and fits a Gaussian mixture over the action
-    vectors of each cluster. ``forward`` then draws an equal number of actions
-    from every cluster (round-robin over the clusters) and writes them with their
-    ``cluster``.
+    vectors of each cluster (up to ``action_components`` components, one per
+    success in a smaller cluster). ``forward`` then draws an equal number of
+    actions from every cluster (round-robin over the clusters), puts each draw back
+    on the samplers' key-pose structure (the grasp point of stage 1 closed on at
+    stage 2, stage 1's rotation throughout) and writes them with their ``cluster``.
 
     The fitted action mixtures live in fixed-size buffers (``means``, ``stds``,
     ``log_weights``, ``active``) and are sampled with torch, so a copy of the
@@ -533,7 +535,7 @@ class GMMAdaptiveSampler(TensorDictModuleBase):
                 stds[slot, 0] = 1e-2
                 logw[slot, 0] = 0.0
             else:
-                comps = max(1, min(self.action_components, len(Ak) - 1))
+                comps = min(self.action_components, len(Ak))
                 g = GaussianMixture(comps, covariance_type="diag", random_state=self.seed, reg_covar=1e-4).fit(Ak)
                 means[slot, :comps] = torch.as_tensor(g.means_, dtype=torch.float32)
                 stds[slot, :comps] = torch.as_tensor(np.sqrt(g.covariances_), dtype=torch.float32)
@@ -562,6 +564,9 @@ class GMMAdaptiveSampler(TensorDictModuleBase):
         comp = torch.multinomial(self.log_weights[clusters].exp(), 1, generator=g).squeeze(-1)
         mu, sd = self.means[clusters, comp], self.stds[clusters, comp]
         act = (mu + sd * torch.randn(mu.shape, generator=g)).reshape(n, NUM_STAGES, 8)
+        # back onto the samplers' key-pose structure: one grasp point (stages 1 and 2), one rotation
+        act[:, 2, :3] = act[:, 1, :3]
+        act[:, :, 3:7] = act[:, 1:2, 3:7]
         lo, hi = self.bounds[0].cpu(), self.bounds[1].cpu()
         act[..., :3] = act[..., :3].clamp(lo, hi)
         q = act[..., 3:7]

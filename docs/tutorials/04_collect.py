@@ -43,7 +43,10 @@ env.close()
 
 # %%
 # The iterative loop (the paper's Algorithm 1). Killing it and running it again resumes: progress
-# is read back from the records on disk.
+# is read back from the records on disk. ``workers=N`` collects in N processes through torchrl's
+# ``MultiSyncCollector``; ``backend="distributed"`` puts them behind torchrl's
+# ``DistributedSyncCollector`` (``torch.distributed``), the path that spans machines. Both need the
+# calling script to start under ``if __name__ == "__main__":`` (the workers are spawned).
 cfg = CollectionConfig(per_object=3 if SMALL else 20, round_size=3 if SMALL else 16, max_rounds=2 if SMALL else 4,
                        camera_size=64 if SMALL else 128, num_cameras=3 if SMALL else 5,
                        num_points=2048 if SMALL else 16384, threshold=0.0 if SMALL else None)
