@@ -14,7 +14,9 @@ For each object, rounds of ``round_size`` trajectories are collected:
 Trajectories come from a torchrl collector over a :class:`~actaim2.envs.KeyPoseEnv`
 with a :class:`~actaim2.envs.FusedPointCloud` on the robot-hidden O_init:
 an in-process :class:`~torchrl.collectors.Collector` for one worker, a
-:class:`~torchrl.collectors.MultiSyncCollector` for several. Every trajectory
+:class:`~torchrl.collectors.MultiSyncCollector` for several, or torchrl's
+``DistributedSyncCollector`` over ``torch.distributed`` (``backend="distributed"``,
+see :func:`distributed_collector`). Every trajectory
 is written atomically to a :class:`~actaim2.collectors.dataset.TrajectoryDataset`
 the moment it arrives; the loop's progress (rounds, successes) is derived from
 the records on disk, so a killed collection resumes where it stopped, with no

@@ -458,7 +458,7 @@ class GMMAdaptiveSampler(TensorDictModuleBase):
     success in a smaller cluster). ``forward`` then draws an equal number of
     actions from every cluster (round-robin over the clusters), puts each draw back
     on the samplers' key-pose structure (the grasp point of stage 1 closed on at
-    stage 2, stage 1's rotation throughout) and writes them with their ``cluster``.
+    stage 2, stage 1's rotation for stages 0-2) and writes them with their ``cluster``.
 
     The fitted action mixtures live in fixed-size buffers (``means``, ``stds``,
     ``log_weights``, ``active``) and are sampled with torch, so a copy of the
@@ -564,9 +564,10 @@ class GMMAdaptiveSampler(TensorDictModuleBase):
         comp = torch.multinomial(self.log_weights[clusters].exp(), 1, generator=g).squeeze(-1)
         mu, sd = self.means[clusters, comp], self.stds[clusters, comp]
         act = (mu + sd * torch.randn(mu.shape, generator=g)).reshape(n, NUM_STAGES, 8)
-        # back onto the samplers' key-pose structure: one grasp point (stages 1 and 2), one rotation
+        # back onto the samplers' key-pose structure: one grasp point (stages 1 and 2), reached and
+        # closed on with one rotation (stages 0-2); the last stage keeps its own
         act[:, 2, :3] = act[:, 1, :3]
-        act[:, :, 3:7] = act[:, 1:2, 3:7]
+        act[:, :3, 3:7] = act[:, 1:2, 3:7]
         lo, hi = self.bounds[0].cpu(), self.bounds[1].cpu()
         act[..., :3] = act[..., :3].clamp(lo, hi)
         q = act[..., 3:7]

@@ -130,7 +130,7 @@ def test_gmm_sampler_draws_equally_from_each_cluster_near_its_successes():
     assert bool(kp.validate().all())
     a = td[keys.ACTION]
     assert torch.equal(a[:, 1, :3], a[:, 2, :3])  # one grasp point, closed on where it was reached
-    assert torch.equal(a[:, :, 3:7], a[:, :1, 3:7].expand(-1, 4, -1))  # one rotation, as the samplers draw
+    assert torch.equal(a[:, :3, 3:7], a[:, :1, 3:7].expand(-1, 3, -1))  # one rotation to reach and close
     for c in (0, 1):
         pos = kp.position[td[keys.CLUSTER] == c][:, 1]
         d = torch.stack([(pos - gc).norm(dim=-1).mean() for gc in groups])
