@@ -26,7 +26,7 @@ class PipelineConfig:
     """Sizes of a pipeline run (defaults: the CPU demo, about 15 minutes on 2 cores)."""
 
     objects: list = field(default_factory=lambda: ["storage_furniture:2", "storage_furniture:3", "faucet:1"])
-    heldout: list = field(default_factory=lambda: ["storage_furniture:5"])
+    heldout: list = field(default_factory=lambda: ["storage_furniture:5", "faucet:5"])  # one per category
     per_object: int = 12
     round_size: int = 12
     max_rounds: int = 3
