@@ -30,6 +30,7 @@ def _run(workers: int, n: int, args, backend: str = "multiprocess") -> dict:
         make_collection_env,
         make_sampler,
         render_threads,
+        stop_distributed_collector,
     )
     from actaim2.envs.task import workspace_bounds_of
 
@@ -53,8 +54,6 @@ def _run(workers: int, n: int, args, backend: str = "multiprocess") -> dict:
         got += next(it).numel()
     t2 = time.perf_counter()
     if backend == "distributed":
-        from actaim2.collectors.iterative import stop_distributed_collector
-
         stop_distributed_collector(col)
     else:
         col.shutdown()

@@ -319,7 +319,7 @@ class IterativeCollector:
         from .policies import use_file_system_sharing
 
         use_file_system_sharing()
-        if self.config.backend == "distributed":
+        if self._distributed:
             # it needs a finite length: the object's whole budget, a batch more than is left
             budget = self.config.max_rounds * self.config.round_size - len(self.dataset.infos(object=obj))
             total = w * (max(budget, 0) // w + 1)
@@ -332,15 +332,20 @@ class IterativeCollector:
         return MultiSyncCollector([env_fn] * w, policy, frames_per_batch=w, total_frames=-1,
                                   auto_register_policy_transforms=False)
 
+    @property
+    def _distributed(self) -> bool:
+        """Several workers behind torchrl's distributed collector (one worker always runs in-process)."""
+        return self.config.workers > 1 and self.config.backend == "distributed"
+
     def _shutdown(self, collector) -> None:
-        if self.config.workers > 1 and self.config.backend == "distributed":
+        if self._distributed:
             stop_distributed_collector(collector)
         else:
             collector.shutdown()
 
     def _sync_policy(self, collector) -> None:
         """Send a refit or a new mix to the workers (the distributed collector sends it before each batch)."""
-        if self.config.workers <= 1 or self.config.backend != "distributed":
+        if not self._distributed:
             collector.update_policy_weights_()
 
     def run(self) -> dict:

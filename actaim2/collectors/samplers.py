@@ -315,10 +315,10 @@ class GraspHeuristicSampler(RandomSampler):
     moves straight, with a random sideways part of up to 0.3 of the move; one
     off-centre (a door's, see :class:`HandleSegment`) is turned by an angle drawn
     in ``door_turn`` about the face's far edge, moving along the chord of that
-    arc, so a grasped door handle is not dragged off its circle. A fully random direction mostly drags a
-    grasped handle against its joint, which tears the grasp off; the faces are
-    the heuristic's own observation, not ground truth. ``along_normal=0`` gives
-    the paper's p2.
+    arc, so a grasped door handle is not dragged off its circle. A fully random
+    direction mostly drags a grasped handle against its joint, which tears the
+    grasp off; the faces are the heuristic's own observation, not ground truth.
+    ``along_normal=0`` gives the paper's p2.
 
     Args:
         bounds: as :class:`RandomSampler`.
