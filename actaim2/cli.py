@@ -234,6 +234,7 @@ def cmd_collect(args) -> int:
             raise SystemExit(f"actaim2 collect: --mix takes NAME=WEIGHT (random=0.5 grasp=0.5), got {item!r}") from None
     cfg = CollectionConfig(per_object=args.per_object, round_size=args.round_size, max_rounds=args.max_rounds,
                            explore_mix=mix, gmm_share=args.gmm_share, num_clusters=args.clusters,
+                           gmm_reverse_share=args.gmm_reverse_share,
                            workers=args.workers, backend=args.backend, num_envs=args.num_envs,
                            camera_size=args.camera_size, num_cameras=args.cameras, num_points=args.points,
                            threshold=args.threshold, seed=args.seed)
@@ -441,6 +442,8 @@ def build_parser() -> argparse.ArgumentParser:
     co.add_argument("--max-rounds", type=int, default=12)
     co.add_argument("--mix", nargs="+", default=["random=0.5", "grasp=0.5"], help="exploration mix NAME=WEIGHT")
     co.add_argument("--gmm-share", type=float, default=0.5, help="GMM-sampled share of the later rounds")
+    co.add_argument("--gmm-reverse-share", type=float, default=0.25,
+                    help="share of the GMM draws that reverse a found move (0: the paper's sampler)")
     co.add_argument("--clusters", type=int, default=8)
     co.add_argument("--workers", type=int, default=1, help="collector worker processes")
     co.add_argument("--backend", choices=["multiprocess", "distributed"], default="multiprocess",

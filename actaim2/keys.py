@@ -66,6 +66,7 @@ PRIMITIVE = "primitive"  # ("primitive", k): valid, reachable, reached, pos_erro
 STAGE = "stage"          # [B] int, the next key pose to execute (stepwise env)
 SAMPLER_GRASP_FOUND = ("sampler", "grasp_found")  # [B] bool, the grasp heuristic found a handle
 SAMPLER_ID = ("sampler", "id")  # [B] long, which sampler wrote the action: an index into SAMPLER_NAMES
+SAMPLER_REVERSED = ("sampler", "reversed")  # [B] bool, a GMM draw that reverses a found move (see GMMAdaptiveSampler)
 SAMPLER_NAMES: tuple[str, ...] = ("random", "grasp", "gmm")
 
 # --- models (actaim2.modules) ---------------------------------------------------------------

@@ -12,6 +12,7 @@ from .samplers import (
     RandomSampler,
     clearance,
     handle_segments,
+    reverse_move,
 )
 from .success import SuccessFilter, TaskEmbedder
 
@@ -33,5 +34,6 @@ __all__ = [
     "clearance",
     "handle_segments",
     "random_unit_quaternions",
+    "reverse_move",
     "use_file_system_sharing",
 ]

@@ -54,6 +54,8 @@ class CollectionConfig:
         explore_mix: ``{sampler: weight}`` of the exploration samplers.
         gmm_share: share of GMM-sampled trajectories in the rounds after the first.
         num_clusters: K of the GMM over task embeddings.
+        gmm_reverse_share: share of the GMM draws that reverse a found move, to try the
+            opposite mode (:class:`~actaim2.collectors.GMMAdaptiveSampler`; 0 is the paper's sampler).
         workers: collector worker processes (1: in the calling process).
         backend: how several workers run: ``"multiprocess"`` (torchrl's
             :class:`~torchrl.collectors.MultiSyncCollector`, one machine) or
@@ -84,6 +86,7 @@ class CollectionConfig:
     explore_mix: dict = field(default_factory=lambda: {"random": 0.5, "grasp": 0.5})
     gmm_share: float = 0.5
     num_clusters: int = 8
+    gmm_reverse_share: float = 0.25
     workers: int = 1
     backend: str = "multiprocess"
     num_envs: int = 1
@@ -193,7 +196,8 @@ def sampler_bounds(env) -> torch.Tensor:
 def make_sampler(bounds: torch.Tensor, config: CollectionConfig, *, seed: int) -> MixedSampler:
     """The loop's policy: random, grasp-heuristic and GMM samplers behind one :class:`MixedSampler`."""
     samplers = {"random": RandomSampler(bounds, seed=seed), "grasp": GraspHeuristicSampler(bounds, seed=seed + 1),
-                "gmm": GMMAdaptiveSampler(bounds, num_clusters=config.num_clusters, seed=seed + 2)}
+                "gmm": GMMAdaptiveSampler(bounds, num_clusters=config.num_clusters,
+                                          reverse_share=config.gmm_reverse_share, seed=seed + 2)}
     return MixedSampler(samplers, config.explore_mix, seed=seed)
 
 
@@ -424,6 +428,7 @@ class IterativeCollector:
         sid = int(frame.get(keys.SAMPLER_ID))
         return {
             "object": obj, "round": int(rnd), "sampler": keys.SAMPLER_NAMES[sid], "cluster": int(frame.get(keys.CLUSTER)),
+            "reversed": bool(frame.get(keys.SAMPLER_REVERSED, False)),
             "mix": {k: round(float(v), 4) for k, v in mix.items()},
             "score": float(rec.get(keys.SUCCESS_SCORE)), "valid": bool(rec.get((keys.PRIMITIVE, "valid"))),
             "grasped": bool(rec.get((keys.PRIMITIVE, "grasped"))),
@@ -471,7 +476,8 @@ def dataset_stats(dataset: TrajectoryDataset | str | Path, *, gt_threshold: floa
     moves two joints reaches two modes.
 
     Per object it also compares the first round (exploration only) with the
-    GMM-sampled trajectories of the later rounds.
+    GMM-sampled trajectories of the later rounds (``gmm_reversed``: those of them
+    that reversed a found move).
     """
     ds = dataset if isinstance(dataset, TrajectoryDataset) else TrajectoryDataset(dataset, create=False)
     thr = ds.success_test()
@@ -491,6 +497,8 @@ def dataset_stats(dataset: TrajectoryDataset | str | Path, *, gt_threshold: floa
                            for s in sorted({r["sampler"] for r in rs})},
             "first_round": _group_stats([r for r in rs if r["round"] == 0], thr, gt_threshold),
             "gmm_rounds": _group_stats([r for r in rs if r["sampler"] == "gmm"], thr, gt_threshold),
+            "gmm_reversed": _group_stats([r for r in rs if r["sampler"] == "gmm" and r.get("reversed")], thr,
+                                         gt_threshold),
             "rounds": 1 + max(r["round"] for r in rs), "modes_total": 2 * dof,
         }
     categories = defaultdict(dict)

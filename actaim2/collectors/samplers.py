@@ -460,6 +460,15 @@ class GMMAdaptiveSampler(TensorDictModuleBase):
     on the samplers' key-pose structure (the grasp point of stage 1 closed on at
     stage 2, stage 1's rotation for stages 0-2) and writes them with their ``cluster``.
 
+    A share ``reverse_share`` of the draws goes beyond the paper: it reverses the
+    drawn move, to try the opposite direction of a mode already found (a drawer
+    that opened may close, a faucet turned left may turn right; every object
+    starts half-open). A move that mostly follows the approach direction (a pull
+    or a push) has that component reflected and keeps its sideways part, which
+    turns a door's chord into the reverse arc (both bend towards the hinge); any
+    other move (a turn across a top) is reflected through the grasp point. Such
+    draws are flagged in ``("sampler", "reversed")``.
+
     The fitted action mixtures live in fixed-size buffers (``means``, ``stds``,
     ``log_weights``, ``active``) and are sampled with torch, so a copy of the
     sampler in a collector's worker process sees a refit made in the main process
@@ -470,6 +479,7 @@ class GMMAdaptiveSampler(TensorDictModuleBase):
         num_clusters: K of the embedding mixture.
         action_components: components of each cluster's action mixture (at most the cluster's size).
         pca_dim: embedding dimensions kept before clustering.
+        reverse_share: share of draws whose move is reversed (0 keeps the paper's sampler).
         seed: for the mixtures and the draws.
 
     Examples:
@@ -483,10 +493,13 @@ class GMMAdaptiveSampler(TensorDictModuleBase):
     """
 
     def __init__(self, bounds: torch.Tensor, *, num_clusters: int = 8, action_components: int = 3,
-                 pca_dim: int = 16, seed: int = 0):
+                 pca_dim: int = 16, reverse_share: float = 0.25, seed: int = 0):
         super().__init__()
+        if not 0.0 <= reverse_share <= 1.0:
+            raise ValueError(f"reverse_share must lie in [0, 1], got {reverse_share}")
         self.in_keys = []
-        self.out_keys = [keys.ACTION, keys.CLUSTER]
+        self.out_keys = [keys.ACTION, keys.CLUSTER, keys.SAMPLER_REVERSED]
+        self.reverse_share = float(reverse_share)
         self.register_buffer("bounds", torch.as_tensor(bounds, dtype=torch.float32))
         self.num_clusters, self.action_components, self.pca_dim = num_clusters, action_components, pca_dim
         K, C, D = num_clusters, action_components, NUM_STAGES * 8
@@ -553,8 +566,8 @@ class GMMAdaptiveSampler(TensorDictModuleBase):
         return int(self.active.sum())
 
     @torch.no_grad()
-    def sample(self, n: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """``n`` actions ``[n, 4, 8]`` and their clusters ``[n]``, the clusters taken in turn."""
+    def sample(self, n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``n`` actions ``[n, 4, 8]``, their clusters ``[n]`` (taken in turn) and which are reversed ``[n]``."""
         K = self.fitted_clusters
         if K == 0:
             raise RuntimeError("GMMAdaptiveSampler: call fit() on successful trajectories first")
@@ -568,28 +581,52 @@ class GMMAdaptiveSampler(TensorDictModuleBase):
         # closed on with one rotation (stages 0-2); the last stage keeps its own
         act[:, 2, :3] = act[:, 1, :3]
         act[:, :3, 3:7] = act[:, 1:2, 3:7]
+        reversed_ = torch.rand(n, generator=g) < self.reverse_share
+        if reversed_.any():
+            act[reversed_, 3, :3] = act[reversed_, 1, :3] + reverse_move(act[reversed_, 3, :3] - act[reversed_, 1, :3],
+                                                                         act[reversed_, 1, :3] - act[reversed_, 0, :3])
         lo, hi = self.bounds[0].cpu(), self.bounds[1].cpu()
         act[..., :3] = act[..., :3].clamp(lo, hi)
         q = act[..., 3:7]
         act[..., 3:7] = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-6)
         act[..., 7] = torch.tensor([OPEN, OPEN, CLOSED, CLOSED])
-        return act, clusters
+        return act, clusters, reversed_
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         shape = tensordict.batch_size
-        act, clusters = self.sample(int(torch.Size(shape).numel()))
+        act, clusters, reversed_ = self.sample(int(torch.Size(shape).numel()))
         device = tensordict.device or "cpu"
         tensordict.set(keys.ACTION, act.reshape(*shape, NUM_STAGES, 8).to(device))
         tensordict.set(keys.CLUSTER, clusters.reshape(shape).to(device))
+        tensordict.set(keys.SAMPLER_REVERSED, reversed_.reshape(shape).to(device))
         return tensordict
+
+
+def reverse_move(move: torch.Tensor, approach: torch.Tensor, *, along: float = 0.5) -> torch.Tensor:
+    """The opposite of a manipulation move ``[..., 3]`` made after approaching along ``approach`` ``[..., 3]``.
+
+    A move whose component along the approach is at least ``along`` of its length
+    (a pull or a push) has that component reflected and keeps the rest; any other
+    move is negated.
+
+    Examples:
+        >>> reverse_move(torch.tensor([-0.2, 0.05, 0.0]), torch.tensor([1.0, 0, 0])).tolist()
+        [0.20000000298023224, 0.05000000074505806, 0.0]
+        >>> reverse_move(torch.tensor([0.0, 0.1, 0.0]), torch.tensor([1.0, 0, 0])).tolist()
+        [-0.0, -0.10000000149011612, -0.0]
+    """
+    a = approach / approach.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+    along_a = (move * a).sum(-1, keepdim=True)
+    push_pull = along_a.abs() >= along * move.norm(dim=-1, keepdim=True)
+    return torch.where(push_pull, move - 2 * along_a * a, -move)
 
 
 class MixedSampler(TensorDictModuleBase):
     """Draw each sample from one of several samplers, with given probabilities (the loop's sampler mix).
 
     Writes the chosen sampler's ``action``, ``("sampler", "id")`` (an index into
-    :data:`actaim2.keys.SAMPLER_NAMES`) and ``cluster`` (-1 unless the GMM sampler
-    drew it). The mix is a buffer, so a collector's worker copies follow
+    :data:`actaim2.keys.SAMPLER_NAMES`), ``cluster`` (-1 unless the GMM sampler
+    drew it) and ``("sampler", "reversed")`` (False unless a GMM draw reversed its move). The mix is a buffer, so a collector's worker copies follow
     :meth:`set_mix` once it is shared (``share_memory()``).
 
     Args:
@@ -605,7 +642,7 @@ class MixedSampler(TensorDictModuleBase):
             raise ValueError(f"unknown sampler names {sorted(unknown)}; use {keys.SAMPLER_NAMES}")
         self.samplers = torch.nn.ModuleDict(samplers)
         self.in_keys = sorted({k for s in samplers.values() for k in s.in_keys}, key=str)
-        self.out_keys = [keys.ACTION, keys.SAMPLER_ID, keys.CLUSTER]
+        self.out_keys = [keys.ACTION, keys.SAMPLER_ID, keys.CLUSTER, keys.SAMPLER_REVERSED]
         keys.assert_no_validation_keys(self.in_keys, owner="MixedSampler")
         self.register_buffer("mix", torch.zeros(len(keys.SAMPLER_NAMES)))
         self.set_mix(mix or {name: 1.0 for name in samplers})
@@ -645,6 +682,7 @@ class MixedSampler(TensorDictModuleBase):
         choice = torch.multinomial(self.mix, n, replacement=True, generator=self.generator)
         act = torch.zeros(n, NUM_STAGES, 8)
         cluster = torch.full((n,), -1, dtype=torch.long)
+        reversed_ = torch.zeros(n, dtype=torch.bool)
         for name, sampler in self.samplers.items():
             sid = keys.SAMPLER_NAMES.index(name)
             sel = (choice == sid).nonzero().squeeze(-1)
@@ -652,10 +690,14 @@ class MixedSampler(TensorDictModuleBase):
                 continue
             sub = sampler(flat[sel].clone(False))
             act[sel] = sub.get(keys.ACTION).reshape(len(sel), NUM_STAGES, 8).cpu()
-            if keys.CLUSTER in sub.keys():
+            # only what this sampler writes: the input may carry the previous frame's labels
+            if keys.CLUSTER in sampler.out_keys:
                 cluster[sel] = sub.get(keys.CLUSTER).reshape(-1).cpu()
+            if keys.SAMPLER_REVERSED in sampler.out_keys:
+                reversed_[sel] = sub.get(keys.SAMPLER_REVERSED).reshape(-1).cpu()
         device = tensordict.device or "cpu"
         tensordict.set(keys.ACTION, act.reshape(*shape, NUM_STAGES, 8).to(device))
         tensordict.set(keys.SAMPLER_ID, choice.reshape(shape).to(device))
         tensordict.set(keys.CLUSTER, cluster.reshape(shape).to(device))
+        tensordict.set(keys.SAMPLER_REVERSED, reversed_.reshape(shape).to(device))
         return tensordict

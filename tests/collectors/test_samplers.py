@@ -139,6 +139,36 @@ def test_gmm_sampler_draws_equally_from_each_cluster_near_its_successes():
         GMMAdaptiveSampler(torch.zeros(2, 3))(TensorDict({}, [1]))
 
 
+def test_gmm_sampler_reverses_a_share_of_its_moves():
+    from actaim2.collectors import GMMAdaptiveSampler, reverse_move
+
+    g = torch.Generator().manual_seed(0)
+    q = torch.tensor([1.0, 0, 0, 0])
+    acts = []
+    for _ in range(20):  # pulls: approached along +x, then moved back by 0.2 m, 0.05 m sideways
+        p1 = torch.tensor([0.6, 0.0, 0.5]) + 0.005 * torch.randn(3, generator=g)
+        pos = torch.stack([p1 - torch.tensor([0.1, 0, 0]), p1, p1, p1 + torch.tensor([-0.2, 0.05, 0])])
+        acts.append(torch.cat([pos, q.expand(4, 4), torch.tensor([1.0, 1, 0, 0])[:, None]], -1))
+    emb = 0.01 * torch.randn(20, 2, 4, generator=g)
+    bounds = torch.tensor([[0.0, -1, 0], [1.5, 1, 1.5]])
+    for share, want in ((0.0, -0.2), (1.0, 0.2)):
+        s = GMMAdaptiveSampler(bounds, num_clusters=1, reverse_share=share, seed=0)
+        s.fit(emb, torch.stack(acts))
+        td = s(TensorDict({}, [32]))
+        a = td[keys.ACTION]
+        move = a[:, 3, :3] - a[:, 1, :3]
+        assert td[keys.SAMPLER_REVERSED].all() == (share == 1.0) and td[keys.SAMPLER_REVERSED].any() == (share == 1.0)
+        assert (move[:, 0] * want > 0).all() and (move[:, 0].median() - want).abs() < 0.03  # a push for a pull
+        assert (move[:, 1].median() - 0.05).abs() < 0.03  # the sideways part kept (a door's arc bends one way)
+    half = GMMAdaptiveSampler(bounds, num_clusters=1, reverse_share=0.5, seed=0)
+    half.fit(emb, torch.stack(acts))
+    assert 0.3 < float(half(TensorDict({}, [200]))[keys.SAMPLER_REVERSED].float().mean()) < 0.7
+    turn = reverse_move(torch.tensor([0.0, 0.1, 0.02]), torch.tensor([1.0, 0, -1]))
+    assert torch.allclose(turn, torch.tensor([0.0, -0.1, -0.02]))  # a turn across a top: negated
+    with pytest.raises(ValueError, match="reverse_share"):
+        GMMAdaptiveSampler(bounds, reverse_share=1.5)
+
+
 def test_handle_segments_pairs_a_knob_on_a_top_with_the_top():
     import numpy as np
 
@@ -199,6 +229,11 @@ def test_mixed_sampler_labels_each_draw_and_reseeds_per_worker():
     td = m(plane_cloud(batch=64))
     ids = td[keys.SAMPLER_ID]
     assert set(ids.unique().tolist()) == {0, 1} and (td[keys.CLUSTER] == -1).all()
+    stale = plane_cloud(batch=8)  # a collector hands back the previous frame, labels included
+    stale.set(keys.CLUSTER, torch.full((8,), 5))
+    stale.set(keys.SAMPLER_REVERSED, torch.ones(8, dtype=torch.bool))
+    td = m(stale)
+    assert (td[keys.CLUSTER] == -1).all() and not td[keys.SAMPLER_REVERSED].any()
     assert bool(KeyPoses.from_action(td[keys.ACTION]).validate(bounds=bounds).all())
     a = m(plane_cloud(batch=4))[keys.ACTION]
     m.reseed(1)
