@@ -9,6 +9,13 @@ distributed``), reported as ``speedup_distributed``. Throughput is
 measured after the first batch (start-up, shader warm-up and process spawning are reported apart).
 ``speedup = traj_per_s(2) / traj_per_s(1)``, both measured in this process' run.
 
+Both runs execute the same draws: the sampler is reseeded before each draw from the
+draw's index modulo ``trajectories / 2``, so one worker runs that cycle of key poses
+twice and each of two workers runs it once. (Draws from streams of their own would
+give each run other key poses, and an unreachable pose ends a trajectory early, so
+the content, not the workers, would move the ratio: by +-0.25 before this.) Every
+process, the main one included, reseeds its copy, so no worker draws its own stream.
+
     .venv/bin/python benchmarks/collect_workers.py --json --trajectories 16
 """
 
@@ -19,10 +26,27 @@ import functools
 import json
 import time
 
+from tensordict.nn import TensorDictModuleBase
+
+
+class Cycled(TensorDictModuleBase):
+    """``policy`` reseeded before each call from the call's index modulo ``period`` (one cycle of draws)."""
+
+    def __init__(self, policy, period: int, seed: int):
+        super().__init__()
+        self.inner, self.in_keys, self.out_keys = policy, list(policy.in_keys), list(policy.out_keys)
+        self.period, self.seed, self.calls = period, seed, 0
+
+    def forward(self, tensordict):
+        self.inner.reseed(self.seed * 100003 + self.calls % self.period)
+        self.calls += 1
+        return self.inner(tensordict)
+
 
 def _run(workers: int, n: int, args, backend: str = "multiprocess") -> dict:
     from torchrl.collectors import Collector, MultiSyncCollector
 
+    from actaim2 import keys
     from actaim2.collectors import use_file_system_sharing
     from actaim2.collectors.iterative import (
         CollectionConfig,
@@ -37,7 +61,8 @@ def _run(workers: int, n: int, args, backend: str = "multiprocess") -> dict:
     cfg = CollectionConfig(camera_size=args.size, num_cameras=args.cameras, num_points=args.points)
     env_fn = functools.partial(make_collection_env, args.object, camera_size=args.size, num_cameras=args.cameras,
                                num_points=args.points, render_threads=render_threads(workers))
-    policy = make_sampler(workspace_bounds_of(args.object, margin=0.05), cfg, seed=args.seed)
+    policy = Cycled(make_sampler(workspace_bounds_of(args.object, margin=0.05), cfg, seed=args.seed),
+                     period=n // 2, seed=args.seed)
     t0 = time.perf_counter()
     if workers == 1:
         col = Collector(env_fn(), policy, frames_per_batch=1, total_frames=-1)
@@ -49,16 +74,18 @@ def _run(workers: int, n: int, args, backend: str = "multiprocess") -> dict:
     it = iter(col)
     next(it)
     t1 = time.perf_counter()
-    got = 0
+    got, checksum = 0, 0.0
     while got < n:
-        got += next(it).numel()
+        batch = next(it)
+        got += batch.numel()
+        checksum += float(batch.get(keys.ACTION)[..., :3].double().sum())  # the multiset of draws, order aside
     t2 = time.perf_counter()
     if backend == "distributed":
         stop_distributed_collector(col)
     else:
         col.shutdown()
     return {"workers": workers, "backend": backend, "trajectories": got, "startup_s": round(t1 - t0, 2),
-            "traj_per_s": round(got / (t2 - t1), 4)}
+            "traj_per_s": round(got / (t2 - t1), 4), "draws_checksum": round(checksum, 4)}
 
 
 def main(argv=None) -> dict:
@@ -72,6 +99,8 @@ def main(argv=None) -> dict:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--distributed", action="store_true", help="also time 2 workers behind DistributedSyncCollector")
     args = p.parse_args(argv)
+    if args.trajectories < 2 or args.trajectories % 2:
+        p.error(f"--trajectories must be an even number >= 2 (one cycle of draws per worker), got {args.trajectories}")
 
     one = _run(1, args.trajectories, args)
     two = _run(2, args.trajectories, args)
@@ -79,7 +108,8 @@ def main(argv=None) -> dict:
 
     res = {"benchmark": "collect_workers", "object": args.object, "camera_size": args.size, "cameras": args.cameras,
            "cpu_count": os.cpu_count(), "one_worker": one, "two_workers": two,
-           "speedup": round(two["traj_per_s"] / one["traj_per_s"], 3), "goal_speedup": 1.7}
+           "speedup": round(two["traj_per_s"] / one["traj_per_s"], 3), "goal_speedup": 1.7,
+           "same_draws": abs(one["draws_checksum"] - two["draws_checksum"]) < 1e-3}
     if args.distributed:
         dist = _run(2, args.trajectories, args, backend="distributed")
         res.update(two_workers_distributed=dist, speedup_distributed=round(dist["traj_per_s"] / one["traj_per_s"], 3))

@@ -203,7 +203,7 @@ def handle_segments(points, *, plane_distance: float = 0.01, eps: float = 0.02, 
                     viewpoint=(0.0, 0.0, 0.6), top_depth: float = 0.04,
                     min_plane_extent: float = 0.08, off_centre: float = 0.25,
                     flat_patch: float = 0.015, face_cell: float = 0.02,
-                    min_face_fill: float = 0.4) -> list[HandleSegment]:
+                    min_face_fill: float = 0.4, seed: int | None = None) -> list[HandleSegment]:
     """Segments of a cloud that look like handles, knobs, levers or buttons, each with its supporting face.
 
     Up to ``max_planes`` planes are fitted with RANSAC and removed (a cabinet's
@@ -226,15 +226,20 @@ def handle_segments(points, *, plane_distance: float = 0.01, eps: float = 0.02, 
     face's width gets the face's far edge as its likely hinge
     (:class:`HandleSegment`).
 
+    ``seed`` seeds open3d's RANSAC (None leaves open3d's global stream as it is).
+
     Returns a list of :class:`HandleSegment`.
     """
     import open3d as o3d
+
+    if seed is not None:
+        o3d.utility.random.seed(int(seed))
 
     pts = np.asarray(points, dtype=np.float64)
     if len(pts) < 3 * min_points:
         return []
     view = np.asarray(viewpoint, dtype=np.float64)
-    rest = np.arange(len(pts))
+    rest = np.flatnonzero(np.isfinite(pts).all(1))  # indices into ``points``; non-finite points never join
     planes = []
     for _ in range(max_planes):
         if len(rest) < 3 * min_points:
@@ -274,7 +279,10 @@ def handle_segments(points, *, plane_distance: float = 0.01, eps: float = 0.02, 
         ext = np.sort(np.ptp(seg, axis=0))
         if ext[2] > max_extent:  # too big
             continue
-        sd = np.sqrt(np.maximum(np.linalg.eigvalsh(np.cov((seg - seg.mean(0)).T)), 0.0))  # ascending
+        try:
+            sd = np.sqrt(np.maximum(np.linalg.eigvalsh(np.cov((seg - seg.mean(0)).T)), 0.0))  # ascending
+        except np.linalg.LinAlgError:  # LAPACK gave up on this segment's spread: not a shape to grasp
+            continue
         if ext[0] < 0.003 or sd[0] < 0.001:
             continue  # a sliver of a surface, in any orientation
         if sd[1] > flat_patch and sd[0] < 0.35 * sd[1]:
@@ -365,7 +373,8 @@ class GraspHeuristicSampler(RandomSampler):
 
         pts = cloud[mask].double().cpu().numpy()
         cands = []
-        for idx, normal, hinge, lever in handle_segments(pts, viewpoint=self.viewpoint):
+        ransac_seed = int(torch.randint(0, 2**31 - 1, (1,), generator=self.generator))  # reproducible from our seed
+        for idx, normal, hinge, lever in handle_segments(pts, viewpoint=self.viewpoint, seed=ransac_seed):
             seg = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts[idx]))
             seg.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.02, max_nn=20))
             # approach into the face the segment stands on; faces turned to the robot first
@@ -480,6 +489,10 @@ class GMMAdaptiveSampler(TensorDictModuleBase):
         action_components: components of each cluster's action mixture (at most the cluster's size).
         pca_dim: embedding dimensions kept before clustering.
         reverse_share: share of draws whose move is reversed (0 keeps the paper's sampler).
+        std_floor: the least standard deviation of an action dimension (metres for
+            positions): a mixture fitted on a few successes is not narrower than this,
+            and a lone success is drawn with this spread. Grasps miss a 3 cm handle when
+            it is much over a few millimetres.
         seed: for the mixtures and the draws.
 
     Examples:
@@ -492,14 +505,14 @@ class GMMAdaptiveSampler(TensorDictModuleBase):
         [0, 1, 0, 1]
     """
 
-    def __init__(self, bounds: torch.Tensor, *, num_clusters: int = 8, action_components: int = 3,
-                 pca_dim: int = 16, reverse_share: float = 0.25, seed: int = 0):
+    def __init__(self, bounds: torch.Tensor, *, num_clusters: int = 8, action_components: int = 8,
+                 pca_dim: int = 16, reverse_share: float = 0.25, std_floor: float = 0.003, seed: int = 0):
         super().__init__()
         if not 0.0 <= reverse_share <= 1.0:
             raise ValueError(f"reverse_share must lie in [0, 1], got {reverse_share}")
         self.in_keys = []
         self.out_keys = [keys.ACTION, keys.CLUSTER, keys.SAMPLER_REVERSED]
-        self.reverse_share = float(reverse_share)
+        self.reverse_share, self.std_floor = float(reverse_share), float(std_floor)
         self.register_buffer("bounds", torch.as_tensor(bounds, dtype=torch.float32))
         self.num_clusters, self.action_components, self.pca_dim = num_clusters, action_components, pca_dim
         K, C, D = num_clusters, action_components, NUM_STAGES * 8
@@ -545,11 +558,12 @@ class GMMAdaptiveSampler(TensorDictModuleBase):
             remap[int(k)] = slot
             if len(Ak) == 1:  # a single success: a tight Gaussian around it
                 means[slot, 0] = torch.as_tensor(Ak[0], dtype=torch.float32)
-                stds[slot, 0] = 1e-2
+                stds[slot, 0] = self.std_floor
                 logw[slot, 0] = 0.0
             else:
                 comps = min(self.action_components, len(Ak))
-                g = GaussianMixture(comps, covariance_type="diag", random_state=self.seed, reg_covar=1e-4).fit(Ak)
+                g = GaussianMixture(comps, covariance_type="diag", random_state=self.seed,
+                                    reg_covar=self.std_floor**2).fit(Ak)
                 means[slot, :comps] = torch.as_tensor(g.means_, dtype=torch.float32)
                 stds[slot, :comps] = torch.as_tensor(np.sqrt(g.covariances_), dtype=torch.float32)
                 logw[slot, :comps] = torch.as_tensor(np.log(g.weights_), dtype=torch.float32)

@@ -46,7 +46,10 @@ class FusedPointCloud(Transform):
         bounds: ``[2, 3]`` workspace box (world, metres), or None.
         voxel_size: voxel edge in metres (default 5 mm), or None.
         keep_segmentation_ids: crop to these ids (needs a ``segmentation`` key).
-        seed: seed of the sampling generator (reproducible clouds).
+        seed: seed of the point sampling, restarted at every call, so the same
+            observation always gives the same cloud (a resumed collection, or two
+            collector workers, see what one process saw); None samples from torch's
+            global stream.
         in_keys: rgb, depth, intrinsics, cam2world (and segmentation when cropping).
         out_keys: points, colours, mask.
 
@@ -76,14 +79,11 @@ class FusedPointCloud(Transform):
         self.voxel_size = voxel_size
         self.keep_segmentation_ids = None if keep_segmentation_ids is None else list(keep_segmentation_ids)
         self.seed = seed
-        self._generator = None
 
     def _gen(self, device) -> torch.Generator | None:
         if self.seed is None:
             return None
-        if self._generator is None or self._generator.device != torch.device(device):
-            self._generator = torch.Generator(device=device).manual_seed(self.seed)
-        return self._generator
+        return torch.Generator(device=device).manual_seed(self.seed)
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         _require(next_tensordict, self.in_keys, type(self).__name__)

@@ -82,6 +82,12 @@ def test_handle_segments_and_antipodal_grasps_find_the_bar():
     segment, normal, _, _ = found[0]
     assert normal[0] < -0.999  # the wall's normal, turned towards the robot (at the origin)
     assert (segment >= 3000).mean() > 0.95  # the bar, not the wall
+    holed = pts.copy()
+    holed[::97] = np.nan  # points lost to a bad depth value: ignored, and the indices still name `points`
+    seg2 = handle_segments(holed, seed=0)[0].indices
+    assert np.isfinite(holed[seg2]).all() and (seg2 >= 3000).mean() > 0.95
+    assert [s.indices.tolist() for s in handle_segments(pts, seed=3)] == [s.indices.tolist()
+                                                                         for s in handle_segments(pts, seed=3)]
     bar = pts[segment]
     radial = bar - np.array([0.66, 0.0, 0.6])
     radial[:, 1] = 0
