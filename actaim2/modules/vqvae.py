@@ -1,7 +1,11 @@
 """A VQ-VAE mode selector: the paper's comparison for the conditional GMVAE.
 
 The encoder maps (z, O) to a latent, which snaps to the nearest of K codebook
-vectors (straight-through gradients); the decoder maps (code, O) back to z.
+vectors (straight-through gradients); the decoder maps (code, O) back to z. The
+model works on standardised embeddings (``embedding_mean`` and
+``embedding_scale``, set from the training data): raw task embeddings vary by
+about 0.02 a dimension against the observation features' 1, and on that scale
+the encoder saw the observation alone and put every sample on one code.
 A cluster is a codebook entry: :meth:`VQVAEModeSelector.generate` decodes
 code k with the observation. It has the :class:`~actaim2.modules.mode_selector.ModeSelector`'s
 interface (``generate``, ``generate_all``, ``assign``), so a policy takes either.
@@ -41,7 +45,7 @@ class VQVAEModeSelector(nn.Module):
 
     Keys: reads ``obs_features`` ``[B, V, D_o]`` and ``task_embedding`` ``[B, V, D_e]``;
     writes ``generated_embedding`` (the reconstruction), ``cluster`` (the code used)
-    and ``("mode_selector", "z_e" | "z_q")``.
+    and ``("mode_selector", "z_e" | "z_q" | "standardised_reconstruction")``.
 
     Examples:
         >>> m = VQVAEModeSelector(VQVAEConfig(num_views=2, obs_dim=8, embedding_dim=8, hidden=32))
@@ -54,18 +58,31 @@ class VQVAEModeSelector(nn.Module):
         super().__init__()
         self.config = c = config or VQVAEConfig()
         self.in_keys = [keys.OBS_FEATURES, keys.TASK_EMBEDDING]
-        self.out_keys = [keys.GENERATED_EMBEDDING, keys.CLUSTER, (MS, "z_e"), (MS, "z_q")]
+        self.out_keys = [keys.GENERATED_EMBEDDING, keys.CLUSTER, (MS, "z_e"), (MS, "z_q"),
+                         (MS, "standardised_reconstruction")]
         obs, emb = c.num_views * c.obs_dim, c.num_views * c.embedding_dim
         self.obs_proj = nn.Sequential(nn.LayerNorm(obs), nn.Linear(obs, c.hidden))
         self.encoder = ResidualMLP(emb + c.hidden, c.code_dim, hidden=c.hidden)
         self.codebook = nn.Embedding(c.num_clusters, c.code_dim)
         nn.init.normal_(self.codebook.weight, std=1.0)
         self.decoder = ResidualMLP(c.code_dim + c.hidden, emb, hidden=c.hidden)
+        self.register_buffer("embedding_mean", torch.zeros(c.num_views, c.embedding_dim))
+        self.register_buffer("embedding_scale", torch.ones(()))
+
+    @torch.no_grad()
+    def set_embedding_statistics(self, embeddings: torch.Tensor) -> None:
+        """Standardise with the training embeddings ``[N, V, D_e]``: their mean, and their std over dimensions."""
+        self.embedding_mean.copy_(embeddings.mean(0))
+        self.embedding_scale.copy_(embeddings.std(0).mean().clamp_min(1e-8))
+
+    def standardise(self, embedding: torch.Tensor) -> torch.Tensor:
+        return (embedding - self.embedding_mean) / self.embedding_scale
 
     def _obs(self, obs_features: torch.Tensor) -> torch.Tensor:
         return self.obs_proj(obs_features.flatten(1))
 
     def _decode(self, code: torch.Tensor, o: torch.Tensor) -> torch.Tensor:
+        """A standardised embedding ``[B, V, D_e]``."""
         c = self.config
         return self.decoder(torch.cat([code, o], -1)).reshape(-1, c.num_views, c.embedding_dim)
 
@@ -74,11 +91,13 @@ class VQVAEModeSelector(nn.Module):
         if missing:
             raise KeyError(f"VQVAEModeSelector needs {missing}")
         o = self._obs(tensordict.get(keys.OBS_FEATURES))
-        z_e = self.encoder(torch.cat([tensordict.get(keys.TASK_EMBEDDING).flatten(1), o], -1))
+        z_e = self.encoder(torch.cat([self.standardise(tensordict.get(keys.TASK_EMBEDDING)).flatten(1), o], -1))
         idx = torch.cdist(z_e, self.codebook.weight).argmin(-1)
         z_q = self.codebook(idx)
         z_st = z_e + (z_q - z_e).detach()  # straight-through
-        tensordict.set(keys.GENERATED_EMBEDDING, self._decode(z_st, o))
+        rec = self._decode(z_st, o)
+        tensordict.set(keys.GENERATED_EMBEDDING, self.embedding_mean + self.embedding_scale * rec)
+        tensordict.set((MS, "standardised_reconstruction"), rec)
         tensordict.set(keys.CLUSTER, idx)
         tensordict.set((MS, "z_e"), z_e)
         tensordict.set((MS, "z_q"), z_q)
@@ -95,7 +114,7 @@ class VQVAEModeSelector(nn.Module):
         code = self.codebook(cluster)
         if sample:
             code = code + noise * torch.randn_like(code) * self.codebook.weight.std()
-        return self._decode(code, self._obs(obs_features))
+        return self.embedding_mean + self.embedding_scale * self._decode(code, self._obs(obs_features))
 
     def generate_all(self, obs_features: torch.Tensor, *, sample: bool = True) -> torch.Tensor:
         B, K = obs_features.shape[0], self.config.num_clusters
@@ -105,7 +124,8 @@ class VQVAEModeSelector(nn.Module):
 
 
 class VQVAELoss(nn.Module):
-    """``loss_reconstruction`` (MSE), ``loss_codebook`` and ``loss_commitment`` (van den Oord et al.)."""
+    """``loss_reconstruction`` (MSE on standardised embeddings), ``loss_codebook`` and ``loss_commitment``
+    (van den Oord et al.)."""
 
     def __init__(self, model: VQVAEModeSelector):
         super().__init__()
@@ -114,7 +134,8 @@ class VQVAELoss(nn.Module):
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         out = self.model(tensordict.select(*self.model.in_keys).clone(False))
         z_e, z_q = out.get((MS, "z_e")), out.get((MS, "z_q"))
-        rec = (out.get(keys.GENERATED_EMBEDDING) - tensordict.get(keys.TASK_EMBEDDING)).pow(2).mean()
+        target = self.model.standardise(tensordict.get(keys.TASK_EMBEDDING))
+        rec = (out.get((MS, "standardised_reconstruction")) - target).pow(2).mean()
         return TensorDict({"loss_reconstruction": rec, "loss_codebook": (z_q - z_e.detach()).pow(2).mean(),
                            "loss_commitment": self.model.config.commitment * (z_e - z_q.detach()).pow(2).mean()}, [])
 
@@ -138,6 +159,7 @@ def train_vqvae_mode_selector(data: TensorDictBase, *, config: VQVAEConfig | Non
     config = config or VQVAEConfig(num_views=V, obs_dim=Do, embedding_dim=De)
     torch.manual_seed(train.seed)  # the codebook's initialisation decides much: make it reproducible
     model = VQVAEModeSelector(config)
+    model.set_embedding_statistics(data.get(keys.TASK_EMBEDDING))
     loss = VQVAELoss(model)
     subset = data.select(keys.OBS_FEATURES, keys.TASK_EMBEDDING)
     logger = make_logger(log_dir, "vqvae")
@@ -158,5 +180,8 @@ def train_vqvae_mode_selector(data: TensorDictBase, *, config: VQVAEConfig | Non
 def load_vqvae_mode_selector(checkpoint: str | os.PathLike, map_location="cpu") -> VQVAEModeSelector:
     state = torch.load(checkpoint, map_location=map_location, weights_only=False)
     model = VQVAEModeSelector(VQVAEConfig(**state["config"]))
+    if "embedding_mean" not in state["model"]:
+        raise ValueError(f"{checkpoint}: a VQ-VAE checkpoint from before embedding standardisation "
+                         "(no embedding_mean); delete it and train again")
     model.load_state_dict(state["model"])
     return model.eval()

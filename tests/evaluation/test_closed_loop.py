@@ -28,7 +28,9 @@ def test_mode_metrics():
     assert "| actaim2 | 0.800 | 4.00 | 4.00 | 1.000 |" in markdown_tables(res)
 
 
-def test_vqvae_mode_selector_separates_synthetic_modes():
+@pytest.mark.parametrize("scale", [1.0, 0.02])
+def test_vqvae_mode_selector_separates_synthetic_modes(scale):
+    """Also at the scale of real task embeddings (a std of 0.02 a dimension, features of 1)."""
     from sklearn.metrics import normalized_mutual_info_score
 
     from actaim2.modules.mode_selector import synthetic_modes
@@ -36,6 +38,7 @@ def test_vqvae_mode_selector_separates_synthetic_modes():
     from actaim2.training import TrainConfig
 
     data = synthetic_modes(600, num_modes=3, num_views=2, seed=0)
+    data["task_embedding"] = data["task_embedding"] * scale
     V, Do = data["obs_features"].shape[-2:]
     cfg = VQVAEConfig(num_views=V, obs_dim=Do, embedding_dim=data["task_embedding"].shape[-1], num_clusters=3,
                       hidden=64)
@@ -46,6 +49,8 @@ def test_vqvae_mode_selector_separates_synthetic_modes():
     assert hist[-1]["loss_reconstruction"] < hist[0]["loss_reconstruction"]
     gen = model.generate_all(data["obs_features"][:4], sample=False)
     assert gen.shape == (4, 3, V, cfg.embedding_dim) and torch.isfinite(gen).all()
+    spread = gen.std(1).mean() / data["task_embedding"].std(0).mean()
+    assert 0.3 < spread < 3  # the codes decode to distinct embeddings on the data's own scale
 
 
 def _obs(B=2, V=3, S=16):
