@@ -16,7 +16,11 @@ give each run other key poses, and an unreachable pose ends a trajectory early, 
 the content, not the workers, would move the ratio: by +-0.25 before this.) Every
 process, the main one included, reseeds its copy, so no worker draws its own stream.
 
-    .venv/bin/python benchmarks/collect_workers.py --json --trajectories 16
+    .venv/bin/python benchmarks/collect_workers.py --json --trajectories 32 --repeats 3
+
+This machine is a VM whose hypervisor lends its cores to others at times; each run
+reports the share of CPU time taken that way while it was timed (``cpu_steal``), and
+``--repeats`` gives the median speed-up of several pairs of runs.
 """
 
 from __future__ import annotations
@@ -27,6 +31,16 @@ import json
 import time
 
 from tensordict.nn import TensorDictModuleBase
+
+
+def _cpu_times() -> tuple[int, int]:
+    """(all, steal) jiffies of the machine from ``/proc/stat`` ((0, 0) where there is none)."""
+    try:
+        with open("/proc/stat") as f:
+            v = [int(x) for x in f.readline().split()[1:]]
+    except (OSError, ValueError):
+        return 0, 0
+    return sum(v), (v[7] if len(v) > 7 else 0)
 
 
 class Cycled(TensorDictModuleBase):
@@ -74,18 +88,22 @@ def _run(workers: int, n: int, args, backend: str = "multiprocess") -> dict:
     it = iter(col)
     next(it)
     t1 = time.perf_counter()
+    cpu0 = _cpu_times()
     got, checksum = 0, 0.0
     while got < n:
         batch = next(it)
         got += batch.numel()
         checksum += float(batch.get(keys.ACTION)[..., :3].double().sum())  # the multiset of draws, order aside
     t2 = time.perf_counter()
+    cpu1 = _cpu_times()
     if backend == "distributed":
         stop_distributed_collector(col)
     else:
         col.shutdown()
     return {"workers": workers, "backend": backend, "trajectories": got, "startup_s": round(t1 - t0, 2),
-            "traj_per_s": round(got / (t2 - t1), 4), "draws_checksum": round(checksum, 4)}
+            "traj_per_s": round(got / (t2 - t1), 4), "draws_checksum": round(checksum, 4),
+            # the share of this machine's CPU time its hypervisor gave to others while timing
+            "cpu_steal": round((cpu1[1] - cpu0[1]) / max(cpu1[0] - cpu0[0], 1), 4)}
 
 
 def main(argv=None) -> dict:
@@ -98,18 +116,26 @@ def main(argv=None) -> dict:
     p.add_argument("--points", type=int, default=16384)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--distributed", action="store_true", help="also time 2 workers behind DistributedSyncCollector")
+    p.add_argument("--repeats", type=int, default=1,
+                   help="pairs of runs (1 worker, then 2); the reported speed-up is the median of the pairs'")
     args = p.parse_args(argv)
     if args.trajectories < 2 or args.trajectories % 2:
         p.error(f"--trajectories must be an even number >= 2 (one cycle of draws per worker), got {args.trajectories}")
 
-    one = _run(1, args.trajectories, args)
-    two = _run(2, args.trajectories, args)
+    if args.repeats < 1:
+        p.error(f"--repeats must be at least 1, got {args.repeats}")
     import os
+    import statistics
 
+    pairs = [(_run(1, args.trajectories, args), _run(2, args.trajectories, args)) for _ in range(args.repeats)]
+    speedups = [round(two["traj_per_s"] / one["traj_per_s"], 3) for one, two in pairs]
+    one, two = pairs[-1]
     res = {"benchmark": "collect_workers", "object": args.object, "camera_size": args.size, "cameras": args.cameras,
            "cpu_count": os.cpu_count(), "one_worker": one, "two_workers": two,
-           "speedup": round(two["traj_per_s"] / one["traj_per_s"], 3), "goal_speedup": 1.7,
-           "same_draws": abs(one["draws_checksum"] - two["draws_checksum"]) < 1e-3}
+           "speedup": round(statistics.median(speedups), 3), "speedups": speedups, "goal_speedup": 1.7,
+           "same_draws": all(abs(a["draws_checksum"] - b["draws_checksum"]) < 1e-3 for a, b in pairs)}
+    if args.repeats > 1:
+        res["runs"] = [{"one_worker": a, "two_workers": b} for a, b in pairs]
     if args.distributed:
         dist = _run(2, args.trajectories, args, backend="distributed")
         res.update(two_workers_distributed=dist, speedup_distributed=round(dist["traj_per_s"] / one["traj_per_s"], 3))
