@@ -491,8 +491,8 @@ class GMMAdaptiveSampler(TensorDictModuleBase):
         reverse_share: share of draws whose move is reversed (0 keeps the paper's sampler).
         std_floor: the least standard deviation of an action dimension (metres for
             positions): a mixture fitted on a few successes is not narrower than this,
-            and a lone success is drawn with this spread. Grasps miss a 3 cm handle when
-            it is much over a few millimetres.
+            and a lone success is drawn with this spread. A spread much over a few
+            millimetres misses a 3 cm handle.
         seed: for the mixtures and the draws.
 
     Examples:
@@ -640,7 +640,8 @@ class MixedSampler(TensorDictModuleBase):
 
     Writes the chosen sampler's ``action``, ``("sampler", "id")`` (an index into
     :data:`actaim2.keys.SAMPLER_NAMES`), ``cluster`` (-1 unless the GMM sampler
-    drew it) and ``("sampler", "reversed")`` (False unless a GMM draw reversed its move). The mix is a buffer, so a collector's worker copies follow
+    drew it) and ``("sampler", "reversed")`` (False unless a GMM draw reversed its
+    move). The mix is a buffer, so a collector's worker copies follow
     :meth:`set_mix` once it is shared (``share_memory()``).
 
     Args:

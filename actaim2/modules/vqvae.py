@@ -73,7 +73,8 @@ class VQVAEModeSelector(nn.Module):
     def set_embedding_statistics(self, embeddings: torch.Tensor) -> None:
         """Standardise with the training embeddings ``[N, V, D_e]``: their mean, and their std over dimensions."""
         self.embedding_mean.copy_(embeddings.mean(0))
-        self.embedding_scale.copy_(embeddings.std(0).mean().clamp_min(1e-8))
+        spread = embeddings.std(0).mean() if embeddings.shape[0] > 1 else torch.ones(())  # one sample: no spread
+        self.embedding_scale.copy_(spread.clamp_min(1e-8))
 
     def standardise(self, embedding: torch.Tensor) -> torch.Tensor:
         return (embedding - self.embedding_mean) / self.embedding_scale
