@@ -13,8 +13,9 @@ Both runs execute the same draws: the sampler is reseeded before each draw from 
 draw's index modulo ``trajectories / 2``, so one worker runs that cycle of key poses
 twice and each of two workers runs it once. (Draws from streams of their own would
 give each run other key poses, and an unreachable pose ends a trajectory early, so
-the content, not the workers, would move the ratio: by +-0.25 before this.) Every
-process, the main one included, reseeds its copy, so no worker draws its own stream.
+the content would move the ratio as well as the workers.) Every process, the main
+one included, reseeds its copy, so no worker draws its own stream; ``draws_checksum``
+(the sum of the timed draws' positions) lets one check that the runs drew alike.
 
     .venv/bin/python benchmarks/collect_workers.py --json --trajectories 32 --repeats 3
 
