@@ -29,6 +29,8 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import os
+import statistics
 import time
 
 from tensordict.nn import TensorDictModuleBase
@@ -125,8 +127,6 @@ def main(argv=None) -> dict:
 
     if args.repeats < 1:
         p.error(f"--repeats must be at least 1, got {args.repeats}")
-    import os
-    import statistics
 
     pairs = [(_run(1, args.trajectories, args), _run(2, args.trajectories, args)) for _ in range(args.repeats)]
     speedups = [round(two["traj_per_s"] / one["traj_per_s"], 3) for one, two in pairs]

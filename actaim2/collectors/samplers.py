@@ -597,8 +597,8 @@ class GMMAdaptiveSampler(TensorDictModuleBase):
         act[:, :3, 3:7] = act[:, 1:2, 3:7]
         reversed_ = torch.rand(n, generator=g) < self.reverse_share
         if reversed_.any():
-            act[reversed_, 3, :3] = act[reversed_, 1, :3] + reverse_move(act[reversed_, 3, :3] - act[reversed_, 1, :3],
-                                                                         act[reversed_, 1, :3] - act[reversed_, 0, :3])
+            p0, p1, p3 = act[reversed_, 0, :3], act[reversed_, 1, :3], act[reversed_, 3, :3]
+            act[reversed_, 3, :3] = p1 + reverse_move(p3 - p1, p1 - p0)
         lo, hi = self.bounds[0].cpu(), self.bounds[1].cpu()
         act[..., :3] = act[..., :3].clamp(lo, hi)
         q = act[..., 3:7]

@@ -79,6 +79,9 @@ class VQVAEModeSelector(nn.Module):
     def standardise(self, embedding: torch.Tensor) -> torch.Tensor:
         return (embedding - self.embedding_mean) / self.embedding_scale
 
+    def unstandardise(self, standardised: torch.Tensor) -> torch.Tensor:
+        return self.embedding_mean + self.embedding_scale * standardised
+
     def _obs(self, obs_features: torch.Tensor) -> torch.Tensor:
         return self.obs_proj(obs_features.flatten(1))
 
@@ -97,7 +100,7 @@ class VQVAEModeSelector(nn.Module):
         z_q = self.codebook(idx)
         z_st = z_e + (z_q - z_e).detach()  # straight-through
         rec = self._decode(z_st, o)
-        tensordict.set(keys.GENERATED_EMBEDDING, self.embedding_mean + self.embedding_scale * rec)
+        tensordict.set(keys.GENERATED_EMBEDDING, self.unstandardise(rec))
         tensordict.set((MS, "standardised_reconstruction"), rec)
         tensordict.set(keys.CLUSTER, idx)
         tensordict.set((MS, "z_e"), z_e)
@@ -115,7 +118,7 @@ class VQVAEModeSelector(nn.Module):
         code = self.codebook(cluster)
         if sample:
             code = code + noise * torch.randn_like(code) * self.codebook.weight.std()
-        return self.embedding_mean + self.embedding_scale * self._decode(code, self._obs(obs_features))
+        return self.unstandardise(self._decode(code, self._obs(obs_features)))
 
     def generate_all(self, obs_features: torch.Tensor, *, sample: bool = True) -> torch.Tensor:
         B, K = obs_features.shape[0], self.config.num_clusters
