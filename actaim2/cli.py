@@ -237,6 +237,7 @@ def cmd_collect(args) -> int:
                            gmm_reverse_share=args.gmm_reverse_share,
                            workers=args.workers, backend=args.backend, num_envs=args.num_envs,
                            camera_size=args.camera_size, num_cameras=args.cameras, num_points=args.points,
+                           success_rule=args.success_rule, part_ratio=args.part_ratio,
                            threshold=args.threshold, seed=args.seed)
     embedder = TaskEmbedder(MultiViewEncoder(make_image_encoder(args.encoder)))
     summary = IterativeCollector(args.objects, args.out, cfg, embedder=embedder, progress=not args.no_progress).run()
@@ -255,8 +256,13 @@ def cmd_dataset_stats(args) -> int:
     if args.json:
         print(json.dumps(st))
         return 0
-    own = ", ".join(f"{o} {t:.4g}" for o, t in st["thresholds"].items())
-    print(f"{st['n']} trajectories, success threshold {st['threshold']}" + (f" (per object: {own})" if own else ""))
+    if st["success_rule"] == "part":
+        print(f"{st['n']} trajectories, success rule: per moving part")
+    else:
+        own = ", ".join(f"{o} {t:.4g}" for o, t in st["thresholds"].items())
+        print(f"{st['n']} trajectories, success threshold {st['threshold']}" + (f" (per object: {own})" if own else ""))
+    if st["n"]:
+        print(f"filter verdict = ground truth on {st['filter']['filter_gt_agreement']:.3f} of them (validation)")
     print(f"{'sampler':8s} {'attempts':>8s} {'filter pass':>11s} {'gt success':>10s} {'gt modes':>8s}")
     for s, v in st["by_sampler"].items():
         print(f"{s:8s} {v['attempts']:8d} {v['filter_pass_rate']:11.3f} {v['gt_success_rate']:10.3f} "
@@ -453,7 +459,12 @@ def build_parser() -> argparse.ArgumentParser:
     co.add_argument("--camera-size", type=int, default=128)
     co.add_argument("--cameras", type=int, default=5)
     co.add_argument("--points", type=int, default=16384)
-    co.add_argument("--threshold", type=float, default=None, help="fixed success threshold (default: calibrated)")
+    co.add_argument("--success-rule", choices=["part", "threshold"], default="part",
+                    help="the filter, calibrated without labels: per moving part (default) or one threshold per object")
+    co.add_argument("--part-ratio", type=float, default=0.6,
+                    help="the part rule's share of a part's largest change that passes")
+    co.add_argument("--threshold", type=float, default=None,
+                    help="fixed success threshold (default: calibrated; overrides --success-rule)")
     co.add_argument("--encoder", default="pixels", choices=["pixels", "vgg19", "vgg19-random"])
     co.add_argument("--seed", type=int, default=0)
     co.add_argument("--no-progress", action="store_true")

@@ -85,6 +85,7 @@ TERMINATED = "terminated"
 TRUNCATED = "truncated"
 SUCCESS = "success"              # [B] bool, the visual success filter's verdict
 SUCCESS_SCORE = "success_score"  # [B] float, size of the task embedding
+CHANGE_MASK = "change_mask"      # [B, V, g, g] bool, where O_init and O_final differ (see ChangeMask)
 
 # --- validation only: ground truth that no policy, sampler or filter may read --------------
 VALIDATION = "validation"

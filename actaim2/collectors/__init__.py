@@ -14,7 +14,7 @@ from .samplers import (
     handle_segments,
     reverse_move,
 )
-from .success import SuccessFilter, TaskEmbedder
+from .success import ChangeMask, SuccessFilter, TaskEmbedder, partwise_success
 
 __all__ = [
     "CollectionConfig",
@@ -23,6 +23,7 @@ __all__ = [
     "TrajectoryDataset",
     "dataset_stats",
     "AntipodalGraspProposer",
+    "ChangeMask",
     "GMMAdaptiveSampler",
     "GraspHeuristicSampler",
     "HandleSegment",
@@ -33,6 +34,7 @@ __all__ = [
     "UniformKeyPosePolicy",
     "clearance",
     "handle_segments",
+    "partwise_success",
     "random_unit_quaternions",
     "reverse_move",
     "use_file_system_sharing",

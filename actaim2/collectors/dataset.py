@@ -141,10 +141,15 @@ class TrajectoryDataset:
     def success_test(self):
         """``passed(info) -> bool``: whether a record passed the visual success filter.
 
-        Each object's own calibrated threshold applies, else the dataset's; with no
-        threshold yet nothing passes. The state is read once, when this is called.
+        A dataset collected with the part rule (``success_rule: "part"`` in its state)
+        stores the ids that passed; otherwise each object's own calibrated threshold
+        applies, else the dataset's. With no calibration yet nothing passes. The
+        state is read once, when this is called.
         """
         st = self.state
+        if st.get("success_rule") == "part" and "passed" in st:
+            ids = set(st["passed"])
+            return lambda info: info["id"] in ids
         per_object, default = st.get("thresholds", {}), st.get("threshold")
 
         def passed(info: dict) -> bool:

@@ -4,10 +4,12 @@ For each object, rounds of ``round_size`` trajectories are collected:
 
 1. the first round draws from the exploration samplers (random and heuristic
    grasp sampling, ``explore_mix``);
-2. after each round the success threshold is (re)calibrated without labels on
-   every score so far (unless one is given), the task embeddings of the
-   object's successes are clustered by a GMM and a GMM over each cluster's
-   actions drives ``gmm_share`` of the next round (the rest keeps exploring);
+2. after each round the visual success filter is (re)calibrated without labels
+   on every trajectory so far (unless a threshold is given): by default per moving
+   part (:func:`~actaim2.collectors.success.partwise_success`), else one threshold
+   per object. The task embeddings of the object's successes are clustered by a
+   GMM and a GMM over each cluster's actions drives ``gmm_share`` of the next
+   round (the rest keeps exploring);
 3. this repeats until the object has ``per_object`` successes (by the visual
    filter) or ``max_rounds`` rounds were run.
 
@@ -33,6 +35,7 @@ from collections import Counter, defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import torch
 from tensordict import TensorDict
 from tqdm import tqdm
@@ -40,7 +43,7 @@ from tqdm import tqdm
 from .. import keys
 from .dataset import TrajectoryDataset
 from .samplers import GMMAdaptiveSampler, GraspHeuristicSampler, MixedSampler, RandomSampler
-from .success import TaskEmbedder, unsupervised_threshold
+from .success import ChangeMask, TaskEmbedder, partwise_success, unsupervised_threshold
 
 
 @dataclass
@@ -69,6 +72,14 @@ class CollectionConfig:
             about two pixels per camera and the grasp heuristic rarely finds it; 128 px
             costs no more time on the CPU (a capture's cost is per camera) but 4x the disk.
         num_points: points of the fused cloud the samplers see.
+        success_rule: how the filter decides, without labels:
+            ``"part"`` (default) groups an object's trajectories by where they changed
+            the scene and passes those whose score reaches ``part_ratio`` of their
+            group's largest (:func:`~actaim2.collectors.success.partwise_success`);
+            ``"threshold"`` compares every score with a calibrated threshold (see
+            ``threshold_scope``). A given ``threshold`` overrides both.
+        part_ratio: the ``"part"`` rule's share of a group's largest score (0.6: 30 % of
+            a range, when the largest is a move to a limit from the middle).
         threshold: a fixed success threshold; None calibrates one without labels.
         threshold_scope: ``"object"`` calibrates each object on its own scores once it has
             ``min_calibration`` of them (the scores' scale follows the moving part's size:
@@ -93,6 +104,8 @@ class CollectionConfig:
     camera_size: int = 128
     num_cameras: int = 5
     num_points: int = 16384
+    success_rule: str = "part"
+    part_ratio: float = 0.6
     threshold: float | None = None
     threshold_scope: str = "object"
     min_calibration: int = 16
@@ -133,6 +146,19 @@ def make_collection_env(obj: str, *, camera_size: int = 128, num_cameras: int = 
 
 
 BACKENDS = ("multiprocess", "distributed")
+SUCCESS_RULES = ("part", "threshold")
+
+
+def pack_mask(mask: torch.Tensor) -> str:
+    """A boolean mask as ``"<cells>:<hex>"`` (its bits, packed), for a record's info.json."""
+    flat = mask.reshape(-1).cpu().numpy().astype(bool)
+    return f"{flat.size}:{np.packbits(flat).tobytes().hex()}"
+
+
+def unpack_mask(text: str) -> np.ndarray:
+    """The flat boolean mask of :func:`pack_mask`'s string."""
+    cells, bits = text.split(":")
+    return np.unpackbits(np.frombuffer(bytes.fromhex(bits), dtype=np.uint8), count=int(cells)).astype(bool)
 
 
 def distributed_collector(env_fn, policy, *, workers: int, total_frames: int):
@@ -256,12 +282,25 @@ class IterativeCollector:
         self.thresholds: dict[str, float] = {} if self.config.threshold is not None else dict(st.get("thresholds", {}))
         if self.config.threshold_scope not in ("object", "global"):
             raise ValueError(f"threshold_scope must be 'object' or 'global', not {self.config.threshold_scope!r}")
+        if self.config.success_rule not in SUCCESS_RULES:
+            raise ValueError(f"success_rule must be one of {SUCCESS_RULES}, not {self.config.success_rule!r}")
+        self.change = ChangeMask()
+        self._masks: dict[str, np.ndarray] = {}  # record id -> flat change mask, for the part rule
+        # the part rule's verdicts, record ids that passed (state.json keeps them; a new record waits for a calibration)
+        self.passed: set[str] = set(st.get("passed", [])) if self._part_rule else set()
 
     # --- progress, derived from the records -------------------------------------------
+    @property
+    def _part_rule(self) -> bool:
+        return self.config.threshold is None and self.config.success_rule == "part"
+
     def threshold_for(self, obj: str) -> float | None:
         return self.thresholds.get(obj, self.threshold)
 
     def successes(self, obj: str) -> list[dict]:
+        """Infos of ``obj``'s trajectories that the visual filter passed at its last calibration."""
+        if self._part_rule:
+            return [r for r in self.dataset.infos(object=obj) if r["id"] in self.passed]
         t = self.threshold_for(obj)
         if t is None:
             return []
@@ -275,23 +314,58 @@ class IterativeCollector:
         r = max(x["round"] for x in recs)
         return r, sum(1 for x in recs if x["round"] == r)
 
-    def _calibrate(self, *, final: bool = False) -> None:
-        """Recalibrate the threshold(s) without labels on every score so far (state.json keeps them)."""
+    def calibrate(self, *, final: bool = False) -> None:
+        """Recalibrate the visual filter without labels on every trajectory so far (state.json keeps it).
+
+        The loop calls it after each round. Objects with fewer than ``min_calibration``
+        trajectories wait (``final``: the end of a collection, when any will do).
+        Under the part rule, a verdict can change as an object's trajectories
+        accumulate: a part's first full move may show that its earlier moves were partial.
+        """
         if self.config.threshold is not None:
             return
         infos = self.dataset.infos()
         scores = [r["score"] for r in infos]
+        state = {k: v for k, v in self.dataset.state.items() if k != "threshold_source"}
+        state["success_rule"] = self.config.success_rule
         need = 4 if final and self.threshold is None else self.config.min_calibration
-        if len(scores) < need:
-            return
-        self.threshold = unsupervised_threshold(scores, seed=self.config.seed)
-        if self.config.threshold_scope == "object":
-            for obj in {r["object"] for r in infos}:
-                own = [r["score"] for r in infos if r["object"] == obj]
-                if len(own) >= self.config.min_calibration:
-                    self.thresholds[obj] = unsupervised_threshold(own, seed=self.config.seed)
-        self.dataset.save_state({**self.dataset.state, "threshold": self.threshold, "thresholds": self.thresholds,
-                                 "threshold_calibrated_on": len(scores), "threshold_scope": self.config.threshold_scope})
+        calibrated = False
+        if len(scores) >= max(need, 4):  # (the part rule keeps the thresholds too, for comparison)
+            self.threshold = unsupervised_threshold(scores, seed=self.config.seed)
+            if self.config.threshold_scope == "object":
+                for obj in {r["object"] for r in infos}:
+                    own = [r["score"] for r in infos if r["object"] == obj]
+                    if len(own) >= self.config.min_calibration:
+                        self.thresholds[obj] = unsupervised_threshold(own, seed=self.config.seed)
+            state.update({"threshold": self.threshold, "thresholds": self.thresholds,
+                          "threshold_calibrated_on": len(scores), "threshold_scope": self.config.threshold_scope})
+            calibrated = True
+        if self._part_rule:
+            parts = dict(state.get("parts", {}))
+            for obj in sorted({r["object"] for r in infos}):
+                own = [r for r in infos if r["object"] == obj]
+                if len(own) < (1 if final else self.config.min_calibration):
+                    continue
+                ok, part = partwise_success([r["score"] for r in own], np.stack([self._change_mask(r) for r in own]),
+                                            ratio=self.config.part_ratio)
+                for r, p, g in zip(own, ok, part, strict=True):
+                    (self.passed.add if p else self.passed.discard)(r["id"])
+                    parts[r["id"]] = int(g)
+                calibrated = True
+            state.update({"passed": sorted(self.passed), "parts": parts, "part_ratio": self.config.part_ratio})
+        if calibrated:
+            self.dataset.save_state(state)
+
+    def _change_mask(self, info: dict) -> np.ndarray:
+        """A record's flat change mask: from its info, else (a dataset older than the part rule) from its images."""
+        rid = info["id"]
+        if rid not in self._masks:
+            if "change" in info:
+                self._masks[rid] = unpack_mask(info["change"])
+            else:
+                td = self.dataset.load(rid)
+                self._masks[rid] = self.change.change(*(td.get(k) for k in self.change.in_keys)).numpy().ravel()
+        return self._masks[rid]
 
     def _configure_round(self, policy: MixedSampler, obj: str, rnd: int) -> dict:
         """Fit the GMM sampler on the object's successes and set the round's mix; returns the mix."""
@@ -356,7 +430,8 @@ class IterativeCollector:
         """Collect until every object is done; returns a summary (also stored in ``state.json``)."""
         cfg = self.config
         if cfg.threshold is not None:  # readers of the dataset (training sets, stats) use the threshold in force
-            self.dataset.save_state({**self.dataset.state, "threshold": cfg.threshold, "threshold_source": "given"})
+            self.dataset.save_state({**self.dataset.state, "threshold": cfg.threshold, "thresholds": {},
+                                     "threshold_source": "given", "success_rule": "threshold"})
         target = len(self.objects) * cfg.per_object
         bar = tqdm(total=target, desc="collect (successes)", disable=not self.progress, unit="traj")
         bar.update(min(target, sum(min(len(self.successes(o)), cfg.per_object) for o in self.objects)))
@@ -385,15 +460,15 @@ class IterativeCollector:
             try:
                 for batch in collector:
                     frames = batch.reshape(-1)
-                    scored = self.embedder(TensorDict({keys.OBS_INIT: frames.get(keys.OBS_INIT),
-                                                       keys.OBS_FINAL: frames.get(("next", keys.OBS_FINAL))},
-                                                      frames.batch_size))
+                    scored = self.change(self.embedder(TensorDict({
+                        keys.OBS_INIT: frames.get(keys.OBS_INIT), keys.OBS_FINAL: frames.get(("next", keys.OBS_FINAL))},
+                        frames.batch_size)))
                     before = len(self.successes(obj))
                     crossed = False  # a record of this batch opened a new round
                     for i in range(frames.shape[0]):
                         f = frames[i]
                         rec = _record(f)
-                        for k in (keys.TASK_EMBEDDING, keys.OBS_FEATURES, keys.SUCCESS_SCORE):
+                        for k in (keys.TASK_EMBEDDING, keys.OBS_FEATURES, keys.SUCCESS_SCORE, keys.CHANGE_MASK):
                             rec.set(k, scored.get(k)[i])
                         rnd, n = self._round_position(obj)
                         if n >= cfg.round_size and rnd + 1 < cfg.max_rounds:  # (the last round keeps a batch's overflow)
@@ -402,7 +477,7 @@ class IterativeCollector:
                         new += 1
                     rnd, n = self._round_position(obj)
                     if n >= cfg.round_size or crossed:  # a round is complete: calibrate, refit, next mix
-                        self._calibrate()
+                        self.calibrate()
                         if self._done(obj):
                             break
                         mix = self._configure_round(policy, obj, rnd + 1 if n >= cfg.round_size else rnd)
@@ -415,7 +490,7 @@ class IterativeCollector:
                 if probe is not None and not probe.is_closed:
                     probe.close()
         bar.close()
-        self._calibrate(final=True)
+        self.calibrate(final=True)
         summary = self.summary()
         summary["new_trajectories"] = new
         summary["seconds"] = round(time.perf_counter() - t0, 2)
@@ -432,11 +507,13 @@ class IterativeCollector:
             "mix": {k: round(float(v), 4) for k, v in mix.items()},
             "score": float(rec.get(keys.SUCCESS_SCORE)), "valid": bool(rec.get((keys.PRIMITIVE, "valid"))),
             "grasped": bool(rec.get((keys.PRIMITIVE, "grasped"))),
+            "change": pack_mask(rec.get(keys.CHANGE_MASK)),
             "validation": {"delta": [round(float(d), 5) for d in delta]},
         }
 
     def summary(self) -> dict:
-        out = {"threshold": self.threshold, "thresholds": dict(self.thresholds), "config": dataclasses.asdict(self.config), "objects": {}}
+        out = {"success_rule": "threshold" if self.config.threshold is not None else self.config.success_rule,
+               "threshold": self.threshold, "thresholds": dict(self.thresholds), "config": dataclasses.asdict(self.config), "objects": {}}
         for obj in self.objects:
             recs = self.dataset.infos(object=obj)
             out["objects"][obj] = {"attempts": len(recs), "successes": len(self.successes(obj)),
@@ -456,15 +533,18 @@ def gt_mode(delta, threshold: float = 0.3) -> str:
 
 def _group_stats(recs: list[dict], passed_fn, gt_threshold: float) -> dict:
     n = len(recs)
-    passed = sum(1 for r in recs if passed_fn(r))
+    verdicts = [passed_fn(r) for r in recs]
+    passed = sum(verdicts)
     modes = [gt_mode(r["validation"]["delta"], gt_threshold) for r in recs]
     gt = sum(1 for m in modes if m)
+    agree = sum(1 for v, m in zip(verdicts, modes, strict=True) if v == bool(m))
     found = sorted({a for m in modes if m for a in m.split(",")})  # each (joint, direction) reached
     return {"attempts": n, "filter_passed": passed, "filter_pass_rate": round(passed / n, 4) if n else None,
             "gt_successes": gt, "gt_success_rate": round(gt / n, 4) if n else None,
             "attempts_per_gt_success": round(n / gt, 3) if gt else None,
             "attempts_per_filter_success": round(n / passed, 3) if passed else None,
-            "gt_modes": found, "gt_modes_found": len(found)}
+            "gt_modes": found, "gt_modes_found": len(found),
+            "filter_gt_agreement": round(agree / n, 4) if n else None}
 
 
 def dataset_stats(dataset: TrajectoryDataset | str | Path, *, gt_threshold: float = 0.3) -> dict:
@@ -477,7 +557,9 @@ def dataset_stats(dataset: TrajectoryDataset | str | Path, *, gt_threshold: floa
 
     Per object it also compares the first round (exploration only) with the
     GMM-sampled trajectories of the later rounds (``gmm_reversed``: those of them
-    that reversed a found move).
+    that reversed a found move). ``filter_gt_agreement`` is the share of
+    trajectories on which the visual filter's verdict matches ground truth (the
+    filter's accuracy; ``filter`` holds it over the whole dataset).
     """
     ds = dataset if isinstance(dataset, TrajectoryDataset) else TrajectoryDataset(dataset, create=False)
     thr = ds.success_test()
@@ -504,7 +586,9 @@ def dataset_stats(dataset: TrajectoryDataset | str | Path, *, gt_threshold: floa
     categories = defaultdict(dict)
     for (cat, s), rs in sorted(by_cat_sampler.items()):
         categories[cat][s] = _group_stats(rs, thr, gt_threshold)
-    return {"n": len(recs), "threshold": st.get("threshold"), "thresholds": st.get("thresholds", {}),
+    return {"n": len(recs), "success_rule": st.get("success_rule", "threshold"),
+            "filter": _group_stats(recs, thr, gt_threshold),
+            "threshold": st.get("threshold"), "thresholds": st.get("thresholds", {}),
             "gt_threshold": gt_threshold,
             "by_sampler": {s: _group_stats(rs, thr, gt_threshold) for s, rs in sorted(by_sampler.items())},
             "by_category_sampler": dict(categories), "objects": objects,

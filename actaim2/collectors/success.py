@@ -3,9 +3,18 @@
 Success is decided from vision alone. :class:`TaskEmbedder` encodes the
 robot-hidden observations before and after a trajectory with a frozen
 multi-view encoder; the task embedding is their difference and the success
-score its size. :class:`SuccessFilter` thresholds the score. The threshold is
-calibrated without ground truth (a two-component mixture on the log scores);
-a ground-truth calibration exists for validation only.
+score its size. Two rules turn scores into verdicts, neither with labels:
+
+- :class:`SuccessFilter`: one threshold, calibrated by a two-component mixture on
+  the log scores (:func:`unsupervised_threshold`);
+- :func:`partwise_success`: per moving part. :class:`ChangeMask` says where each
+  trajectory changed the scene; the trajectories of one object are grouped by
+  where they changed, and each is judged against the largest change of its group.
+  This is what the collection loop uses (``success_rule="part"``): a single
+  threshold cannot serve a cabinet whose small drawers move a few pixels and whose
+  door sweeps half the image.
+
+A ground-truth calibration exists for validation only.
 """
 
 from __future__ import annotations
@@ -16,6 +25,7 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
+from torch.nn import functional as F
 
 from .. import keys
 from ..modules.encoders import MultiViewEncoder, make_image_encoder
@@ -52,6 +62,126 @@ class TaskEmbedder(TensorDictModuleBase):
         tensordict.set(keys.TASK_EMBEDDING, z)
         tensordict.set(keys.SUCCESS_SCORE, z.pow(2).mean((-1, -2)).sqrt())
         return tensordict
+
+
+class ChangeMask(TensorDictModuleBase):
+    """``obs_init`` / ``obs_final`` camera images -> ``change_mask`` ``[B, V, grid, grid]`` bool: where the scene changed.
+
+    A pixel changed when its depth moved by more than ``depth_tol`` metres (where
+    both images have depth) or a colour channel by more than ``colour_tol`` (of
+    255). Rendering is deterministic, so an untouched scene gives an empty mask.
+    Each view is pooled to ``grid x grid`` cells; a cell changed when any of its
+    pixels did. The mask locates a change, it does not measure it: it is what
+    :func:`partwise_success` groups trajectories by.
+
+    Args:
+        grid: cells per side of each view's mask.
+        depth_tol: metres of depth change that count (above the depth buffer's noise).
+        colour_tol: colour change that counts, in 0-255 units.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> rgb = torch.zeros(1, 2, 32, 32, 3, dtype=torch.uint8)
+        >>> depth = torch.ones(1, 2, 32, 32, 1)
+        >>> moved = depth.clone(); moved[0, 1, :8, :8] = 0.9  # a part 10 cm closer, top-left of view 1
+        >>> td = TensorDict({"obs_init": {"rgb": rgb, "depth": depth}, "obs_final": {"rgb": rgb, "depth": moved}}, [1])
+        >>> m = ChangeMask(grid=4)(td)["change_mask"]
+        >>> m.shape, int(m[0, 0].sum()), int(m[0, 1].sum()), bool(m[0, 1, 0, 0])
+        (torch.Size([1, 2, 4, 4]), 0, 1, True)
+    """
+
+    def __init__(self, grid: int = 16, *, depth_tol: float = 0.004, colour_tol: float = 20.0):
+        super().__init__()
+        self.grid, self.depth_tol, self.colour_tol = int(grid), float(depth_tol), float(colour_tol)
+        self.in_keys = [(keys.OBS_INIT, keys.RGB), (keys.OBS_INIT, keys.DEPTH),
+                        (keys.OBS_FINAL, keys.RGB), (keys.OBS_FINAL, keys.DEPTH)]
+        self.out_keys = [keys.CHANGE_MASK]
+
+    @torch.no_grad()
+    def change(self, rgb0: torch.Tensor, depth0: torch.Tensor, rgb1: torch.Tensor, depth1: torch.Tensor) -> torch.Tensor:
+        """The mask from tensors: rgb ``[..., H, W, 3]`` (0-255), depth ``[..., H, W, 1]`` -> ``[..., grid, grid]``."""
+        if rgb0.shape != rgb1.shape or depth0.shape != depth1.shape:
+            raise ValueError(f"O_init and O_final differ in shape: {tuple(rgb0.shape)} / {tuple(rgb1.shape)}")
+        d0, d1 = depth0[..., 0].float(), depth1[..., 0].float()
+        moved = ((d0 - d1).abs() > self.depth_tol) & (d0 > 0) & (d1 > 0)
+        recoloured = (rgb0.float() - rgb1.float()).abs().amax(-1) > self.colour_tol
+        pix = (moved | recoloured).float()
+        lead, hw = pix.shape[:-2], pix.shape[-2:]
+        cells = F.adaptive_max_pool2d(pix.reshape(-1, 1, *hw), self.grid)
+        return cells.reshape(*lead, self.grid, self.grid).bool()
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        missing = [k for k in self.in_keys if tensordict.get(k, None) is None]
+        if missing:
+            raise KeyError(f"ChangeMask needs {missing} (robot-hidden O_init and O_final)")
+        tensordict.set(keys.CHANGE_MASK, self.change(*(tensordict.get(k) for k in self.in_keys)))
+        return tensordict
+
+
+def change_groups(masks, *, overlap: float = 0.5) -> np.ndarray:
+    """Group change masks by the part that moved: ``[N, ...]`` bool -> ``[N]`` group labels from 0.
+
+    Two changes are alike when their overlap coefficient, ``|A & B| / min(|A|, |B|)``,
+    is high: a small move of a part changes a subset of what a full move of it
+    changes. Groups are cut from a complete-linkage tree at ``1 - overlap``, so
+    every pair in a group overlaps by at least ``overlap``. Empty masks overlap nothing.
+    """
+    from scipy.cluster.hierarchy import fcluster, linkage
+    from scipy.spatial.distance import squareform
+
+    m = np.asarray(masks, dtype=bool).reshape(len(masks), -1).astype(np.float32)
+    if len(m) <= 1:
+        return np.zeros(len(m), dtype=np.int64)
+    size = m.sum(1)
+    sim = (m @ m.T) / np.maximum(np.minimum(size[:, None], size[None, :]), 1.0)
+    dist = 1.0 - np.clip(sim, 0.0, 1.0)
+    np.fill_diagonal(dist, 0.0)
+    tree = linkage(squareform((dist + dist.T) / 2, checks=False), "complete")
+    return fcluster(tree, 1.0 - overlap, "distance").astype(np.int64) - 1
+
+
+def partwise_success(scores, masks, *, ratio: float = 0.6, overlap: float = 0.5,
+                     floor: float = 1e-5) -> tuple[np.ndarray, np.ndarray]:
+    """Success per moving part, without labels: ``(passed [N] bool, part [N] int)`` for one object's trajectories.
+
+    Every object starts half-open, each joint at the middle of its range, so a
+    part can move half its range either way, and across many trajectories the
+    largest change a part shows is close to a move to one of its limits. The
+    trajectories whose score is above the noise ``floor`` are grouped by where
+    they changed the scene (:func:`change_groups`), and one passes when its score
+    reaches ``ratio`` times the largest score of its group. ``ratio = 0.6`` asks
+    for 60 % of a move to the limit, i.e. 30 % of the range. ``part`` is the
+    group (-1: nothing changed).
+
+    The rule needs an object's trajectories together, and it trusts that each
+    group's largest change is a real move: a part that was only ever nudged has
+    its largest nudge pass. The collection loop applies it per object once an
+    object has ``min_calibration`` trajectories.
+
+    Examples:
+        >>> import numpy as np
+        >>> drawer, door = np.zeros((2, 16), bool), np.zeros((2, 16), bool)
+        >>> drawer[:, :2], door[:, 8:] = True, True
+        >>> masks = np.concatenate([drawer, door, np.zeros((1, 16), bool)])
+        >>> scores = [0.02, 0.005, 0.3, 0.1, 0.0]  # a full and a slight move of each part; a miss
+        >>> passed, part = partwise_success(scores, masks)
+        >>> passed.tolist(), part.tolist()
+        ([True, False, True, False, False], [0, 0, 1, 1, -1])
+    """
+    s = np.asarray(scores, dtype=np.float64).reshape(-1)
+    m = np.asarray(masks, dtype=bool).reshape(len(s), -1)
+    passed, part = np.zeros(len(s), dtype=bool), np.full(len(s), -1, dtype=np.int64)
+    idx = np.flatnonzero((s > floor) & m.any(1))
+    if len(idx):
+        raw = change_groups(m[idx], overlap=overlap)
+        first = {lab: k for k, lab in enumerate(dict.fromkeys(raw.tolist()))}  # number groups as they first appear
+        labels = np.array([first[lab] for lab in raw.tolist()], dtype=np.int64)
+        for g in range(labels.max() + 1):
+            members = idx[labels == g]
+            passed[members] = s[members] >= ratio * s[members].max()
+        part[idx] = labels
+    return passed, part
 
 
 def unsupervised_threshold(scores, *, seed: int = 0, floor: float = 0.01) -> float:
@@ -93,14 +223,18 @@ def supervised_threshold(scores, labels) -> float:
 
 def classification_report(scores, labels, threshold: float) -> dict:
     """accuracy, balanced accuracy, precision, recall of ``scores >= threshold`` against labels."""
-    s, y = np.asarray(scores), np.asarray(labels, dtype=bool)
-    pred = s >= threshold
+    s = np.asarray(scores)
+    return {**prediction_report(s >= threshold, labels), "threshold": float(threshold)}
+
+
+def prediction_report(predicted, labels) -> dict:
+    """accuracy, balanced accuracy, precision, recall, n, positives of boolean verdicts against labels."""
+    pred, y = np.asarray(predicted, dtype=bool), np.asarray(labels, dtype=bool)
     tp, tn = int((pred & y).sum()), int((~pred & ~y).sum())
     fp, fn = int((pred & ~y).sum()), int((~pred & y).sum())
     recall = tp / max(tp + fn, 1)
-    return {"accuracy": (tp + tn) / max(len(s), 1), "balanced_accuracy": (recall + tn / max(tn + fp, 1)) / 2,
-            "precision": tp / max(tp + fp, 1), "recall": recall, "threshold": float(threshold), "n": int(len(s)),
-            "positives": int(y.sum())}
+    return {"accuracy": (tp + tn) / max(len(pred), 1), "balanced_accuracy": (recall + tn / max(tn + fp, 1)) / 2,
+            "precision": tp / max(tp + fp, 1), "recall": recall, "n": int(len(pred)), "positives": int(y.sum())}
 
 
 class SuccessFilter(TensorDictModuleBase):

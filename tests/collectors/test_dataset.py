@@ -145,3 +145,58 @@ def test_collection_over_torchrl_distributed_collector(tmp_path):
         assert [r["sampler"] for r in infos[-2:]] == ["gmm", "gmm"]
     actions = torch.stack([ds.load(i)[keys.ACTION] for i in ds.ids()])
     assert len({tuple(a.flatten().tolist()) for a in actions}) == len(ds)  # each worker draws its own key poses
+
+
+def test_part_rule_judges_each_moving_part_against_its_own_largest_change(tmp_path):
+    from actaim2.collectors.iterative import CollectionConfig, IterativeCollector, pack_mask
+
+    drawer, door = torch.zeros(2, 4, 4, dtype=torch.bool), torch.zeros(2, 4, 4, dtype=torch.bool)
+    drawer[0, 0, :2] = True  # a small drawer: two cells of view 0
+    door[1] = True  # a door: all of view 1
+    # (mask, score, ground-truth delta): the drawer's moves score a tenth of the door's
+    rows = [(drawer, 0.02, (0.45, 0.0)), (drawer, 0.019, (-0.4, 0.0)), (drawer, 0.004, (0.1, 0.0)),
+            (door, 0.3, (0.0, 0.5)), (door, 0.25, (0.0, -0.42)), (door, 0.05, (0.0, 0.08)),
+            (torch.zeros(2, 4, 4, dtype=torch.bool), 0.0, (0.0, 0.0))]
+    cfg = CollectionConfig(min_calibration=4)
+    col = IterativeCollector(["cabinet:0"], tmp_path / "d", cfg, progress=False)
+    for i, (mask, score, delta) in enumerate(rows):
+        col.dataset.append(_rec(i), {**_info(i, obj="cabinet:0", score=score, delta=delta), "change": pack_mask(mask)})
+    col.calibrate()
+    expected = ["0000000", "0000001", "0000003", "0000004"]
+    assert [r["id"] for r in col.successes("cabinet:0")] == expected
+    # readers of the dataset and a resumed collector see the same verdicts
+    ds = TrajectoryDataset(tmp_path / "d", create=False)
+    passed = ds.success_test()
+    assert [r["id"] for r in ds.infos() if passed(r)] == expected
+    assert [r["id"] for r in IterativeCollector(["cabinet:0"], tmp_path / "d", cfg, progress=False)
+            .successes("cabinet:0")] == expected
+    st = dataset_stats(ds)
+    assert st["success_rule"] == "part" and st["filter"]["filter_gt_agreement"] == 1.0
+    assert ds.state["parts"]["0000000"] == ds.state["parts"]["0000002"] != ds.state["parts"]["0000003"]
+    assert ds.state["parts"]["0000006"] == -1  # nothing changed
+    # the threshold rule on the same data, for comparison
+    thr = IterativeCollector(["cabinet:0"], tmp_path / "d", CollectionConfig(min_calibration=4, success_rule="threshold"),
+                             progress=False)
+    thr.calibrate()
+    assert TrajectoryDataset(tmp_path / "d", create=False).state["success_rule"] == "threshold"
+    assert [r["id"] for r in thr.successes("cabinet:0")] != expected
+    with pytest.raises(ValueError, match="success_rule"):
+        IterativeCollector(["cabinet:0"], tmp_path / "d", CollectionConfig(success_rule="vibes"), progress=False)
+
+
+def test_part_rule_computes_change_masks_of_records_that_lack_them(tmp_path):
+    """A dataset collected before the part rule: the masks come from each record's O_init / O_final."""
+    from actaim2.collectors.iterative import CollectionConfig, IterativeCollector, unpack_mask
+
+    col = IterativeCollector(["door:0"], tmp_path / "d", CollectionConfig(min_calibration=2), progress=False)
+    rgb = torch.zeros(2, 16, 16, 3, dtype=torch.uint8)
+    depth = torch.ones(2, 16, 16, 1)
+    for i, (rows, score) in enumerate([(8, 0.2), (2, 0.01)]):
+        moved = depth.clone()
+        moved[0, :rows] = 0.8
+        rec = TensorDict({keys.OBS_INIT: {keys.RGB: rgb, keys.DEPTH: depth},
+                          keys.OBS_FINAL: {keys.RGB: rgb, keys.DEPTH: moved}}, [])
+        col.dataset.append(rec, _info(i, score=score, delta=(0.5 if i == 0 else 0.05,)))
+    col.calibrate()
+    assert [r["id"] for r in col.successes("door:0")] == ["0000000"]
+    assert unpack_mask("10:ffc0").tolist() == [True] * 10
