@@ -211,7 +211,8 @@ def cmd_success_filter_evaluate(args) -> int:
     calib = args.calibration_objects or [f"{c}:{i}" for c in CATEGORY_NAMES for i in (4, 5)]
     rep = evaluate_success_filter(args.objects, calib, trajectories=args.trajectories,
                                   calib_trajectories=args.calibration_trajectories, embedder=embedder,
-                                  camera_size=args.camera_size, seed=args.seed, gt_threshold=args.gt_threshold)
+                                  camera_size=args.camera_size, seed=args.seed, gt_threshold=args.gt_threshold,
+                                  part_ratio=args.part_ratio)
     scores = rep.pop("_scores")
     if args.scores_out:
         Path(args.scores_out).write_text(json.dumps(scores))
@@ -436,6 +437,7 @@ def build_parser() -> argparse.ArgumentParser:
     se.add_argument("--camera-size", type=int, default=64)
     se.add_argument("--gt-threshold", type=float, default=0.3, help="|dq| / range that counts as success")
     se.add_argument("--seed", type=int, default=0)
+    se.add_argument("--part-ratio", type=float, default=0.6, help="the part rule's share of a part's largest change")
     se.add_argument("--scores-out", default=None, help="write every trajectory's score and label as JSON")
     se.add_argument("--json", action="store_true")
     se.set_defaults(func=cmd_success_filter_evaluate)

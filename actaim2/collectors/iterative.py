@@ -86,7 +86,9 @@ class CollectionConfig:
             a switch's flip scores a hundredth of a door's swing), ``"global"`` one
             threshold on every score.
         min_calibration: scores needed before the first calibration (at the end of a
-            collection, 4 are enough when there is no threshold yet).
+            collection, 4 are enough when there is no threshold yet). The part rule judges
+            an object once it has ``min(min_calibration, round_size)`` trajectories, so
+            always after its first round.
         seed: base seed of the samplers (each worker and object derives its own).
         gt_threshold: |Δq| / range of a ground-truth success (validation statistics only).
     """
@@ -318,7 +320,8 @@ class IterativeCollector:
         """Recalibrate the visual filter without labels on every trajectory so far (state.json keeps it).
 
         The loop calls it after each round. Objects with fewer than ``min_calibration``
-        trajectories wait (``final``: the end of a collection, when any will do).
+        trajectories wait (under the part rule, until their first round is complete;
+        ``final``: the end of a collection, when any will do).
         Under the part rule, a verdict can change as an object's trajectories
         accumulate: a part's first full move may show that its earlier moves were partial.
         """
@@ -344,7 +347,7 @@ class IterativeCollector:
             parts = dict(state.get("parts", {}))
             for obj in sorted({r["object"] for r in infos}):
                 own = [r for r in infos if r["object"] == obj]
-                if len(own) < (1 if final else self.config.min_calibration):
+                if len(own) < (1 if final else min(self.config.min_calibration, self.config.round_size)):
                     continue
                 ok, part = partwise_success([r["score"] for r in own], np.stack([self._change_mask(r) for r in own]),
                                             ratio=self.config.part_ratio)

@@ -6,6 +6,13 @@ part by a random fraction of its range), so that both outcomes are well
 represented. This is evaluation data only: nothing is tuned on it. Ground
 truth labels a trajectory a success when some joint moved by at least
 ``threshold`` of its range.
+
+Both of the filter's rules are scored on the same trajectories: one threshold,
+calibrated without labels on other objects than those scored, and the part rule
+(:func:`~actaim2.collectors.success.partwise_success`), which judges each scored
+object's trajectories against one another, with no labels and no calibration
+objects. The part rule needs enough trajectories per object for each part's
+largest change to be a move to a limit: ask for more ``trajectories`` to give it them.
 """
 
 from __future__ import annotations
@@ -18,8 +25,11 @@ from ..envs.keypose_env import KeyPoseEnv
 from ..envs.scripted import interaction_catalog, scripted_keyposes
 from .policies import UniformKeyPosePolicy
 from .success import (
+    ChangeMask,
     TaskEmbedder,
     classification_report,
+    partwise_success,
+    prediction_report,
     supervised_threshold,
     unsupervised_threshold,
 )
@@ -29,11 +39,13 @@ def collect_scored(objects, per_object: int, *, embedder: TaskEmbedder, scripted
                    camera_size: int = 64, seed: int = 0, gt_threshold: float = 0.3, progress: bool = True) -> dict:
     """Run ``per_object`` trajectories on each object; return per-trajectory scores and labels.
 
-    Returns ``{"object", "kind", "score", "label", "change"}`` lists (``change`` is the
-    largest ``|Δq| / range``, validation only).
+    Returns ``{"object", "kind", "score", "mask", "label", "change"}`` lists (``mask``: the
+    flat :class:`~actaim2.collectors.success.ChangeMask`; ``change`` is the largest
+    ``|Δq| / range``, validation only).
     """
     rng = np.random.default_rng(seed)
-    out = {"object": [], "kind": [], "score": [], "label": [], "change": []}
+    masker = ChangeMask()
+    out = {"object": [], "kind": [], "score": [], "mask": [], "label": [], "change": []}
     bar = tqdm(total=len(objects) * per_object, desc="success-filter trajectories", disable=not progress)
     for obj in objects:
         env = KeyPoseEnv(obj, camera_width=camera_size, camera_height=camera_size)
@@ -53,11 +65,12 @@ def collect_scored(objects, per_object: int, *, embedder: TaskEmbedder, scripted
                     policy(td)
                     kind = "random"
                 nxt = env.step(td)["next"]
-                scored = embedder(nxt.select((keys.OBS_INIT,), (keys.OBS_FINAL,)).clone(False))
+                scored = masker(embedder(nxt.select((keys.OBS_INIT,), (keys.OBS_FINAL,)).clone(False)))
                 change = float(nxt.get(keys.GT_DELTA).abs().max())
                 out["object"].append(obj)
                 out["kind"].append(kind)
                 out["score"].append(float(scored.get(keys.SUCCESS_SCORE)[0]))
+                out["mask"].append(scored.get(keys.CHANGE_MASK)[0].reshape(-1).tolist())
                 out["change"].append(change)
                 out["label"].append(change >= gt_threshold)
                 bar.update(1)
@@ -69,8 +82,12 @@ def collect_scored(objects, per_object: int, *, embedder: TaskEmbedder, scripted
 
 def evaluate_success_filter(eval_objects, calib_objects, *, trajectories: int, calib_trajectories: int,
                             embedder: TaskEmbedder | None = None, camera_size: int = 64, seed: int = 0,
-                            gt_threshold: float = 0.3, progress: bool = True) -> dict:
-    """Calibrate the threshold without labels on ``calib_objects``, score it on ``eval_objects``."""
+                            gt_threshold: float = 0.3, part_ratio: float = 0.6, progress: bool = True) -> dict:
+    """Calibrate the threshold without labels on ``calib_objects``, score it on ``eval_objects``.
+
+    The top-level figures are the threshold's; ``part_rule`` holds the part rule's
+    on the same ``eval_objects`` trajectories (overall, per object and per kind).
+    """
     embedder = embedder or TaskEmbedder()
     per_eval = max(1, -(-trajectories // len(eval_objects)))
     per_calib = max(1, -(-calib_trajectories // len(calib_objects)))
@@ -91,7 +108,21 @@ def evaluate_success_filter(eval_objects, calib_objects, *, trajectories: int, c
                                              [y for y, kk in zip(ev["label"], ev["kind"], strict=True) if kk == k], t)
                     for k in sorted(set(ev["kind"]))},
     })
+    rep["part_rule"] = part_rule_report(ev, ratio=part_ratio)
     rep["_scores"] = {"eval": ev, "calibration": calib}
     return rep
+
+
+def part_rule_report(scored: dict, *, ratio: float = 0.6) -> dict:
+    """The part rule's verdicts on :func:`collect_scored`'s trajectories, object by object, against their labels."""
+    obj = np.asarray(scored["object"])
+    score, label, kind = np.asarray(scored["score"]), np.asarray(scored["label"], dtype=bool), np.asarray(scored["kind"])
+    passed = np.zeros(len(score), dtype=bool)
+    for o in dict.fromkeys(scored["object"]):
+        m = obj == o
+        passed[m] = partwise_success(score[m], np.asarray(scored["mask"])[m], ratio=ratio)[0]
+    return {**prediction_report(passed, label), "ratio": ratio,
+            "by_object": {o: prediction_report(passed[obj == o], label[obj == o]) for o in dict.fromkeys(scored["object"])},
+            "by_kind": {k: prediction_report(passed[kind == k], label[kind == k]) for k in sorted(set(scored["kind"]))}}
 
 

@@ -27,9 +27,9 @@ from .iterative import gt_mode
 
 
 def successful_records(ds: TrajectoryDataset, threshold: float | None = None) -> list[dict]:
-    """Infos of the trajectories the visual filter kept (each object's calibrated threshold by default)."""
-    if threshold is None and ds.state.get("threshold") is None:
-        raise ValueError(f"{ds.root} has no success threshold yet (collect a round first, or pass threshold=)")
+    """Infos of the trajectories the visual filter kept (its calibrated verdicts by default, else ``score >= threshold``)."""
+    if threshold is None and ds.state.get("threshold") is None and "passed" not in ds.state:
+        raise ValueError(f"{ds.root} has no calibrated success filter yet (collect a round first, or pass threshold=)")
     if threshold is not None:
         return [r for r in ds.infos() if r["score"] >= threshold]
     passed = ds.success_test()

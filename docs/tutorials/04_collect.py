@@ -5,7 +5,10 @@ Collecting data: samplers, the visual success filter and ActAIM2's iterative loo
 Three samplers propose key-pose trajectories from the observed point cloud: uniform random,
 a grasp heuristic (planes, DBSCAN segments, antipodal grasps) and, once some trajectories
 succeeded, a GMM over the actions of each cluster of task embeddings. The visual success
-filter keeps a trajectory when its task embedding z = E(O_init) - E(O_final) is large.
+filter keeps a trajectory when its task embedding z = E(O_init) - E(O_final) is large for the
+part that moved: trajectories are grouped by where they changed the scene
+(:class:`~actaim2.collectors.ChangeMask`), and each is judged against its group's largest change
+(:func:`~actaim2.collectors.partwise_success`).
 :class:`~actaim2.collectors.IterativeCollector` alternates them round by round and writes every
 trajectory atomically to a resumable dataset folder.
 """
@@ -57,6 +60,8 @@ print({k: v for k, v in summary.items() if k != "config"})
 # Statistics per sampler: attempts, the filter's pass rate and (validation only) the ground-truth
 # success rate and modes found.
 stats = dataset_stats(OUT / "04_data")
+print("filter rule:", stats["success_rule"], "- verdict = ground truth on",
+      stats["filter"]["filter_gt_agreement"], "of the trajectories (validation)")
 ds = TrajectoryDataset(OUT / "04_data", create=False)
 first = ds.load(ds.ids()[0])
 print("one record:", sorted(str(k) for k in first.keys()))

@@ -1,4 +1,6 @@
-"""The visual success filter: embeddings, thresholds, and the scores of real trajectories."""
+"""The visual success filter: embeddings, thresholds, the part rule, and the scores of real trajectories."""
+
+import json
 
 import numpy as np
 import pytest
@@ -7,9 +9,12 @@ from tensordict import TensorDict
 
 from actaim2 import keys
 from actaim2.collectors.success import (
+    ChangeMask,
     SuccessFilter,
     TaskEmbedder,
+    change_groups,
     classification_report,
+    partwise_success,
     supervised_threshold,
     unsupervised_threshold,
 )
@@ -78,6 +83,55 @@ def test_supervised_threshold_and_report():
     assert rep["accuracy"] == 1.0 and rep["balanced_accuracy"] == 1.0 and rep["positives"] == 2 and rep["n"] == 5
 
 
+def test_change_mask_locates_a_change_and_ignores_pixels_without_depth():
+    o = obs(1, views=2, size=32)
+    moved = o.clone()
+    moved[keys.DEPTH][0, 1, 16:, 16:] -= 0.1  # bottom-right quarter of view 1 came 10 cm closer
+    moved[keys.DEPTH][0, 0, :4, :4] = 0.0  # view 0 lost depth there (no reading): not a change
+    td = TensorDict({keys.OBS_INIT: o, keys.OBS_FINAL: moved}, [1])
+    m = ChangeMask(grid=4)(td)[keys.CHANGE_MASK]
+    assert m.dtype == torch.bool and m.shape == (1, 2, 4, 4)
+    assert not m[0, 0].any() and m[0, 1, 2:, 2:].all() and not m[0, 1, :2].any()
+    recoloured = o.clone()
+    recoloured[keys.RGB][0, 0, :16, :16] = 255 - recoloured[keys.RGB][0, 0, :16, :16]  # the top-left quarter
+    m = ChangeMask(grid=4)(TensorDict({keys.OBS_INIT: o, keys.OBS_FINAL: recoloured}, [1]))[keys.CHANGE_MASK]
+    assert m[0, 0, :2, :2].all() and m.sum() == 4
+    with pytest.raises(KeyError, match="O_init and O_final"):
+        ChangeMask()(TensorDict({keys.OBS_INIT: o}, [1]))
+    with pytest.raises(ValueError, match="differ in shape"):
+        ChangeMask().change(o[keys.RGB], o[keys.DEPTH], o[keys.RGB][..., :16, :], o[keys.DEPTH])
+
+
+def test_change_groups_put_a_part_s_small_and_large_moves_together():
+    small = np.zeros(64, bool)
+    small[:4] = True
+    large = np.zeros(64, bool)
+    large[:16] = True  # the same part moved further: a superset of the small move's cells
+    other = np.zeros(64, bool)
+    other[40:] = True
+    g = change_groups(np.stack([small, large, other, small]))
+    assert g[0] == g[1] == g[3] != g[2]
+    assert change_groups(np.zeros((1, 8), bool)).tolist() == [0]
+
+
+def test_partwise_success_scales_with_each_part_not_with_the_object():
+    rng = np.random.default_rng(0)
+    drawer, door = np.zeros(64, bool), np.zeros(64, bool)
+    drawer[:3], door[20:60] = True, True
+    # fraction of the way to the limit for each trajectory; the drawer's change is 50x smaller than the door's
+    frac = rng.uniform(0, 1, 40)
+    frac[[0, 20]] = 1.0  # each part reached its limit once
+    part = np.arange(40) >= 20
+    scores = np.where(part, 0.5, 0.01) * frac
+    masks = np.stack([door if p else drawer for p in part])
+    passed, groups = partwise_success(scores, masks)
+    assert (passed == (frac >= 0.6)).all()
+    assert len(set(groups[:20])) == 1 and len(set(groups[20:])) == 1 and groups[0] != groups[20]
+    # no change at all, or a score at the noise floor, never passes
+    passed, groups = partwise_success([0.0, 1e-7], np.stack([np.zeros(64, bool), drawer]))
+    assert not passed.any() and groups.tolist() == [-1, -1]
+
+
 def test_embedder_needs_the_robot_hidden_observations():
     with pytest.raises(KeyError, match="O_init and O_final"):
         TaskEmbedder()(TensorDict({keys.OBS_INIT: obs(1)}, [1]))
@@ -92,21 +146,42 @@ def test_recorded_trajectories_with_known_outcomes_are_separated():
     try:
         base = env.base_env
         embed = TaskEmbedder()
-        scores, labels = [], []
+        scores, labels, masks = [], [], []
         for amount, direction in [(0.45, 1), (0.45, -1), (0.1, 1), (0.05, -1)]:
             td = env.reset()
             kp = scripted_keyposes(base.assets[0], base.placements[0], "joint_drawer_1", direction, amount=amount)
             td.set(keys.ACTION, kp.to_action()[None])
             nxt = env.step(td)["next"]
             scores.append(float(embed(nxt.clone())[keys.SUCCESS_SCORE][0]))
+            masks.append(ChangeMask()(nxt.clone())[keys.CHANGE_MASK][0].numpy())
             labels.append(float(nxt[keys.GT_DELTA].abs().max()) >= 0.3)
         td = env.reset()
         td.set(keys.ACTION, torch.tensor([[[0.3, 0.0, 0.9, 1, 0, 0, 0, 1.0]] * 4]))  # a move in free space
         nxt = env.step(td)["next"]
         scores.append(float(embed(nxt.clone())[keys.SUCCESS_SCORE][0]))
+        masks.append(ChangeMask()(nxt.clone())[keys.CHANGE_MASK][0].numpy())
         labels.append(False)
     finally:
         env.close()
     assert labels == [True, True, False, False, False], labels
     assert min(scores[:2]) > max(scores[2:]), scores  # the 45% moves score above the small moves and the no-op
     assert scores[4] < 1e-3  # robot hidden: a trajectory that touches nothing changes nothing
+    # the part rule on these five: the drawer's moves are one part, the two 45% moves pass
+    assert not masks[4].any() and all(m.any() for m in masks[:4])
+    passed, part = partwise_success(scores, np.stack(masks))
+    assert passed.tolist() == labels, (passed, scores)
+    assert len(set(part[:4].tolist())) == 1 and part[4] == -1
+
+
+@pytest.mark.slow
+def test_success_filter_evaluate_reports_both_rules(capsys):
+    from actaim2.cli import main
+
+    assert main(["success-filter", "evaluate", "--objects", "storage_furniture:6", "--calibration-objects",
+                 "storage_furniture:4", "--trajectories", "6", "--calibration-trajectories", "4", "--json"]) == 0
+    rep = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert rep["n"] == 6 and rep["calibration_n"] == 4 and rep["eval_objects"] == ["storage_furniture:6"]
+    for r in (rep, rep["part_rule"], rep["part_rule"]["by_object"]["storage_furniture:6"]):
+        assert {"accuracy", "balanced_accuracy", "precision", "recall", "n", "positives"} <= set(r)
+        assert 0.0 <= r["accuracy"] <= 1.0
+    assert rep["part_rule"]["n"] == 6 and rep["part_rule"]["ratio"] == 0.6
