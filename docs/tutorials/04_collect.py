@@ -17,15 +17,18 @@ trajectory atomically to a resumable dataset folder.
 import os
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from actaim2 import keys
 from actaim2.collectors import (
+    ChangeMask,
     CollectionConfig,
     GraspHeuristicSampler,
     IterativeCollector,
     TrajectoryDataset,
     dataset_stats,
+    partwise_success,
 )
 from actaim2.collectors.iterative import make_collection_env, sampler_bounds
 
@@ -66,6 +69,18 @@ ds = TrajectoryDataset(OUT / "04_data", create=False)
 first = ds.load(ds.ids()[0])
 print("one record:", sorted(str(k) for k in first.keys()))
 print("task embedding", tuple(first[keys.TASK_EMBEDDING].shape), "action", tuple(first[keys.ACTION].shape))
+
+# %%
+# The filter's part rule by hand, on the stored robot-hidden images: where each trajectory
+# changed the scene (a 16 x 16 mask per camera), the parts that gives, and which trajectories
+# reach 0.6 of their part's largest score. This is what the loop does after every round
+# (here the small run used a fixed threshold instead).
+masker = ChangeMask()
+infos = ds.infos()
+masks = np.stack([masker.change(*(ds.load(r["id"]).get(k) for k in masker.in_keys)).numpy() for r in infos])
+passed, part = partwise_success([r["score"] for r in infos], masks)
+print("changed cells:", masks.reshape(len(infos), -1).sum(1).tolist())
+print("part of each trajectory (-1: nothing changed):", part.tolist(), "passed:", passed.tolist())
 
 import matplotlib  # noqa: E402
 
