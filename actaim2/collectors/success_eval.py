@@ -35,9 +35,15 @@ from .success import (
 )
 
 
-def collect_scored(objects, per_object: int, *, embedder: TaskEmbedder, scripted_fraction: float = 0.6,
-                   camera_size: int = 64, seed: int = 0, gt_threshold: float = 0.3, progress: bool = True) -> dict:
+def collect_scored(objects, per_object: int, *, embedder: TaskEmbedder, scripted_fraction: float = 0.8,
+                   max_amount: float = 0.6, camera_size: int = 64, seed: int = 0, gt_threshold: float = 0.3,
+                   progress: bool = True) -> dict:
     """Run ``per_object`` trajectories on each object; return per-trajectory scores and labels.
+
+    A share ``scripted_fraction`` of them grasps a known handle and moves its part by a
+    uniform ``0.05 .. max_amount`` of its range (from the middle, 0.5 reaches the limit,
+    and a larger amount pushes against it); the rest are uniformly random key poses.
+    With the defaults about a third of the trajectories are successes.
 
     Returns ``{"object", "kind", "score", "mask", "label", "change"}`` lists (``mask``: the
     flat :class:`~actaim2.collectors.success.ChangeMask`; ``change`` is the largest
@@ -58,7 +64,7 @@ def collect_scored(objects, per_object: int, *, embedder: TaskEmbedder, scripted
                 td = env.reset()
                 if catalog and rng.random() < scripted_fraction:
                     spec = catalog[int(rng.integers(len(catalog)))]
-                    kp = scripted_keyposes(asset, placement, amount=float(rng.uniform(0.05, 0.5)), **spec)
+                    kp = scripted_keyposes(asset, placement, amount=float(rng.uniform(0.05, max_amount)), **spec)
                     td.set(keys.ACTION, kp.to_action()[None])
                     kind = "scripted"
                 else:
@@ -82,7 +88,8 @@ def collect_scored(objects, per_object: int, *, embedder: TaskEmbedder, scripted
 
 def evaluate_success_filter(eval_objects, calib_objects, *, trajectories: int, calib_trajectories: int,
                             embedder: TaskEmbedder | None = None, camera_size: int = 64, seed: int = 0,
-                            gt_threshold: float = 0.3, part_ratio: float = 0.6, progress: bool = True) -> dict:
+                            gt_threshold: float = 0.3, part_ratio: float = 0.6, scripted_fraction: float = 0.8,
+                            progress: bool = True) -> dict:
     """Calibrate the threshold without labels on ``calib_objects``, score it on ``eval_objects``.
 
     The top-level figures are the threshold's; ``part_rule`` holds the part rule's
@@ -92,9 +99,9 @@ def evaluate_success_filter(eval_objects, calib_objects, *, trajectories: int, c
     per_eval = max(1, -(-trajectories // len(eval_objects)))
     per_calib = max(1, -(-calib_trajectories // len(calib_objects)))
     calib = collect_scored(calib_objects, per_calib, embedder=embedder, camera_size=camera_size, seed=seed + 1,
-                           gt_threshold=gt_threshold, progress=progress)
+                           gt_threshold=gt_threshold, scripted_fraction=scripted_fraction, progress=progress)
     ev = collect_scored(eval_objects, per_eval, embedder=embedder, camera_size=camera_size, seed=seed,
-                        gt_threshold=gt_threshold, progress=progress)
+                        gt_threshold=gt_threshold, scripted_fraction=scripted_fraction, progress=progress)
     t = unsupervised_threshold(calib["score"], seed=seed)
     rep = classification_report(ev["score"], ev["label"], t)
     gt_t = supervised_threshold(ev["score"], ev["label"])
@@ -102,7 +109,7 @@ def evaluate_success_filter(eval_objects, calib_objects, *, trajectories: int, c
         "encoder": getattr(embedder.encoder.image_encoder, "source", type(embedder.encoder.image_encoder).__name__),
         "calibration": "unsupervised two-component mixture on log scores, calibration objects only",
         "calibration_objects": list(calib_objects), "eval_objects": list(eval_objects),
-        "calibration_n": len(calib["score"]), "gt_threshold": gt_threshold,
+        "calibration_n": len(calib["score"]), "gt_threshold": gt_threshold, "scripted_fraction": scripted_fraction,
         "oracle_threshold": gt_t, "oracle_balanced_accuracy": classification_report(ev["score"], ev["label"], gt_t)["balanced_accuracy"],
         "by_kind": {k: classification_report([s for s, kk in zip(ev["score"], ev["kind"], strict=True) if kk == k],
                                              [y for y, kk in zip(ev["label"], ev["kind"], strict=True) if kk == k], t)
