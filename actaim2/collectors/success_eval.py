@@ -43,7 +43,9 @@ def collect_scored(objects, per_object: int, *, embedder: TaskEmbedder, scripted
     A share ``scripted_fraction`` of them grasps a known handle and moves its part by a
     uniform ``0.05 .. max_amount`` of its range (from the middle, 0.5 reaches the limit,
     and a larger amount pushes against it); the rest are uniformly random key poses.
-    With the defaults about a third of the trajectories are successes.
+    With the defaults about a third of the trajectories are successes. A scripted move
+    too small to script (a handle close to its joint's axis, moved by a small amount)
+    is replaced by a random one.
 
     Returns ``{"object", "kind", "score", "mask", "label", "change"}`` lists (``mask``: the
     flat :class:`~actaim2.collectors.success.ChangeMask`; ``change`` is the largest
@@ -62,9 +64,15 @@ def collect_scored(objects, per_object: int, *, embedder: TaskEmbedder, scripted
             policy = UniformKeyPosePolicy(base.workspace_bounds(margin=0.02), seed=int(rng.integers(1 << 31)))
             for _ in range(per_object):
                 td = env.reset()
+                kp = None
                 if catalog and rng.random() < scripted_fraction:
                     spec = catalog[int(rng.integers(len(catalog)))]
-                    kp = scripted_keyposes(asset, placement, amount=float(rng.uniform(0.05, max_amount)), **spec)
+                    amount = float(rng.uniform(0.05, max_amount))
+                    try:
+                        kp = scripted_keyposes(asset, placement, amount=amount, **spec)
+                    except ValueError:  # a handle near its axis moved by a small amount: under 1 mm, no move to script
+                        kp = None
+                if kp is not None:
                     td.set(keys.ACTION, kp.to_action()[None])
                     kind = "scripted"
                 else:
