@@ -438,7 +438,7 @@ def build_parser() -> argparse.ArgumentParser:
     se.add_argument("--gt-threshold", type=float, default=0.3, help="|dq| / range that counts as success")
     se.add_argument("--seed", type=int, default=0)
     se.add_argument("--part-ratio", type=float, default=0.6, help="the part rule's share of a part's largest change")
-    se.add_argument("--scripted-fraction", type=float, default=0.8,
+    se.add_argument("--scripted-fraction", type=float, default=0.6,
                     help="share of trajectories that move a known handle (the rest: random key poses)")
     se.add_argument("--scores-out", default=None, help="write every trajectory's score and label as JSON")
     se.add_argument("--json", action="store_true")

@@ -35,15 +35,18 @@ from .success import (
 )
 
 
-def collect_scored(objects, per_object: int, *, embedder: TaskEmbedder, scripted_fraction: float = 0.8,
-                   max_amount: float = 0.6, camera_size: int = 64, seed: int = 0, gt_threshold: float = 0.3,
+def collect_scored(objects, per_object: int, *, embedder: TaskEmbedder, scripted_fraction: float = 0.6,
+                   max_amount: float = 0.5, camera_size: int = 64, seed: int = 0, gt_threshold: float = 0.3,
                    progress: bool = True) -> dict:
     """Run ``per_object`` trajectories on each object; return per-trajectory scores and labels.
 
     A share ``scripted_fraction`` of them grasps a known handle and moves its part by a
     uniform ``0.05 .. max_amount`` of its range (from the middle, 0.5 reaches the limit,
     and a larger amount pushes against it); the rest are uniformly random key poses.
-    With the defaults about a third of the trajectories are successes. A scripted move
+    With the defaults about a quarter of the trajectories are successes: a scripted move
+    often does not carry its part as far as asked (the gripper slips, or the key poses
+    are out of reach), and raising the share or the amounts (0.8 and 0.6) did not
+    raise it (47 of 204 against 51). A scripted move
     too small to script (a handle close to its joint's axis, moved by a small amount)
     is replaced by a random one.
 
@@ -96,7 +99,7 @@ def collect_scored(objects, per_object: int, *, embedder: TaskEmbedder, scripted
 
 def evaluate_success_filter(eval_objects, calib_objects, *, trajectories: int, calib_trajectories: int,
                             embedder: TaskEmbedder | None = None, camera_size: int = 64, seed: int = 0,
-                            gt_threshold: float = 0.3, part_ratio: float = 0.6, scripted_fraction: float = 0.8,
+                            gt_threshold: float = 0.3, part_ratio: float = 0.6, scripted_fraction: float = 0.6,
                             progress: bool = True) -> dict:
     """Calibrate the threshold without labels on ``calib_objects``, score it on ``eval_objects``.
 
