@@ -44,9 +44,8 @@ def collect_scored(objects, per_object: int, *, embedder: TaskEmbedder, scripted
     uniform ``0.05 .. max_amount`` of its range (from the middle, 0.5 reaches the limit,
     and a larger amount pushes against it); the rest are uniformly random key poses.
     With the defaults about a quarter of the trajectories are successes: a scripted move
-    often does not carry its part as far as asked (the gripper slips, or the key poses
-    are out of reach), and raising the share or the amounts (0.8 and 0.6) did not
-    raise it (47 of 204 against 51). A scripted move
+    often does not carry its part as far as asked, and raising the share and the
+    amounts (to 0.8 and 0.6) did not raise it (47 of 204 against 51). A scripted move
     too small to script (a handle close to its joint's axis, moved by a small amount)
     is replaced by a random one.
 
