@@ -329,6 +329,9 @@ class IterativeCollector:
             return
         infos = self.dataset.infos()
         scores = [r["score"] for r in infos]
+        by_object = defaultdict(list)
+        for r in infos:
+            by_object[r["object"]].append(r)
         state = {k: v for k, v in self.dataset.state.items() if k != "threshold_source"}
         state["success_rule"] = self.config.success_rule
         need = 4 if final and self.threshold is None else self.config.min_calibration
@@ -336,17 +339,15 @@ class IterativeCollector:
         if len(scores) >= max(need, 4):  # (the part rule keeps the thresholds too, for comparison)
             self.threshold = unsupervised_threshold(scores, seed=self.config.seed)
             if self.config.threshold_scope == "object":
-                for obj in {r["object"] for r in infos}:
-                    own = [r["score"] for r in infos if r["object"] == obj]
+                for obj, own in by_object.items():
                     if len(own) >= self.config.min_calibration:
-                        self.thresholds[obj] = unsupervised_threshold(own, seed=self.config.seed)
+                        self.thresholds[obj] = unsupervised_threshold([r["score"] for r in own], seed=self.config.seed)
             state.update({"threshold": self.threshold, "thresholds": self.thresholds,
                           "threshold_calibrated_on": len(scores), "threshold_scope": self.config.threshold_scope})
             calibrated = True
         if self._part_rule:
             parts = dict(state.get("parts", {}))
-            for obj in sorted({r["object"] for r in infos}):
-                own = [r for r in infos if r["object"] == obj]
+            for own in by_object.values():
                 if len(own) < (1 if final else min(self.config.min_calibration, self.config.round_size)):
                     continue
                 ok, part = partwise_success([r["score"] for r in own], np.stack([self._change_mask(r) for r in own]),

@@ -125,7 +125,8 @@ def change_groups(masks, *, overlap: float = 0.5) -> np.ndarray:
     Two changes are alike when their overlap coefficient, ``|A & B| / min(|A|, |B|)``,
     is high: a small move of a part changes a subset of what a full move of it
     changes. Groups are cut from a complete-linkage tree at ``1 - overlap``, so
-    every pair in a group overlaps by at least ``overlap``. Empty masks overlap nothing.
+    every pair in a group overlaps by at least ``overlap``, and numbered in the order
+    they first appear. Empty masks overlap nothing.
     """
     from scipy.cluster.hierarchy import fcluster, linkage
     from scipy.spatial.distance import squareform
@@ -138,7 +139,9 @@ def change_groups(masks, *, overlap: float = 0.5) -> np.ndarray:
     dist = 1.0 - np.clip(sim, 0.0, 1.0)
     np.fill_diagonal(dist, 0.0)
     tree = linkage(squareform((dist + dist.T) / 2, checks=False), "complete")
-    return fcluster(tree, 1.0 - overlap, "distance").astype(np.int64) - 1
+    raw = fcluster(tree, 1.0 - overlap, "distance").tolist()
+    first = {lab: k for k, lab in enumerate(dict.fromkeys(raw))}
+    return np.array([first[lab] for lab in raw], dtype=np.int64)
 
 
 def partwise_success(scores, masks, *, ratio: float = 0.6, overlap: float = 0.5,
@@ -156,8 +159,8 @@ def partwise_success(scores, masks, *, ratio: float = 0.6, overlap: float = 0.5,
 
     The rule needs an object's trajectories together, and it trusts that each
     group's largest change is a real move: a part that was only ever nudged has
-    its largest nudge pass. The collection loop applies it per object once an
-    object has ``min_calibration`` trajectories.
+    its largest nudge pass. The collection loop applies it to each object after
+    every round (see :meth:`~actaim2.collectors.IterativeCollector.calibrate`).
 
     Examples:
         >>> import numpy as np
@@ -174,9 +177,7 @@ def partwise_success(scores, masks, *, ratio: float = 0.6, overlap: float = 0.5,
     passed, part = np.zeros(len(s), dtype=bool), np.full(len(s), -1, dtype=np.int64)
     idx = np.flatnonzero((s > floor) & m.any(1))
     if len(idx):
-        raw = change_groups(m[idx], overlap=overlap)
-        first = {lab: k for k, lab in enumerate(dict.fromkeys(raw.tolist()))}  # number groups as they first appear
-        labels = np.array([first[lab] for lab in raw.tolist()], dtype=np.int64)
+        labels = change_groups(m[idx], overlap=overlap)
         for g in range(labels.max() + 1):
             members = idx[labels == g]
             passed[members] = s[members] >= ratio * s[members].max()

@@ -73,7 +73,7 @@ def collect_scored(objects, per_object: int, *, embedder: TaskEmbedder, scripted
                     try:
                         kp = scripted_keyposes(asset, placement, amount=amount, **spec)
                     except ValueError:  # a handle near its axis moved by a small amount: under 1 mm, no move to script
-                        kp = None
+                        pass
                 if kp is not None:
                     td.set(keys.ACTION, kp.to_action()[None])
                     kind = "scripted"
@@ -132,12 +132,12 @@ def evaluate_success_filter(eval_objects, calib_objects, *, trajectories: int, c
 
 def part_rule_report(scored: dict, *, ratio: float = 0.6) -> dict:
     """The part rule's verdicts on :func:`collect_scored`'s trajectories, object by object, against their labels."""
-    obj = np.asarray(scored["object"])
+    obj, masks = np.asarray(scored["object"]), np.asarray(scored["mask"], dtype=bool)
     score, label, kind = np.asarray(scored["score"]), np.asarray(scored["label"], dtype=bool), np.asarray(scored["kind"])
     passed = np.zeros(len(score), dtype=bool)
     for o in dict.fromkeys(scored["object"]):
         m = obj == o
-        passed[m] = partwise_success(score[m], np.asarray(scored["mask"])[m], ratio=ratio)[0]
+        passed[m] = partwise_success(score[m], masks[m], ratio=ratio)[0]
     return {**prediction_report(passed, label), "ratio": ratio,
             "by_object": {o: prediction_report(passed[obj == o], label[obj == o]) for o in dict.fromkeys(scored["object"])},
             "by_kind": {k: prediction_report(passed[kind == k], label[kind == k]) for k in sorted(set(scored["kind"]))}}

@@ -74,10 +74,12 @@ print("task embedding", tuple(first[keys.TASK_EMBEDDING].shape), "action", tuple
 # The filter's part rule by hand, on the stored robot-hidden images: where each trajectory
 # changed the scene (a 16 x 16 mask per camera), the parts that gives, and which trajectories
 # reach 0.6 of their part's largest score. This is what the loop does after every round
-# (here the small run used a fixed threshold instead).
+# (the small run uses a fixed threshold instead). Each record also stores its mask.
 masker = ChangeMask()
 infos = ds.infos()
-masks = np.stack([masker.change(*(ds.load(r["id"]).get(k) for k in masker.in_keys)).numpy() for r in infos])
+records = [ds.load(r["id"]) for r in infos]
+masks = np.stack([masker.change(*(rec.get(k) for k in masker.in_keys)).numpy() for rec in records])
+assert all((m == rec[keys.CHANGE_MASK].numpy()).all() for m, rec in zip(masks, records, strict=True))
 passed, part = partwise_success([r["score"] for r in infos], masks)
 print("changed cells:", masks.reshape(len(infos), -1).sum(1).tolist())
 print("part of each trajectory (-1: nothing changed):", part.tolist(), "passed:", passed.tolist())
