@@ -212,7 +212,8 @@ def cmd_success_filter_evaluate(args) -> int:
     rep = evaluate_success_filter(args.objects, calib, trajectories=args.trajectories,
                                   calib_trajectories=args.calibration_trajectories, embedder=embedder,
                                   camera_size=args.camera_size, seed=args.seed, gt_threshold=args.gt_threshold,
-                                  part_ratio=args.part_ratio, scripted_fraction=args.scripted_fraction)
+                                  part_ratio=args.part_ratio, scripted_fraction=args.scripted_fraction,
+                                  max_amount=args.max_amount)
     scores = rep.pop("_scores")
     if args.scores_out:
         Path(args.scores_out).write_text(json.dumps(scores))
@@ -438,8 +439,10 @@ def build_parser() -> argparse.ArgumentParser:
     se.add_argument("--gt-threshold", type=float, default=0.3, help="|dq| / range that counts as success")
     se.add_argument("--seed", type=int, default=0)
     se.add_argument("--part-ratio", type=float, default=0.6, help="the part rule's share of a part's largest change")
-    se.add_argument("--scripted-fraction", type=float, default=0.6,
+    se.add_argument("--scripted-fraction", type=float, default=0.75,
                     help="share of trajectories that move a known handle (the rest: random key poses)")
+    se.add_argument("--max-amount", type=float, default=0.7,
+                    help="scripted moves ask for 0.05 to this share of a joint's range")
     se.add_argument("--scores-out", default=None, help="write every trajectory's score and label as JSON")
     se.add_argument("--json", action="store_true")
     se.set_defaults(func=cmd_success_filter_evaluate)

@@ -3,7 +3,9 @@
 Evaluation trajectories mix uniformly random key poses with scripted
 interactions built from the procedural objects' known handles (each moving a
 part by a random fraction of its range), so that both outcomes are well
-represented. This is evaluation data only: nothing is tuned on it. Ground
+represented; a scripted interaction is used on an object only where a trial
+run shows that it works there. This is evaluation data only: nothing is tuned
+on it, and the filter never sees which trajectories were scripted. Ground
 truth labels a trajectory a success when some joint moved by at least
 ``threshold`` of its range.
 
@@ -18,6 +20,7 @@ largest change to be a move to a limit: ask for more ``trajectories`` to give it
 from __future__ import annotations
 
 import numpy as np
+from tensordict import TensorDictBase
 from tqdm import tqdm
 
 from .. import keys
@@ -35,27 +38,57 @@ from .success import (
 )
 
 
-def collect_scored(objects, per_object: int, *, embedder: TaskEmbedder, scripted_fraction: float = 0.6,
-                   max_amount: float = 0.5, camera_size: int = 64, seed: int = 0, gt_threshold: float = 0.3,
+def _execute(env: KeyPoseEnv, keyposes) -> TensorDictBase:
+    td = env.reset()
+    td.set(keys.ACTION, keyposes.to_action()[None])
+    return env.step(td)["next"]
+
+
+def workable_interactions(env: KeyPoseEnv, catalog: list[dict], *, amount: float = 0.5,
+                          min_change: float = 0.3) -> list[dict]:
+    """The entries of an :func:`~actaim2.envs.scripted.interaction_catalog` that work on ``env``'s object.
+
+    Each is tried once, moving its part to the limit (``amount`` 0.5 from the
+    middle); it is kept when its own joint moved by ``min_change`` of its range in
+    the asked direction. This reads ground truth: it only chooses evaluation data.
+    """
+    base = env.base_env
+    asset, placement = base.assets[0], base.placements[0]
+    names = [j.name for j in asset.joints]
+    kept = []
+    for spec in catalog:
+        try:
+            kp = scripted_keyposes(asset, placement, amount=amount, **spec)
+        except ValueError:
+            continue
+        moved = float(_execute(env, kp).get(keys.GT_DELTA)[0, names.index(spec["joint_name"])])
+        if moved * spec["direction"] >= min_change:
+            kept.append(spec)
+    return kept
+
+
+def collect_scored(objects, per_object: int, *, embedder: TaskEmbedder, scripted_fraction: float = 0.75,
+                   max_amount: float = 0.7, camera_size: int = 64, seed: int = 0, gt_threshold: float = 0.3,
                    progress: bool = True) -> dict:
     """Run ``per_object`` trajectories on each object; return per-trajectory scores and labels.
 
-    A share ``scripted_fraction`` of them grasps a known handle and moves its part by a
-    uniform ``0.05 .. max_amount`` of its range (from the middle, 0.5 reaches the limit,
-    and a larger amount pushes against it); the rest are uniformly random key poses.
-    With the defaults about a quarter of the trajectories are successes: a scripted move
-    often does not carry its part as far as asked, and raising the share and the
-    amounts (to 0.8 and 0.6) did not raise it (47 of 204 against 51). A scripted move
-    too small to script (a handle close to its joint's axis, moved by a small amount)
-    is replaced by a random one.
+    The scripted interactions that work on an object (:func:`workable_interactions`,
+    tried once each beforehand and not scored) make a share ``scripted_fraction`` of
+    its trajectories: each moves its part by a uniform ``0.05 .. max_amount`` of its
+    range (from the middle, 0.5 reaches the limit and a larger amount pushes against
+    it). The rest, and all of an object with no workable interaction (a faucet's
+    knobs, which a straight move cannot turn), are uniformly random key poses. A
+    scripted move too small to script (a handle close to its joint's axis, moved by
+    a small amount) is replaced by a random one.
 
     Returns ``{"object", "kind", "score", "mask", "label", "change"}`` lists (``mask``: the
     flat :class:`~actaim2.collectors.success.ChangeMask`; ``change`` is the largest
-    ``|Δq| / range``, validation only).
+    ``|Δq| / range``, validation only) and ``"interactions"``: per object, how many
+    catalog entries there were and how many worked.
     """
     rng = np.random.default_rng(seed)
     masker = ChangeMask()
-    out = {"object": [], "kind": [], "score": [], "mask": [], "label": [], "change": []}
+    out = {"object": [], "kind": [], "score": [], "mask": [], "label": [], "change": [], "interactions": {}}
     bar = tqdm(total=len(objects) * per_object, desc="success-filter trajectories", disable=not progress)
     for obj in objects:
         env = KeyPoseEnv(obj, camera_width=camera_size, camera_height=camera_size)
@@ -63,24 +96,24 @@ def collect_scored(objects, per_object: int, *, embedder: TaskEmbedder, scripted
             base = env.base_env
             asset, placement = base.assets[0], base.placements[0]
             catalog = interaction_catalog(asset, placement)
+            workable = workable_interactions(env, catalog)
+            out["interactions"][obj] = {"catalog": len(catalog), "workable": len(workable)}
             policy = UniformKeyPosePolicy(base.workspace_bounds(margin=0.02), seed=int(rng.integers(1 << 31)))
             for _ in range(per_object):
-                td = env.reset()
                 kp = None
-                if catalog and rng.random() < scripted_fraction:
-                    spec = catalog[int(rng.integers(len(catalog)))]
+                if workable and rng.random() < scripted_fraction:
+                    spec = workable[int(rng.integers(len(workable)))]
                     amount = float(rng.uniform(0.05, max_amount))
                     try:
                         kp = scripted_keyposes(asset, placement, amount=amount, **spec)
                     except ValueError:  # a handle near its axis moved by a small amount: under 1 mm, no move to script
                         pass
                 if kp is not None:
-                    td.set(keys.ACTION, kp.to_action()[None])
-                    kind = "scripted"
+                    nxt, kind = _execute(env, kp), "scripted"
                 else:
+                    td = env.reset()
                     policy(td)
-                    kind = "random"
-                nxt = env.step(td)["next"]
+                    nxt, kind = env.step(td)["next"], "random"
                 scored = masker(embedder(nxt.select((keys.OBS_INIT,), (keys.OBS_FINAL,)).clone(False)))
                 change = float(nxt.get(keys.GT_DELTA).abs().max())
                 out["object"].append(obj)
@@ -98,8 +131,8 @@ def collect_scored(objects, per_object: int, *, embedder: TaskEmbedder, scripted
 
 def evaluate_success_filter(eval_objects, calib_objects, *, trajectories: int, calib_trajectories: int,
                             embedder: TaskEmbedder | None = None, camera_size: int = 64, seed: int = 0,
-                            gt_threshold: float = 0.3, part_ratio: float = 0.6, scripted_fraction: float = 0.6,
-                            progress: bool = True) -> dict:
+                            gt_threshold: float = 0.3, part_ratio: float = 0.6, scripted_fraction: float = 0.75,
+                            max_amount: float = 0.7, progress: bool = True) -> dict:
     """Calibrate the threshold without labels on ``calib_objects``, score it on ``eval_objects``.
 
     The top-level figures are the threshold's; ``part_rule`` holds the part rule's
@@ -109,9 +142,11 @@ def evaluate_success_filter(eval_objects, calib_objects, *, trajectories: int, c
     per_eval = max(1, -(-trajectories // len(eval_objects)))
     per_calib = max(1, -(-calib_trajectories // len(calib_objects)))
     calib = collect_scored(calib_objects, per_calib, embedder=embedder, camera_size=camera_size, seed=seed + 1,
-                           gt_threshold=gt_threshold, scripted_fraction=scripted_fraction, progress=progress)
+                           gt_threshold=gt_threshold, scripted_fraction=scripted_fraction, max_amount=max_amount,
+                           progress=progress)
     ev = collect_scored(eval_objects, per_eval, embedder=embedder, camera_size=camera_size, seed=seed,
-                        gt_threshold=gt_threshold, scripted_fraction=scripted_fraction, progress=progress)
+                        gt_threshold=gt_threshold, scripted_fraction=scripted_fraction, max_amount=max_amount,
+                        progress=progress)
     t = unsupervised_threshold(calib["score"], seed=seed)
     rep = classification_report(ev["score"], ev["label"], t)
     gt_t = supervised_threshold(ev["score"], ev["label"])
@@ -120,6 +155,7 @@ def evaluate_success_filter(eval_objects, calib_objects, *, trajectories: int, c
         "calibration": "unsupervised two-component mixture on log scores, calibration objects only",
         "calibration_objects": list(calib_objects), "eval_objects": list(eval_objects),
         "calibration_n": len(calib["score"]), "gt_threshold": gt_threshold, "scripted_fraction": scripted_fraction,
+        "max_amount": max_amount, "scripted_interactions": ev["interactions"],
         "oracle_threshold": gt_t, "oracle_balanced_accuracy": classification_report(ev["score"], ev["label"], gt_t)["balanced_accuracy"],
         "by_kind": {k: classification_report([s for s, kk in zip(ev["score"], ev["kind"], strict=True) if kk == k],
                                              [y for y, kk in zip(ev["label"], ev["kind"], strict=True) if kk == k], t)

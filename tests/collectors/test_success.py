@@ -185,3 +185,6 @@ def test_success_filter_evaluate_reports_both_rules(capsys):
         assert {"accuracy", "balanced_accuracy", "precision", "recall", "n", "positives"} <= set(r)
         assert 0.0 <= r["accuracy"] <= 1.0
     assert rep["part_rule"]["n"] == 6 and rep["part_rule"]["ratio"] == 0.6
+    # the cabinet's two doors open and close; its drawer's bar slips (measured): only what works is scripted
+    tried = rep["scripted_interactions"]["storage_furniture:6"]
+    assert tried["catalog"] == 6 and 1 <= tried["workable"] < 6, tried
