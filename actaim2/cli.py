@@ -212,7 +212,8 @@ def cmd_success_filter_evaluate(args) -> int:
     rep = evaluate_success_filter(args.objects, calib, trajectories=args.trajectories,
                                   calib_trajectories=args.calibration_trajectories, embedder=embedder,
                                   camera_size=args.camera_size, seed=args.seed, gt_threshold=args.gt_threshold,
-                                  part_ratio=args.part_ratio, scripted_fraction=args.scripted_fraction,
+                                  part_ratio=args.part_ratio, part_directional=args.part_directional,
+                                  scripted_fraction=args.scripted_fraction,
                                   max_amount=args.max_amount)
     scores = rep.pop("_scores")
     if args.scores_out:
@@ -240,7 +241,7 @@ def cmd_collect(args) -> int:
                            workers=args.workers, backend=args.backend, num_envs=args.num_envs,
                            camera_size=args.camera_size, num_cameras=args.cameras, num_points=args.points,
                            success_rule=args.success_rule, part_ratio=args.part_ratio,
-                           threshold=args.threshold, seed=args.seed)
+                           part_directional=args.part_directional, threshold=args.threshold, seed=args.seed)
     embedder = TaskEmbedder(MultiViewEncoder(make_image_encoder(args.encoder)))
     summary = IterativeCollector(args.objects, args.out, cfg, embedder=embedder, progress=not args.no_progress).run()
     print(json.dumps(summary, indent=None if args.json else 2))
@@ -439,6 +440,8 @@ def build_parser() -> argparse.ArgumentParser:
     se.add_argument("--gt-threshold", type=float, default=0.3, help="|dq| / range that counts as success")
     se.add_argument("--seed", type=int, default=0)
     se.add_argument("--part-ratio", type=float, default=0.6, help="the part rule's share of a part's largest change")
+    se.add_argument("--part-directional", action=argparse.BooleanOptionalAction, default=True,
+                    help="the part rule judges moves towards the cameras and away from them apart")
     se.add_argument("--scripted-fraction", type=float, default=0.75,
                     help="share of trajectories that move a known handle (the rest: random key poses)")
     se.add_argument("--max-amount", type=float, default=0.7,
@@ -470,6 +473,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the filter, calibrated without labels: per moving part (default) or one threshold per object")
     co.add_argument("--part-ratio", type=float, default=0.6,
                     help="the part rule's share of a part's largest change that passes")
+    co.add_argument("--part-directional", action=argparse.BooleanOptionalAction, default=True,
+                    help="the part rule judges moves towards the cameras and away from them apart")
     co.add_argument("--threshold", type=float, default=None,
                     help="fixed success threshold (default: calibrated; overrides --success-rule)")
     co.add_argument("--encoder", default="pixels", choices=["pixels", "vgg19", "vgg19-random"])

@@ -86,6 +86,7 @@ TRUNCATED = "truncated"
 SUCCESS = "success"              # [B] bool, the visual success filter's verdict
 SUCCESS_SCORE = "success_score"  # [B] float, size of the task embedding
 CHANGE_MASK = "change_mask"      # [B, V, g, g] bool, where O_init and O_final differ (see ChangeMask)
+CHANGE_DEPTH = "change_depth"    # [B] float, net depth change where it changed (> 0: away from the cameras)
 
 # --- validation only: ground truth that no policy, sampler or filter may read --------------
 VALIDATION = "validation"

@@ -80,6 +80,8 @@ class CollectionConfig:
             ``threshold_scope``). A given ``threshold`` overrides both.
         part_ratio: the ``"part"`` rule's share of a group's largest score (0.6: 30 % of
             a range, when the largest is a move to a limit from the middle).
+        part_directional: the ``"part"`` rule compares a move towards the cameras and
+            one away from them each with its own direction's largest (``change_depth``).
         threshold: a fixed success threshold; None calibrates one without labels.
         threshold_scope: ``"object"`` calibrates each object on its own scores once it has
             ``min_calibration`` of them (the scores' scale follows the moving part's size:
@@ -108,6 +110,7 @@ class CollectionConfig:
     num_points: int = 16384
     success_rule: str = "part"
     part_ratio: float = 0.6
+    part_directional: bool = True
     threshold: float | None = None
     threshold_scope: str = "object"
     min_calibration: int = 16
@@ -287,7 +290,7 @@ class IterativeCollector:
         if self.config.success_rule not in SUCCESS_RULES:
             raise ValueError(f"success_rule must be one of {SUCCESS_RULES}, not {self.config.success_rule!r}")
         self.change = ChangeMask()
-        self._masks: dict[str, np.ndarray] = {}  # record id -> flat change mask, for the part rule
+        self._masks: dict[str, tuple[np.ndarray, float]] = {}  # record id -> (flat change mask, depth change)
         # the part rule's verdicts, record ids that passed (state.json keeps them; a new record waits for a calibration)
         self.passed: set[str] = set(st.get("passed", [])) if self._part_rule else set()
 
@@ -350,25 +353,36 @@ class IterativeCollector:
             for own in by_object.values():
                 if len(own) < (1 if final else min(self.config.min_calibration, self.config.round_size)):
                     continue
-                ok, part = partwise_success([r["score"] for r in own], np.stack([self._change_mask(r) for r in own]),
-                                            ratio=self.config.part_ratio)
+                changes = [self._change(r) for r in own]
+                depth = [c[1] for c in changes]
+                directional = self.config.part_directional and all(d is not None for d in depth)
+                ok, part = partwise_success([r["score"] for r in own], np.stack([c[0] for c in changes]),
+                                            ratio=self.config.part_ratio, depth_change=depth if directional else None)
                 for r, p, g in zip(own, ok, part, strict=True):
                     (self.passed.add if p else self.passed.discard)(r["id"])
                     parts[r["id"]] = int(g)
                 calibrated = True
-            state.update({"passed": sorted(self.passed), "parts": parts, "part_ratio": self.config.part_ratio})
+            state.update({"passed": sorted(self.passed), "parts": parts, "part_ratio": self.config.part_ratio,
+                          "part_directional": self.config.part_directional})
         if calibrated:
             self.dataset.save_state(state)
 
-    def _change_mask(self, info: dict) -> np.ndarray:
-        """A record's flat change mask: from its info, else (a dataset older than the part rule) from its images."""
+    def _change(self, info: dict) -> tuple[np.ndarray, float | None]:
+        """A record's flat change mask and depth change: from its info, else (a dataset older than the part
+        rule, or than ``change_depth``) from its images. The depth change is None for a record with a mask
+        but no images."""
         rid = info["id"]
         if rid not in self._masks:
-            if "change" in info:
-                self._masks[rid] = unpack_mask(info["change"])
-            else:
+            mask = unpack_mask(info["change"]) if "change" in info else None
+            depth = info.get("change_depth")
+            if mask is None or depth is None:
                 td = self.dataset.load(rid)
-                self._masks[rid] = self.change.change(*(td.get(k) for k in self.change.in_keys)).numpy().ravel()
+                if all(td.get(k, None) is not None for k in self.change.in_keys):
+                    td = self.change(td.select(*self.change.in_keys).unsqueeze(0))
+                    mask, depth = td.get(keys.CHANGE_MASK)[0].numpy().ravel(), float(td.get(keys.CHANGE_DEPTH)[0])
+                elif mask is None:
+                    raise KeyError(f"record {rid} has neither a change mask nor O_init / O_final images")
+            self._masks[rid] = mask, None if depth is None else float(depth)
         return self._masks[rid]
 
     def _configure_round(self, policy: MixedSampler, obj: str, rnd: int) -> dict:
@@ -472,7 +486,8 @@ class IterativeCollector:
                     for i in range(frames.shape[0]):
                         f = frames[i]
                         rec = _record(f)
-                        for k in (keys.TASK_EMBEDDING, keys.OBS_FEATURES, keys.SUCCESS_SCORE, keys.CHANGE_MASK):
+                        for k in (keys.TASK_EMBEDDING, keys.OBS_FEATURES, keys.SUCCESS_SCORE, keys.CHANGE_MASK,
+                                  keys.CHANGE_DEPTH):
                             rec.set(k, scored.get(k)[i])
                         rnd, n = self._round_position(obj)
                         if n >= cfg.round_size and rnd + 1 < cfg.max_rounds:  # (the last round keeps a batch's overflow)
@@ -511,7 +526,7 @@ class IterativeCollector:
             "mix": {k: round(float(v), 4) for k, v in mix.items()},
             "score": float(rec.get(keys.SUCCESS_SCORE)), "valid": bool(rec.get((keys.PRIMITIVE, "valid"))),
             "grasped": bool(rec.get((keys.PRIMITIVE, "grasped"))),
-            "change": pack_mask(rec.get(keys.CHANGE_MASK)),
+            "change": pack_mask(rec.get(keys.CHANGE_MASK)), "change_depth": float(rec.get(keys.CHANGE_DEPTH)),
             "validation": {"delta": [round(float(d), 5) for d in delta]},
         }
 

@@ -65,14 +65,18 @@ class TaskEmbedder(TensorDictModuleBase):
 
 
 class ChangeMask(TensorDictModuleBase):
-    """``obs_init`` / ``obs_final`` camera images -> ``change_mask`` ``[B, V, grid, grid]`` bool: where the scene changed.
+    """``obs_init`` / ``obs_final`` camera images -> ``change_mask`` ``[B, V, grid, grid]`` bool: where the scene
+    changed, and ``change_depth`` ``[B]``: which way.
 
     A pixel changed when its depth moved by more than ``depth_tol`` metres (where
     both images have depth) or a colour channel by more than ``colour_tol`` (of
     255). Rendering is deterministic, so an untouched scene gives an empty mask.
     Each view is pooled to ``grid x grid`` cells; a cell changed when any of its
     pixels did. The mask locates a change, it does not measure it: it is what
-    :func:`partwise_success` groups trajectories by.
+    :func:`partwise_success` groups trajectories by. ``change_depth`` is the depth
+    change summed over the pixels whose depth moved, per view pixel (metres):
+    positive when the scene moved away from the cameras (a drawer pushed in),
+    negative when it came towards them (a drawer pulled out).
 
     Args:
         grid: cells per side of each view's mask.
@@ -89,6 +93,8 @@ class ChangeMask(TensorDictModuleBase):
         >>> m = ChangeMask(grid=4)(td)["change_mask"]
         >>> m.shape, int(m[0, 0].sum()), int(m[0, 1].sum()), bool(m[0, 1, 0, 0])
         (torch.Size([1, 2, 4, 4]), 0, 1, True)
+        >>> ChangeMask(grid=4)(td)["change_depth"]  # 64 of 2 x 1024 view pixels, 0.1 m closer
+        tensor([-0.0031])
     """
 
     def __init__(self, grid: int = 16, *, depth_tol: float = 0.004, colour_tol: float = 20.0):
@@ -96,7 +102,7 @@ class ChangeMask(TensorDictModuleBase):
         self.grid, self.depth_tol, self.colour_tol = int(grid), float(depth_tol), float(colour_tol)
         self.in_keys = [(keys.OBS_INIT, keys.RGB), (keys.OBS_INIT, keys.DEPTH),
                         (keys.OBS_FINAL, keys.RGB), (keys.OBS_FINAL, keys.DEPTH)]
-        self.out_keys = [keys.CHANGE_MASK]
+        self.out_keys = [keys.CHANGE_MASK, keys.CHANGE_DEPTH]
 
     @torch.no_grad()
     def change(self, rgb0: torch.Tensor, depth0: torch.Tensor, rgb1: torch.Tensor, depth1: torch.Tensor) -> torch.Tensor:
@@ -111,11 +117,23 @@ class ChangeMask(TensorDictModuleBase):
         cells = F.adaptive_max_pool2d(pix.reshape(-1, 1, *hw), self.grid)
         return cells.reshape(*lead, self.grid, self.grid).bool()
 
+    @torch.no_grad()
+    def depth_change(self, depth0: torch.Tensor, depth1: torch.Tensor) -> torch.Tensor:
+        """Net depth change from tensors: ``[..., V, H, W, 1]`` twice -> ``[...]`` (metres per view pixel)."""
+        if depth0.shape != depth1.shape:
+            raise ValueError(f"O_init and O_final depth differ in shape: {tuple(depth0.shape)} / {tuple(depth1.shape)}")
+        d0, d1 = depth0[..., 0].float(), depth1[..., 0].float()
+        diff = d1 - d0
+        moved = (diff.abs() > self.depth_tol) & (d0 > 0) & (d1 > 0)
+        return (diff * moved).sum((-1, -2, -3)) / float(d0.shape[-1] * d0.shape[-2] * d0.shape[-3])
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         missing = [k for k in self.in_keys if tensordict.get(k, None) is None]
         if missing:
             raise KeyError(f"ChangeMask needs {missing} (robot-hidden O_init and O_final)")
-        tensordict.set(keys.CHANGE_MASK, self.change(*(tensordict.get(k) for k in self.in_keys)))
+        rgb0, d0, rgb1, d1 = (tensordict.get(k) for k in self.in_keys)
+        tensordict.set(keys.CHANGE_MASK, self.change(rgb0, d0, rgb1, d1))
+        tensordict.set(keys.CHANGE_DEPTH, self.depth_change(d0, d1))
         return tensordict
 
 
@@ -145,7 +163,7 @@ def change_groups(masks, *, overlap: float = 0.5) -> np.ndarray:
 
 
 def partwise_success(scores, masks, *, ratio: float = 0.6, overlap: float = 0.5,
-                     floor: float = 1e-5) -> tuple[np.ndarray, np.ndarray]:
+                     floor: float = 1e-5, depth_change=None) -> tuple[np.ndarray, np.ndarray]:
     """Success per moving part, without labels: ``(passed [N] bool, part [N] int)`` for one object's trajectories.
 
     Every object starts half-open, each joint at the middle of its range, so a
@@ -156,6 +174,11 @@ def partwise_success(scores, masks, *, ratio: float = 0.6, overlap: float = 0.5,
     reaches ``ratio`` times the largest score of its group. ``ratio = 0.6`` asks
     for 60 % of a move to the limit, i.e. 30 % of the range. ``part`` is the
     group (-1: nothing changed).
+
+    With ``depth_change`` (``[N]``, :class:`ChangeMask`'s ``change_depth``) each
+    group is split by the direction of the move, towards the cameras or away,
+    and each direction is compared with its own largest change: a part pulled out
+    changes more of the image than one pushed in by as much.
 
     The rule needs an object's trajectories together, and it trusts that each
     group's largest change is a real move: a part that was only ever nudged has
@@ -178,8 +201,14 @@ def partwise_success(scores, masks, *, ratio: float = 0.6, overlap: float = 0.5,
     idx = np.flatnonzero((s > floor) & m.any(1))
     if len(idx):
         labels = change_groups(m[idx], overlap=overlap)
-        for g in range(labels.max() + 1):
-            members = idx[labels == g]
+        mode = labels
+        if depth_change is not None:
+            d = np.asarray(depth_change, dtype=np.float64).reshape(-1)
+            if len(d) != len(s):
+                raise ValueError(f"partwise_success: {len(s)} scores but {len(d)} depth changes")
+            mode = 2 * labels + (d[idx] > 0)
+        for g in np.unique(mode):
+            members = idx[mode == g]
             passed[members] = s[members] >= ratio * s[members].max()
         part[idx] = labels
     return passed, part

@@ -6,7 +6,7 @@ Three samplers propose key-pose trajectories from the observed point cloud: unif
 a grasp heuristic (planes, DBSCAN segments, antipodal grasps) and, once some trajectories
 succeeded, a GMM over the actions of each cluster of task embeddings. The visual success
 filter keeps a trajectory when its task embedding z = E(O_init) - E(O_final) is large for the
-part that moved: trajectories are grouped by where they changed the scene
+part that moved: trajectories are grouped by where they changed the scene and which way
 (:class:`~actaim2.collectors.ChangeMask`), and each is judged against its group's largest change
 (:func:`~actaim2.collectors.partwise_success`).
 :class:`~actaim2.collectors.IterativeCollector` alternates them round by round and writes every
@@ -72,16 +72,19 @@ print("task embedding", tuple(first[keys.TASK_EMBEDDING].shape), "action", tuple
 
 # %%
 # The filter's part rule by hand, on the stored robot-hidden images: where each trajectory
-# changed the scene (a 16 x 16 mask per camera), the parts that gives, and which trajectories
-# reach 0.6 of their part's largest score. This is what the loop does after every round
-# (the small run uses a fixed threshold instead). Each record also stores its mask.
+# changed the scene (a 16 x 16 mask per camera) and which way (towards the cameras or away),
+# the parts that gives, and which trajectories reach 0.6 of the largest score of their part
+# and direction. This is what the loop does after every round (the small run uses a fixed
+# threshold instead). Each record also stores its mask and depth change.
 masker = ChangeMask()
 infos = ds.infos()
-records = [ds.load(r["id"]) for r in infos]
-masks = np.stack([masker.change(*(rec.get(k) for k in masker.in_keys)).numpy() for rec in records])
-assert all((m == rec[keys.CHANGE_MASK].numpy()).all() for m, rec in zip(masks, records, strict=True))
-passed, part = partwise_success([r["score"] for r in infos], masks)
+changes = [masker(ds.load(r["id"]).select(*masker.in_keys).unsqueeze(0)) for r in infos]
+masks = np.stack([c[keys.CHANGE_MASK][0].numpy() for c in changes])
+depth = [float(c[keys.CHANGE_DEPTH][0]) for c in changes]
+assert all((m == ds.load(r["id"])[keys.CHANGE_MASK].numpy()).all() for m, r in zip(masks, infos, strict=True))
+passed, part = partwise_success([r["score"] for r in infos], masks, depth_change=depth)
 print("changed cells:", masks.reshape(len(infos), -1).sum(1).tolist())
+print("depth change (> 0: away from the cameras):", [f"{d:+.1e}" for d in depth])
 print("part of each trajectory (-1: nothing changed):", part.tolist(), "passed:", passed.tolist())
 
 import matplotlib  # noqa: E402

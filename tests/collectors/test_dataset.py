@@ -184,6 +184,27 @@ def test_part_rule_judges_each_moving_part_against_its_own_largest_change(tmp_pa
         IterativeCollector(["cabinet:0"], tmp_path / "d", CollectionConfig(success_rule="vibes"), progress=False)
 
 
+def test_part_rule_judges_each_direction_on_its_own(tmp_path):
+    from actaim2.collectors.iterative import CollectionConfig, IterativeCollector, pack_mask
+
+    drawer = torch.zeros(2, 4, 4, dtype=torch.bool)
+    drawer[0, 0] = True
+    # (score, change_depth, delta): two pulls (towards the cameras), three pushes; a pull changes more of the image
+    rows = [(0.2, -0.01, 0.5), (0.09, -0.004, 0.15), (0.1, 0.01, -0.5), (0.095, 0.009, -0.45), (0.04, 0.002, -0.1)]
+    verdicts = {}
+    for directional in (True, False):
+        root = tmp_path / str(directional)
+        col = IterativeCollector(["cabinet:0"], root, CollectionConfig(min_calibration=4, part_directional=directional),
+                                 progress=False)
+        for i, (score, depth, delta) in enumerate(rows):
+            col.dataset.append(_rec(i), {**_info(i, obj="cabinet:0", score=score, delta=(delta,)),
+                                         "change": pack_mask(drawer), "change_depth": depth})
+        col.calibrate()
+        verdicts[directional] = [r["id"][-1] for r in col.successes("cabinet:0")]
+        assert TrajectoryDataset(root, create=False).state["part_directional"] is directional
+    assert verdicts == {True: ["0", "2", "3"], False: ["0"]}
+
+
 def test_part_rule_computes_change_masks_of_records_that_lack_them(tmp_path):
     """A dataset collected before the part rule: the masks come from each record's O_init / O_final."""
     from actaim2.collectors.iterative import CollectionConfig, IterativeCollector, unpack_mask

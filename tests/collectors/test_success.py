@@ -92,6 +92,12 @@ def test_change_mask_locates_a_change_and_ignores_pixels_without_depth():
     m = ChangeMask(grid=4)(td)[keys.CHANGE_MASK]
     assert m.dtype == torch.bool and m.shape == (1, 2, 4, 4)
     assert not m[0, 0].any() and m[0, 1, 2:, 2:].all() and not m[0, 1, :2].any()
+    # which way: the quarter of one of two views came 10 cm closer; the lost reading does not count
+    assert ChangeMask(grid=4)(td)[keys.CHANGE_DEPTH].tolist() == pytest.approx([-0.1 / 8])
+    away = o.clone()
+    away[keys.DEPTH][0, 0, :8] += 0.05
+    assert ChangeMask().depth_change(o[keys.DEPTH], away[keys.DEPTH]).item() > 0
+    assert ChangeMask().depth_change(o[keys.DEPTH], o[keys.DEPTH]).item() == 0.0
     recoloured = o.clone()
     recoloured[keys.RGB][0, 0, :16, :16] = 255 - recoloured[keys.RGB][0, 0, :16, :16]  # the top-left quarter
     m = ChangeMask(grid=4)(TensorDict({keys.OBS_INIT: o, keys.OBS_FINAL: recoloured}, [1]))[keys.CHANGE_MASK]
@@ -130,6 +136,22 @@ def test_partwise_success_scales_with_each_part_not_with_the_object():
     # no change at all, or a score at the noise floor, never passes
     passed, groups = partwise_success([0.0, 1e-7], np.stack([np.zeros(64, bool), drawer]))
     assert not passed.any() and groups.tolist() == [-1, -1]
+
+
+def test_each_direction_of_a_part_is_judged_against_its_own_largest_move():
+    drawer = np.zeros(64, bool)
+    drawer[:12] = True
+    # pulled out (towards the cameras) a move scores twice what a push in by as much does; fraction of a
+    # move to the limit: pulls 1.0, 0.4; pushes 1.0, 0.9, 0.2
+    scores = np.array([0.2, 0.09, 0.1, 0.095, 0.04])
+    depth = np.array([-0.01, -0.004, 0.01, 0.009, 0.002])
+    masks = np.stack([drawer] * 5)
+    together, _ = partwise_success(scores, masks)
+    assert together.tolist() == [True, False, False, False, False]  # the full pushes fall under 0.6 of a full pull
+    passed, part = partwise_success(scores, masks, depth_change=depth)
+    assert passed.tolist() == [True, False, True, True, False] and len(set(part)) == 1
+    with pytest.raises(ValueError, match="depth changes"):
+        partwise_success(scores, masks, depth_change=depth[:2])
 
 
 def test_embedder_needs_the_robot_hidden_observations():
