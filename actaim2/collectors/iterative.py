@@ -290,7 +290,7 @@ class IterativeCollector:
         if self.config.success_rule not in SUCCESS_RULES:
             raise ValueError(f"success_rule must be one of {SUCCESS_RULES}, not {self.config.success_rule!r}")
         self.change = ChangeMask()
-        self._masks: dict[str, tuple[np.ndarray, float]] = {}  # record id -> (flat change mask, depth change)
+        self._masks: dict[str, tuple[np.ndarray, float | None]] = {}  # record id -> (flat change mask, depth change)
         # the part rule's verdicts, record ids that passed (state.json keeps them; a new record waits for a calibration)
         self.passed: set[str] = set(st.get("passed", [])) if self._part_rule else set()
 
