@@ -104,36 +104,46 @@ class ChangeMask(TensorDictModuleBase):
                         (keys.OBS_FINAL, keys.RGB), (keys.OBS_FINAL, keys.DEPTH)]
         self.out_keys = [keys.CHANGE_MASK, keys.CHANGE_DEPTH]
 
-    @torch.no_grad()
-    def change(self, rgb0: torch.Tensor, depth0: torch.Tensor, rgb1: torch.Tensor, depth1: torch.Tensor) -> torch.Tensor:
-        """The mask from tensors: rgb ``[..., H, W, 3]`` (0-255), depth ``[..., H, W, 1]`` -> ``[..., grid, grid]``."""
-        if rgb0.shape != rgb1.shape or depth0.shape != depth1.shape:
-            raise ValueError(f"O_init and O_final differ in shape: {tuple(rgb0.shape)} / {tuple(rgb1.shape)}")
+    def _depth_moved(self, depth0: torch.Tensor, depth1: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(d1 - d0, moved)`` ``[..., H, W]``: the depth change, and where it counts (both images have depth)."""
+        if depth0.shape != depth1.shape:
+            raise ValueError(f"O_init and O_final depth differ in shape: {tuple(depth0.shape)} / {tuple(depth1.shape)}")
         d0, d1 = depth0[..., 0].float(), depth1[..., 0].float()
-        moved = ((d0 - d1).abs() > self.depth_tol) & (d0 > 0) & (d1 > 0)
+        diff = d1 - d0
+        return diff, (diff.abs() > self.depth_tol) & (d0 > 0) & (d1 > 0)
+
+    def _cells(self, moved: torch.Tensor, rgb0: torch.Tensor, rgb1: torch.Tensor) -> torch.Tensor:
+        if rgb0.shape != rgb1.shape:
+            raise ValueError(f"O_init and O_final differ in shape: {tuple(rgb0.shape)} / {tuple(rgb1.shape)}")
         recoloured = (rgb0.float() - rgb1.float()).abs().amax(-1) > self.colour_tol
         pix = (moved | recoloured).float()
         lead, hw = pix.shape[:-2], pix.shape[-2:]
         cells = F.adaptive_max_pool2d(pix.reshape(-1, 1, *hw), self.grid)
         return cells.reshape(*lead, self.grid, self.grid).bool()
 
+    @staticmethod
+    def _net(diff: torch.Tensor, moved: torch.Tensor) -> torch.Tensor:
+        return (diff * moved).sum((-1, -2, -3)) / float(diff.shape[-1] * diff.shape[-2] * diff.shape[-3])
+
+    @torch.no_grad()
+    def change(self, rgb0: torch.Tensor, depth0: torch.Tensor, rgb1: torch.Tensor, depth1: torch.Tensor) -> torch.Tensor:
+        """The mask from tensors: rgb ``[..., H, W, 3]`` (0-255), depth ``[..., H, W, 1]`` -> ``[..., grid, grid]``."""
+        return self._cells(self._depth_moved(depth0, depth1)[1], rgb0, rgb1)
+
     @torch.no_grad()
     def depth_change(self, depth0: torch.Tensor, depth1: torch.Tensor) -> torch.Tensor:
         """Net depth change from tensors: ``[..., V, H, W, 1]`` twice -> ``[...]`` (metres per view pixel)."""
-        if depth0.shape != depth1.shape:
-            raise ValueError(f"O_init and O_final depth differ in shape: {tuple(depth0.shape)} / {tuple(depth1.shape)}")
-        d0, d1 = depth0[..., 0].float(), depth1[..., 0].float()
-        diff = d1 - d0
-        moved = (diff.abs() > self.depth_tol) & (d0 > 0) & (d1 > 0)
-        return (diff * moved).sum((-1, -2, -3)) / float(d0.shape[-1] * d0.shape[-2] * d0.shape[-3])
+        return self._net(*self._depth_moved(depth0, depth1))
 
+    @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         missing = [k for k in self.in_keys if tensordict.get(k, None) is None]
         if missing:
             raise KeyError(f"ChangeMask needs {missing} (robot-hidden O_init and O_final)")
         rgb0, d0, rgb1, d1 = (tensordict.get(k) for k in self.in_keys)
-        tensordict.set(keys.CHANGE_MASK, self.change(rgb0, d0, rgb1, d1))
-        tensordict.set(keys.CHANGE_DEPTH, self.depth_change(d0, d1))
+        diff, moved = self._depth_moved(d0, d1)  # once, for both outputs
+        tensordict.set(keys.CHANGE_MASK, self._cells(moved, rgb0, rgb1))
+        tensordict.set(keys.CHANGE_DEPTH, self._net(diff, moved))
         return tensordict
 
 

@@ -78,10 +78,11 @@ print("task embedding", tuple(first[keys.TASK_EMBEDDING].shape), "action", tuple
 # threshold instead). Each record also stores its mask and depth change.
 masker = ChangeMask()
 infos = ds.infos()
-changes = [masker(ds.load(r["id"]).select(*masker.in_keys).unsqueeze(0)) for r in infos]
+records = [ds.load(r["id"]) for r in infos]
+changes = [masker(rec.select(*masker.in_keys).unsqueeze(0)) for rec in records]
 masks = np.stack([c[keys.CHANGE_MASK][0].numpy() for c in changes])
 depth = [float(c[keys.CHANGE_DEPTH][0]) for c in changes]
-assert all((m == ds.load(r["id"])[keys.CHANGE_MASK].numpy()).all() for m, r in zip(masks, infos, strict=True))
+assert all((m == rec[keys.CHANGE_MASK].numpy()).all() for m, rec in zip(masks, records, strict=True))
 passed, part = partwise_success([r["score"] for r in infos], masks, depth_change=depth)
 print("changed cells:", masks.reshape(len(infos), -1).sum(1).tolist())
 print("depth change (> 0: away from the cameras):", [f"{d:+.1e}" for d in depth])
