@@ -24,6 +24,8 @@ import os
 import sys
 from pathlib import Path
 
+PART_MEASURE_HELP = ("what the part rule compares: a blend (default) of the task embedding's size (score) "
+                     "and how far the scene moved in depth (motion), or either alone")
 CATEGORY_NAMES = ("faucet", "table", "storage_furniture", "door", "refrigerator", "switch")
 
 
@@ -213,6 +215,7 @@ def cmd_success_filter_evaluate(args) -> int:
                                   calib_trajectories=args.calibration_trajectories, embedder=embedder,
                                   camera_size=args.camera_size, seed=args.seed, gt_threshold=args.gt_threshold,
                                   part_ratio=args.part_ratio, part_directional=args.part_directional,
+                                  part_measure=args.part_measure,
                                   scripted_fraction=args.scripted_fraction,
                                   max_amount=args.max_amount)
     scores = rep.pop("_scores")
@@ -241,7 +244,8 @@ def cmd_collect(args) -> int:
                            workers=args.workers, backend=args.backend, num_envs=args.num_envs,
                            camera_size=args.camera_size, num_cameras=args.cameras, num_points=args.points,
                            success_rule=args.success_rule, part_ratio=args.part_ratio,
-                           part_directional=args.part_directional, threshold=args.threshold, seed=args.seed)
+                           part_directional=args.part_directional, part_measure=args.part_measure,
+                           threshold=args.threshold, seed=args.seed)
     embedder = TaskEmbedder(MultiViewEncoder(make_image_encoder(args.encoder)))
     summary = IterativeCollector(args.objects, args.out, cfg, embedder=embedder, progress=not args.no_progress).run()
     print(json.dumps(summary, indent=None if args.json else 2))
@@ -442,6 +446,7 @@ def build_parser() -> argparse.ArgumentParser:
     se.add_argument("--part-ratio", type=float, default=0.6, help="the part rule's share of a part's largest change")
     se.add_argument("--part-directional", action=argparse.BooleanOptionalAction, default=True,
                     help="the part rule judges moves towards the cameras and away from them apart")
+    se.add_argument("--part-measure", choices=["blend", "motion", "score"], default="blend", help=PART_MEASURE_HELP)
     se.add_argument("--scripted-fraction", type=float, default=0.75,
                     help="share of trajectories that move a known handle (the rest: random key poses)")
     se.add_argument("--max-amount", type=float, default=0.7,
@@ -475,6 +480,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the part rule's share of a part's largest change that passes")
     co.add_argument("--part-directional", action=argparse.BooleanOptionalAction, default=True,
                     help="the part rule judges moves towards the cameras and away from them apart")
+    co.add_argument("--part-measure", choices=["blend", "motion", "score"], default="blend", help=PART_MEASURE_HELP)
     co.add_argument("--threshold", type=float, default=None,
                     help="fixed success threshold (default: calibrated; overrides --success-rule)")
     co.add_argument("--encoder", default="pixels", choices=["pixels", "vgg19", "vgg19-random"])

@@ -14,7 +14,7 @@ from .samplers import (
     handle_segments,
     reverse_move,
 )
-from .success import ChangeMask, SuccessFilter, TaskEmbedder, partwise_success
+from .success import ChangeMask, SuccessFilter, TaskEmbedder, change_size, partwise_success
 
 __all__ = [
     "CollectionConfig",
@@ -35,6 +35,7 @@ __all__ = [
     "clearance",
     "handle_segments",
     "partwise_success",
+    "change_size",
     "random_unit_quaternions",
     "reverse_move",
     "use_file_system_sharing",

@@ -43,7 +43,14 @@ from tqdm import tqdm
 from .. import keys
 from .dataset import TrajectoryDataset
 from .samplers import GMMAdaptiveSampler, GraspHeuristicSampler, MixedSampler, RandomSampler
-from .success import ChangeMask, TaskEmbedder, partwise_success, unsupervised_threshold
+from .success import (
+    PART_MEASURES,
+    ChangeMask,
+    TaskEmbedder,
+    change_size,
+    partwise_success,
+    unsupervised_threshold,
+)
 
 
 @dataclass
@@ -82,6 +89,9 @@ class CollectionConfig:
             a range, when the largest is a move to a limit from the middle).
         part_directional: the ``"part"`` rule compares a move towards the cameras and
             one away from them each with its own direction's largest (``change_depth``).
+        part_measure: what the ``"part"`` rule compares (:func:`~actaim2.collectors.success.change_size`):
+            ``"blend"`` (default) of the task embedding's size and how far the scene moved,
+            ``"score"`` or ``"motion"`` alone. Records without a motion (no images) fall back to the score.
         threshold: a fixed success threshold; None calibrates one without labels.
         threshold_scope: ``"object"`` calibrates each object on its own scores once it has
             ``min_calibration`` of them (the scores' scale follows the moving part's size:
@@ -111,6 +121,7 @@ class CollectionConfig:
     success_rule: str = "part"
     part_ratio: float = 0.6
     part_directional: bool = True
+    part_measure: str = "blend"
     threshold: float | None = None
     threshold_scope: str = "object"
     min_calibration: int = 16
@@ -289,8 +300,11 @@ class IterativeCollector:
             raise ValueError(f"threshold_scope must be 'object' or 'global', not {self.config.threshold_scope!r}")
         if self.config.success_rule not in SUCCESS_RULES:
             raise ValueError(f"success_rule must be one of {SUCCESS_RULES}, not {self.config.success_rule!r}")
+        if self.config.part_measure not in PART_MEASURES:
+            raise ValueError(f"part_measure must be one of {PART_MEASURES}, not {self.config.part_measure!r}")
         self.change = ChangeMask()
-        self._masks: dict[str, tuple[np.ndarray, float | None]] = {}  # record id -> (flat change mask, depth change)
+        # record id -> (flat change mask, depth change, motion)
+        self._masks: dict[str, tuple[np.ndarray, float | None, float | None]] = {}
         # the part rule's verdicts, record ids that passed (state.json keeps them; a new record waits for a calibration)
         self.passed: set[str] = set(st.get("passed", [])) if self._part_rule else set()
 
@@ -354,35 +368,39 @@ class IterativeCollector:
                 if len(own) < (1 if final else min(self.config.min_calibration, self.config.round_size)):
                     continue
                 changes = [self._change(r) for r in own]
-                depth = [c[1] for c in changes]
+                depth, motion = [c[1] for c in changes], [c[2] for c in changes]
                 directional = self.config.part_directional and all(d is not None for d in depth)
-                ok, part = partwise_success([r["score"] for r in own], np.stack([c[0] for c in changes]),
-                                            ratio=self.config.part_ratio, depth_change=depth if directional else None)
+                measure = self.config.part_measure if all(m is not None for m in motion) else "score"
+                size = change_size([r["score"] for r in own], motion, measure=measure)
+                ok, part = partwise_success(size, np.stack([c[0] for c in changes]), ratio=self.config.part_ratio,
+                                            depth_change=depth if directional else None)
                 for r, p, g in zip(own, ok, part, strict=True):
                     (self.passed.add if p else self.passed.discard)(r["id"])
                     parts[r["id"]] = int(g)
                 calibrated = True
             state.update({"passed": sorted(self.passed), "parts": parts, "part_ratio": self.config.part_ratio,
-                          "part_directional": self.config.part_directional})
+                          "part_directional": self.config.part_directional, "part_measure": self.config.part_measure})
         if calibrated:
             self.dataset.save_state(state)
 
-    def _change(self, info: dict) -> tuple[np.ndarray, float | None]:
-        """A record's flat change mask and depth change: from its info, else (a dataset older than the part
-        rule, or than ``change_depth``) from its images. The depth change is None for a record with a mask
-        but no images."""
+    def _change(self, info: dict) -> tuple[np.ndarray, float | None, float | None]:
+        """A record's flat change mask, depth change and motion: from its info, else (a dataset older than the
+        part rule, or than ``change_depth`` / ``change_motion``) from its images. The depth change and motion
+        are None for a record with a mask but no images."""
         rid = info["id"]
         if rid not in self._masks:
             mask = unpack_mask(info["change"]) if "change" in info else None
-            depth = info.get("change_depth")
-            if mask is None or depth is None:
+            depth, motion = info.get("change_depth"), info.get("change_motion")
+            if mask is None or depth is None or motion is None:
                 td = self.dataset.load(rid)
                 if all(td.get(k, None) is not None for k in self.change.in_keys):
                     td = self.change(td.select(*self.change.in_keys).unsqueeze(0))
-                    mask, depth = td.get(keys.CHANGE_MASK)[0].numpy().ravel(), float(td.get(keys.CHANGE_DEPTH)[0])
+                    mask = td.get(keys.CHANGE_MASK)[0].numpy().ravel()
+                    depth, motion = float(td.get(keys.CHANGE_DEPTH)[0]), float(td.get(keys.CHANGE_MOTION)[0])
                 elif mask is None:
                     raise KeyError(f"record {rid} has neither a change mask nor O_init / O_final images")
-            self._masks[rid] = mask, None if depth is None else float(depth)
+            self._masks[rid] = (mask, None if depth is None else float(depth),
+                                None if motion is None else float(motion))
         return self._masks[rid]
 
     def _configure_round(self, policy: MixedSampler, obj: str, rnd: int) -> dict:
@@ -487,7 +505,7 @@ class IterativeCollector:
                         f = frames[i]
                         rec = _record(f)
                         for k in (keys.TASK_EMBEDDING, keys.OBS_FEATURES, keys.SUCCESS_SCORE, keys.CHANGE_MASK,
-                                  keys.CHANGE_DEPTH):
+                                  keys.CHANGE_DEPTH, keys.CHANGE_MOTION):
                             rec.set(k, scored.get(k)[i])
                         rnd, n = self._round_position(obj)
                         if n >= cfg.round_size and rnd + 1 < cfg.max_rounds:  # (the last round keeps a batch's overflow)
@@ -527,6 +545,7 @@ class IterativeCollector:
             "score": float(rec.get(keys.SUCCESS_SCORE)), "valid": bool(rec.get((keys.PRIMITIVE, "valid"))),
             "grasped": bool(rec.get((keys.PRIMITIVE, "grasped"))),
             "change": pack_mask(rec.get(keys.CHANGE_MASK)), "change_depth": float(rec.get(keys.CHANGE_DEPTH)),
+            "change_motion": float(rec.get(keys.CHANGE_MOTION)),
             "validation": {"delta": [round(float(d), 5) for d in delta]},
         }
 

@@ -8,8 +8,9 @@ score its size. Two rules turn scores into verdicts, neither with labels:
 - :class:`SuccessFilter`: one threshold, calibrated by a two-component mixture on
   the log scores (:func:`unsupervised_threshold`);
 - :func:`partwise_success`: per moving part. :class:`ChangeMask` says where each
-  trajectory changed the scene; the trajectories of one object are grouped by
-  where they changed, and each is judged against the largest change of its group.
+  trajectory changed the scene and how far it moved; the trajectories of one
+  object are grouped by where they changed, and each is judged against the
+  largest move of its group.
   This is what the collection loop uses (``success_rule="part"``): a single
   threshold cannot serve a cabinet whose small drawers move a few pixels and whose
   door sweeps half the image.
@@ -66,7 +67,7 @@ class TaskEmbedder(TensorDictModuleBase):
 
 class ChangeMask(TensorDictModuleBase):
     """``obs_init`` / ``obs_final`` camera images -> ``change_mask`` ``[B, V, grid, grid]`` bool: where the scene
-    changed, and ``change_depth`` ``[B]``: which way.
+    changed, ``change_depth`` ``[B]``: which way, and ``change_motion`` ``[B]``: how far.
 
     A pixel changed when its depth moved by more than ``depth_tol`` metres (where
     both images have depth) or a colour channel by more than ``colour_tol`` (of
@@ -77,6 +78,18 @@ class ChangeMask(TensorDictModuleBase):
     change summed over the pixels whose depth moved, per view pixel (metres):
     positive when the scene moved away from the cameras (a drawer pushed in),
     negative when it came towards them (a drawer pulled out).
+
+    ``change_motion`` ``[B]`` (metres) measures how far the scene moved: the mean
+    of the smaller half of the depth changes ``|d1 - d0|`` over the pixels whose
+    depth moved the way of ``change_depth``, all views together (0 where none
+    did; a part nudged the other way is left out). A pixel that stays on a
+    moving surface changes depth by that surface's move along its ray, so the
+    small changes grow in proportion to the move; the large ones are pixels whose
+    ray now meets another surface (an edge that uncovered the wall behind it) and
+    measure the gap between surfaces, not the move. Counting changed pixels or
+    encoding the images saturates instead: a drawer pulled a tenth of its range
+    already changes most of the pixels a full pull does. :func:`partwise_success`
+    compares a part's moves by it.
 
     Args:
         grid: cells per side of each view's mask.
@@ -95,6 +108,8 @@ class ChangeMask(TensorDictModuleBase):
         (torch.Size([1, 2, 4, 4]), 0, 1, True)
         >>> ChangeMask(grid=4)(td)["change_depth"]  # 64 of 2 x 1024 view pixels, 0.1 m closer
         tensor([-0.0031])
+        >>> ChangeMask(grid=4)(td)["change_motion"]  # each of them moved 0.1 m
+        tensor([0.1000])
     """
 
     def __init__(self, grid: int = 16, *, depth_tol: float = 0.004, colour_tol: float = 20.0):
@@ -102,7 +117,7 @@ class ChangeMask(TensorDictModuleBase):
         self.grid, self.depth_tol, self.colour_tol = int(grid), float(depth_tol), float(colour_tol)
         self.in_keys = [(keys.OBS_INIT, keys.RGB), (keys.OBS_INIT, keys.DEPTH),
                         (keys.OBS_FINAL, keys.RGB), (keys.OBS_FINAL, keys.DEPTH)]
-        self.out_keys = [keys.CHANGE_MASK, keys.CHANGE_DEPTH]
+        self.out_keys = [keys.CHANGE_MASK, keys.CHANGE_DEPTH, keys.CHANGE_MOTION]
 
     def _depth_moved(self, depth0: torch.Tensor, depth1: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(d1 - d0, moved)`` ``[..., H, W]``: the depth change, and where it counts (both images have depth)."""
@@ -125,6 +140,17 @@ class ChangeMask(TensorDictModuleBase):
     def _net(diff: torch.Tensor, moved: torch.Tensor) -> torch.Tensor:
         return (diff * moved).sum((-1, -2, -3)) / float(diff.shape[-1] * diff.shape[-2] * diff.shape[-3])
 
+    @classmethod
+    def _motion(cls, diff: torch.Tensor, moved: torch.Tensor) -> torch.Tensor:
+        net = cls._net(diff, moved)
+        along = moved & ((diff > 0) == (net > 0)[..., None, None, None])  # the pixels that moved the net way
+        a = torch.where(along, diff.abs(), torch.inf).flatten(-3)  # [..., V * H * W]
+        n = along.flatten(-3).sum(-1)
+        k = (n + 1) // 2  # the smaller half, the middle one included
+        small = torch.arange(a.shape[-1], device=a.device) < k[..., None]
+        total = torch.where(small, a.sort(-1).values, 0.0).sum(-1)
+        return total / k.clamp_min(1)
+
     @torch.no_grad()
     def change(self, rgb0: torch.Tensor, depth0: torch.Tensor, rgb1: torch.Tensor, depth1: torch.Tensor) -> torch.Tensor:
         """The mask from tensors: rgb ``[..., H, W, 3]`` (0-255), depth ``[..., H, W, 1]`` -> ``[..., grid, grid]``."""
@@ -136,6 +162,11 @@ class ChangeMask(TensorDictModuleBase):
         return self._net(*self._depth_moved(depth0, depth1))
 
     @torch.no_grad()
+    def motion(self, depth0: torch.Tensor, depth1: torch.Tensor) -> torch.Tensor:
+        """How far the scene moved, from tensors: ``[..., V, H, W, 1]`` twice -> ``[...]`` (metres)."""
+        return self._motion(*self._depth_moved(depth0, depth1))
+
+    @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         missing = [k for k in self.in_keys if tensordict.get(k, None) is None]
         if missing:
@@ -144,6 +175,7 @@ class ChangeMask(TensorDictModuleBase):
         diff, moved = self._depth_moved(d0, d1)  # once, for both outputs
         tensordict.set(keys.CHANGE_MASK, self._cells(moved, rgb0, rgb1))
         tensordict.set(keys.CHANGE_DEPTH, self._net(diff, moved))
+        tensordict.set(keys.CHANGE_MOTION, self._motion(diff, moved))
         return tensordict
 
 
@@ -182,8 +214,11 @@ def partwise_success(scores, masks, *, ratio: float = 0.6, overlap: float = 0.5,
     trajectories whose score is above the noise ``floor`` are grouped by where
     they changed the scene (:func:`change_groups`), and one passes when its score
     reaches ``ratio`` times the largest score of its group. ``ratio = 0.6`` asks
-    for 60 % of a move to the limit, i.e. 30 % of the range. ``part`` is the
-    group (-1: nothing changed).
+    for 60 % of a move to the limit, i.e. 30 % of the range, so the score should
+    grow in proportion to the move: :class:`ChangeMask`'s ``change_motion`` does
+    (the collection loop's default); the task embedding's ``success_score`` works
+    too but saturates, passing partial moves. ``part`` is the group (-1: nothing
+    changed).
 
     With ``depth_change`` (``[N]``, :class:`ChangeMask`'s ``change_depth``) each
     group is split by the direction of the move, towards the cameras or away,
@@ -222,6 +257,35 @@ def partwise_success(scores, masks, *, ratio: float = 0.6, overlap: float = 0.5,
             passed[members] = s[members] >= ratio * s[members].max()
         part[idx] = labels
     return passed, part
+
+
+#: What the part rule can compare (:func:`change_size`).
+PART_MEASURES = ("blend", "motion", "score")
+
+
+def change_size(scores, motion, *, measure: str = "blend", weight: float = 0.3) -> np.ndarray:
+    """How much each trajectory changed the scene, as :func:`partwise_success` compares it: ``[N]``.
+
+    - ``"score"``: the task embedding's size (``success_score``). A part that
+      moved far changes more of the image, but the score saturates: a drawer
+      pulled a tenth of its range changes most of what a full pull changes.
+    - ``"motion"``: how far the scene moved (:class:`ChangeMask`'s
+      ``change_motion``), in proportion to the move; but when a large part is
+      nudged while another moves fully, the nudged part's many pixels pull it down.
+    - ``"blend"`` (default): ``score ** (1 - weight) * motion ** weight``, which
+      keeps the score's ranking of moves that changed different amounts of the
+      image and the motion's of moves that changed the same pixels by different
+      amounts.
+    """
+    if measure not in PART_MEASURES:
+        raise ValueError(f"unknown part measure {measure!r}; choose one of {PART_MEASURES}")
+    s = np.clip(np.asarray(scores, dtype=np.float64).reshape(-1), 0.0, None)
+    if measure == "score":
+        return s
+    m = np.clip(np.asarray(motion, dtype=np.float64).reshape(-1), 0.0, None)
+    if len(m) != len(s):
+        raise ValueError(f"change_size: {len(s)} scores but {len(m)} motions")
+    return m if measure == "motion" else s ** (1.0 - weight) * m ** weight
 
 
 def unsupervised_threshold(scores, *, seed: int = 0, floor: float = 0.01) -> float:

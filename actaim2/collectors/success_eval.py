@@ -30,6 +30,7 @@ from .policies import UniformKeyPosePolicy
 from .success import (
     ChangeMask,
     TaskEmbedder,
+    change_size,
     classification_report,
     partwise_success,
     prediction_report,
@@ -81,15 +82,15 @@ def collect_scored(objects, per_object: int, *, embedder: TaskEmbedder, scripted
     scripted move too small to script (a handle close to its joint's axis, moved by
     a small amount) is replaced by a random one.
 
-    Returns ``{"object", "kind", "score", "mask", "depth", "label", "change"}`` lists (``mask``
-    and ``depth``: :class:`~actaim2.collectors.success.ChangeMask`'s flat mask and depth
-    change; ``change`` is the largest
-    ``|Δq| / range``, validation only) and ``"interactions"``: per object, how many
-    catalog entries there were and how many worked.
+    Returns ``{"object", "kind", "score", "mask", "depth", "motion", "label", "change"}`` lists
+    (``mask``, ``depth``, ``motion``: :class:`~actaim2.collectors.success.ChangeMask`'s flat
+    mask, depth change and motion; ``change`` is the largest ``|Δq| / range``, validation
+    only) and ``"interactions"``: per object, how many catalog entries there were and how
+    many worked.
     """
     rng = np.random.default_rng(seed)
     masker = ChangeMask()
-    out = {"object": [], "kind": [], "score": [], "mask": [], "depth": [], "label": [], "change": [],
+    out = {"object": [], "kind": [], "score": [], "mask": [], "depth": [], "motion": [], "label": [], "change": [],
            "interactions": {}}
     bar = tqdm(total=len(objects) * per_object, desc="success-filter trajectories", disable=not progress)
     for obj in objects:
@@ -123,6 +124,7 @@ def collect_scored(objects, per_object: int, *, embedder: TaskEmbedder, scripted
                 out["score"].append(float(scored.get(keys.SUCCESS_SCORE)[0]))
                 out["mask"].append(scored.get(keys.CHANGE_MASK)[0].reshape(-1).tolist())
                 out["depth"].append(float(scored.get(keys.CHANGE_DEPTH)[0]))
+                out["motion"].append(float(scored.get(keys.CHANGE_MOTION)[0]))
                 out["change"].append(change)
                 out["label"].append(change >= gt_threshold)
                 bar.update(1)
@@ -135,7 +137,7 @@ def collect_scored(objects, per_object: int, *, embedder: TaskEmbedder, scripted
 def evaluate_success_filter(eval_objects, calib_objects, *, trajectories: int, calib_trajectories: int,
                             embedder: TaskEmbedder | None = None, camera_size: int = 64, seed: int = 0,
                             gt_threshold: float = 0.3, part_ratio: float = 0.6, part_directional: bool = True,
-                            scripted_fraction: float = 0.75,
+                            part_measure: str = "blend", scripted_fraction: float = 0.75,
                             max_amount: float = 0.7, progress: bool = True) -> dict:
     """Calibrate the threshold without labels on ``calib_objects``, score it on ``eval_objects``.
 
@@ -165,22 +167,24 @@ def evaluate_success_filter(eval_objects, calib_objects, *, trajectories: int, c
                                              [y for y, kk in zip(ev["label"], ev["kind"], strict=True) if kk == k], t)
                     for k in sorted(set(ev["kind"]))},
     })
-    rep["part_rule"] = part_rule_report(ev, ratio=part_ratio, directional=part_directional)
+    rep["part_rule"] = part_rule_report(ev, ratio=part_ratio, directional=part_directional, measure=part_measure)
     rep["_scores"] = {"eval": ev, "calibration": calib}
     return rep
 
 
-def part_rule_report(scored: dict, *, ratio: float = 0.6, directional: bool = True) -> dict:
+def part_rule_report(scored: dict, *, ratio: float = 0.6, directional: bool = True, measure: str = "blend") -> dict:
     """The part rule's verdicts on :func:`collect_scored`'s trajectories, object by object, against their labels
-    (``directional``: each direction of a part's move against its own largest change)."""
+    (``directional``: each direction of a part's move against its own largest change; ``measure``: what is
+    compared, see :func:`~actaim2.collectors.success.change_size`)."""
     obj, masks = np.asarray(scored["object"]), np.asarray(scored["mask"], dtype=bool)
     depth = np.asarray(scored["depth"]) if directional else None
-    score, label, kind = np.asarray(scored["score"]), np.asarray(scored["label"], dtype=bool), np.asarray(scored["kind"])
-    passed = np.zeros(len(score), dtype=bool)
+    size = change_size(scored["score"], scored["motion"], measure=measure)
+    label, kind = np.asarray(scored["label"], dtype=bool), np.asarray(scored["kind"])
+    passed = np.zeros(len(size), dtype=bool)
     for o in dict.fromkeys(scored["object"]):
         m = obj == o
-        passed[m] = partwise_success(score[m], masks[m], ratio=ratio, depth_change=None if depth is None else depth[m])[0]
-    return {**prediction_report(passed, label), "ratio": ratio, "directional": directional,
+        passed[m] = partwise_success(size[m], masks[m], ratio=ratio, depth_change=None if depth is None else depth[m])[0]
+    return {**prediction_report(passed, label), "ratio": ratio, "directional": directional, "measure": measure,
             "by_object": {o: prediction_report(passed[obj == o], label[obj == o]) for o in dict.fromkeys(scored["object"])},
             "by_kind": {k: prediction_report(passed[kind == k], label[kind == k]) for k in sorted(set(scored["kind"]))}}
 

@@ -205,6 +205,31 @@ def test_part_rule_judges_each_direction_on_its_own(tmp_path):
     assert verdicts == {True: ["0", "2", "3"], False: ["0"]}
 
 
+def test_part_rule_compares_how_far_a_part_moved_not_its_embedding_score(tmp_path):
+    from actaim2.collectors.iterative import CollectionConfig, IterativeCollector, pack_mask
+
+    drawer = torch.zeros(2, 4, 4, dtype=torch.bool)
+    drawer[0, 0] = True
+    # (score, change_motion, delta), all pulls: the score saturates (a fifth of the range scores 0.8 of a
+    # full pull), the motion follows the pull
+    rows = [(0.2, 0.1, 0.5), (0.16, 0.04, 0.2), (0.18, 0.08, 0.4), (0.05, 0.01, 0.05)]
+    verdicts = {}
+    for measure in ("motion", "score"):
+        root = tmp_path / measure
+        col = IterativeCollector(["cabinet:0"], root, CollectionConfig(min_calibration=4, part_measure=measure),
+                                 progress=False)
+        for i, (score, motion, delta) in enumerate(rows):
+            col.dataset.append(_rec(i), {**_info(i, obj="cabinet:0", score=score, delta=(delta,)),
+                                         "change": pack_mask(drawer), "change_depth": -0.01,
+                                         "change_motion": motion})
+        col.calibrate()
+        verdicts[measure] = [r["id"][-1] for r in col.successes("cabinet:0")]
+        assert TrajectoryDataset(root, create=False).state["part_measure"] == measure
+    assert verdicts == {"motion": ["0", "2"], "score": ["0", "1", "2"]}
+    with pytest.raises(ValueError, match="part_measure"):
+        IterativeCollector(["cabinet:0"], tmp_path / "x", CollectionConfig(part_measure="pixels"), progress=False)
+
+
 def test_part_rule_computes_change_masks_of_records_that_lack_them(tmp_path):
     """A dataset collected before the part rule: the masks come from each record's O_init / O_final."""
     from actaim2.collectors.iterative import CollectionConfig, IterativeCollector, unpack_mask
@@ -212,9 +237,9 @@ def test_part_rule_computes_change_masks_of_records_that_lack_them(tmp_path):
     col = IterativeCollector(["door:0"], tmp_path / "d", CollectionConfig(min_calibration=2), progress=False)
     rgb = torch.zeros(2, 16, 16, 3, dtype=torch.uint8)
     depth = torch.ones(2, 16, 16, 1)
-    for i, (rows, score) in enumerate([(8, 0.2), (2, 0.01)]):
+    for i, (rows, to, score) in enumerate([(8, 0.8, 0.2), (2, 0.95, 0.01)]):  # a pull by 20 cm, one by 5 cm
         moved = depth.clone()
-        moved[0, :rows] = 0.8
+        moved[0, :rows] = to
         rec = TensorDict({keys.OBS_INIT: {keys.RGB: rgb, keys.DEPTH: depth},
                           keys.OBS_FINAL: {keys.RGB: rgb, keys.DEPTH: moved}}, [])
         col.dataset.append(rec, _info(i, score=score, delta=(0.5 if i == 0 else 0.05,)))

@@ -108,6 +108,44 @@ def test_change_mask_locates_a_change_and_ignores_pixels_without_depth():
         ChangeMask().change(o[keys.RGB], o[keys.DEPTH], o[keys.RGB][..., :16, :], o[keys.DEPTH])
 
 
+def test_change_motion_grows_in_proportion_to_the_move():
+    """A drawer front pulled out: its own pixels change depth by the pull; the strip it uncovers or now
+    covers changes by the gap to the wall behind. The motion follows the first, the pixel count does not."""
+    def pulled(by: float) -> TensorDict:
+        o = obs(1, views=2, size=32)
+        o[keys.DEPTH][:] = 1.0  # the wall
+        o[keys.DEPTH][0, :, 8:24, 8:24] = 0.8  # the drawer front, 20 cm in front of it
+        moved = o.clone()
+        moved[keys.DEPTH][0, :, 8:24, 8:24] -= by
+        moved[keys.DEPTH][0, :, 8:24, 24:26] = 0.8 - by  # its side now covers a strip of the wall
+        return TensorDict({keys.OBS_INIT: o, keys.OBS_FINAL: moved}, [1])
+
+    cm = ChangeMask()
+    small, large = (cm(pulled(d)) for d in (0.02, 0.08))
+    assert small[keys.CHANGE_MOTION].item() == pytest.approx(0.02, rel=1e-4)
+    assert large[keys.CHANGE_MOTION].item() == pytest.approx(0.08, rel=1e-4)
+    assert small[keys.CHANGE_MASK].sum() == large[keys.CHANGE_MASK].sum()  # the same cells: the mask saturates
+    o = pulled(0.02)[keys.OBS_INIT]
+    assert cm.motion(o[keys.DEPTH], o[keys.DEPTH]).item() == 0.0  # nothing moved
+    assert cm.motion(o[keys.DEPTH], pulled(0.02)[keys.OBS_FINAL][keys.DEPTH]).item() == pytest.approx(0.02, rel=1e-4)
+
+
+def test_change_size_blends_the_score_and_the_motion():
+    from actaim2.collectors.success import change_size
+
+    score, motion = [0.2, 0.16, 0.0], [0.1, 0.04, 0.05]
+    assert change_size(score, motion, measure="score").tolist() == score
+    assert change_size(score, motion, measure="motion").tolist() == motion
+    blend = change_size(score, motion)
+    assert blend == pytest.approx([0.2 ** 0.7 * 0.1 ** 0.3, 0.16 ** 0.7 * 0.04 ** 0.3, 0.0])
+    # between the two: the saturated score of the partial move counts for less than alone
+    assert 0.04 / 0.1 < blend[1] / blend[0] < 0.16 / 0.2
+    with pytest.raises(ValueError, match="part measure"):
+        change_size(score, motion, measure="pixels")
+    with pytest.raises(ValueError, match="3 scores but 2 motions"):
+        change_size(score, motion[:2])
+
+
 def test_change_groups_put_a_part_s_small_and_large_moves_together():
     small = np.zeros(64, bool)
     small[:4] = True
