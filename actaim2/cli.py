@@ -264,7 +264,9 @@ def cmd_dataset_stats(args) -> int:
         print(json.dumps(st))
         return 0
     if st["success_rule"] == "part":
-        print(f"{st['n']} trajectories, success rule: per moving part")
+        pr = st.get("part_rule") or {}
+        how = ", ".join(f"{k} {v}" for k, v in pr.items() if v is not None)
+        print(f"{st['n']} trajectories, success rule: per moving part" + (f" ({how})" if how else ""))
     else:
         own = ", ".join(f"{o} {t:.4g}" for o, t in st["thresholds"].items())
         print(f"{st['n']} trajectories, success threshold {st['threshold']}" + (f" (per object: {own})" if own else ""))

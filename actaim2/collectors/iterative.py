@@ -624,7 +624,9 @@ def dataset_stats(dataset: TrajectoryDataset | str | Path, *, gt_threshold: floa
     categories = defaultdict(dict)
     for (cat, s), rs in sorted(by_cat_sampler.items()):
         categories[cat][s] = _group_stats(rs, thr, gt_threshold)
-    return {"n": len(recs), "success_rule": st.get("success_rule", "threshold"),
+    part_rule = ({k: st.get(f"part_{k}") for k in ("ratio", "directional", "measure")}
+                 if st.get("success_rule") == "part" else None)
+    return {"n": len(recs), "success_rule": st.get("success_rule", "threshold"), "part_rule": part_rule,
             "filter": _group_stats(recs, thr, gt_threshold),
             "threshold": st.get("threshold"), "thresholds": st.get("thresholds", {}),
             "gt_threshold": gt_threshold,

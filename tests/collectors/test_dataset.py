@@ -172,6 +172,7 @@ def test_part_rule_judges_each_moving_part_against_its_own_largest_change(tmp_pa
             .successes("cabinet:0")] == expected
     st = dataset_stats(ds)
     assert st["success_rule"] == "part" and st["filter"]["filter_gt_agreement"] == 1.0
+    assert st["part_rule"] == {"ratio": 0.6, "directional": True, "measure": "blend"}
     assert ds.state["parts"]["0000000"] == ds.state["parts"]["0000002"] != ds.state["parts"]["0000003"]
     assert ds.state["parts"]["0000006"] == -1  # nothing changed
     # the threshold rule on the same data, for comparison
