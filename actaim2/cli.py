@@ -272,10 +272,12 @@ def cmd_dataset_stats(args) -> int:
         print(f"{st['n']} trajectories, success threshold {st['threshold']}" + (f" (per object: {own})" if own else ""))
     if st["n"]:
         print(f"filter verdict = ground truth on {st['filter']['filter_gt_agreement']:.3f} of them (validation)")
-    print(f"{'sampler':8s} {'attempts':>8s} {'filter pass':>11s} {'gt success':>10s} {'gt modes':>8s}")
+    print(f"{'sampler':8s} {'attempts':>8s} {'filter pass':>11s} {'gt success':>10s} {'gt modes':>8s} "
+          f"{'all 4 reached':>13s} {'gt success there':>16s}")
     for s, v in st["by_sampler"].items():
+        r, rs = v.get("all_reached_rate"), v.get("gt_success_rate_all_reached")
         print(f"{s:8s} {v['attempts']:8d} {v['filter_pass_rate']:11.3f} {v['gt_success_rate']:10.3f} "
-              f"{v['gt_modes_found']:8d}")
+              f"{v['gt_modes_found']:8d} {'-' if r is None else f'{r:.3f}':>13s} {'-' if rs is None else f'{rs:.3f}':>16s}")
     for obj, v in st["objects"].items():
         f, g = v["first_round"], v["gmm_rounds"]
         print(f"{obj}: {v['all']['attempts']} attempts in {v['rounds']} rounds; modes found "

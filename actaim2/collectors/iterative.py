@@ -544,6 +544,7 @@ class IterativeCollector:
             "mix": {k: round(float(v), 4) for k, v in mix.items()},
             "score": float(rec.get(keys.SUCCESS_SCORE)), "valid": bool(rec.get((keys.PRIMITIVE, "valid"))),
             "grasped": bool(rec.get((keys.PRIMITIVE, "grasped"))),
+            "reached": bool(rec.get((keys.PRIMITIVE, "reached")).all()),
             "change": pack_mask(rec.get(keys.CHANGE_MASK)), "change_depth": float(rec.get(keys.CHANGE_DEPTH)),
             "change_motion": float(rec.get(keys.CHANGE_MOTION)),
             "validation": {"delta": [round(float(d), 5) for d in delta]},
@@ -577,7 +578,12 @@ def _group_stats(recs: list[dict], passed_fn, gt_threshold: float) -> dict:
     gt = sum(1 for m in modes if m)
     agree = sum(1 for v, m in zip(verdicts, modes, strict=True) if v == bool(m))
     found = sorted({a for m in modes if m for a in m.split(",")})  # each (joint, direction) reached
+    # the arm reached all four key poses (records of datasets older than this field are left out)
+    reached = [bool(m) for r, m in zip(recs, modes, strict=True) if r.get("reached") is True]
+    known = sum(1 for r in recs if "reached" in r)
     return {"attempts": n, "filter_passed": passed, "filter_pass_rate": round(passed / n, 4) if n else None,
+            "all_reached_rate": round(len(reached) / known, 4) if known else None,
+            "gt_success_rate_all_reached": round(sum(reached) / len(reached), 4) if reached else None,
             "gt_successes": gt, "gt_success_rate": round(gt / n, 4) if n else None,
             "attempts_per_gt_success": round(n / gt, 3) if gt else None,
             "attempts_per_filter_success": round(n / passed, 3) if passed else None,
@@ -598,6 +604,10 @@ def dataset_stats(dataset: TrajectoryDataset | str | Path, *, gt_threshold: floa
     that reversed a found move). ``filter_gt_agreement`` is the share of
     trajectories on which the visual filter's verdict matches ground truth (the
     filter's accuracy; ``filter`` holds it over the whole dataset).
+    ``all_reached_rate`` is the share of trajectories whose four key poses the arm
+    all reached, and ``gt_success_rate_all_reached`` the ground-truth success rate
+    among them: a key pose out of reach still drives the arm as far as its inverse
+    kinematics allows, and that sweep moves parts too.
     """
     ds = dataset if isinstance(dataset, TrajectoryDataset) else TrajectoryDataset(dataset, create=False)
     thr = ds.success_test()

@@ -67,9 +67,16 @@ def test_stats_count_modes_per_joint_and_direction(tmp_path):
     rows = [("random", 0, 0.9, (0.4, 0.0)), ("random", 0, 0.1, (0.0, 0.0)), ("grasp", 0, 0.8, (0.0, -0.5)),
             ("gmm", 1, 0.7, (0.35, 0.0)), ("gmm", 1, 0.9, (0.0, 0.45))]
     for i, (s, r, score, delta) in enumerate(rows):
-        ds.append(_rec(i), {**_info(i, sampler=s, rnd=r, score=score, delta=delta), "reversed": i == 4})
+        # the first random draw reached none of its key poses and succeeded anyway; the second reached all
+        reached = {0: False, 1: True, 2: True}.get(i)  # (the GMM records predate the field)
+        extra = {} if reached is None else {"reached": reached}
+        ds.append(_rec(i), {**_info(i, sampler=s, rnd=r, score=score, delta=delta), "reversed": i == 4, **extra})
     st = dataset_stats(ds)
     assert st["by_sampler"]["random"]["attempts"] == 2 and st["by_sampler"]["random"]["filter_pass_rate"] == 0.5
+    rnd = st["by_sampler"]["random"]
+    assert rnd["all_reached_rate"] == 0.5 and rnd["gt_success_rate_all_reached"] == 0.0
+    assert st["by_sampler"]["grasp"]["gt_success_rate_all_reached"] == 1.0
+    assert st["by_sampler"]["gmm"]["all_reached_rate"] is None
     obj = st["objects"]["door:0"]
     assert obj["modes_total"] == 4 and obj["all"]["gt_modes"] == ["0+", "1+", "1-"]
     assert obj["first_round"]["attempts_per_gt_success"] == 1.5 and obj["gmm_rounds"]["attempts_per_gt_success"] == 1.0
