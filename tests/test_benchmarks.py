@@ -1,4 +1,4 @@
-"""The worker benchmark runs end to end at a tiny size and prints its JSON (no timing is asserted)."""
+"""The benchmarks run end to end at a tiny size and print their JSON (no timing is asserted)."""
 
 import json
 import subprocess
@@ -10,13 +10,20 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def _run(script: str, *args: str, timeout: int = 600) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(ROOT / "benchmarks" / script), *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT)
+
+
+def _json(out: subprocess.CompletedProcess) -> dict:
+    assert out.returncode == 0, out.stderr[-3000:]
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
 @pytest.mark.slow
 def test_collect_workers_benchmark_prints_both_runs():
-    cmd = [sys.executable, str(ROOT / "benchmarks" / "collect_workers.py"), "--json", "--trajectories", "2",
-           "--size", "64", "--points", "2048", "--object", "switch:0"]
-    out = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=ROOT)
-    assert out.returncode == 0, out.stderr[-3000:]
-    res = json.loads(out.stdout.strip().splitlines()[-1])
+    res = _json(_run("collect_workers.py", "--json", "--trajectories", "2", "--size", "64", "--points", "2048",
+                     "--object", "switch:0"))
     assert res["one_worker"]["workers"] == 1 and res["two_workers"]["workers"] == 2
     for run in (res["one_worker"], res["two_workers"]):
         assert run["trajectories"] >= 2 and run["traj_per_s"] > 0 and 0 <= run["cpu_steal"] <= 1
@@ -24,6 +31,22 @@ def test_collect_workers_benchmark_prints_both_runs():
 
 
 def test_collect_workers_benchmark_rejects_an_odd_count():
-    out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "collect_workers.py"), "--trajectories", "3"],
-                         capture_output=True, text=True, timeout=120, cwd=ROOT)
+    out = _run("collect_workers.py", "--trajectories", "3", timeout=120)
     assert out.returncode == 2 and "even number" in out.stderr
+
+
+@pytest.mark.slow
+def test_sampler_success_benchmark_reports_each_sampler_and_the_reach_split():
+    res = _json(_run("sampler_success.py", "--json", "--objects", "switch:0", "--per-object", "1",
+                     "--camera-size", "64", "--points", "2048"))
+    assert set(res["samplers"]) == {"random", "grasp"}
+    for s in res["samplers"].values():
+        row = s["by_object"]["switch:0"]
+        assert row["success_rate"] in (0.0, 1.0) and row["all_reached_rate"] in (0.0, 1.0)
+        split = [row["success_rate_all_reached"], row["success_rate_missed_one"]]
+        assert split.count(None) == 1  # one trajectory: it reached all four key poses or it did not
+
+
+def test_sampler_success_benchmark_rejects_options_that_are_not_json():
+    out = _run("sampler_success.py", "--grasp-options", "{x", timeout=120)
+    assert out.returncode == 2 and "not JSON" in out.stderr
