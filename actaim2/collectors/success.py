@@ -172,7 +172,7 @@ class ChangeMask(TensorDictModuleBase):
         if missing:
             raise KeyError(f"ChangeMask needs {missing} (robot-hidden O_init and O_final)")
         rgb0, d0, rgb1, d1 = (tensordict.get(k) for k in self.in_keys)
-        diff, moved = self._depth_moved(d0, d1)  # once, for both outputs
+        diff, moved = self._depth_moved(d0, d1)  # once, for every output
         tensordict.set(keys.CHANGE_MASK, self._cells(moved, rgb0, rgb1))
         tensordict.set(keys.CHANGE_DEPTH, self._net(diff, moved))
         tensordict.set(keys.CHANGE_MOTION, self._motion(diff, moved))
@@ -215,10 +215,10 @@ def partwise_success(scores, masks, *, ratio: float = 0.6, overlap: float = 0.5,
     they changed the scene (:func:`change_groups`), and one passes when its score
     reaches ``ratio`` times the largest score of its group. ``ratio = 0.6`` asks
     for 60 % of a move to the limit, i.e. 30 % of the range, so the score should
-    grow in proportion to the move: :class:`ChangeMask`'s ``change_motion`` does
-    (the collection loop's default); the task embedding's ``success_score`` works
-    too but saturates, passing partial moves. ``part`` is the group (-1: nothing
-    changed).
+    grow in proportion to the move: :class:`ChangeMask`'s ``change_motion`` does,
+    the task embedding's ``success_score`` saturates, passing partial moves, and
+    the collection loop compares a blend of the two (:func:`change_size`). ``part``
+    is the group (-1: nothing changed).
 
     With ``depth_change`` (``[N]``, :class:`ChangeMask`'s ``change_depth``) each
     group is split by the direction of the move, towards the cameras or away,
