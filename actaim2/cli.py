@@ -240,7 +240,7 @@ def cmd_collect(args) -> int:
             raise SystemExit(f"actaim2 collect: --mix takes NAME=WEIGHT (random=0.5 grasp=0.5), got {item!r}") from None
     cfg = CollectionConfig(per_object=args.per_object, round_size=args.round_size, max_rounds=args.max_rounds,
                            explore_mix=mix, gmm_share=args.gmm_share, num_clusters=args.clusters,
-                           gmm_reverse_share=args.gmm_reverse_share,
+                           gmm_reverse_share=args.gmm_reverse_share, reach=args.reach,
                            workers=args.workers, backend=args.backend, num_envs=args.num_envs,
                            camera_size=args.camera_size, num_cameras=args.cameras, num_points=args.points,
                            success_rule=args.success_rule, part_ratio=args.part_ratio,
@@ -470,6 +470,9 @@ def build_parser() -> argparse.ArgumentParser:
     co.add_argument("--gmm-reverse-share", type=float, default=0.25,
                     help="share of the GMM draws that reverse a found move (0: the paper's sampler)")
     co.add_argument("--clusters", type=int, default=8)
+    co.add_argument("--reach", type=float, default=None,
+                    help="random and grasp samplers reject key poses farther than this from the arm's shoulder "
+                         "(metres; default: no reach test, as the paper)")
     co.add_argument("--workers", type=int, default=1, help="collector worker processes")
     co.add_argument("--backend", choices=["multiprocess", "distributed"], default="multiprocess",
                     help="how several workers run: torchrl MultiSyncCollector, or DistributedSyncCollector "

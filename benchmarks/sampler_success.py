@@ -10,6 +10,7 @@ how much of a sampler's success comes from it. Sampler options go in as JSON.
 
     .venv/bin/python benchmarks/sampler_success.py --json
     .venv/bin/python benchmarks/sampler_success.py --grasp-options '{"along_normal": 0.9}' --seed 12
+    .venv/bin/python benchmarks/sampler_success.py --reach 0.85   # both samplers skip poses out of reach
 """
 
 from __future__ import annotations
@@ -33,6 +34,8 @@ def main(argv=None) -> dict:
     p.add_argument("--points", type=int, default=16384)
     p.add_argument("--gt-threshold", type=float, default=0.3)
     p.add_argument("--grasp-options", default="{}", help="GraspHeuristicSampler keyword arguments, as JSON")
+    p.add_argument("--reach", type=float, default=None,
+                   help="both samplers reject key poses farther than this from the arm's shoulder (metres)")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
     try:
@@ -46,15 +49,15 @@ def main(argv=None) -> dict:
 
     t0 = time.perf_counter()
     out: dict = {"per_object": args.per_object, "seed": args.seed, "camera_size": args.camera_size,
-                 "grasp_options": grasp_options, "samplers": {}}
+                 "grasp_options": grasp_options, "reach": args.reach, "samplers": {}}
     for name in args.samplers:
         rows = {}
         for obj in args.objects:
             env = make_collection_env(obj, camera_size=args.camera_size, num_points=args.points, render_threads=1)
             try:
                 bounds = sampler_bounds(env.base_env)
-                sampler = (RandomSampler(bounds, seed=args.seed) if name == "random"
-                           else GraspHeuristicSampler(bounds, seed=args.seed, **grasp_options))
+                sampler = (RandomSampler(bounds, seed=args.seed, reach=args.reach) if name == "random"
+                           else GraspHeuristicSampler(bounds, seed=args.seed, reach=args.reach, **grasp_options))
                 hit, reached = [], []
                 for _ in range(args.per_object):
                     td = sampler(env.reset())

@@ -66,6 +66,9 @@ class CollectionConfig:
         num_clusters: K of the GMM over task embeddings.
         gmm_reverse_share: share of the GMM draws that reverse a found move, to try the
             opposite mode (:class:`~actaim2.collectors.GMMAdaptiveSampler`; 0 is the paper's sampler).
+        reach: the random and grasp samplers reject key poses farther than this (metres) from the
+            arm's shoulder (None, the default and the paper's samplers: no reach test; see
+            :class:`~actaim2.collectors.RandomSampler`).
         workers: collector worker processes (1: in the calling process).
         backend: how several workers run: ``"multiprocess"`` (torchrl's
             :class:`~torchrl.collectors.MultiSyncCollector`, one machine) or
@@ -112,6 +115,7 @@ class CollectionConfig:
     gmm_share: float = 0.5
     num_clusters: int = 8
     gmm_reverse_share: float = 0.25
+    reach: float | None = None
     workers: int = 1
     backend: str = "multiprocess"
     num_envs: int = 1
@@ -237,7 +241,8 @@ def sampler_bounds(env) -> torch.Tensor:
 
 def make_sampler(bounds: torch.Tensor, config: CollectionConfig, *, seed: int) -> MixedSampler:
     """The loop's policy: random, grasp-heuristic and GMM samplers behind one :class:`MixedSampler`."""
-    samplers = {"random": RandomSampler(bounds, seed=seed), "grasp": GraspHeuristicSampler(bounds, seed=seed + 1),
+    samplers = {"random": RandomSampler(bounds, seed=seed, reach=config.reach),
+                "grasp": GraspHeuristicSampler(bounds, seed=seed + 1, reach=config.reach),
                 "gmm": GMMAdaptiveSampler(bounds, num_clusters=config.num_clusters,
                                           reverse_share=config.gmm_reverse_share, seed=seed + 2)}
     return MixedSampler(samplers, config.explore_mix, seed=seed)

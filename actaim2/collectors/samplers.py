@@ -66,6 +66,11 @@ class RandomSampler(TensorDictModuleBase):
         max_tries: draws per sample before keeping the best one.
         seed: the sampler's own generator.
         occlusion_prefix: where the cameras for the inside test are (None: no inside test).
+        reach: reject draws with a key pose farther than this (metres) from the arm's
+            ``shoulder`` (None, the default and the paper's sampler: no reach test). A key pose
+            out of reach still drives the arm as far as its inverse kinematics allows, and
+            that sweep moves parts too, so without the test a sampler's successes include them.
+        shoulder: world position of the arm's shoulder (a Panda at the origin: 0.333 m above it).
 
     Keys: reads ``points`` and ``point_mask`` (and, when present, the depth,
     intrinsics and cam2world under ``occlusion_prefix``); writes ``action`` ``[B, 4, 8]``.
@@ -73,8 +78,11 @@ class RandomSampler(TensorDictModuleBase):
 
     def __init__(self, bounds: torch.Tensor, *, approach_distance: float = 0.1,
                  move_distance: tuple[float, float] = (0.05, 0.25), min_clearance: float = 0.02,
-                 max_tries: int = 32, seed: int | None = None, occlusion_prefix: str | None = keys.OBS_INIT):
+                 max_tries: int = 32, seed: int | None = None, occlusion_prefix: str | None = keys.OBS_INIT,
+                 reach: float | None = None, shoulder=(0.0, 0.0, 0.333)):
         super().__init__()
+        if reach is not None and reach <= 0:
+            raise ValueError(f"reach must be a positive distance in metres or None, got {reach}")
         self.in_keys = [keys.POINTS, keys.POINT_MASK]
         self.occlusion_keys = None if occlusion_prefix is None else [
             (occlusion_prefix, k) for k in (keys.DEPTH, keys.INTRINSICS, keys.CAM2WORLD)]
@@ -85,7 +93,18 @@ class RandomSampler(TensorDictModuleBase):
         self.move_distance = move_distance
         self.min_clearance = min_clearance
         self.max_tries = max_tries
+        self.reach = None if reach is None else float(reach)
+        self.register_buffer("shoulder", torch.as_tensor(shoulder, dtype=torch.float32))
         self.generator = torch.Generator().manual_seed(seed) if seed is not None else None
+
+    def within_reach(self, *points: torch.Tensor) -> torch.Tensor:
+        """``[...]`` bool: every one of ``points`` (each ``[..., 3]``) lies within ``reach`` of the shoulder."""
+        ok = torch.ones(points[0].shape[:-1], dtype=torch.bool, device=points[0].device)
+        if self.reach is None:
+            return ok
+        for p in points:
+            ok &= (p - self.shoulder.to(p)).norm(dim=-1) <= self.reach
+        return ok
 
     def reseed(self, seed: int) -> None:
         """Restart the sampler's random draws (each collector worker takes its own seed)."""
@@ -114,8 +133,9 @@ class RandomSampler(TensorDictModuleBase):
         p0, p1, p2, q = self._draw(cloud, mask, self.max_tries)
         clear = torch.minimum(clearance(p0, cloud, mask), clearance(p2, cloud, mask))  # [B, T]
         inside_box = ((p0 >= lo) & (p0 <= hi)).all(-1)
-        score = torch.where(inside_box, clear, clear - 1.0)
-        ok = (clear >= self.min_clearance) & inside_box
+        reachable = self.within_reach(p0, p1, p2)
+        score = torch.where(inside_box, clear, clear - 1.0) - 3.0 * (~reachable).float()
+        ok = (clear >= self.min_clearance) & inside_box & reachable
         cams = None if self.occlusion_keys is None else [tensordict.get(k, None) for k in self.occlusion_keys]
         if cams is not None and all(c is not None for c in cams):
             depth, intr, c2w = (c.reshape(-1, *c.shape[len(lead):]).to(cloud) for c in cams)
@@ -394,6 +414,11 @@ class GraspHeuristicSampler(RandomSampler):
             hint = hint / np.linalg.norm(hint)
             cands += [(c[0], c[1], c[2], c[3] * (0.25 + 0.75 * facing), normal, hinge, lever)
                       for c in self.proposer.propose(pts[idx], np.asarray(seg.normals), hint)]
+        if self.reach is not None:  # the grasp and its approach within the arm's reach
+            def near(c) -> bool:
+                p1 = torch.as_tensor(c[0], dtype=torch.float32)
+                return bool(self.within_reach(p1, p1 - self.approach_distance * torch.as_tensor(c[1], dtype=torch.float32)))
+            cands = [c for c in cands if near(c)]
         if not cands:
             return None
         cands.sort(key=lambda c: -c[3])
@@ -447,6 +472,10 @@ class GraspHeuristicSampler(RandomSampler):
                     d = sign * n + 0.3 * float(torch.rand((), generator=gen)) * side
                     move = d / d.norm() * move.norm()
             p2 = (p1 + move).clamp(lo, hi)
+            for frac in (0.75, 0.5, 0.25):  # a move out of reach is shortened, if that brings it in
+                if bool(self.within_reach(p2)):
+                    break
+                p2 = (p1 + frac * move).clamp(lo, hi)
             flat_act[b, :, :3] = torch.stack([p0, p1, p1, p2])
             flat_act[b, :, 3:7] = q
             grasped[b] = True

@@ -335,3 +335,25 @@ def test_a_flat_patch_in_front_of_a_face_is_not_a_handle():
     pts = np.concatenate([wall_with_bar().double().numpy(), patch])
     found = handle_segments(pts)
     assert len(found) == 1 and (found[0].indices < 3600).all()  # the bar only
+
+
+def test_samplers_with_a_reach_keep_their_key_poses_within_it():
+    from actaim2.collectors import GraspHeuristicSampler
+
+    bounds = torch.tensor([[0.2, -0.5, 0.0], [1.0, 0.5, 1.0]])
+    shoulder = torch.tensor([0.0, 0.0, 0.333])
+    td = RandomSampler(bounds, seed=0, reach=0.8, max_tries=256)(plane_cloud(batch=8))
+    far = (KeyPoses.from_action(td[keys.ACTION]).position - shoulder).norm(dim=-1)
+    assert (far <= 0.8 + 1e-5).all()
+    free = RandomSampler(bounds, seed=0, max_tries=256)(plane_cloud(batch=8))
+    assert ((KeyPoses.from_action(free[keys.ACTION]).position - shoulder).norm(dim=-1) > 0.8).any()
+    # a bar 0.72 m from the shoulder: within a reach of 0.85, its grasp is out of a reach of 0.6
+    pts = wall_with_bar()[None]
+    cloud = TensorDict({keys.POINTS: pts, keys.POINT_MASK: torch.ones(pts.shape[:2], dtype=torch.bool)}, [1])
+    box = torch.tensor([[0.3, -0.5, 0.2], [1.0, 0.5, 1.0]])
+    near = GraspHeuristicSampler(box, seed=0, reach=0.85)(cloud.clone())
+    assert bool(near[keys.SAMPLER_GRASP_FOUND].all())
+    assert ((KeyPoses.from_action(near[keys.ACTION]).position - shoulder).norm(dim=-1) <= 0.85 + 1e-5).all()
+    assert not bool(GraspHeuristicSampler(box, seed=0, reach=0.6)(cloud.clone())[keys.SAMPLER_GRASP_FOUND].any())
+    with pytest.raises(ValueError, match="reach"):
+        RandomSampler(bounds, reach=0.0)
