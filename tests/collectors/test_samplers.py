@@ -357,3 +357,12 @@ def test_samplers_with_a_reach_keep_their_key_poses_within_it():
     assert not bool(GraspHeuristicSampler(box, seed=0, reach=0.6)(cloud.clone())[keys.SAMPLER_GRASP_FOUND].any())
     with pytest.raises(ValueError, match="reach"):
         RandomSampler(bounds, reach=0.0)
+
+
+def test_the_loop_passes_its_reach_to_the_random_and_grasp_samplers():
+    from actaim2.collectors.iterative import CollectionConfig, make_sampler
+
+    bounds = torch.tensor([[0.2, -0.5, 0.0], [1.0, 0.5, 1.0]])
+    mixed = make_sampler(bounds, CollectionConfig(reach=0.7), seed=0)
+    assert mixed.samplers["random"].reach == mixed.samplers["grasp"].reach == 0.7
+    assert make_sampler(bounds, CollectionConfig(), seed=0).samplers["random"].reach is None  # the paper's default
