@@ -24,6 +24,7 @@ import os
 import sys
 from pathlib import Path
 
+PART_MEASURE_CHOICES = ("blend", "motion", "score")  # actaim2.collectors.success.PART_MEASURES, without torch
 PART_MEASURE_HELP = ("what the part rule compares: a blend (default) of the task embedding's size (score) "
                      "and how far the scene moved in depth (motion), or either alone")
 CATEGORY_NAMES = ("faucet", "table", "storage_furniture", "door", "refrigerator", "switch")
@@ -450,7 +451,7 @@ def build_parser() -> argparse.ArgumentParser:
     se.add_argument("--part-ratio", type=float, default=0.6, help="the part rule's share of a part's largest change")
     se.add_argument("--part-directional", action=argparse.BooleanOptionalAction, default=True,
                     help="the part rule judges moves towards the cameras and away from them apart")
-    se.add_argument("--part-measure", choices=["blend", "motion", "score"], default="blend", help=PART_MEASURE_HELP)
+    se.add_argument("--part-measure", choices=PART_MEASURE_CHOICES, default="blend", help=PART_MEASURE_HELP)
     se.add_argument("--scripted-fraction", type=float, default=0.75,
                     help="share of trajectories that move a known handle (the rest: random key poses)")
     se.add_argument("--max-amount", type=float, default=0.7,
@@ -487,7 +488,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the part rule's share of a part's largest change that passes")
     co.add_argument("--part-directional", action=argparse.BooleanOptionalAction, default=True,
                     help="the part rule judges moves towards the cameras and away from them apart")
-    co.add_argument("--part-measure", choices=["blend", "motion", "score"], default="blend", help=PART_MEASURE_HELP)
+    co.add_argument("--part-measure", choices=PART_MEASURE_CHOICES, default="blend", help=PART_MEASURE_HELP)
     co.add_argument("--threshold", type=float, default=None,
                     help="fixed success threshold (default: calibrated; overrides --success-rule)")
     co.add_argument("--encoder", default="pixels", choices=["pixels", "vgg19", "vgg19-random"])

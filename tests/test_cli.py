@@ -46,3 +46,10 @@ def test_cli_category_names_match_the_objects():
     from actaim2.envs.objects import CATEGORIES
 
     assert tuple(CATEGORY_NAMES) == tuple(CATEGORIES)
+
+
+def test_cli_part_measures_match_the_library():
+    from actaim2.cli import PART_MEASURE_CHOICES
+    from actaim2.collectors.success import PART_MEASURES
+
+    assert set(PART_MEASURE_CHOICES) == set(PART_MEASURES)

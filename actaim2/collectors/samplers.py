@@ -16,6 +16,7 @@ from tensordict.nn import TensorDictModuleBase
 
 from .. import keys
 from ..envs.keypose import CLOSED, NUM_STAGES, OPEN
+from ..envs.primitive import SHOULDER
 from .policies import approach_and_move, grasp_sequence, random_unit_quaternions
 
 
@@ -70,7 +71,8 @@ class RandomSampler(TensorDictModuleBase):
             ``shoulder`` (None, the default and the paper's sampler: no reach test). A key pose
             out of reach still drives the arm as far as its inverse kinematics allows, and
             that sweep moves parts too, so without the test a sampler's successes include them.
-        shoulder: world position of the arm's shoulder (a Panda at the origin: 0.333 m above it).
+        shoulder: world position of the arm's shoulder (default: the primitive's ``SHOULDER``, a Panda
+            at the origin).
 
     Keys: reads ``points`` and ``point_mask`` (and, when present, the depth,
     intrinsics and cam2world under ``occlusion_prefix``); writes ``action`` ``[B, 4, 8]``.
@@ -79,7 +81,7 @@ class RandomSampler(TensorDictModuleBase):
     def __init__(self, bounds: torch.Tensor, *, approach_distance: float = 0.1,
                  move_distance: tuple[float, float] = (0.05, 0.25), min_clearance: float = 0.02,
                  max_tries: int = 32, seed: int | None = None, occlusion_prefix: str | None = keys.OBS_INIT,
-                 reach: float | None = None, shoulder=(0.0, 0.0, 0.333)):
+                 reach: float | None = None, shoulder=SHOULDER):
         super().__init__()
         if reach is not None and reach <= 0:
             raise ValueError(f"reach must be a positive distance in metres or None, got {reach}")

@@ -140,9 +140,8 @@ class ChangeMask(TensorDictModuleBase):
     def _net(diff: torch.Tensor, moved: torch.Tensor) -> torch.Tensor:
         return (diff * moved).sum((-1, -2, -3)) / float(diff.shape[-1] * diff.shape[-2] * diff.shape[-3])
 
-    @classmethod
-    def _motion(cls, diff: torch.Tensor, moved: torch.Tensor) -> torch.Tensor:
-        net = cls._net(diff, moved)
+    @staticmethod
+    def _motion(diff: torch.Tensor, moved: torch.Tensor, net: torch.Tensor) -> torch.Tensor:
         along = moved & ((diff > 0) == (net > 0)[..., None, None, None])  # the pixels that moved the net way
         a = torch.where(along, diff.abs(), torch.inf).flatten(-3)  # [..., V * H * W]
         n = along.flatten(-3).sum(-1)
@@ -164,7 +163,8 @@ class ChangeMask(TensorDictModuleBase):
     @torch.no_grad()
     def motion(self, depth0: torch.Tensor, depth1: torch.Tensor) -> torch.Tensor:
         """How far the scene moved, from tensors: ``[..., V, H, W, 1]`` twice -> ``[...]`` (metres)."""
-        return self._motion(*self._depth_moved(depth0, depth1))
+        diff, moved = self._depth_moved(depth0, depth1)
+        return self._motion(diff, moved, self._net(diff, moved))
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -174,8 +174,9 @@ class ChangeMask(TensorDictModuleBase):
         rgb0, d0, rgb1, d1 = (tensordict.get(k) for k in self.in_keys)
         diff, moved = self._depth_moved(d0, d1)  # once, for every output
         tensordict.set(keys.CHANGE_MASK, self._cells(moved, rgb0, rgb1))
-        tensordict.set(keys.CHANGE_DEPTH, self._net(diff, moved))
-        tensordict.set(keys.CHANGE_MOTION, self._motion(diff, moved))
+        net = self._net(diff, moved)
+        tensordict.set(keys.CHANGE_DEPTH, net)
+        tensordict.set(keys.CHANGE_MOTION, self._motion(diff, moved, net))
         return tensordict
 
 

@@ -75,9 +75,9 @@ print("task embedding", tuple(first[keys.TASK_EMBEDDING].shape), "action", tuple
 # The filter's part rule by hand, on the stored robot-hidden images: where each trajectory
 # changed the scene (a 16 x 16 mask per camera), which way (towards the cameras or away) and
 # how far (the typical depth change of the pixels that moved), the parts that gives, and which
-# trajectories changed the scene by 0.6 of the largest change of their part and direction. This is what the
-# loop does after every round (the small run uses a fixed threshold instead). Each record also
-# stores its mask, depth change and motion.
+# trajectories changed the scene by 0.6 of the largest change of their part and direction. This
+# is what the loop does after every round (the small run uses a fixed threshold instead). Each
+# record also stores its mask, depth change and motion.
 masker = ChangeMask()
 infos = ds.infos()
 records = [ds.load(r["id"]) for r in infos]
