@@ -25,6 +25,7 @@ import sys
 from pathlib import Path
 
 PART_MEASURE_CHOICES = ("blend", "motion", "score")  # actaim2.collectors.success.PART_MEASURES, without torch
+REACH = 0.85  # actaim2.envs.primitive.REACH, without torch
 PART_MEASURE_HELP = ("what the part rule compares: a blend (default) of the task embedding's size (score) "
                      "and how far the scene moved in depth (motion), or either alone")
 CATEGORY_NAMES = ("faucet", "table", "storage_furniture", "door", "refrigerator", "switch")
@@ -241,7 +242,7 @@ def cmd_collect(args) -> int:
             raise SystemExit(f"actaim2 collect: --mix takes NAME=WEIGHT (random=0.5 grasp=0.5), got {item!r}") from None
     cfg = CollectionConfig(per_object=args.per_object, round_size=args.round_size, max_rounds=args.max_rounds,
                            explore_mix=mix, gmm_share=args.gmm_share, num_clusters=args.clusters,
-                           gmm_reverse_share=args.gmm_reverse_share, reach=args.reach,
+                           gmm_reverse_share=args.gmm_reverse_share, reach=args.reach or None,
                            workers=args.workers, backend=args.backend, num_envs=args.num_envs,
                            camera_size=args.camera_size, num_cameras=args.cameras, num_points=args.points,
                            success_rule=args.success_rule, part_ratio=args.part_ratio,
@@ -297,6 +298,8 @@ def _pipeline_config(args):
         v = getattr(args, name, None)
         if v is not None:
             setattr(cfg, name, v)
+    if getattr(args, "reach", None) is not None:
+        cfg.reach = args.reach or None  # 0: no reach test
     if getattr(args, "quick", False):  # a smoke-sized run (tests, tutorials)
         cfg.per_object, cfg.round_size, cfg.max_rounds, cfg.clusters, cfg.samples = 3, 3, 2, 2, 1
         cfg.mode_selector_steps, cfg.action_predictor_steps, cfg.action_predictor_dim = 40, 10, 32
@@ -321,7 +324,7 @@ def cmd_evaluate_policy(args) -> int:
     from .pipeline import build_methods
 
     try:
-        methods = build_methods(args.run, seed=args.seed)
+        methods = build_methods(args.run, seed=args.seed, reach=args.reach or None)
     except FileNotFoundError as e:
         raise SystemExit(f"actaim2 evaluate policy: {e}") from None
     K = methods["actaim2"]["policy"].mode_selector.config.num_clusters
@@ -416,6 +419,8 @@ def build_parser() -> argparse.ArgumentParser:
     ep.add_argument("--camera-size", type=int, default=128)
     ep.add_argument("--gt-threshold", type=float, default=0.3)
     ep.add_argument("--seed", type=int, default=0)
+    ep.add_argument("--reach", type=float, default=REACH,
+                    help=f"the random and grasp baselines' reach test (metres; default {REACH}; 0: none)")
     ep.add_argument("--json", action="store_true")
     ep.set_defaults(func=cmd_evaluate_policy)
 
@@ -432,6 +437,9 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--clusters", type=int, default=None)
     pl.add_argument("--samples", type=int, default=None)
     pl.add_argument("--camera-size", type=int, default=None)
+    pl.add_argument("--reach", type=float, default=None,
+                    help=f"the random and grasp samplers' reach test, in collection and as baselines "
+                         f"(metres; default {REACH}; 0: none)")
     pl.add_argument("--quick", action="store_true", help="smoke-test sizes (about two minutes)")
     pl.add_argument("--json", action="store_true")
     pl.set_defaults(func=cmd_pipeline)
@@ -471,9 +479,9 @@ def build_parser() -> argparse.ArgumentParser:
     co.add_argument("--gmm-reverse-share", type=float, default=0.25,
                     help="share of the GMM draws that reverse a found move (0: the paper's sampler)")
     co.add_argument("--clusters", type=int, default=8)
-    co.add_argument("--reach", type=float, default=None,
+    co.add_argument("--reach", type=float, default=REACH,
                     help="random and grasp samplers reject key poses farther than this from the arm's shoulder "
-                         "(metres; default: no reach test, as the paper)")
+                         f"(metres; default {REACH}, the Panda's reach; 0: no reach test, the paper's samplers)")
     co.add_argument("--workers", type=int, default=1, help="collector worker processes")
     co.add_argument("--backend", choices=["multiprocess", "distributed"], default="multiprocess",
                     help="how several workers run: torchrl MultiSyncCollector, or DistributedSyncCollector "

@@ -19,6 +19,7 @@ from pathlib import Path
 import torch
 
 from . import keys
+from .envs.primitive import REACH
 
 
 @dataclass
@@ -33,6 +34,7 @@ class PipelineConfig:
     workers: int = 2
     camera_size: int = 128
     clusters: int = 4
+    reach: float | None = REACH  # the random and grasp samplers' reach test, in collection and as baselines
     samples: int = 2
     mode_selector_steps: int = 600
     action_predictor_steps: int = 500
@@ -84,7 +86,7 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
     _log(f"collecting on {cfg.objects} ({cfg.per_object} successes per object, {cfg.workers} workers)")
     col = CollectionConfig(per_object=cfg.per_object, round_size=cfg.round_size, max_rounds=cfg.max_rounds,
                            workers=cfg.workers, camera_size=cfg.camera_size, num_clusters=cfg.clusters,
-                           seed=cfg.seed, gt_threshold=cfg.gt_threshold)
+                           reach=cfg.reach, seed=cfg.seed, gt_threshold=cfg.gt_threshold)
     collector = IterativeCollector(cfg.objects, out / "data", col, embedder=TaskEmbedder(encoder),
                                    progress=cfg.progress)
     collector.run()
@@ -146,7 +148,7 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
 
     # 4. closed-loop evaluation against the baselines, on training and held-out instances
     t = time.perf_counter()
-    methods = build_methods(out, encoder=encoder, seed=cfg.seed)
+    methods = build_methods(out, encoder=encoder, seed=cfg.seed, reach=cfg.reach)
 
     def env_fn(obj):
         return make_collection_env(obj, camera_size=cfg.camera_size, stepwise=True)
@@ -185,13 +187,13 @@ def _vq_eval(model, data) -> dict:
             "nmi": float(normalized_mutual_info_score(m, c)), "ari": float(adjusted_rand_score(m, c))}
 
 
-def build_methods(run_dir: str | Path, *, encoder=None, seed: int = 0) -> dict:
+def build_methods(run_dir: str | Path, *, encoder=None, seed: int = 0, reach: float | None = REACH) -> dict:
     """ActAIM2 and its baselines from a pipeline run's checkpoints, for :func:`~actaim2.evaluation.closed_loop.evaluate_methods`.
 
     ``actaim2``: the CGMVAE mode selector plus the action predictor; ``vqvae``: the
     VQ-VAE mode selector plus the same action predictor; ``ap_no_mode``: an action
     predictor trained with no mode conditioning; ``random`` and ``grasp``: the
-    collection samplers.
+    collection samplers, with the collection's ``reach`` test (None: without it).
     """
     from .collectors.samplers import GraspHeuristicSampler, RandomSampler
     from .modules.action_predictor import load_action_predictor
@@ -218,8 +220,8 @@ def build_methods(run_dir: str | Path, *, encoder=None, seed: int = 0) -> dict:
         "vqvae": {"policy": ActAIM2Policy(ap, encoder, load_vqvae_mode_selector(run_dir / "vqvae.pt")),
                   "conditioned": True},
         "ap_no_mode": {"policy": ActAIM2Policy(ap0, encoder, None)},
-        "random": {"sampler": lambda env: RandomSampler(bounds(env), seed=seed)},
-        "grasp": {"sampler": lambda env: GraspHeuristicSampler(bounds(env), seed=seed)},
+        "random": {"sampler": lambda env: RandomSampler(bounds(env), seed=seed, reach=reach)},
+        "grasp": {"sampler": lambda env: GraspHeuristicSampler(bounds(env), seed=seed, reach=reach)},
     }
 
 

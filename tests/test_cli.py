@@ -53,3 +53,17 @@ def test_cli_part_measures_match_the_library():
     from actaim2.collectors.success import PART_MEASURES
 
     assert set(PART_MEASURE_CHOICES) == set(PART_MEASURES)
+
+
+def test_cli_reach_matches_the_library_and_zero_turns_it_off():
+    from actaim2.cli import REACH, _pipeline_config, build_parser
+    from actaim2.collectors.iterative import CollectionConfig
+    from actaim2.envs.primitive import REACH as LIBRARY_REACH
+    from actaim2.pipeline import PipelineConfig
+
+    assert REACH == LIBRARY_REACH == CollectionConfig().reach == PipelineConfig().reach
+    parser = build_parser()
+    assert parser.parse_args(["collect", "--objects", "faucet:0", "--out", "x"]).reach == REACH
+    assert _pipeline_config(parser.parse_args(["pipeline", "--out", "x"])).reach == REACH
+    assert _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--reach", "0"])).reach is None
+    assert _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--reach", "0.7"])).reach == 0.7

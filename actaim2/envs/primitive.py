@@ -60,6 +60,9 @@ class PrimitiveConfig:
 
 
 SHOULDER = (0.0, 0.0, 0.333)  # Panda joint 2 above its base
+#: How far from the :data:`SHOULDER` the samplers of the collection loop place key poses (metres): the
+#: Panda's 855 mm maximum reach (Franka Emika's datasheet), rounded down.
+REACH = 0.85
 
 
 class KeyPosePrimitive:
