@@ -394,13 +394,14 @@ class IterativeCollector:
 
     def _change(self, info: dict) -> tuple[np.ndarray, float | None, float | None]:
         """A record's flat change mask, depth change and motion: from its info, else (a dataset older than the
-        part rule, or than ``change_depth`` / ``change_motion``) from its images. The depth change and motion
-        are None for a record with a mask but no images."""
+        part rule, than ``change_depth`` / ``change_motion``, or than the :class:`ChangeMask` settings in use)
+        from its images. The depth change and motion are None for a record with a mask but no images."""
         rid = info["id"]
         if rid not in self._masks:
             mask = unpack_mask(info["change"]) if "change" in info else None
             depth, motion = info.get("change_depth"), info.get("change_motion")
-            if mask is None or depth is None or motion is None:
+            stale = info.get("change_neighbours", 1) != self.change.min_neighbours
+            if mask is None or depth is None or motion is None or stale:
                 td = self.dataset.load(rid)
                 if all(td.get(k, None) is not None for k in self.change.in_keys):
                     td = self.change(td.select(*self.change.in_keys).unsqueeze(0))
@@ -555,7 +556,7 @@ class IterativeCollector:
             "grasped": bool(rec.get((keys.PRIMITIVE, "grasped"))),
             "reached": bool(rec.get((keys.PRIMITIVE, "reached")).all()),
             "change": pack_mask(rec.get(keys.CHANGE_MASK)), "change_depth": float(rec.get(keys.CHANGE_DEPTH)),
-            "change_motion": float(rec.get(keys.CHANGE_MOTION)),
+            "change_motion": float(rec.get(keys.CHANGE_MOTION)), "change_neighbours": self.change.min_neighbours,
             "validation": {"delta": [round(float(d), 5) for d in delta]},
         }
 

@@ -68,9 +68,10 @@ class RandomSampler(TensorDictModuleBase):
         seed: the sampler's own generator.
         occlusion_prefix: where the cameras for the inside test are (None: no inside test).
         reach: reject draws with a key pose farther than this (metres) from the arm's
-            ``shoulder`` (None, the default and the paper's sampler: no reach test). A key pose
-            out of reach still drives the arm as far as its inverse kinematics allows, and
-            that sweep moves parts too, so without the test a sampler's successes include them.
+            ``shoulder`` (None, the default and the paper's sampler: no reach test; the
+            collection loop passes :data:`~actaim2.envs.primitive.REACH`). A key pose out of
+            reach still drives the arm as far as its inverse kinematics allows, and that sweep
+            moves parts too, so without the test a sampler's successes include them.
         shoulder: world position of the arm's shoulder (default: the primitive's ``SHOULDER``, a Panda
             at the origin).
 

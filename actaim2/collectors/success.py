@@ -72,7 +72,11 @@ class ChangeMask(TensorDictModuleBase):
     A pixel changed when its depth moved by more than ``depth_tol`` metres (where
     both images have depth) or a colour channel by more than ``colour_tol`` (of
     255). Rendering is deterministic, so an untouched scene gives an empty mask.
-    Each view is pooled to ``grid x grid`` cells; a cell changed when any of its
+    A part touched without moving can still shift a silhouette by a fraction of a
+    pixel, and the few edge pixels that flip between the part and the background
+    behind it change depth by metres; so a depth change counts only where at least
+    ``min_neighbours`` pixels of its 3 x 3 neighbourhood (itself included) changed
+    depth too. Each view is pooled to ``grid x grid`` cells; a cell changed when any of its
     pixels did. The mask locates a change, it does not measure it: it is what
     :func:`partwise_success` groups trajectories by. ``change_depth`` is the depth
     change summed over the pixels whose depth moved, per view pixel (metres):
@@ -95,6 +99,8 @@ class ChangeMask(TensorDictModuleBase):
         grid: cells per side of each view's mask.
         depth_tol: metres of depth change that count (above the depth buffer's noise).
         colour_tol: colour change that counts, in 0-255 units.
+        min_neighbours: depth-changed pixels of a 3 x 3 neighbourhood, itself included, for a
+            depth change to count (1: every pixel counts).
 
     Examples:
         >>> import torch
@@ -112,9 +118,12 @@ class ChangeMask(TensorDictModuleBase):
         tensor([0.1000])
     """
 
-    def __init__(self, grid: int = 16, *, depth_tol: float = 0.004, colour_tol: float = 20.0):
+    def __init__(self, grid: int = 16, *, depth_tol: float = 0.004, colour_tol: float = 20.0, min_neighbours: int = 3):
         super().__init__()
+        if not 1 <= int(min_neighbours) <= 9:
+            raise ValueError(f"min_neighbours counts pixels of a 3 x 3 neighbourhood: 1 to 9, got {min_neighbours}")
         self.grid, self.depth_tol, self.colour_tol = int(grid), float(depth_tol), float(colour_tol)
+        self.min_neighbours = int(min_neighbours)
         self.in_keys = [(keys.OBS_INIT, keys.RGB), (keys.OBS_INIT, keys.DEPTH),
                         (keys.OBS_FINAL, keys.RGB), (keys.OBS_FINAL, keys.DEPTH)]
         self.out_keys = [keys.CHANGE_MASK, keys.CHANGE_DEPTH, keys.CHANGE_MOTION]
@@ -125,7 +134,12 @@ class ChangeMask(TensorDictModuleBase):
             raise ValueError(f"O_init and O_final depth differ in shape: {tuple(depth0.shape)} / {tuple(depth1.shape)}")
         d0, d1 = depth0[..., 0].float(), depth1[..., 0].float()
         diff = d1 - d0
-        return diff, (diff.abs() > self.depth_tol) & (d0 > 0) & (d1 > 0)
+        moved = (diff.abs() > self.depth_tol) & (d0 > 0) & (d1 > 0)
+        if self.min_neighbours > 1:  # drop isolated pixels: a silhouette that shifted by a fraction of a pixel
+            lead, hw = moved.shape[:-2], moved.shape[-2:]
+            around = F.avg_pool2d(moved.reshape(-1, 1, *hw).float(), 3, stride=1, padding=1, count_include_pad=True)
+            moved = moved & ((around * 9).round().reshape(*lead, *hw) >= self.min_neighbours)
+        return diff, moved
 
     def _cells(self, moved: torch.Tensor, rgb0: torch.Tensor, rgb1: torch.Tensor) -> torch.Tensor:
         if rgb0.shape != rgb1.shape:

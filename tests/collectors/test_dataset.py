@@ -254,3 +254,28 @@ def test_part_rule_computes_change_masks_of_records_that_lack_them(tmp_path):
     col.calibrate()
     assert [r["id"] for r in col.successes("door:0")] == ["0000000"]
     assert unpack_mask("10:ffc0").tolist() == [True] * 10
+
+
+def test_part_rule_recomputes_changes_recorded_with_other_change_mask_settings(tmp_path):
+    """Stored changes made with other ChangeMask settings (older records keep no ``change_neighbours``) are
+    recomputed from the record's images; those made with the settings in use are read as stored."""
+    from actaim2.collectors.iterative import CollectionConfig, IterativeCollector, pack_mask
+
+    rgb = torch.zeros(2, 16, 16, 3, dtype=torch.uint8)
+    depth = torch.ones(2, 16, 16, 1)
+    verdicts = {}
+    for name, extra in (("old", {}), ("current", {"change_neighbours": 3})):
+        col = IterativeCollector(["door:0"], tmp_path / name, CollectionConfig(min_calibration=2), progress=False)
+        for i, (rows, to, score) in enumerate([(8, 0.8, 0.2), (2, 0.95, 0.01)]):  # a pull by 20 cm, one by 5 cm
+            moved = depth.clone()
+            moved[0, :rows] = to
+            rec = TensorDict({keys.OBS_INIT: {keys.RGB: rgb, keys.DEPTH: depth},
+                              keys.OBS_FINAL: {keys.RGB: rgb, keys.DEPTH: moved}}, [])
+            # the stored change says the opposite of the images: only the second record moved
+            stored = torch.zeros(2, 4, 4, dtype=torch.bool)
+            stored[0, 0, 0] = i == 1
+            col.dataset.append(rec, {**_info(i, score=score, delta=(0.5 if i == 0 else 0.05,)), **extra,
+                                     "change": pack_mask(stored), "change_depth": -0.01 * i, "change_motion": 0.1 * i})
+        col.calibrate()
+        verdicts[name] = [r["id"] for r in col.successes("door:0")]
+    assert verdicts == {"old": ["0000000"], "current": ["0000001"]}

@@ -108,6 +108,26 @@ def test_change_mask_locates_a_change_and_ignores_pixels_without_depth():
         ChangeMask().change(o[keys.RGB], o[keys.DEPTH], o[keys.RGB][..., :16, :], o[keys.DEPTH])
 
 
+def test_change_mask_ignores_isolated_pixels_of_a_shifted_silhouette():
+    """A part touched without moving: a few edge pixels flip between it and the background metres behind."""
+    o = obs(1, views=2, size=32)
+    flicker = o.clone()
+    flicker[keys.DEPTH][0, 0, 5, 9] += 4.0  # one pixel now sees the background
+    flicker[keys.DEPTH][0, 1, 10:12, 21] += 4.0  # two pixels along an edge
+    td = TensorDict({keys.OBS_INIT: o, keys.OBS_FINAL: flicker}, [1])
+    out = ChangeMask(grid=4)(td.clone())
+    assert not out[keys.CHANGE_MASK].any()
+    assert out[keys.CHANGE_DEPTH].item() == 0.0 and out[keys.CHANGE_MOTION].item() == 0.0
+    every = ChangeMask(grid=4, min_neighbours=1)(td.clone())  # counting every pixel: two changed cells, metres of motion
+    assert int(every[keys.CHANGE_MASK].sum()) == 2 and every[keys.CHANGE_MOTION].item() == pytest.approx(4.0)
+    moved = o.clone()
+    moved[keys.DEPTH][0, 1, 10:13, 20:22] -= 0.05  # a real move, however thin, is two pixels wide
+    assert int(ChangeMask(grid=4)(TensorDict({keys.OBS_INIT: o, keys.OBS_FINAL: moved}, [1]))[keys.CHANGE_MASK].sum()) == 1
+    for bad in (0, 10):
+        with pytest.raises(ValueError, match="min_neighbours"):
+            ChangeMask(min_neighbours=bad)
+
+
 def test_change_motion_grows_in_proportion_to_the_move():
     """A drawer front pulled out: its own pixels change depth by the pull; the strip it uncovers or now
     covers changes by the gap to the wall behind. The motion follows the first, the pixel count does not."""
