@@ -87,7 +87,10 @@ def _run(workers: int, n: int, args, backend: str = "multiprocess") -> dict:
         col = distributed_collector(env_fn, policy, workers=workers, total_frames=workers * (n // workers + 3))
     else:
         use_file_system_sharing()
-        col = MultiSyncCollector([env_fn] * workers, policy, frames_per_batch=workers, total_frames=-1)
+        from torchrl.weight_update import SharedMemWeightSyncScheme
+
+        col = MultiSyncCollector([env_fn] * workers, policy, frames_per_batch=workers, total_frames=-1,
+                                 weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)})  # as the loop
     it = iter(col)
     next(it)
     t1 = time.perf_counter()

@@ -451,10 +451,13 @@ class IterativeCollector:
             # takes it up in the background, so a new mix or refit may reach it a batch late (each
             # record stores the sampler that drew it)
             return distributed_collector(env_fn, policy, workers=w, total_frames=total)
-        # torchrl shares the policy's weights and buffers with the workers; update_policy_weights_()
-        # after a refit or a new mix sends them (each worker's copy reseeds itself, see MixedSampler)
+        # each worker keeps its own copy of the policy's weights and buffers (atomic: never half a refit);
+        # update_policy_weights_() after a refit or a new mix sends them (each copy reseeds itself, see MixedSampler)
+        from torchrl.weight_update import SharedMemWeightSyncScheme
+
         return MultiSyncCollector([env_fn] * w, policy, frames_per_batch=w, total_frames=-1,
-                                  auto_register_policy_transforms=False)
+                                  auto_register_policy_transforms=False,
+                                  weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)})
 
     @property
     def _distributed(self) -> bool:
