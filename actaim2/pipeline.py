@@ -237,6 +237,9 @@ def write_report(path: Path, summary: dict) -> None:
     for s, v in ds["by_sampler"].items():
         lines.append(f"| {s} | {v['attempts']} | {v['filter_pass_rate']} | {v['gt_success_rate']} | "
                      f"{v['gt_modes_found']} |")
+    reach = summary.get("config", {}).get("reach")
+    lines += ["", "The random and grasp samplers, in collection and as baselines, "
+              + (f"keep their key poses within {reach} m of the arm's shoulder." if reach else "have no reach test.")]
     ms = summary["mode_selector"]
     lines += ["", "## Mode selector", "", "```", json.dumps(ms, indent=1), "```", "",
               f"![t-SNE of real and generated task embeddings]({Path(summary['figures']['tsne']).name})", "",
