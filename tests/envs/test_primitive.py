@@ -126,7 +126,10 @@ def test_two_collector_workers_gather_random_trajectories():
     assert mp.get_sharing_strategy() == "file_system"
     make = functools.partial(KeyPoseEnv, "storage_furniture:0", camera_width=64, camera_height=64, num_cameras=2)
     policy = UniformKeyPosePolicy(torch.tensor([[0.35, -0.3, 0.4], [0.9, 0.3, 1.0]]), seed=0)
-    collector = MultiSyncCollector([make, make], policy=policy, frames_per_batch=4, total_frames=4)
+    from torchrl.weight_update import SharedMemWeightSyncScheme
+
+    collector = MultiSyncCollector([make, make], policy=policy, frames_per_batch=4, total_frames=4,
+                                   weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)})
     try:
         batches = [b.clone() for b in collector]
     finally:
