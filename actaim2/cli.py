@@ -286,6 +286,14 @@ def cmd_dataset_stats(args) -> int:
               f"{v['all']['gt_modes_found']} of {v['modes_total']} (first round {f['gt_modes_found']}, "
               f"GMM {g['gt_modes_found']}); attempts per gt success: first round "
               f"{f['attempts_per_gt_success']}, GMM {g['attempts_per_gt_success']}")
+    checks = [v["gmm_vs_first_round"] for v in st["objects"].values()]
+    if checks:
+        held = sum(c["holds"] for c in checks)
+        empty = sum(c["vacuous"] for c in checks)
+        print(f"GMM draws find at least the first round's modes with fewer attempts per gt success on {held} of "
+              f"{len(checks)} objects" + (f" ({empty} with no success at all)" if empty else ""))
+    for cat, c in st.get("grasp_vs_random", {}).items():
+        print(f"{cat}: gt success grasp {c['grasp']:.3f}, random {c['random']:.3f}")
     return 0
 
 

@@ -604,6 +604,16 @@ def _group_stats(recs: list[dict], passed_fn, gt_threshold: float) -> dict:
             "filter_gt_agreement": round(agree / n, 4) if n else None}
 
 
+def _gmm_vs_first_round(first: dict, gmm: dict) -> dict:
+    """Whether an object's GMM draws found at least the first round's distinct modes with fewer attempts per
+    ground-truth success (``vacuous``: neither found any success)."""
+    fa, ga = first["attempts_per_gt_success"], gmm["attempts_per_gt_success"]
+    fewer = ga is not None and (fa is None or ga < fa)
+    vacuous = fa is None and ga is None
+    return {"modes": [first["gt_modes_found"], gmm["gt_modes_found"]], "attempts_per_gt_success": [fa, ga],
+            "holds": gmm["gt_modes_found"] >= first["gt_modes_found"] and (fewer or vacuous), "vacuous": vacuous}
+
+
 def dataset_stats(dataset: TrajectoryDataset | str | Path, *, gt_threshold: float = 0.3) -> dict:
     """Per sampler, per object and per category: attempts, the filter's pass rate, and (validation only)
     the ground-truth success rate and the distinct ground-truth modes found.
@@ -614,7 +624,10 @@ def dataset_stats(dataset: TrajectoryDataset | str | Path, *, gt_threshold: floa
 
     Per object it also compares the first round (exploration only) with the
     GMM-sampled trajectories of the later rounds (``gmm_reversed``: those of them
-    that reversed a found move). ``filter_gt_agreement`` is the share of
+    that reversed a found move), and ``gmm_vs_first_round`` says whether the GMM draws found at least as
+    many distinct modes with fewer attempts per success (``vacuous`` when neither round type found any
+    success); ``grasp_vs_random`` compares the two exploration samplers' ground-truth success rates
+    per category. ``filter_gt_agreement`` is the share of
     trajectories on which the visual filter's verdict matches ground truth (the
     filter's accuracy; ``filter`` holds it over the whole dataset).
     ``all_reached_rate`` is the share of trajectories whose four key poses the arm
@@ -644,9 +657,15 @@ def dataset_stats(dataset: TrajectoryDataset | str | Path, *, gt_threshold: floa
                                          gt_threshold),
             "rounds": 1 + max(r["round"] for r in rs), "modes_total": 2 * dof,
         }
+        objects[obj]["gmm_vs_first_round"] = _gmm_vs_first_round(objects[obj]["first_round"], objects[obj]["gmm_rounds"])
     categories = defaultdict(dict)
     for (cat, s), rs in sorted(by_cat_sampler.items()):
         categories[cat][s] = _group_stats(rs, thr, gt_threshold)
+    grasp_vs_random = {}
+    for cat, by in categories.items():
+        g, r = (by.get(s, {}).get("gt_success_rate") for s in ("grasp", "random"))
+        if g is not None and r is not None:
+            grasp_vs_random[cat] = {"grasp": g, "random": r, "grasp_higher": g > r}
     part_rule = ({k: st.get(f"part_{k}") for k in ("ratio", "directional", "measure")}
                  if st.get("success_rule") == "part" else None)
     return {"n": len(recs), "success_rule": st.get("success_rule", "threshold"), "part_rule": part_rule,
@@ -654,5 +673,5 @@ def dataset_stats(dataset: TrajectoryDataset | str | Path, *, gt_threshold: floa
             "threshold": st.get("threshold"), "thresholds": st.get("thresholds", {}),
             "gt_threshold": gt_threshold,
             "by_sampler": {s: _group_stats(rs, thr, gt_threshold) for s, rs in sorted(by_sampler.items())},
-            "by_category_sampler": dict(categories), "objects": objects,
+            "by_category_sampler": dict(categories), "grasp_vs_random": grasp_vs_random, "objects": objects,
             "rounds": dict(Counter(r["round"] for r in recs))}

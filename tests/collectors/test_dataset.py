@@ -81,6 +81,19 @@ def test_stats_count_modes_per_joint_and_direction(tmp_path):
     assert obj["modes_total"] == 4 and obj["all"]["gt_modes"] == ["0+", "1+", "1-"]
     assert obj["first_round"]["attempts_per_gt_success"] == 1.5 and obj["gmm_rounds"]["attempts_per_gt_success"] == 1.0
     assert obj["gmm_reversed"]["attempts"] == 1 and obj["gmm_reversed"]["gt_modes"] == ["1+"]
+    # two modes each, 1.5 -> 1.0 attempts per success
+    assert obj["gmm_vs_first_round"] == {"modes": [2, 2], "attempts_per_gt_success": [1.5, 1.0], "holds": True,
+                                         "vacuous": False}
+    assert st["grasp_vs_random"] == {"door": {"grasp": 1.0, "random": 0.5, "grasp_higher": True}}
+    from actaim2.collectors.iterative import _gmm_vs_first_round
+
+    none = {"gt_modes_found": 0, "attempts_per_gt_success": None}
+    assert _gmm_vs_first_round(none, none) == {"modes": [0, 0], "attempts_per_gt_success": [None, None],
+                                               "holds": True, "vacuous": True}
+    lost = _gmm_vs_first_round({"gt_modes_found": 3, "attempts_per_gt_success": 2.0},
+                               {"gt_modes_found": 2, "attempts_per_gt_success": 1.0})
+    assert not lost["holds"] and not lost["vacuous"]
+    assert not _gmm_vs_first_round({"gt_modes_found": 1, "attempts_per_gt_success": 4.0}, none)["holds"]
 
 
 @pytest.mark.slow
