@@ -24,8 +24,9 @@ import os
 import sys
 from pathlib import Path
 
+from .robot import REACH
+
 PART_MEASURE_CHOICES = ("blend", "motion", "score")  # actaim2.collectors.success.PART_MEASURES, without torch
-REACH = 0.85  # actaim2.envs.primitive.REACH, without torch
 PART_MEASURE_HELP = ("what the part rule compares: a blend (default) of the task embedding's size (score) "
                      "and how far the scene moved in depth (motion), or either alone")
 CATEGORY_NAMES = ("faucet", "table", "storage_furniture", "door", "refrigerator", "switch")

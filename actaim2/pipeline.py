@@ -19,7 +19,7 @@ from pathlib import Path
 import torch
 
 from . import keys
-from .envs.primitive import REACH
+from .robot import REACH
 
 
 @dataclass

@@ -58,8 +58,8 @@ def test_cli_part_measures_match_the_library():
 def test_cli_reach_matches_the_library_and_zero_turns_it_off():
     from actaim2.cli import REACH, _pipeline_config, build_parser
     from actaim2.collectors.iterative import CollectionConfig
-    from actaim2.envs.primitive import REACH as LIBRARY_REACH
     from actaim2.pipeline import PipelineConfig
+    from actaim2.robot import REACH as LIBRARY_REACH
 
     assert REACH == LIBRARY_REACH == CollectionConfig().reach == PipelineConfig().reach
     parser = build_parser()

@@ -41,7 +41,7 @@ from tensordict import TensorDict
 from tqdm import tqdm
 
 from .. import keys
-from ..envs.primitive import REACH
+from ..robot import REACH
 from .dataset import TrajectoryDataset
 from .samplers import GMMAdaptiveSampler, GraspHeuristicSampler, MixedSampler, RandomSampler
 from .success import (
@@ -68,7 +68,7 @@ class CollectionConfig:
         gmm_reverse_share: share of the GMM draws that reverse a found move, to try the
             opposite mode (:class:`~actaim2.collectors.GMMAdaptiveSampler`; 0 is the paper's sampler).
         reach: the random and grasp samplers reject key poses farther than this (metres) from the
-            arm's shoulder (default :data:`~actaim2.envs.primitive.REACH`, the Panda's reach; None:
+            arm's shoulder (default :data:`~actaim2.robot.REACH`, the Panda's reach; None:
             no reach test, the paper's samplers). A key pose out of reach still drives the arm as
             far as its inverse kinematics allows, and that sweep moves parts too: without the
             test the random sampler's successes are mostly such sweeps (see

@@ -16,7 +16,7 @@ from tensordict.nn import TensorDictModuleBase
 
 from .. import keys
 from ..envs.keypose import CLOSED, NUM_STAGES, OPEN
-from ..envs.primitive import SHOULDER
+from ..robot import SHOULDER
 from .policies import approach_and_move, grasp_sequence, random_unit_quaternions
 
 
@@ -69,10 +69,10 @@ class RandomSampler(TensorDictModuleBase):
         occlusion_prefix: where the cameras for the inside test are (None: no inside test).
         reach: reject draws with a key pose farther than this (metres) from the arm's
             ``shoulder`` (None, the default and the paper's sampler: no reach test; the
-            collection loop passes :data:`~actaim2.envs.primitive.REACH`). A key pose out of
+            collection loop passes :data:`~actaim2.robot.REACH`). A key pose out of
             reach still drives the arm as far as its inverse kinematics allows, and that sweep
             moves parts too, so without the test a sampler's successes include them.
-        shoulder: world position of the arm's shoulder (default: the primitive's ``SHOULDER``, a Panda
+        shoulder: world position of the arm's shoulder (default: :data:`~actaim2.robot.SHOULDER`, a Panda
             at the origin).
 
     Keys: reads ``points`` and ``point_mask`` (and, when present, the depth,

@@ -20,6 +20,7 @@ import torch
 from tensordict import TensorDict
 
 from .. import keys
+from ..robot import SHOULDER
 from .keypose import (
     NUM_STAGES,
     OPEN,
@@ -58,11 +59,6 @@ class PrimitiveConfig:
     rot_tolerance: float = 0.2
     reach_radius: float = 1.0
 
-
-SHOULDER = (0.0, 0.0, 0.333)  # Panda joint 2 above its base
-#: How far from the :data:`SHOULDER` the samplers of the collection loop place key poses (metres): the
-#: Panda's 855 mm maximum reach (Franka Emika's datasheet), rounded down.
-REACH = 0.85
 
 
 class KeyPosePrimitive:

@@ -365,7 +365,7 @@ def test_the_loop_passes_its_reach_to_the_random_and_grasp_samplers():
     bounds = torch.tensor([[0.2, -0.5, 0.0], [1.0, 0.5, 1.0]])
     mixed = make_sampler(bounds, CollectionConfig(reach=0.7), seed=0)
     assert mixed.samplers["random"].reach == mixed.samplers["grasp"].reach == 0.7
-    from actaim2.envs.primitive import REACH
+    from actaim2.robot import REACH
 
     default = make_sampler(bounds, CollectionConfig(), seed=0)
     assert default.samplers["random"].reach == default.samplers["grasp"].reach == REACH == 0.85  # the Panda's reach
