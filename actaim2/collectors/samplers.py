@@ -417,11 +417,11 @@ class GraspHeuristicSampler(RandomSampler):
             hint = hint / np.linalg.norm(hint)
             cands += [(c[0], c[1], c[2], c[3] * (0.25 + 0.75 * facing), normal, hinge, lever)
                       for c in self.proposer.propose(pts[idx], np.asarray(seg.normals), hint)]
-        if self.reach is not None:  # the grasp and its approach within the arm's reach
-            def near(c) -> bool:
-                p1 = torch.as_tensor(c[0], dtype=torch.float32)
-                return bool(self.within_reach(p1, p1 - self.approach_distance * torch.as_tensor(c[1], dtype=torch.float32)))
-            cands = [c for c in cands if near(c)]
+        if self.reach is not None and cands:  # the grasp and its approach within the arm's reach, all at once
+            p1 = torch.as_tensor(np.stack([c[0] for c in cands]), dtype=torch.float32)
+            approach = torch.as_tensor(np.stack([c[1] for c in cands]), dtype=torch.float32)
+            near = self.within_reach(p1, p1 - self.approach_distance * approach).tolist()
+            cands = [c for c, ok in zip(cands, near, strict=True) if ok]
         if not cands:
             return None
         cands.sort(key=lambda c: -c[3])
