@@ -35,6 +35,7 @@ class PipelineConfig:
     camera_size: int = 128
     clusters: int = 4
     reach: float | None = REACH  # the random and grasp samplers' reach test, in collection and as baselines
+    grasp_proposer: str = "antipodal"  # the grasp sampler's proposer, in collection and as a baseline
     samples: int = 2
     mode_selector_steps: int = 600
     action_predictor_steps: int = 500
@@ -86,7 +87,8 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
     _log(f"collecting on {cfg.objects} ({cfg.per_object} successes per object, {cfg.workers} workers)")
     col = CollectionConfig(per_object=cfg.per_object, round_size=cfg.round_size, max_rounds=cfg.max_rounds,
                            workers=cfg.workers, camera_size=cfg.camera_size, num_clusters=cfg.clusters,
-                           reach=cfg.reach, seed=cfg.seed, gt_threshold=cfg.gt_threshold)
+                           reach=cfg.reach, grasp_proposer=cfg.grasp_proposer, seed=cfg.seed,
+                           gt_threshold=cfg.gt_threshold)
     collector = IterativeCollector(cfg.objects, out / "data", col, embedder=TaskEmbedder(encoder),
                                    progress=cfg.progress)
     collector.run()
@@ -148,7 +150,7 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
 
     # 4. closed-loop evaluation against the baselines, on training and held-out instances
     t = time.perf_counter()
-    methods = build_methods(out, encoder=encoder, seed=cfg.seed, reach=cfg.reach)
+    methods = build_methods(out, encoder=encoder, seed=cfg.seed, reach=cfg.reach, grasp_proposer=cfg.grasp_proposer)
 
     def env_fn(obj):
         return make_collection_env(obj, camera_size=cfg.camera_size, stepwise=True)
@@ -187,14 +189,17 @@ def _vq_eval(model, data) -> dict:
             "nmi": float(normalized_mutual_info_score(m, c)), "ari": float(adjusted_rand_score(m, c))}
 
 
-def build_methods(run_dir: str | Path, *, encoder=None, seed: int = 0, reach: float | None = REACH) -> dict:
+def build_methods(run_dir: str | Path, *, encoder=None, seed: int = 0, reach: float | None = REACH,
+                  grasp_proposer: str = "antipodal") -> dict:
     """ActAIM2 and its baselines from a pipeline run's checkpoints, for :func:`~actaim2.evaluation.closed_loop.evaluate_methods`.
 
     ``actaim2``: the CGMVAE mode selector plus the action predictor; ``vqvae``: the
     VQ-VAE mode selector plus the same action predictor; ``ap_no_mode``: an action
     predictor trained with no mode conditioning; ``random`` and ``grasp``: the
-    collection samplers, with the collection's ``reach`` test (None: without it).
+    collection samplers, with the collection's ``reach`` test (None: without it) and the grasp
+    sampler's ``grasp_proposer`` (:func:`~actaim2.collectors.iterative.make_grasp_proposer`).
     """
+    from .collectors.iterative import make_grasp_proposer
     from .collectors.samplers import GraspHeuristicSampler, RandomSampler
     from .modules.action_predictor import load_action_predictor
     from .modules.encoders import MultiViewEncoder, make_image_encoder
@@ -211,6 +216,9 @@ def build_methods(run_dir: str | Path, *, encoder=None, seed: int = 0, reach: fl
     ap, ap0 = load_action_predictor(run_dir / "action_predictor.pt"), load_action_predictor(
         run_dir / "action_predictor_no_mode.pt")
 
+    # the antipodal default is the grasp sampler's own, as in collection
+    proposer = None if grasp_proposer == "antipodal" else make_grasp_proposer(grasp_proposer, seed=seed + 1)
+
     def bounds(env):
         return env.base_env.base_env.workspace_bounds(margin=0.05)
 
@@ -221,7 +229,7 @@ def build_methods(run_dir: str | Path, *, encoder=None, seed: int = 0, reach: fl
                   "conditioned": True},
         "ap_no_mode": {"policy": ActAIM2Policy(ap0, encoder, None)},
         "random": {"sampler": lambda env: RandomSampler(bounds(env), seed=seed, reach=reach)},
-        "grasp": {"sampler": lambda env: GraspHeuristicSampler(bounds(env), seed=seed, reach=reach)},
+        "grasp": {"sampler": lambda env: GraspHeuristicSampler(bounds(env), seed=seed, reach=reach, proposer=proposer)},
     }
 
 
@@ -239,7 +247,8 @@ def write_report(path: Path, summary: dict) -> None:
                      f"{v['gt_modes_found']} |")
     reach = summary.get("config", {}).get("reach")
     lines += ["", "The random and grasp samplers, in collection and as baselines, "
-              + (f"keep their key poses within {reach} m of the arm's shoulder." if reach else "have no reach test.")]
+              + (f"keep their key poses within {reach} m of the arm's shoulder." if reach else "have no reach test.")
+              + f" The grasp sampler's proposer: {summary.get('config', {}).get('grasp_proposer', 'antipodal')}."]
     ms = summary["mode_selector"]
     lines += ["", "## Mode selector", "", "```", json.dumps(ms, indent=1), "```", "",
               f"![t-SNE of real and generated task embeddings]({Path(summary['figures']['tsne']).name})", "",

@@ -67,3 +67,20 @@ def test_cli_reach_matches_the_library_and_zero_turns_it_off():
     assert _pipeline_config(parser.parse_args(["pipeline", "--out", "x"])).reach == REACH
     assert _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--reach", "0"])).reach is None
     assert _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--reach", "0.7"])).reach == 0.7
+
+
+def test_cli_grasp_proposers_match_the_library():
+    from actaim2.cli import GRASP_PROPOSERS as CLI_PROPOSERS
+    from actaim2.cli import _pipeline_config, build_parser
+    from actaim2.collectors.iterative import GRASP_PROPOSERS, CollectionConfig
+    from actaim2.pipeline import PipelineConfig
+
+    parser = build_parser()
+    action = next(a for a in parser._subparsers._group_actions[0].choices["collect"]._actions
+                  if a.dest == "grasp_proposer")
+    assert tuple(action.choices) == CLI_PROPOSERS == GRASP_PROPOSERS
+    assert parser.parse_args(["collect", "--objects", "faucet:0", "--out", "x"]).grasp_proposer == \
+        CollectionConfig().grasp_proposer == "antipodal"
+    assert PipelineConfig().grasp_proposer == "antipodal"
+    assert _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--grasp-proposer", "contact_graspnet"])
+                            ).grasp_proposer == "contact_graspnet"

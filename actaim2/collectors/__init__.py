@@ -1,5 +1,6 @@
 """Data collection: samplers (torchrl policies that write key poses), the success filter, collection loops."""
 
+from .contact_graspnet import ContactGraspNetProposer
 from .dataset import DatasetError, TrajectoryDataset
 from .iterative import CollectionConfig, IterativeCollector, dataset_stats
 from .policies import UniformKeyPosePolicy, random_unit_quaternions, use_file_system_sharing
@@ -24,6 +25,7 @@ __all__ = [
     "dataset_stats",
     "AntipodalGraspProposer",
     "ChangeMask",
+    "ContactGraspNetProposer",
     "GMMAdaptiveSampler",
     "GraspHeuristicSampler",
     "HandleSegment",

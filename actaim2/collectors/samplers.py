@@ -353,8 +353,11 @@ class GraspHeuristicSampler(RandomSampler):
 
     Args:
         bounds: as :class:`RandomSampler`.
-        proposer: an object with ``propose(points, normals, approach_hint)`` (see
-            :class:`AntipodalGraspProposer`).
+        proposer: an object with ``propose(points, normals, approach_hint)`` returning
+            ``(centre, approach, finger, score)`` tuples, best first (see
+            :class:`AntipodalGraspProposer`). One with ``uses_scene = True`` also gets
+            ``scene=`` (the cropped cloud, ``[N, 3]``) and ``face=`` (the normal of the face
+            the segment stands on), as :class:`~actaim2.collectors.ContactGraspNetProposer`.
         top_k: the grasp is drawn among the proposer's ``top_k`` best.
         along_normal: share of moves drawn around the plane normal.
         move_distance: ``(min, max)`` of |p2 - p1|; longer than the random sampler's
@@ -415,8 +418,9 @@ class GraspHeuristicSampler(RandomSampler):
                 if not self.side_reach[0] <= centre[2] <= self.side_reach[1]:
                     continue  # the arm has no horizontal approach at this height: try another handle
             hint = hint / np.linalg.norm(hint)
+            context = {"scene": pts, "face": normal} if getattr(self.proposer, "uses_scene", False) else {}
             cands += [(c[0], c[1], c[2], c[3] * (0.25 + 0.75 * facing), normal, hinge, lever)
-                      for c in self.proposer.propose(pts[idx], np.asarray(seg.normals), hint)]
+                      for c in self.proposer.propose(pts[idx], np.asarray(seg.normals), hint, **context)]
         if self.reach is not None and cands:  # the grasp and its approach within the arm's reach, all at once
             p1 = torch.as_tensor(np.stack([c[0] for c in cands]), dtype=torch.float32)
             approach = torch.as_tensor(np.stack([c[1] for c in cands]), dtype=torch.float32)

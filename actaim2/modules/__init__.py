@@ -6,6 +6,7 @@ from .action_predictor import (
     load_action_predictor,
     train_action_predictor,
 )
+from .contact_graspnet import ContactGraspNet
 from .encoders import (
     MultiViewEncoder,
     PixelEncoder,
@@ -32,6 +33,7 @@ __all__ = [
     "ActAIM2Policy",
     "ActionPredictor",
     "ActionPredictorConfig",
+    "ContactGraspNet",
     "ModeSelector",
     "ModeSelectorConfig",
     "MultiViewEncoder",
