@@ -37,9 +37,12 @@ def test_collect_workers_benchmark_rejects_an_odd_count():
 
 @pytest.mark.slow
 def test_sampler_success_benchmark_reports_each_sampler_and_the_reach_split():
+    from actaim2.modules.contact_graspnet import find_contact_graspnet_checkpoint
+
+    samplers = ["random", "grasp"] + (["grasp_cgn"] if find_contact_graspnet_checkpoint() else [])
     res = _json(_run("sampler_success.py", "--json", "--objects", "switch:0", "--per-object", "1",
-                     "--camera-size", "64", "--points", "2048"))
-    assert set(res["samplers"]) == {"random", "grasp"}
+                     "--camera-size", "64", "--points", "2048", "--samplers", *samplers))
+    assert set(res["samplers"]) == set(samplers)
     for s in res["samplers"].values():
         row = s["by_object"]["switch:0"]
         assert row["success_rate"] in (0.0, 1.0) and row["all_reached_rate"] in (0.0, 1.0)

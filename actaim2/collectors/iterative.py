@@ -559,15 +559,19 @@ class IterativeCollector:
                         self.dataset.append(rec, self._info(obj, f, rec, rnd, mix))
                         new += 1
                     rnd, n = self._round_position(obj)
-                    if n >= cfg.round_size or crossed:  # a round is complete: calibrate, refit, next mix
+                    complete = n >= cfg.round_size or crossed  # a round is complete: calibrate, refit, next mix
+                    if complete:
                         self.calibrate()
+                    # the bar counts the successes the filter has judged so far (the part rule judges a
+                    # round at its end), the last round's included
+                    gained = len(self.successes(obj)) - before
+                    bar.update(max(0, min(gained, cfg.per_object - before)))
+                    bar.set_postfix(object=obj, round=rnd, attempts=len(self.dataset.infos(object=obj)))
+                    if complete:
                         if self._done(obj):
                             break
                         mix = self._configure_round(policy, obj, rnd + 1 if n >= cfg.round_size else rnd)
                         self._sync_policy(collector)
-                    gained = len(self.successes(obj)) - before
-                    bar.update(max(0, min(gained, cfg.per_object - before)))
-                    bar.set_postfix(object=obj, round=rnd, attempts=len(self.dataset.infos(object=obj)))
             finally:
                 self._shutdown(collector)
                 if probe is not None and not probe.is_closed:
