@@ -52,8 +52,7 @@ _SA_LEVELS = (
     (128, ((0.08, (64, 64, 128)), (0.16, (128, 128, 256)), (0.32, (128, 128, 256)))),
 )
 _MAX_NEIGHBOURS = 64
-_HEAD_DIMS = (1, 3, 3, 1)  # confidence, baseline, approach, opening
-GRIPPER_DEPTH = 0.1034  #: gripper base to grasp centre along the approach (Panda), as the package uses
+_HEAD_DIMS = (1, 3, 3, 1)  # confidence, baseline, approach, signed opening
 
 
 def find_contact_graspnet_checkpoint() -> Path | None:
@@ -167,8 +166,9 @@ class ContactGraspNet(nn.Module):
     - ``contacts [C, 3]``: the contact points;
     - ``confidence [C]``: the grasp success probability;
     - ``approach [C, 3]``, ``baseline [C, 3]``: unit approach and finger-closing directions;
-    - ``opening [C]``: the predicted opening term;
-    - ``centres [C, 3]``: the grasp centre between the fingers (contact + opening / 2 * baseline).
+    - ``width [C]``: the opening between the fingers, ``|w|`` of the network's signed opening ``w``
+      (clamped to ``[-max_opening, max_opening / 2]``, as the package does);
+    - ``centres [C, 3]``: the grasp centre between the fingers, ``contact + w / 2 * baseline``.
 
     The network runs in eval mode on one cloud; ``seed`` fixes the shuffle and the first sample.
     """
@@ -249,6 +249,6 @@ class ContactGraspNet(nn.Module):
             "confidence": torch.sigmoid(conf[:, 0]),
             "approach": approach,
             "baseline": baseline,
-            "opening": w.clamp_min(0.0),
+            "width": w.abs(),
             "centres": fpos + (w / 2)[:, None] * baseline,
         }

@@ -55,6 +55,7 @@ def test_the_network_runs_on_any_small_cloud_with_random_weights():
     assert torch.allclose(out["approach"].norm(dim=-1), torch.ones(c), atol=1e-5)
     assert (out["approach"] * out["baseline"]).sum(-1).abs().max() < 1e-5  # orthogonal
     assert ((out["confidence"] >= 0) & (out["confidence"] <= 1)).all()
+    assert ((out["width"] >= 0) & (out["width"] <= 0.08)).all()
     with pytest.raises(ValueError, match=r"\[N, 3\]"):
         net(torch.rand(10, 4))
     with pytest.raises(ValueError, match="finite"):
@@ -92,3 +93,4 @@ def test_the_shipped_weights_load_strictly_and_grasp_a_box_from_above():
     assert (finger[:, 2].abs() < 0.3).all()  # closing horizontally,
     assert (finger[:, :2].abs().max(-1).values > 0.85).float().mean() >= 0.8  # mostly across two opposite faces
     assert (out["centres"][best, :2].norm(dim=-1) < 0.02).all()  # between them: near the box's axis
+    assert (out["width"][best] > 0.035).all()  # the fingers open about as wide as the box (5 cm)
