@@ -197,10 +197,10 @@ def build_methods(run_dir: str | Path, *, encoder=None, seed: int = 0, reach: fl
     VQ-VAE mode selector plus the same action predictor; ``ap_no_mode``: an action
     predictor trained with no mode conditioning; ``random`` and ``grasp``: the
     collection samplers, with the collection's ``reach`` test (None: without it) and the grasp
-    sampler's ``grasp_proposer`` (:func:`~actaim2.collectors.iterative.make_grasp_proposer`).
+    sampler's ``grasp_proposer`` (:func:`~actaim2.collectors.iterative.make_grasp_sampler`).
     """
-    from .collectors.iterative import make_grasp_proposer
-    from .collectors.samplers import GraspHeuristicSampler, RandomSampler
+    from .collectors.iterative import make_grasp_sampler
+    from .collectors.samplers import RandomSampler
     from .modules.action_predictor import load_action_predictor
     from .modules.encoders import MultiViewEncoder, make_image_encoder
     from .modules.mode_selector import load_mode_selector
@@ -216,9 +216,6 @@ def build_methods(run_dir: str | Path, *, encoder=None, seed: int = 0, reach: fl
     ap, ap0 = load_action_predictor(run_dir / "action_predictor.pt"), load_action_predictor(
         run_dir / "action_predictor_no_mode.pt")
 
-    # the antipodal default is the grasp sampler's own, as in collection
-    proposer = None if grasp_proposer == "antipodal" else make_grasp_proposer(grasp_proposer, seed=seed + 1)
-
     def bounds(env):
         return env.base_env.base_env.workspace_bounds(margin=0.05)
 
@@ -229,7 +226,7 @@ def build_methods(run_dir: str | Path, *, encoder=None, seed: int = 0, reach: fl
                   "conditioned": True},
         "ap_no_mode": {"policy": ActAIM2Policy(ap0, encoder, None)},
         "random": {"sampler": lambda env: RandomSampler(bounds(env), seed=seed, reach=reach)},
-        "grasp": {"sampler": lambda env: GraspHeuristicSampler(bounds(env), seed=seed, reach=reach, proposer=proposer)},
+        "grasp": {"sampler": lambda env: make_grasp_sampler(bounds(env), grasp_proposer, seed=seed, reach=reach)},
     }
 
 

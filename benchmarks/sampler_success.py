@@ -50,10 +50,10 @@ def main(argv=None) -> dict:
     from actaim2 import keys
     from actaim2.collectors.iterative import (
         make_collection_env,
-        make_grasp_proposer,
+        make_grasp_sampler,
         sampler_bounds,
     )
-    from actaim2.collectors.samplers import GraspHeuristicSampler, RandomSampler
+    from actaim2.collectors.samplers import RandomSampler
 
     t0 = time.perf_counter()
     out: dict = {"per_object": args.per_object, "seed": args.seed, "camera_size": args.camera_size,
@@ -67,9 +67,8 @@ def main(argv=None) -> dict:
                 if name == "random":
                     sampler = RandomSampler(bounds, seed=args.seed, reach=args.reach)
                 else:
-                    proposer = make_grasp_proposer("contact_graspnet", seed=args.seed) if name == "grasp_cgn" else None
-                    sampler = GraspHeuristicSampler(bounds, seed=args.seed, reach=args.reach, proposer=proposer,
-                                                    **grasp_options)
+                    proposer = "contact_graspnet" if name == "grasp_cgn" else "antipodal"
+                    sampler = make_grasp_sampler(bounds, proposer, seed=args.seed, reach=args.reach, **grasp_options)
                 hit, reached = [], []
                 for _ in range(args.per_object):
                     td = sampler(env.reset())

@@ -273,13 +273,19 @@ def make_grasp_proposer(name: str, *, seed: int = 0):
     raise ValueError(f"unknown grasp proposer {name!r}: choose one of {', '.join(GRASP_PROPOSERS)}")
 
 
+def make_grasp_sampler(bounds: torch.Tensor, proposer: str = "antipodal", *, seed: int,
+                       reach: float | None = REACH, **kwargs) -> GraspHeuristicSampler:
+    """A :class:`GraspHeuristicSampler` (``kwargs``: its options) with the proposer called ``proposer``
+    (:func:`make_grasp_proposer`), seeded with ``seed``. ``"antipodal"`` is the sampler's own default,
+    seeded from its random stream."""
+    built = None if proposer == "antipodal" else make_grasp_proposer(proposer, seed=seed)
+    return GraspHeuristicSampler(bounds, seed=seed, reach=reach, proposer=built, **kwargs)
+
+
 def make_sampler(bounds: torch.Tensor, config: CollectionConfig, *, seed: int) -> MixedSampler:
     """The loop's policy: random, grasp-heuristic and GMM samplers behind one :class:`MixedSampler`."""
-    # the antipodal default is the grasp sampler's own (seeded from its stream)
-    proposer = (None if config.grasp_proposer == "antipodal"
-                else make_grasp_proposer(config.grasp_proposer, seed=seed + 1))
     samplers = {"random": RandomSampler(bounds, seed=seed, reach=config.reach),
-                "grasp": GraspHeuristicSampler(bounds, seed=seed + 1, reach=config.reach, proposer=proposer),
+                "grasp": make_grasp_sampler(bounds, config.grasp_proposer, seed=seed + 1, reach=config.reach),
                 "gmm": GMMAdaptiveSampler(bounds, num_clusters=config.num_clusters,
                                           reverse_share=config.gmm_reverse_share, seed=seed + 2)}
     return MixedSampler(samplers, config.explore_mix, seed=seed)
