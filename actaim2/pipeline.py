@@ -33,12 +33,12 @@ class PipelineConfig:
     max_rounds: int = 3
     workers: int = 2
     camera_size: int = 128
-    clusters: int = 4
+    clusters: int = 8  # K of the CGMVAE, the VQ-VAE and the collection's GMM (the paper's 8)
     reach: float | None = REACH  # the random and grasp samplers' reach test, in collection and as baselines
     grasp_proposer: str = "antipodal"  # the grasp sampler's proposer, in collection and as a baseline
-    samples: int = 2
+    samples: int = 1  # closed-loop episodes per cluster (K * samples per object and method)
     mode_selector_steps: int = 600
-    action_predictor_steps: int = 500
+    action_predictor_steps: int = 1500  # 500 underfits the demo's data: the conditioned policies lose half their ssr
     action_predictor_batch: int = 8
     action_predictor_dim: int = 96
     gt_threshold: float = 0.3
@@ -251,6 +251,12 @@ def write_report(path: Path, summary: dict) -> None:
               f"![t-SNE of real and generated task embeddings]({Path(summary['figures']['tsne']).name})", "",
               "## Action predictor", "", f"![heatmaps]({Path(summary['figures']['heatmaps']).name})", "",
               "## Closed-loop evaluation", ""]
+    cfg = summary.get("config", {})
+    if cfg.get("clusters"):
+        k, n = cfg["clusters"], cfg.get("samples", 1)
+        lines += [f"ActAIM2 and the VQ-VAE variant run {n} episode{'s' if n != 1 else ''} for each of their "
+                  f"K = {k} clusters on every object; the other methods run as many ({k * n}) in all. The ssr "
+                  "interval is the 95 % Wilson interval of the pooled episodes.", ""]
     for split, res in summary["evaluation"].items():
         lines += [f"### {split} instances", "", markdown_tables(res)]
     lines += [f"![methods]({Path(summary['figures']['methods']).name})", ""]

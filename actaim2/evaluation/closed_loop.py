@@ -8,7 +8,9 @@ each). Policies conditioned on a cluster (ActAIM2, the VQ-VAE variant) run
 Scores (ground truth, read after the episode for scoring only):
 
 - ``ssr``: sample success rate, the share of episodes that moved some joint by
-  at least ``gt_threshold`` of its range;
+  at least ``gt_threshold`` of its range, with ``ssr_ci``, its 95 % Wilson
+  interval (a few episodes per object leave it wide: read a gap between two
+  methods against it);
 - ``modes_found`` of ``modes_total``: distinct (joint, direction) pairs reached
   by successful episodes, out of two per joint;
 - ``normalized_entropy``: entropy of the successful episodes' modes (the
@@ -62,8 +64,28 @@ def run_episode(env, *, policy=None, trajectory: torch.Tensor | None = None, clu
     return [float(d) for d in nxt.get(keys.GT_DELTA).reshape(-1)[mask]]
 
 
+def wilson_interval(successes: int, n: int, *, z: float = 1.96) -> list[float]:
+    """The Wilson score interval of a success rate, ``[low, high]`` (95 % for ``z`` 1.96).
+
+    Examples:
+        >>> wilson_interval(8, 10)
+        [0.4902, 0.9433]
+        >>> wilson_interval(0, 4)
+        [0.0, 0.4899]
+    """
+    if n <= 0:
+        raise ValueError(f"wilson_interval needs at least one episode, got n={n}")
+    if not 0 <= successes <= n:
+        raise ValueError(f"wilson_interval: {successes} successes out of {n} episodes")
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return [round(max(0.0, centre - half), 4), round(min(1.0, centre + half), 4)]
+
+
 def mode_metrics(deltas: list[list[float]], *, gt_threshold: float = 0.3) -> dict:
-    """``ssr``, ``modes_found``, ``modes_total``, ``normalized_entropy`` of a list of episodes' joint changes."""
+    """``ssr`` (with ``successes`` and ``ssr_ci``), ``modes_found``, ``modes_total``, ``normalized_entropy``
+    of a list of episodes' joint changes."""
     if not deltas:
         raise ValueError("mode_metrics needs at least one episode")
     J = len(deltas[0])
@@ -79,12 +101,20 @@ def mode_metrics(deltas: list[list[float]], *, gt_threshold: float = 0.3) -> dic
         ent = max(0.0, float(-(p * np.log(p)).sum() / math.log(total)))
     else:
         ent = 0.0
-    return {"n": len(deltas), "ssr": round(len(succ) / len(deltas), 4), "modes_found": len(found),
+    return {"n": len(deltas), "ssr": round(len(succ) / len(deltas), 4), "successes": len(succ),
+            "ssr_ci": wilson_interval(len(succ), len(deltas)), "modes_found": len(found),
             "modes_total": total, "normalized_entropy": round(ent, 4), "modes": sorted(found)}
 
 
-def _mean(rows: list[dict], key: str) -> float:
-    return round(float(np.mean([r[key] for r in rows])), 4)
+_MEANS = ("ssr", "modes_found", "modes_total", "normalized_entropy")
+
+
+def _summary(rows: list[dict]) -> dict:
+    """Means over objects of the per-object metrics, and the pooled episodes' ssr interval."""
+    out = {k: round(float(np.mean([r[k] for r in rows])), 4) for k in _MEANS}
+    n, won = sum(r["n"] for r in rows), sum(r["successes"] for r in rows)
+    out.update(episodes=n, successes=won, ssr_ci=wilson_interval(won, n))
+    return out
 
 
 def evaluate_methods(objects, methods: dict[str, dict], *, env_fn: Callable, num_clusters: int, samples: int = 2,
@@ -135,23 +165,25 @@ def evaluate_methods(objects, methods: dict[str, dict], *, env_fn: Callable, num
     for obj, res in per_object.items():
         for name, r in res.items():
             cats[obj.split(":")[0]][name].append(r)
-    categories = {c: {name: {k: _mean(rows, k) for k in ("ssr", "modes_found", "modes_total", "normalized_entropy")}
-                      for name, rows in ms.items()} for c, ms in cats.items()}
-    overall = {name: {k: _mean([r[name] for r in per_object.values()], k)
-                      for k in ("ssr", "modes_found", "modes_total", "normalized_entropy")} for name in methods}
+    categories = {c: {name: _summary(rows) for name, rows in ms.items()} for c, ms in cats.items()}
+    overall = {name: _summary([r[name] for r in per_object.values()]) for name in methods}
     return {"objects": per_object, "categories": categories, "overall": overall, "frames": dict(frames)}
 
 
 def markdown_tables(result: dict) -> str:
-    """One markdown table per category (methods as rows), then the overall means."""
+    """One markdown table per category (methods as rows), then the overall means.
+
+    The ssr column gives the pooled episodes' 95 % interval after the mean, where the result has it.
+    """
     lines = []
     blocks = list(result["categories"].items()) + [("all objects", result["overall"])]
     for cat, ms in blocks:
-        lines += [f"### {cat}", "", "| method | ssr | modes found | modes total | normalised entropy |",
-                  "|---|---|---|---|---|"]
+        lines += [f"### {cat}", "", "| method | ssr (95 % interval) | episodes | modes found | modes total "
+                  "| normalised entropy |", "|---|---|---|---|---|---|"]
         for name, r in ms.items():
-            lines.append(f"| {name} | {r['ssr']:.3f} | {r['modes_found']:.2f} | {r['modes_total']:.2f} | "
-                         f"{r['normalized_entropy']:.3f} |")
+            ci = f" ({r['ssr_ci'][0]:.2f}-{r['ssr_ci'][1]:.2f})" if "ssr_ci" in r else ""
+            lines.append(f"| {name} | {r['ssr']:.3f}{ci} | {r.get('episodes', r.get('n', ''))} | {r['modes_found']:.2f} | "
+                         f"{r['modes_total']:.2f} | {r['normalized_entropy']:.3f} |")
         lines.append("")
     return "\n".join(lines)
 
@@ -169,7 +201,10 @@ def methods_figure(result: dict, path) -> str:
     for ax, (key, title) in zip(axes, [("ssr", "sample success rate"), ("modes_found", "modes found"),
                                        ("normalized_entropy", "normalised entropy")], strict=True):
         vals = [ov[n][key] for n in names]
-        ax.bar(range(len(names)), vals, color=[f"C{i}" for i in range(len(names))])
+        err = None
+        if key == "ssr" and all("ssr_ci" in ov[n] for n in names):  # the pooled episodes' 95 % interval
+            err = np.array([[v - ov[n]["ssr_ci"][0], ov[n]["ssr_ci"][1] - v] for n, v in zip(names, vals, strict=True)]).T
+        ax.bar(range(len(names)), vals, yerr=err, capsize=3, color=[f"C{i}" for i in range(len(names))])
         if key == "modes_found":
             ax.axhline(np.mean([ov[n]["modes_total"] for n in names]), color="k", ls="--", lw=1, label="possible")
             ax.legend(fontsize=8)

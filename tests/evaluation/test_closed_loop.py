@@ -10,7 +10,7 @@ import torch
 from tensordict import TensorDict
 
 from actaim2 import keys
-from actaim2.evaluation.closed_loop import markdown_tables, mode_metrics
+from actaim2.evaluation.closed_loop import markdown_tables, mode_metrics, wilson_interval
 
 
 def test_mode_metrics():
@@ -24,8 +24,23 @@ def test_mode_metrics():
     assert math.isclose(two["normalized_entropy"], math.log(2) / math.log(4), abs_tol=1e-4)
     with pytest.raises(ValueError, match="at least one"):
         mode_metrics([])
+    assert m["successes"] == 4 and m["ssr_ci"][0] < 0.8 < m["ssr_ci"][1]
     res = {"categories": {"door": {"actaim2": {**m}}}, "overall": {"actaim2": {**m}}}
-    assert "| actaim2 | 0.800 | 4.00 | 4.00 | 1.000 |" in markdown_tables(res)
+    lo, hi = m["ssr_ci"]
+    assert f"| actaim2 | 0.800 ({lo:.2f}-{hi:.2f}) | 5 | 4.00 | 4.00 | 1.000 |" in markdown_tables(res)
+
+
+def test_wilson_interval_narrows_with_episodes_and_stays_in_range():
+    few, many = wilson_interval(6, 8), wilson_interval(60, 80)
+    assert few[0] < many[0] < 0.75 < many[1] < few[1]  # same rate, ten times the episodes: narrower
+    assert wilson_interval(0, 5)[0] == 0.0 and wilson_interval(5, 5)[1] == 1.0
+    assert 0.0 < wilson_interval(0, 5)[1] < 0.5 and 0.5 < wilson_interval(5, 5)[0] < 1.0  # no success is not a sure 0
+    # 35 of 48 against 36 of 48: the intervals overlap almost wholly, the gap is noise
+    a, b = wilson_interval(35, 48), wilson_interval(36, 48)
+    assert a[1] > b[0] and b[1] > a[0]
+    for bad in ((3, 0), (5, 4), (-1, 4)):
+        with pytest.raises(ValueError):
+            wilson_interval(*bad)
 
 
 @pytest.mark.parametrize("scale", [1.0, 0.02])
@@ -107,6 +122,8 @@ def test_pipeline_quick_run_writes_the_report(tmp_path):
     assert set(cat) == {"actaim2", "vqvae", "ap_no_mode", "random", "grasp"}
     for r in cat.values():
         assert 0.0 <= r["ssr"] <= 1.0 and 0 <= r["modes_found"] <= r["modes_total"]
+        assert r["ssr_ci"][0] <= r["ssr"] <= r["ssr_ci"][1] and r["episodes"] == 2  # --quick: K = 2, 1 sample
+    assert "K = 2 clusters" in report and "(2) in all" in report
     # evaluate policy reuses the run's checkpoints
     ev = subprocess.run([sys.executable, "-m", "actaim2.cli", "evaluate", "policy", "--run", str(out), "--samples", "1",
                          "--camera-size", "64", "--json"], capture_output=True, text=True, timeout=900)
