@@ -110,10 +110,10 @@ _MEANS = ("ssr", "modes_found", "modes_total", "normalized_entropy")
 
 
 def _summary(rows: list[dict]) -> dict:
-    """Means over objects of the per-object metrics, and the pooled episodes' ssr interval."""
+    """Means over objects of the per-object metrics; ``n``, ``successes`` and ``ssr_ci`` of the pooled episodes."""
     out = {k: round(float(np.mean([r[k] for r in rows])), 4) for k in _MEANS}
     n, won = sum(r["n"] for r in rows), sum(r["successes"] for r in rows)
-    out.update(episodes=n, successes=won, ssr_ci=wilson_interval(won, n))
+    out.update(n=n, successes=won, ssr_ci=wilson_interval(won, n))
     return out
 
 
@@ -182,7 +182,7 @@ def markdown_tables(result: dict) -> str:
                   "| normalised entropy |", "|---|---|---|---|---|---|"]
         for name, r in ms.items():
             ci = f" ({r['ssr_ci'][0]:.2f}-{r['ssr_ci'][1]:.2f})" if "ssr_ci" in r else ""
-            lines.append(f"| {name} | {r['ssr']:.3f}{ci} | {r.get('episodes', r.get('n', ''))} | {r['modes_found']:.2f} | "
+            lines.append(f"| {name} | {r['ssr']:.3f}{ci} | {r.get('n', '')} | {r['modes_found']:.2f} | "
                          f"{r['modes_total']:.2f} | {r['normalized_entropy']:.3f} |")
         lines.append("")
     return "\n".join(lines)

@@ -122,7 +122,7 @@ def test_pipeline_quick_run_writes_the_report(tmp_path):
     assert set(cat) == {"actaim2", "vqvae", "ap_no_mode", "random", "grasp"}
     for r in cat.values():
         assert 0.0 <= r["ssr"] <= 1.0 and 0 <= r["modes_found"] <= r["modes_total"]
-        assert r["ssr_ci"][0] <= r["ssr"] <= r["ssr_ci"][1] and r["episodes"] == 2  # --quick: K = 2, 1 sample
+        assert r["ssr_ci"][0] <= r["ssr"] <= r["ssr_ci"][1] and r["n"] == 2  # --quick: K = 2, 1 sample
     assert "K = 2 clusters" in report and "(2) in all" in report
     # evaluate policy reuses the run's checkpoints
     ev = subprocess.run([sys.executable, "-m", "actaim2.cli", "evaluate", "policy", "--run", str(out), "--samples", "1",
