@@ -26,10 +26,13 @@ from pathlib import Path
 
 from .robot import REACH
 
-PART_MEASURE_CHOICES = ("blend", "motion", "score")  # actaim2.collectors.success.PART_MEASURES, without torch
+PART_MEASURE_CHOICES = ("displacement", "blend", "motion", "score")  # actaim2.collectors.success.PART_MEASURES
 GRASP_PROPOSERS = ("antipodal", "contact_graspnet")  # actaim2.collectors.iterative.GRASP_PROPOSERS, without torch
-PART_MEASURE_HELP = ("what the part rule compares: a blend (default) of the task embedding's size (score) "
-                     "and how far the scene moved in depth (motion), or either alone")
+PART_MEASURE_HELP = ("what the part rule compares: how far the surface seen before moved, in 3D (displacement, "
+                     "the default), how far the scene moved along the cameras' rays (motion), the task embedding's "
+                     "size (score), or a blend of the last two")
+PART_RATIO_HELP = ("the part rule's share of a part's largest change (default: the measure's, 0.7 for the "
+                   "displacement, 0.6 for the others)")
 CATEGORY_NAMES = ("faucet", "table", "storage_furniture", "door", "refrigerator", "switch")
 
 
@@ -305,7 +308,7 @@ def _pipeline_config(args):
 
     cfg = PipelineConfig()
     for name in ("objects", "heldout", "per_object", "round_size", "max_rounds", "workers", "clusters", "samples",
-                 "camera_size", "mode_selector_steps", "action_predictor_steps"):
+                 "camera_size", "mode_selector_steps", "action_predictor_steps", "balance"):
         v = getattr(args, name, None)
         if v is not None:
             setattr(cfg, name, v)
@@ -458,6 +461,8 @@ def build_parser() -> argparse.ArgumentParser:
                          f"(metres; default {REACH}; 0: none)")
     pl.add_argument("--grasp-proposer", choices=GRASP_PROPOSERS, default=None,
                     help="the grasp sampler's proposer, in collection and as a baseline (default antipodal)")
+    pl.add_argument("--balance", action=argparse.BooleanOptionalAction, default=None,
+                    help="train the models with each visual mode of an object drawn alike (default: on)")
     pl.add_argument("--quick", action="store_true", help="smoke-test sizes (about two minutes)")
     pl.add_argument("--json", action="store_true")
     pl.set_defaults(func=cmd_pipeline)
@@ -474,10 +479,10 @@ def build_parser() -> argparse.ArgumentParser:
     se.add_argument("--camera-size", type=int, default=64)
     se.add_argument("--gt-threshold", type=float, default=0.3, help="|dq| / range that counts as success")
     se.add_argument("--seed", type=int, default=0)
-    se.add_argument("--part-ratio", type=float, default=0.6, help="the part rule's share of a part's largest change")
+    se.add_argument("--part-ratio", type=float, default=None, help=PART_RATIO_HELP)
     se.add_argument("--part-directional", action=argparse.BooleanOptionalAction, default=True,
                     help="the part rule judges moves towards the cameras and away from them apart")
-    se.add_argument("--part-measure", choices=PART_MEASURE_CHOICES, default="blend", help=PART_MEASURE_HELP)
+    se.add_argument("--part-measure", choices=PART_MEASURE_CHOICES, default="displacement", help=PART_MEASURE_HELP)
     se.add_argument("--scripted-fraction", type=float, default=0.75,
                     help="share of trajectories that move a known handle (the rest: random key poses)")
     se.add_argument("--max-amount", type=float, default=0.7,
@@ -513,11 +518,10 @@ def build_parser() -> argparse.ArgumentParser:
     co.add_argument("--points", type=int, default=16384)
     co.add_argument("--success-rule", choices=["part", "threshold"], default="part",
                     help="the filter, calibrated without labels: per moving part (default) or one threshold per object")
-    co.add_argument("--part-ratio", type=float, default=0.6,
-                    help="the part rule's share of a part's largest change that passes")
+    co.add_argument("--part-ratio", type=float, default=None, help=PART_RATIO_HELP)
     co.add_argument("--part-directional", action=argparse.BooleanOptionalAction, default=True,
                     help="the part rule judges moves towards the cameras and away from them apart")
-    co.add_argument("--part-measure", choices=PART_MEASURE_CHOICES, default="blend", help=PART_MEASURE_HELP)
+    co.add_argument("--part-measure", choices=PART_MEASURE_CHOICES, default="displacement", help=PART_MEASURE_HELP)
     co.add_argument("--threshold", type=float, default=None,
                     help="fixed success threshold (default: calibrated; overrides --success-rule)")
     co.add_argument("--encoder", default="pixels", choices=["pixels", "vgg19", "vgg19-random"])

@@ -75,6 +75,7 @@ TASK_EMBEDDING = "task_embedding"          # [B, V, D_e] z = E(O_init) - E(O_fin
 GENERATED_EMBEDDING = "generated_embedding"  # [B, V, D_e] the mode selector's decoded embedding
 CLUSTER = "cluster"                        # [B] long, the chosen / assigned cluster
 MODE_SELECTOR = "mode_selector"            # (MODE_SELECTOR, k): latents and q(c | x, y, O) of the CGMVAE
+SAMPLE_WEIGHT = "sample_weight"            # [N] float, a training sample's relative chance of being drawn (training.fit)
 ACTION_PREDICTOR = "action_predictor"      # (ACTION_PREDICTOR, k): heatmap / rotation / gripper logits
 
 # --- action / env bookkeeping (torchrl's names) ---------------------------------------------
@@ -88,6 +89,7 @@ SUCCESS_SCORE = "success_score"  # [B] float, size of the task embedding
 CHANGE_MASK = "change_mask"      # [B, V, g, g] bool, where O_init and O_final differ (see ChangeMask)
 CHANGE_DEPTH = "change_depth"    # [B] float, net depth change where it changed (> 0: away from the cameras)
 CHANGE_MOTION = "change_motion"  # [B] float, how far the scene moved: the smaller half of its depth changes, metres
+CHANGE_DISPLACEMENT = "change_displacement"  # [B] float, how far the surface seen before moved, in 3D, metres
 
 # --- validation only: ground truth that no policy, sampler or filter may read --------------
 VALIDATION = "validation"

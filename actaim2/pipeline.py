@@ -41,6 +41,9 @@ class PipelineConfig:
     action_predictor_steps: int = 1500  # 500 underfits the demo's data: the conditioned policies lose half their ssr
     action_predictor_batch: int = 8
     action_predictor_dim: int = 96
+    # the models draw each way the filter saw an object's parts move as often as every other (visual_mode_weights):
+    # unbalanced, a mode the samplers found twice, against ten times for the other, was never generated
+    balance: bool = True
     gt_threshold: float = 0.3
     seed: int = 0
     progress: bool = True
@@ -98,7 +101,7 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
 
     # 2. mode selectors: the CGMVAE and the VQ-VAE baseline
     t = time.perf_counter()
-    ms_data = mode_selector_data(collector.dataset, gt_threshold=cfg.gt_threshold)
+    ms_data = mode_selector_data(collector.dataset, gt_threshold=cfg.gt_threshold, balance=cfg.balance)
     V, Do = ms_data.get(keys.OBS_FEATURES).shape[-2:]
     De = ms_data.get(keys.TASK_EMBEDDING).shape[-1]
     train_ms = TrainConfig(steps=cfg.mode_selector_steps, batch_size=64, lr=1e-3, seed=cfg.seed,
@@ -129,7 +132,7 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
     t = time.perf_counter()
     ap_cfg = ActionPredictorConfig(embedding_dim=V * De, dim=cfg.action_predictor_dim, view_layers=1, joint_layers=3,
                                    cond_layers=2)
-    ap_data = action_predictor_data(collector.dataset, ap_cfg.ortho_views(), progress=cfg.progress)
+    ap_data = action_predictor_data(collector.dataset, ap_cfg.ortho_views(), progress=cfg.progress, balance=cfg.balance)
     train_ap = TrainConfig(steps=cfg.action_predictor_steps, batch_size=cfg.action_predictor_batch, lr=5e-4,
                            seed=cfg.seed, progress=cfg.progress, device="cpu")
     ap_path, ap0_path = out / "action_predictor.pt", out / "action_predictor_no_mode.pt"
@@ -257,6 +260,9 @@ def write_report(path: Path, summary: dict) -> None:
         lines += [f"ActAIM2 and the VQ-VAE variant run {n} episode{'s' if n != 1 else ''} for each of their "
                   f"K = {k} clusters on every object; the other methods run as many ({k * n}) in all. The ssr "
                   "interval is the 95 % Wilson interval of the pooled episodes.", ""]
+    if cfg.get("balance"):
+        lines += ["The mode selectors and the action predictors drew each way the success filter saw an object's "
+                  "parts move as often as every other (no ground truth), however often the samplers found it.", ""]
     for split, res in summary["evaluation"].items():
         lines += [f"### {split} instances", "", markdown_tables(res)]
     lines += [f"![methods]({Path(summary['figures']['methods']).name})", ""]

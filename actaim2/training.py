@@ -19,6 +19,8 @@ import torch.distributed as dist
 from tensordict import TensorDictBase
 from tqdm import tqdm
 
+from . import keys
+
 
 @dataclass
 class TrainConfig:
@@ -93,7 +95,9 @@ def fit(model: torch.nn.Module, loss_module: torch.nn.Module, data: TensorDictBa
     Args:
         model: the module whose parameters are trained (and checkpointed).
         loss_module: returns a TensorDict whose ``loss_*`` entries are summed.
-        data: a TensorDict ``[N]`` of training samples (kept on its device; batches move).
+        data: a TensorDict ``[N]`` of training samples (kept on its device; batches move). With a
+            ``sample_weight`` entry ``[N]``, minibatches draw sample i with probability proportional to
+            its weight (with replacement); without, uniformly.
         config: a :class:`TrainConfig`.
         checkpoint: path of the checkpoint; an existing one is resumed from.
         logger: a torchrl logger (``log_scalar``), or None.
@@ -128,6 +132,11 @@ def fit(model: torch.nn.Module, loss_module: torch.nn.Module, data: TensorDictBa
     n = data.shape[0]
     if n == 0:
         raise ValueError("fit: the training data is empty")
+    weights = data.get(keys.SAMPLE_WEIGHT, None)
+    if weights is not None:
+        weights = weights.detach().double().cpu().reshape(-1)
+        if len(weights) != n or not torch.isfinite(weights).all() or (weights < 0).any() or weights.sum() <= 0:
+            raise ValueError(f"fit: {keys.SAMPLE_WEIGHT!r} must be {n} finite, non-negative weights with a positive sum")
     bar = tqdm(total=config.steps, initial=step, desc=type(model).__name__, disable=not config.progress or rank != 0,
                unit="step")
 
@@ -139,7 +148,10 @@ def fit(model: torch.nn.Module, loss_module: torch.nn.Module, data: TensorDictBa
     while step < config.steps:
         if on_step is not None:
             on_step(step)
-        idx = torch.randint(0, n, (min(config.batch_size, n),), generator=gen)
+        if weights is None:
+            idx = torch.randint(0, n, (min(config.batch_size, n),), generator=gen)
+        else:
+            idx = torch.multinomial(weights, min(config.batch_size, n), replacement=True, generator=gen)
         batch = data[idx].to(device)
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=config.amp and device.type == "cuda"):
             losses = train_module(batch)

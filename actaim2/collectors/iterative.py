@@ -55,6 +55,7 @@ from .success import (
     ChangeMask,
     TaskEmbedder,
     change_size,
+    part_ratio,
     partwise_success,
     unsupervised_threshold,
 )
@@ -102,13 +103,15 @@ class CollectionConfig:
             group's largest (:func:`~actaim2.collectors.success.partwise_success`);
             ``"threshold"`` compares every score with a calibrated threshold (see
             ``threshold_scope``). A given ``threshold`` overrides both.
-        part_ratio: the ``"part"`` rule's share of a group's largest score (0.6: 30 % of
-            a range, when the largest is a move to a limit from the middle).
+        part_ratio: the ``"part"`` rule's share of a group's largest change (None: the measure's
+            default, :data:`~actaim2.collectors.success.PART_RATIOS`: 0.7 for the displacement).
         part_directional: the ``"part"`` rule compares a move towards the cameras and
             one away from them each with its own direction's largest (``change_depth``).
         part_measure: what the ``"part"`` rule compares (:func:`~actaim2.collectors.success.change_size`):
-            ``"blend"`` (default) of the task embedding's size and how far the scene moved,
-            ``"score"`` or ``"motion"`` alone. Records without a motion (no images) fall back to the score.
+            ``"displacement"`` (default; how far the surface seen before moved, in 3D), ``"motion"``
+            (along the cameras' rays), ``"score"`` (the task embedding's size) or ``"blend"`` of the
+            last two. Records without the measure (a dataset older than it, without the cameras or the
+            images) fall back to the motion, then to the score.
         threshold: a fixed success threshold; None calibrates one without labels.
         threshold_scope: ``"object"`` calibrates each object on its own scores once it has
             ``min_calibration`` of them (the scores' scale follows the moving part's size:
@@ -138,9 +141,9 @@ class CollectionConfig:
     num_cameras: int = 5
     num_points: int = 16384
     success_rule: str = "part"
-    part_ratio: float = 0.6
+    part_ratio: float | None = None
     part_directional: bool = True
-    part_measure: str = "blend"
+    part_measure: str = "displacement"
     threshold: float | None = None
     threshold_scope: str = "object"
     min_calibration: int = 16
@@ -350,9 +353,10 @@ class IterativeCollector:
             raise ValueError(f"success_rule must be one of {SUCCESS_RULES}, not {self.config.success_rule!r}")
         if self.config.part_measure not in PART_MEASURES:
             raise ValueError(f"part_measure must be one of {PART_MEASURES}, not {self.config.part_measure!r}")
+        self._ratio = part_ratio(self.config.part_measure, self.config.part_ratio)
         self.change = ChangeMask()
-        # record id -> (flat change mask, depth change, motion)
-        self._masks: dict[str, tuple[np.ndarray, float | None, float | None]] = {}
+        # record id -> (flat change mask, depth change, motion, displacement)
+        self._masks: dict[str, tuple[np.ndarray, float | None, float | None, float | None]] = {}
         # the part rule's verdicts, record ids that passed (state.json keeps them; a new record waits for a calibration)
         self.passed: set[str] = set(st.get("passed", [])) if self._part_rule else set()
 
@@ -416,40 +420,51 @@ class IterativeCollector:
                 if len(own) < (1 if final else min(self.config.min_calibration, self.config.round_size)):
                     continue
                 changes = [self._change(r) for r in own]
-                depth, motion = [c[1] for c in changes], [c[2] for c in changes]
+                depth, motion, disp = ([c[k] for c in changes] for k in (1, 2, 3))
                 directional = self.config.part_directional and all(d is not None for d in depth)
-                measure = self.config.part_measure if all(m is not None for m in motion) else "score"
-                size = change_size([r["score"] for r in own], motion, measure=measure)
-                ok, part = partwise_success(size, np.stack([c[0] for c in changes]), ratio=self.config.part_ratio,
+                measure, ratio = self.config.part_measure, self._ratio
+                if measure == "displacement" and any(d is None for d in disp):
+                    measure, ratio = "motion", part_ratio("motion", self.config.part_ratio)
+                if measure in ("motion", "blend") and any(m is None for m in motion):
+                    measure, ratio = "score", part_ratio("score", self.config.part_ratio)
+                size = change_size([r["score"] for r in own], motion, displacement=disp, measure=measure)
+                ok, part = partwise_success(size, np.stack([c[0] for c in changes]), ratio=ratio,
                                             depth_change=depth if directional else None)
                 for r, p, g in zip(own, ok, part, strict=True):
                     (self.passed.add if p else self.passed.discard)(r["id"])
                     parts[r["id"]] = int(g)
                 calibrated = True
-            state.update({"passed": sorted(self.passed), "parts": parts, "part_ratio": self.config.part_ratio,
+            state.update({"passed": sorted(self.passed), "parts": parts, "part_ratio": self._ratio,
                           "part_directional": self.config.part_directional, "part_measure": self.config.part_measure})
         if calibrated:
             self.dataset.save_state(state)
 
-    def _change(self, info: dict) -> tuple[np.ndarray, float | None, float | None]:
-        """A record's flat change mask, depth change and motion: from its info, else (a dataset older than the
-        part rule, than ``change_depth`` / ``change_motion``, or than the :class:`ChangeMask` settings in use)
-        from its images. The depth change and motion are None for a record with a mask but no images."""
+    def _change(self, info: dict) -> tuple[np.ndarray, float | None, float | None, float | None]:
+        """A record's flat change mask, depth change, motion and displacement: from its info, else (a dataset
+        older than the part rule, than one of these, or than the :class:`ChangeMask` settings in use) from its
+        images. What its images cannot give (no images, or no cameras for the displacement) is None."""
         rid = info["id"]
         if rid not in self._masks:
             mask = unpack_mask(info["change"]) if "change" in info else None
-            depth, motion = info.get("change_depth"), info.get("change_motion")
-            stale = info.get("change_neighbours", 1) != self.change.min_neighbours
-            if mask is None or depth is None or motion is None or stale:
+            depth, motion, disp = info.get("change_depth"), info.get("change_motion"), info.get("change_displacement")
+            stale = (info.get("change_neighbours", 1) != self.change.min_neighbours
+                     or info.get("change_quantile", self.change.displacement_quantile) != self.change.displacement_quantile)
+            if mask is None or depth is None or motion is None or disp is None or stale:
                 td = self.dataset.load(rid)
-                if all(td.get(k, None) is not None for k in self.change.in_keys):
-                    td = self.change(td.select(*self.change.in_keys).unsqueeze(0))
+                images = self.change.in_keys[:4]
+                if all(td.get(k, None) is not None for k in images):
+                    cameras = all(td.get(k, None) is not None for k in self.change.in_keys[4:])
+                    change = self.change if cameras else ChangeMask(
+                        self.change.grid, depth_tol=self.change.depth_tol, colour_tol=self.change.colour_tol,
+                        min_neighbours=self.change.min_neighbours, displacement=False)
+                    td = change(td.select(*change.in_keys).unsqueeze(0))
                     mask = td.get(keys.CHANGE_MASK)[0].numpy().ravel()
                     depth, motion = float(td.get(keys.CHANGE_DEPTH)[0]), float(td.get(keys.CHANGE_MOTION)[0])
+                    disp = float(td.get(keys.CHANGE_DISPLACEMENT)[0]) if cameras else None
                 elif mask is None:
                     raise KeyError(f"record {rid} has neither a change mask nor O_init / O_final images")
             self._masks[rid] = (mask, None if depth is None else float(depth),
-                                None if motion is None else float(motion))
+                                None if motion is None else float(motion), None if disp is None else float(disp))
         return self._masks[rid]
 
     def _configure_round(self, policy: MixedSampler, obj: str, rnd: int) -> dict:
@@ -557,7 +572,7 @@ class IterativeCollector:
                         f = frames[i]
                         rec = _record(f)
                         for k in (keys.TASK_EMBEDDING, keys.OBS_FEATURES, keys.SUCCESS_SCORE, keys.CHANGE_MASK,
-                                  keys.CHANGE_DEPTH, keys.CHANGE_MOTION):
+                                  keys.CHANGE_DEPTH, keys.CHANGE_MOTION, keys.CHANGE_DISPLACEMENT):
                             rec.set(k, scored.get(k)[i])
                         rnd, n = self._round_position(obj)
                         if n >= cfg.round_size and rnd + 1 < cfg.max_rounds:  # (the last round keeps a batch's overflow)
@@ -603,6 +618,8 @@ class IterativeCollector:
             "reached": bool(rec.get((keys.PRIMITIVE, "reached")).all()),
             "change": pack_mask(rec.get(keys.CHANGE_MASK)), "change_depth": float(rec.get(keys.CHANGE_DEPTH)),
             "change_motion": float(rec.get(keys.CHANGE_MOTION)), "change_neighbours": self.change.min_neighbours,
+            "change_displacement": float(rec.get(keys.CHANGE_DISPLACEMENT)),
+            "change_quantile": self.change.displacement_quantile,
             "validation": {"delta": [round(float(d), 5) for d in delta]},
         }
 

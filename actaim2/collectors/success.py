@@ -29,6 +29,7 @@ from tensordict.nn import TensorDictModuleBase
 from torch.nn import functional as F
 
 from .. import keys
+from ..envs.geometry import backproject_depth
 from ..modules.encoders import MultiViewEncoder, make_image_encoder
 
 
@@ -92,8 +93,21 @@ class ChangeMask(TensorDictModuleBase):
     ray now meets another surface (an edge that uncovered the wall behind it) and
     measure the gap between surfaces, not the move. Counting changed pixels or
     encoding the images saturates instead: a drawer pulled a tenth of its range
-    already changes most of the pixels a full pull does. :func:`partwise_success`
-    compares a part's moves by it.
+    already changes most of the pixels a full pull does.
+
+    ``change_displacement`` ``[B]`` (metres, with ``displacement=True``, the
+    default) measures the move in 3D, from the cameras' intrinsics and poses:
+    the pixels of O_init whose depth moved are back-projected to points, and for
+    each the distance to the nearest point of O_final's fused cloud (all views)
+    is taken; the displacement is their ``displacement_quantile`` (0.95). A
+    surface that moved away leaves its old points a move's length from anything:
+    its new self, or a surface it uncovered. Unlike a depth change along a
+    camera ray it does not depend on the angle of the ray, and the high quantile
+    reads the far end of the part (a door's edge, not its hinge), so it grows
+    with the move of a drawer's front and with the angle of a door alike. It
+    needs ``obs_init``'s ``intrinsics`` and ``cam2world``; the cameras are
+    fixed, so O_final's are the same. :func:`partwise_success` compares a
+    part's moves by it (:func:`change_size`).
 
     Args:
         grid: cells per side of each view's mask.
@@ -101,6 +115,10 @@ class ChangeMask(TensorDictModuleBase):
         colour_tol: colour change that counts, in 0-255 units.
         min_neighbours: depth-changed pixels of a 3 x 3 neighbourhood, itself included, for a
             depth change to count (1: every pixel counts).
+        displacement: also compute ``change_displacement`` (needs the cameras' ``intrinsics``
+            and ``cam2world`` under ``obs_init``).
+        displacement_quantile: the quantile of the moved points' distances that
+            ``change_displacement`` reports.
 
     Examples:
         >>> import torch
@@ -108,25 +126,39 @@ class ChangeMask(TensorDictModuleBase):
         >>> rgb = torch.zeros(1, 2, 32, 32, 3, dtype=torch.uint8)
         >>> depth = torch.ones(1, 2, 32, 32, 1)
         >>> moved = depth.clone(); moved[0, 1, :8, :8] = 0.9  # a part 10 cm closer, top-left of view 1
-        >>> td = TensorDict({"obs_init": {"rgb": rgb, "depth": depth}, "obs_final": {"rgb": rgb, "depth": moved}}, [1])
-        >>> m = ChangeMask(grid=4)(td)["change_mask"]
+        >>> cam2world = torch.eye(4).repeat(1, 2, 1, 1); cam2world[0, 1, 0, 3] = 5.0  # 5 m apart, looking along +z
+        >>> cams = {"intrinsics": torch.tensor([[32.0, 0, 16], [0, 32.0, 16], [0, 0, 1]]).expand(1, 2, 3, 3),
+        ...         "cam2world": cam2world}
+        >>> td = TensorDict({"obs_init": {"rgb": rgb, "depth": depth, **cams}, "obs_final": {"rgb": rgb, "depth": moved}}, [1])
+        >>> out = ChangeMask(grid=4)(td)
+        >>> m = out["change_mask"]
         >>> m.shape, int(m[0, 0].sum()), int(m[0, 1].sum()), bool(m[0, 1, 0, 0])
         (torch.Size([1, 2, 4, 4]), 0, 1, True)
-        >>> ChangeMask(grid=4)(td)["change_depth"]  # 64 of 2 x 1024 view pixels, 0.1 m closer
+        >>> out["change_depth"]  # 64 of 2 x 1024 view pixels, 0.1 m closer
         tensor([-0.0031])
-        >>> ChangeMask(grid=4)(td)["change_motion"]  # each of them moved 0.1 m
+        >>> out["change_motion"]  # each of them moved 0.1 m
         tensor([0.1000])
+        >>> round(float(out["change_displacement"]), 2)  # the old surface is about 0.1 m from anything now
+        0.11
     """
 
-    def __init__(self, grid: int = 16, *, depth_tol: float = 0.004, colour_tol: float = 20.0, min_neighbours: int = 3):
+    def __init__(self, grid: int = 16, *, depth_tol: float = 0.004, colour_tol: float = 20.0, min_neighbours: int = 3,
+                 displacement: bool = True, displacement_quantile: float = 0.95):
         super().__init__()
         if not 1 <= int(min_neighbours) <= 9:
             raise ValueError(f"min_neighbours counts pixels of a 3 x 3 neighbourhood: 1 to 9, got {min_neighbours}")
+        if not 0.0 <= float(displacement_quantile) <= 1.0:
+            raise ValueError(f"displacement_quantile is a quantile: 0 to 1, got {displacement_quantile}")
         self.grid, self.depth_tol, self.colour_tol = int(grid), float(depth_tol), float(colour_tol)
         self.min_neighbours = int(min_neighbours)
+        self.displacement_quantile = float(displacement_quantile)
         self.in_keys = [(keys.OBS_INIT, keys.RGB), (keys.OBS_INIT, keys.DEPTH),
                         (keys.OBS_FINAL, keys.RGB), (keys.OBS_FINAL, keys.DEPTH)]
         self.out_keys = [keys.CHANGE_MASK, keys.CHANGE_DEPTH, keys.CHANGE_MOTION]
+        self.with_displacement = bool(displacement)
+        if self.with_displacement:
+            self.in_keys += [(keys.OBS_INIT, keys.INTRINSICS), (keys.OBS_INIT, keys.CAM2WORLD)]
+            self.out_keys += [keys.CHANGE_DISPLACEMENT]
 
     def _depth_moved(self, depth0: torch.Tensor, depth1: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(d1 - d0, moved)`` ``[..., H, W]``: the depth change, and where it counts (both images have depth)."""
@@ -164,6 +196,34 @@ class ChangeMask(TensorDictModuleBase):
         total = torch.where(small, a.sort(-1).values, 0.0).sum(-1)
         return total / k.clamp_min(1)
 
+    def _displacement(self, depth0: torch.Tensor, depth1: torch.Tensor, intrinsics: torch.Tensor,
+                      cam2world: torch.Tensor, moved: torch.Tensor) -> torch.Tensor:
+        from scipy.spatial import cKDTree
+
+        lead = depth0.shape[:-4]
+        if intrinsics.shape[:-2] != depth0.shape[:-3] or cam2world.shape[:-2] != depth0.shape[:-3]:
+            raise ValueError(f"cameras {tuple(intrinsics.shape)} / {tuple(cam2world.shape)} do not match depth "
+                             f"{tuple(depth0.shape)}: want [..., V, 3, 3] and [..., V, 4, 4]")
+        p0 = backproject_depth(depth0[..., 0].float(), intrinsics.float(), cam2world.float())
+        p1 = backproject_depth(depth1[..., 0].float(), intrinsics.float(), cam2world.float())
+        p0, p1 = p0.reshape(-1, *p0.shape[-4:]), p1.reshape(-1, *p1.shape[-4:])
+        seen0 = (moved & (depth0[..., 0] > 0)).reshape(-1, *moved.shape[-3:])
+        seen1 = (depth1[..., 0] > 0).reshape(-1, *moved.shape[-3:])
+        out = torch.zeros(p0.shape[0])
+        for b in range(p0.shape[0]):
+            old, new = p0[b][seen0[b]], p1[b][seen1[b]]
+            if len(old) and len(new):
+                dist = cKDTree(new.numpy()).query(old.numpy())[0]
+                out[b] = float(np.quantile(dist, self.displacement_quantile))
+        return out.reshape(lead)
+
+    @torch.no_grad()
+    def displacement(self, depth0: torch.Tensor, depth1: torch.Tensor, intrinsics: torch.Tensor,
+                     cam2world: torch.Tensor) -> torch.Tensor:
+        """How far the surface seen in O_init moved, in 3D, from tensors: depth ``[..., V, H, W, 1]`` twice,
+        intrinsics ``[..., V, 3, 3]``, cam2world ``[..., V, 4, 4]`` -> ``[...]`` (metres)."""
+        return self._displacement(depth0, depth1, intrinsics, cam2world, self._depth_moved(depth0, depth1)[1])
+
     @torch.no_grad()
     def change(self, rgb0: torch.Tensor, depth0: torch.Tensor, rgb1: torch.Tensor, depth1: torch.Tensor) -> torch.Tensor:
         """The mask from tensors: rgb ``[..., H, W, 3]`` (0-255), depth ``[..., H, W, 1]`` -> ``[..., grid, grid]``."""
@@ -184,13 +244,17 @@ class ChangeMask(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         missing = [k for k in self.in_keys if tensordict.get(k, None) is None]
         if missing:
-            raise KeyError(f"ChangeMask needs {missing} (robot-hidden O_init and O_final)")
-        rgb0, d0, rgb1, d1 = (tensordict.get(k) for k in self.in_keys)
+            cams = " and the cameras' intrinsics and cam2world (or displacement=False)" if self.with_displacement else ""
+            raise KeyError(f"ChangeMask needs {missing} (robot-hidden O_init and O_final{cams})")
+        rgb0, d0, rgb1, d1 = (tensordict.get(k) for k in self.in_keys[:4])
         diff, moved = self._depth_moved(d0, d1)  # once, for every output
         tensordict.set(keys.CHANGE_MASK, self._cells(moved, rgb0, rgb1))
         net = self._net(diff, moved)
         tensordict.set(keys.CHANGE_DEPTH, net)
         tensordict.set(keys.CHANGE_MOTION, self._motion(diff, moved, net))
+        if self.with_displacement:
+            intrinsics, cam2world = (tensordict.get(k) for k in self.in_keys[4:])
+            tensordict.set(keys.CHANGE_DISPLACEMENT, self._displacement(d0, d1, intrinsics, cam2world, moved))
         return tensordict
 
 
@@ -219,7 +283,7 @@ def change_groups(masks, *, overlap: float = 0.5) -> np.ndarray:
     return np.array([first[lab] for lab in raw], dtype=np.int64)
 
 
-def partwise_success(scores, masks, *, ratio: float = 0.6, overlap: float = 0.5,
+def partwise_success(scores, masks, *, ratio: float = 0.7, overlap: float = 0.5,
                      floor: float = 1e-5, depth_change=None) -> tuple[np.ndarray, np.ndarray]:
     """Success per moving part, without labels: ``(passed [N] bool, part [N] int)`` for one object's trajectories.
 
@@ -228,12 +292,13 @@ def partwise_success(scores, masks, *, ratio: float = 0.6, overlap: float = 0.5,
     largest change a part shows is close to a move to one of its limits. The
     trajectories whose score is above the noise ``floor`` are grouped by where
     they changed the scene (:func:`change_groups`), and one passes when its score
-    reaches ``ratio`` times the largest score of its group. ``ratio = 0.6`` asks
-    for 60 % of a move to the limit, i.e. 30 % of the range, so the score should
-    grow in proportion to the move: :class:`ChangeMask`'s ``change_motion`` does,
-    the task embedding's ``success_score`` saturates, passing partial moves, and
-    the collection loop compares a blend of the two (:func:`change_size`). ``part``
-    is the group (-1: nothing changed).
+    reaches ``ratio`` times the largest score of its group. 30 % of the range is
+    60 % of a move to the limit, so the score should grow in proportion to the
+    move: :class:`ChangeMask`'s ``change_displacement`` does, nearly, and it is
+    what the collection loop compares (:func:`change_size`); the task
+    embedding's ``success_score`` saturates, passing partial moves. The default
+    ``ratio`` is the displacement's (:data:`PART_RATIOS`). ``part`` is the group
+    (-1: nothing changed).
 
     With ``depth_change`` (``[N]``, :class:`ChangeMask`'s ``change_depth``) each
     group is split by the direction of the move, towards the cameras or away,
@@ -275,32 +340,58 @@ def partwise_success(scores, masks, *, ratio: float = 0.6, overlap: float = 0.5,
 
 
 #: What the part rule can compare (:func:`change_size`).
-PART_MEASURES = ("blend", "motion", "score")
+PART_MEASURES = ("displacement", "blend", "motion", "score")
+
+#: The part rule's default ``ratio`` for each measure (:func:`part_ratio`). A move of 30 % of a range is
+#: 0.6 of a move from the middle to a limit; the displacement's is 0.7 because a group's largest move
+#: often falls short of its limit (a 0.6 of it then passes moves under 30 %), and the displacement
+#: grows a little slower than the move near the limit (a door's edge swings on an arc). It was chosen
+#: on instances 4 and 5 of each category, which the default evaluation does not score: the ratios
+#: 0.5, 0.6 and 0.7 gave accuracies 0.897, 0.922 and 0.941 there (204 trajectories).
+PART_RATIOS = {"displacement": 0.7, "blend": 0.6, "motion": 0.6, "score": 0.6}
 
 
-def change_size(scores, motion, *, measure: str = "blend", weight: float = 0.3) -> np.ndarray:
+def part_ratio(measure: str, ratio: float | None = None) -> float:
+    """``ratio``, or the part rule's default for ``measure`` (:data:`PART_RATIOS`) when it is None."""
+    if measure not in PART_MEASURES:
+        raise ValueError(f"unknown part measure {measure!r}; choose one of {PART_MEASURES}")
+    return PART_RATIOS[measure] if ratio is None else float(ratio)
+
+
+def change_size(scores, motion=None, *, displacement=None, measure: str = "displacement",
+                weight: float = 0.3) -> np.ndarray:
     """How much each trajectory changed the scene, as :func:`partwise_success` compares it: ``[N]``.
 
+    - ``"displacement"`` (default): how far the surface seen before moved, in 3D
+      (:class:`ChangeMask`'s ``change_displacement``, given as ``displacement``).
+      It grows with the move of a drawer and the angle of a door alike.
     - ``"score"``: the task embedding's size (``success_score``). A part that
       moved far changes more of the image, but the score saturates: a drawer
       pulled a tenth of its range changes most of what a full pull changes.
-    - ``"motion"``: how far the scene moved (:class:`ChangeMask`'s
-      ``change_motion``), in proportion to the move; but when a large part is
-      nudged while another moves fully, the nudged part's many pixels pull it down.
-    - ``"blend"`` (default): ``score ** (1 - weight) * motion ** weight``, which
-      keeps the score's ranking of moves that changed different amounts of the
-      image and the motion's of moves that changed the same pixels by different
-      amounts.
+    - ``"motion"``: how far the scene moved along the cameras' rays
+      (:class:`ChangeMask`'s ``change_motion``), in proportion to the move; but
+      when a large part is nudged while another moves fully, the nudged part's
+      many pixels pull it down.
+    - ``"blend"``: ``score ** (1 - weight) * motion ** weight``, which keeps the
+      score's ranking of moves that changed different amounts of the image and
+      the motion's of moves that changed the same pixels by different amounts.
+
+    Measured on held-out objects (``actaim2 success-filter evaluate``), the
+    displacement ranks moves the most like their share of a joint's range.
     """
     if measure not in PART_MEASURES:
         raise ValueError(f"unknown part measure {measure!r}; choose one of {PART_MEASURES}")
     s = np.clip(np.asarray(scores, dtype=np.float64).reshape(-1), 0.0, None)
     if measure == "score":
         return s
-    m = np.clip(np.asarray(motion, dtype=np.float64).reshape(-1), 0.0, None)
+    given = displacement if measure == "displacement" else motion
+    if given is None:
+        raise ValueError(f"change_size: the {measure!r} measure needs "
+                         f"{'displacement' if measure == 'displacement' else 'motion'}")
+    m = np.clip(np.asarray(given, dtype=np.float64).reshape(-1), 0.0, None)
     if len(m) != len(s):
-        raise ValueError(f"change_size: {len(s)} scores but {len(m)} motions")
-    return m if measure == "motion" else s ** (1.0 - weight) * m ** weight
+        raise ValueError(f"change_size: {len(s)} scores but {len(m)} {'displacements' if measure == 'displacement' else 'motions'}")
+    return s ** (1.0 - weight) * m ** weight if measure == "blend" else m
 
 
 def unsupervised_threshold(scores, *, seed: int = 0, floor: float = 0.01) -> float:

@@ -32,6 +32,7 @@ from .success import (
     TaskEmbedder,
     change_size,
     classification_report,
+    part_ratio,
     partwise_success,
     prediction_report,
     supervised_threshold,
@@ -82,16 +83,16 @@ def collect_scored(objects, per_object: int, *, embedder: TaskEmbedder, scripted
     scripted move too small to script (a handle close to its joint's axis, moved by
     a small amount) is replaced by a random one.
 
-    Returns ``{"object", "kind", "score", "mask", "depth", "motion", "label", "change"}`` lists
-    (``mask``, ``depth``, ``motion``: :class:`~actaim2.collectors.success.ChangeMask`'s flat
-    mask, depth change and motion; ``change`` is the largest ``|Δq| / range``, validation
-    only) and ``"interactions"``: per object, how many catalog entries there were and how
-    many worked.
+    Returns ``{"object", "kind", "score", "mask", "depth", "motion", "displacement", "label", "change"}``
+    lists (``mask``, ``depth``, ``motion``, ``displacement``:
+    :class:`~actaim2.collectors.success.ChangeMask`'s flat mask, depth change, motion and
+    displacement; ``change`` is the largest ``|Δq| / range``, validation only) and
+    ``"interactions"``: per object, how many catalog entries there were and how many worked.
     """
     rng = np.random.default_rng(seed)
     masker = ChangeMask()
-    out = {"object": [], "kind": [], "score": [], "mask": [], "depth": [], "motion": [], "label": [], "change": [],
-           "interactions": {}}
+    out = {"object": [], "kind": [], "score": [], "mask": [], "depth": [], "motion": [], "displacement": [],
+           "label": [], "change": [], "interactions": {}}
     bar = tqdm(total=len(objects) * per_object, desc="success-filter trajectories", disable=not progress)
     for obj in objects:
         env = KeyPoseEnv(obj, camera_width=camera_size, camera_height=camera_size)
@@ -117,7 +118,7 @@ def collect_scored(objects, per_object: int, *, embedder: TaskEmbedder, scripted
                     td = env.reset()
                     policy(td)
                     nxt, kind = env.step(td)["next"], "random"
-                scored = masker(embedder(nxt.select((keys.OBS_INIT,), (keys.OBS_FINAL,)).clone(False)))
+                scored = masker(embedder(nxt.select(keys.OBS_INIT, keys.OBS_FINAL).clone(False)))
                 change = float(nxt.get(keys.GT_DELTA).abs().max())
                 out["object"].append(obj)
                 out["kind"].append(kind)
@@ -125,6 +126,7 @@ def collect_scored(objects, per_object: int, *, embedder: TaskEmbedder, scripted
                 out["mask"].append(scored.get(keys.CHANGE_MASK)[0].reshape(-1).tolist())
                 out["depth"].append(float(scored.get(keys.CHANGE_DEPTH)[0]))
                 out["motion"].append(float(scored.get(keys.CHANGE_MOTION)[0]))
+                out["displacement"].append(float(scored.get(keys.CHANGE_DISPLACEMENT)[0]))
                 out["change"].append(change)
                 out["label"].append(change >= gt_threshold)
                 bar.update(1)
@@ -136,13 +138,14 @@ def collect_scored(objects, per_object: int, *, embedder: TaskEmbedder, scripted
 
 def evaluate_success_filter(eval_objects, calib_objects, *, trajectories: int, calib_trajectories: int,
                             embedder: TaskEmbedder | None = None, camera_size: int = 64, seed: int = 0,
-                            gt_threshold: float = 0.3, part_ratio: float = 0.6, part_directional: bool = True,
-                            part_measure: str = "blend", scripted_fraction: float = 0.75,
+                            gt_threshold: float = 0.3, part_ratio: float | None = None, part_directional: bool = True,
+                            part_measure: str = "displacement", scripted_fraction: float = 0.75,
                             max_amount: float = 0.7, progress: bool = True) -> dict:
     """Calibrate the threshold without labels on ``calib_objects``, score it on ``eval_objects``.
 
     The top-level figures are the threshold's; ``part_rule`` holds the part rule's
-    on the same ``eval_objects`` trajectories (overall, per object and per kind).
+    on the same ``eval_objects`` trajectories (overall, per object and per kind; ``part_ratio`` None: the
+    measure's default, :data:`~actaim2.collectors.success.PART_RATIOS`).
     """
     embedder = embedder or TaskEmbedder()
     per_eval = max(1, -(-trajectories // len(eval_objects)))
@@ -172,13 +175,15 @@ def evaluate_success_filter(eval_objects, calib_objects, *, trajectories: int, c
     return rep
 
 
-def part_rule_report(scored: dict, *, ratio: float = 0.6, directional: bool = True, measure: str = "blend") -> dict:
+def part_rule_report(scored: dict, *, ratio: float | None = None, directional: bool = True,
+                     measure: str = "displacement") -> dict:
     """The part rule's verdicts on :func:`collect_scored`'s trajectories, object by object, against their labels
     (``directional``: each direction of a part's move against its own largest change; ``measure``: what is
-    compared, see :func:`~actaim2.collectors.success.change_size`)."""
+    compared, see :func:`~actaim2.collectors.success.change_size`; ``ratio`` None: the measure's default)."""
+    ratio = part_ratio(measure, ratio)
     obj, masks = np.asarray(scored["object"]), np.asarray(scored["mask"], dtype=bool)
     depth = np.asarray(scored["depth"]) if directional else None
-    size = change_size(scored["score"], scored["motion"], measure=measure)
+    size = change_size(scored["score"], scored.get("motion"), displacement=scored.get("displacement"), measure=measure)
     label, kind = np.asarray(scored["label"], dtype=bool), np.asarray(scored["kind"])
     passed = np.zeros(len(size), dtype=bool)
     for o in dict.fromkeys(scored["object"]):

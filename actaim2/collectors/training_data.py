@@ -7,12 +7,19 @@
   executing a_i (O_init, robot hidden, for the first; O_{i-1} at the previous key
   pose for the others), z, the stage and a_i as the target.
 
+With ``balance=True`` both add a ``sample_weight`` (:func:`visual_mode_weights`)
+that :func:`~actaim2.training.fit` draws minibatches by: every way the filter saw an
+object's parts move counts as much as every other, however often the samplers
+found it, so that a mode found twice is learnt as well as one found ten times.
+
 The observation the policy sees is rendered by :class:`~actaim2.envs.transforms.ObservationViews`, the
 same module the closed-loop policy uses, so training and execution match.
 Ground truth is copied under ``validation`` for evaluation only.
 """
 
 from __future__ import annotations
+
+from collections import Counter
 
 import torch
 from tensordict import TensorDict
@@ -36,6 +43,22 @@ def successful_records(ds: TrajectoryDataset, threshold: float | None = None) ->
     return [r for r in ds.infos() if passed(r)]
 
 
+def visual_mode_weights(ds: TrajectoryDataset, recs: list[dict]) -> torch.Tensor:
+    """``[M]`` weights of records ``recs``: 1 / the number of them that moved the same part of the same object
+    the same way, as the visual filter saw it.
+
+    The part is the record's group in the part rule (``ds.state["parts"]``, see
+    :func:`~actaim2.collectors.success.partwise_success`; one group per object when the
+    dataset was judged by a threshold) and the way is the sign of its ``change_depth``
+    (towards the cameras or away). No ground truth is read. Each (object, part, way)
+    then weighs 1 in all, so an object counts as many times as it has ways to move.
+    """
+    parts = ds.state.get("parts", {})
+    group = [(r["object"], parts.get(r["id"], -1), float(r.get("change_depth", 0.0)) > 0) for r in recs]
+    count = Counter(group)
+    return torch.tensor([1.0 / count[g] for g in group], dtype=torch.float32)
+
+
 def _primary_mode(delta, gt_threshold: float) -> int:
     """Validation label of a trajectory: 2 j (+) or 2 j + 1 (-) of its largest joint change, -1 if none."""
     if not gt_mode(delta, gt_threshold):
@@ -44,12 +67,16 @@ def _primary_mode(delta, gt_threshold: float) -> int:
     return 2 * j + (0 if delta[j] > 0 else 1)
 
 
-def mode_selector_data(ds: TrajectoryDataset, *, threshold: float | None = None, gt_threshold: float = 0.3) -> TensorDict:
-    """``obs_features`` and ``task_embedding`` ``[M, V, D]`` of the successes, plus validation labels."""
+def mode_selector_data(ds: TrajectoryDataset, *, threshold: float | None = None, gt_threshold: float = 0.3,
+                       balance: bool = False) -> TensorDict:
+    """``obs_features`` and ``task_embedding`` ``[M, V, D]`` of the successes, plus validation labels
+    (``balance``: and their ``sample_weight``, :func:`visual_mode_weights`)."""
     recs = successful_records(ds, threshold)
     if not recs:
         raise ValueError(f"{ds.root}: no trajectory passed the success filter")
     td = ds.stack([r["id"] for r in recs], select=[keys.OBS_FEATURES, keys.TASK_EMBEDDING])
+    if balance:
+        td.set(keys.SAMPLE_WEIGHT, visual_mode_weights(ds, recs))
     objects = sorted({r["object"] for r in recs})
     td.set((keys.VALIDATION, "mode"), torch.tensor([_primary_mode(r["validation"]["delta"], gt_threshold)
                                                     for r in recs]))
@@ -58,12 +85,14 @@ def mode_selector_data(ds: TrajectoryDataset, *, threshold: float | None = None,
 
 
 def action_predictor_data(ds: TrajectoryDataset, views: OrthoViews, *, threshold: float | None = None,
-                          num_points: int = 8192, progress: bool = True) -> TensorDict:
+                          num_points: int = 8192, progress: bool = True, balance: bool = False) -> TensorDict:
     """Key-pose samples ``[4 M]``: ``ortho_views``, ``task_embedding`` (flattened), ``stage``, ``action`` ``[8]``,
-    ``obs_features`` and the record's index under ``("validation", "record")``."""
+    ``obs_features`` and the record's index under ``("validation", "record")`` (``balance``: and the
+    record's ``sample_weight``, :func:`visual_mode_weights`, on each of its key poses)."""
     recs = successful_records(ds, threshold)
     if not recs:
         raise ValueError(f"{ds.root}: no trajectory passed the success filter")
+    weights = visual_mode_weights(ds, recs) if balance else None
     render_init = ObservationViews(views, prefix=keys.OBS_INIT, num_points=num_points)
     render_kp = ObservationViews(views, prefix=keys.OBS_KEYPOSES, num_points=num_points)
     out = []
@@ -81,5 +110,6 @@ def action_predictor_data(ds: TrajectoryDataset, views: OrthoViews, *, threshold
             keys.STAGE: torch.arange(NUM_STAGES),
             keys.ACTION: rec.get(keys.ACTION),
             (keys.VALIDATION, "record"): torch.full((NUM_STAGES,), n),
+            **({} if weights is None else {keys.SAMPLE_WEIGHT: weights[n].expand(NUM_STAGES).clone()}),
         }, [NUM_STAGES]))
     return torch.cat(out)

@@ -254,7 +254,7 @@ def train_action_predictor(data: TensorDictBase, *, config: ActionPredictorConfi
             config = ActionPredictorConfig(**{**saved, "views": tuple(saved["views"])})
     model = ActionPredictor(config)
     loss = ActionPredictorLoss(model, sigma=sigma)
-    sel = data.select(keys.ORTHO_VIEWS, keys.TASK_EMBEDDING, keys.STAGE, keys.ACTION)
+    sel = data.select(keys.ORTHO_VIEWS, keys.TASK_EMBEDDING, keys.STAGE, keys.ACTION, keys.SAMPLE_WEIGHT, strict=False)
     history = fit(model, loss, sel, config=train or TrainConfig(), checkpoint=checkpoint,
                   logger=make_logger(log_dir, "action_predictor"), model_config=config.to_dict())
     return model, history

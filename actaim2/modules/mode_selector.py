@@ -371,7 +371,7 @@ def train_mode_selector(data: TensorDictBase, *, config: ModeSelectorConfig | No
     model = ModeSelector(config)
     loss = ModeSelectorLoss(model, temperature=temperature[0], min_temperature=temperature[1], anneal_rate=temperature[2])
     logger = make_logger(log_dir, "mode_selector")
-    subset = data.select(keys.OBS_FEATURES, keys.TASK_EMBEDDING)
+    subset = data.select(keys.OBS_FEATURES, keys.TASK_EMBEDDING, keys.SAMPLE_WEIGHT, strict=False)
     warm = int(round(warmup_fraction * train.steps))
     history: list[dict] = []
     if warm > 0 and resumed_step < warm:

@@ -165,7 +165,7 @@ def train_vqvae_mode_selector(data: TensorDictBase, *, config: VQVAEConfig | Non
     model = VQVAEModeSelector(config)
     model.set_embedding_statistics(data.get(keys.TASK_EMBEDDING))
     loss = VQVAELoss(model)
-    subset = data.select(keys.OBS_FEATURES, keys.TASK_EMBEDDING)
+    subset = data.select(keys.OBS_FEATURES, keys.TASK_EMBEDDING, keys.SAMPLE_WEIGHT, strict=False)
     logger = make_logger(log_dir, "vqvae")
     warm = max(1, train.steps // 10)
     history = fit(model, loss, subset, config=dataclasses.replace(train, steps=warm), logger=logger,

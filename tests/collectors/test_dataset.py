@@ -192,7 +192,8 @@ def test_part_rule_judges_each_moving_part_against_its_own_largest_change(tmp_pa
             .successes("cabinet:0")] == expected
     st = dataset_stats(ds)
     assert st["success_rule"] == "part" and st["filter"]["filter_gt_agreement"] == 1.0
-    assert st["part_rule"] == {"ratio": 0.6, "directional": True, "measure": "blend"}
+    # (the records have masks but no images: the rule fell back from the displacement to the score)
+    assert st["part_rule"] == {"ratio": 0.7, "directional": True, "measure": "displacement"}
     assert ds.state["parts"]["0000000"] == ds.state["parts"]["0000002"] != ds.state["parts"]["0000003"]
     assert ds.state["parts"]["0000006"] == -1  # nothing changed
     # the threshold rule on the same data, for comparison
@@ -231,22 +232,23 @@ def test_part_rule_compares_how_far_a_part_moved_not_its_embedding_score(tmp_pat
 
     drawer = torch.zeros(2, 4, 4, dtype=torch.bool)
     drawer[0, 0] = True
-    # (score, change_motion, delta), all pulls: the score saturates (a fifth of the range scores 0.8 of a
-    # full pull), the motion follows the pull
-    rows = [(0.2, 0.1, 0.5), (0.16, 0.04, 0.2), (0.18, 0.08, 0.4), (0.05, 0.01, 0.05)]
+    # (score, change_motion, change_displacement, delta), all pulls: the score saturates (a fifth of the
+    # range scores 0.8 of a full pull), the motion and the displacement follow the pull
+    rows = [(0.2, 0.1, 0.3, 0.5), (0.16, 0.04, 0.1, 0.2), (0.18, 0.08, 0.25, 0.4), (0.05, 0.01, 0.02, 0.05)]
     verdicts = {}
-    for measure in ("motion", "score"):
+    for measure in ("displacement", "motion", "score"):
         root = tmp_path / measure
         col = IterativeCollector(["cabinet:0"], root, CollectionConfig(min_calibration=4, part_measure=measure),
                                  progress=False)
-        for i, (score, motion, delta) in enumerate(rows):
+        for i, (score, motion, disp, delta) in enumerate(rows):
             col.dataset.append(_rec(i), {**_info(i, obj="cabinet:0", score=score, delta=(delta,)),
                                          "change": pack_mask(drawer), "change_depth": -0.01,
-                                         "change_motion": motion})
+                                         "change_motion": motion, "change_displacement": disp,
+                                         "change_neighbours": 3, "change_quantile": 0.95})
         col.calibrate()
         verdicts[measure] = [r["id"][-1] for r in col.successes("cabinet:0")]
         assert TrajectoryDataset(root, create=False).state["part_measure"] == measure
-    assert verdicts == {"motion": ["0", "2"], "score": ["0", "1", "2"]}
+    assert verdicts == {"displacement": ["0", "2"], "motion": ["0", "2"], "score": ["0", "1", "2"]}
     with pytest.raises(ValueError, match="part_measure"):
         IterativeCollector(["cabinet:0"], tmp_path / "x", CollectionConfig(part_measure="pixels"), progress=False)
 
@@ -277,7 +279,7 @@ def test_part_rule_recomputes_changes_recorded_with_other_change_mask_settings(t
     rgb = torch.zeros(2, 16, 16, 3, dtype=torch.uint8)
     depth = torch.ones(2, 16, 16, 1)
     verdicts = {}
-    for name, extra in (("old", {}), ("current", {"change_neighbours": 3})):
+    for name, extra in (("old", {}), ("current", {"change_neighbours": 3, "change_quantile": 0.95})):
         col = IterativeCollector(["door:0"], tmp_path / name, CollectionConfig(min_calibration=2), progress=False)
         for i, (rows, to, score) in enumerate([(8, 0.8, 0.2), (2, 0.95, 0.01)]):  # a pull by 20 cm, one by 5 cm
             moved = depth.clone()
@@ -288,7 +290,31 @@ def test_part_rule_recomputes_changes_recorded_with_other_change_mask_settings(t
             stored = torch.zeros(2, 4, 4, dtype=torch.bool)
             stored[0, 0, 0] = i == 1
             col.dataset.append(rec, {**_info(i, score=score, delta=(0.5 if i == 0 else 0.05,)), **extra,
-                                     "change": pack_mask(stored), "change_depth": -0.01 * i, "change_motion": 0.1 * i})
+                                     "change": pack_mask(stored), "change_depth": -0.01 * i, "change_motion": 0.1 * i,
+                                     **({"change_displacement": 0.1 * i} if extra else {})})
         col.calibrate()
         verdicts[name] = [r["id"] for r in col.successes("door:0")]
     assert verdicts == {"old": ["0000000"], "current": ["0000001"]}
+
+
+def test_balanced_training_data_weighs_each_visual_mode_of_an_object_alike(tmp_path):
+    """Weights from what the filter saw (the part group and the way it moved), not from ground truth:
+    three pulls of a drawer, one push of it, one swing of a door."""
+    from actaim2.collectors.training_data import mode_selector_data, visual_mode_weights
+
+    ds = TrajectoryDataset(tmp_path / "d", meta={"camera_size": 64})
+    rows = [("cabinet:0", 0, -0.01), ("cabinet:0", 0, -0.02), ("cabinet:0", 0, -0.01), ("cabinet:0", 0, 0.01),
+            ("cabinet:0", 1, -0.03), ("door:0", 0, -0.02)]
+    ids = []
+    for i, (obj, _, way) in enumerate(rows):
+        rec = TensorDict({keys.OBS_FEATURES: torch.randn(3, 4), keys.TASK_EMBEDDING: torch.randn(3, 5)}, [])
+        ids.append(ds.append(rec, {**_info(i, obj=obj, delta=(0.5,)), "change_depth": way}))
+    ds.save_state({"success_rule": "part", "passed": ids, "parts": {r: p for r, (_, p, _) in zip(ids, rows, strict=True)}})
+    recs = ds.infos()
+    assert visual_mode_weights(ds, recs).tolist() == pytest.approx([1 / 3, 1 / 3, 1 / 3, 1.0, 1.0, 1.0])
+    td = mode_selector_data(ds, balance=True)
+    assert td.get(keys.SAMPLE_WEIGHT).tolist() == pytest.approx([1 / 3, 1 / 3, 1 / 3, 1.0, 1.0, 1.0])
+    assert keys.SAMPLE_WEIGHT not in mode_selector_data(ds).keys()
+    # the same object judged without parts (a threshold): the way alone splits it
+    ds.save_state({"success_rule": "threshold", "threshold": 0.0})
+    assert visual_mode_weights(ds, recs).tolist() == pytest.approx([0.25, 0.25, 0.25, 1.0, 0.25, 1.0])

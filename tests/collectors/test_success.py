@@ -1,6 +1,7 @@
 """The visual success filter: embeddings, thresholds, the part rule, and the scores of real trajectories."""
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -26,10 +27,20 @@ from actaim2.modules.encoders import (
 )
 
 
+def cameras(batch, views=2, size=32):
+    """Pinhole cameras looking along +z, 5 m apart so that their clouds do not meet."""
+    cam2world = torch.eye(4).repeat(batch, views, 1, 1)
+    cam2world[..., 0, 3] = 5.0 * torch.arange(views, dtype=torch.float32)
+    f, c = float(size), size / 2
+    return {keys.INTRINSICS: torch.tensor([[f, 0, c], [0, f, c], [0, 0, 1]]).repeat(batch, views, 1, 1),
+            keys.CAM2WORLD: cam2world}
+
+
 def obs(batch, views=2, size=32, seed=0):
     g = torch.Generator().manual_seed(seed)
     return TensorDict({keys.RGB: torch.randint(0, 255, (batch, views, size, size, 3), generator=g, dtype=torch.uint8),
-                       keys.DEPTH: torch.rand(batch, views, size, size, 1, generator=g) + 0.5}, [batch])
+                       keys.DEPTH: torch.rand(batch, views, size, size, 1, generator=g) + 0.5,
+                       **cameras(batch, views, size)}, [batch])
 
 
 def test_embedding_is_zero_for_an_unchanged_scene_and_grows_with_change():
@@ -150,20 +161,73 @@ def test_change_motion_grows_in_proportion_to_the_move():
     assert cm.motion(o[keys.DEPTH], pulled(0.02)[keys.OBS_FINAL][keys.DEPTH]).item() == pytest.approx(0.02, rel=1e-4)
 
 
-def test_change_size_blends_the_score_and_the_motion():
-    from actaim2.collectors.success import change_size
+def _door_depth(angle_deg: float, size: int = 64) -> torch.Tensor:
+    """Depth ``[1, 1, size, size, 1]`` of one camera at the origin looking along +z (``cameras``' first): a wall
+    at z = 1.5 m and a door 40 cm wide hinged at x = -0.2 m, z = 1 m, swung ``angle_deg`` towards the camera."""
+    f, c = float(size), size / 2
+    v, u = torch.meshgrid(torch.arange(size) + 0.5, torch.arange(size) + 0.5, indexing="ij")
+    ray = torch.stack([(u - c) / f, (v - c) / f, torch.ones_like(u)], -1)  # z = 1 per unit of depth
+    a = math.radians(angle_deg)
+    hinge, along = torch.tensor([-0.2, 0.0, 1.0]), torch.tensor([math.cos(a), 0.0, -math.sin(a)])
+    normal = torch.tensor([math.sin(a), 0.0, math.cos(a)])
+    t = (hinge @ normal) / (ray @ normal)  # depth at which each ray meets the door's plane
+    hit = ray * t[..., None]
+    w = (hit - hinge) @ along
+    on_door = (w >= 0) & (w <= 0.4) & (hit[..., 1].abs() <= 0.3)
+    return torch.where(on_door, t, torch.full_like(t, 1.5)).reshape(1, 1, size, size, 1)
 
-    score, motion = [0.2, 0.16, 0.0], [0.1, 0.04, 0.05]
+
+def test_change_displacement_follows_a_pull_and_a_swing():
+    """In 3D: a drawer front pulled out moves its surface by the pull; a door swung about its hinge moves its
+    far edge by about its width times the sine of the angle, so the displacement grows with the angle."""
+    cm = ChangeMask()
+    cams = cameras(1, views=1, size=64)
+    wall = torch.full((1, 1, 64, 64, 1), 1.0)
+    wall[..., 16:48, 16:48, :] = 0.8  # the drawer front, 20 cm in front of the wall
+    for pull in (0.02, 0.08):
+        out = cm.displacement(wall, wall - pull * (wall < 1.0), cams[keys.INTRINSICS], cams[keys.CAM2WORLD])
+        assert out.item() == pytest.approx(pull, rel=0.15)
+    closed = _door_depth(0.0)
+    disp = [cm.displacement(closed, _door_depth(a), cams[keys.INTRINSICS], cams[keys.CAM2WORLD]).item()
+            for a in (5, 10, 20, 30)]
+    assert disp == sorted(disp) and disp[0] > 0.01
+    assert disp[1] / disp[0] == pytest.approx(2.0, rel=0.2) and disp[2] / disp[1] == pytest.approx(2.0, rel=0.2)
+    assert disp[3] == pytest.approx(0.4 * math.sin(math.radians(30)), rel=0.2)  # the edge's distance to the old plane
+    assert cm.displacement(closed, closed, cams[keys.INTRINSICS], cams[keys.CAM2WORLD]).item() == 0.0
+    td = TensorDict({keys.OBS_INIT: {keys.RGB: torch.zeros(1, 1, 64, 64, 3, dtype=torch.uint8), keys.DEPTH: closed,
+                                     **cams},
+                     keys.OBS_FINAL: {keys.RGB: torch.zeros(1, 1, 64, 64, 3, dtype=torch.uint8),
+                                      keys.DEPTH: _door_depth(20)}}, [1])
+    assert cm(td.clone())[keys.CHANGE_DISPLACEMENT].item() == pytest.approx(disp[2])
+    del td[keys.OBS_INIT][keys.INTRINSICS]
+    with pytest.raises(KeyError, match="intrinsics"):
+        cm(td.clone())
+    assert keys.CHANGE_DISPLACEMENT not in ChangeMask(displacement=False)(td.clone()).keys()
+    with pytest.raises(ValueError, match="quantile"):
+        ChangeMask(displacement_quantile=1.5)
+
+
+def test_change_size_picks_a_measure_or_blends_the_score_and_the_motion():
+    from actaim2.collectors.success import PART_MEASURES, PART_RATIOS, change_size, part_ratio
+
+    score, motion, disp = [0.2, 0.16, 0.0], [0.1, 0.04, 0.05], [0.3, 0.1, 0.2]
     assert change_size(score, motion, measure="score").tolist() == score
     assert change_size(score, motion, measure="motion").tolist() == motion
-    blend = change_size(score, motion)
+    assert change_size(score, motion, displacement=disp).tolist() == disp  # the default
+    with pytest.raises(ValueError, match="needs displacement"):
+        change_size(score, motion)
+    assert set(PART_RATIOS) == set(PART_MEASURES)
+    assert part_ratio("displacement") == 0.7 and part_ratio("motion") == 0.6 and part_ratio("motion", 0.5) == 0.5
+    with pytest.raises(ValueError, match="part measure"):
+        part_ratio("pixels")
+    blend = change_size(score, motion, measure="blend")
     assert blend == pytest.approx([0.2 ** 0.7 * 0.1 ** 0.3, 0.16 ** 0.7 * 0.04 ** 0.3, 0.0])
     # between the two: the saturated score of the partial move counts for less than alone
     assert 0.04 / 0.1 < blend[1] / blend[0] < 0.16 / 0.2
     with pytest.raises(ValueError, match="part measure"):
         change_size(score, motion, measure="pixels")
     with pytest.raises(ValueError, match="3 scores but 2 motions"):
-        change_size(score, motion[:2])
+        change_size(score, motion[:2], measure="motion")
 
 
 def test_change_groups_put_a_part_s_small_and_large_moves_together():
@@ -188,8 +252,9 @@ def test_partwise_success_scales_with_each_part_not_with_the_object():
     part = np.arange(40) >= 20
     scores = np.where(part, 0.5, 0.01) * frac
     masks = np.stack([door if p else drawer for p in part])
-    passed, groups = partwise_success(scores, masks)
+    passed, groups = partwise_success(scores, masks, ratio=0.6)
     assert (passed == (frac >= 0.6)).all()
+    assert (partwise_success(scores, masks)[0] == (frac >= 0.7)).all()  # the default: the displacement's ratio
     assert len(set(groups[:20])) == 1 and len(set(groups[20:])) == 1 and groups[0] != groups[20]
     # no change at all, or a score at the noise floor, never passes
     passed, groups = partwise_success([0.0, 1e-7], np.stack([np.zeros(64, bool), drawer]))
@@ -264,7 +329,7 @@ def test_success_filter_evaluate_reports_both_rules(capsys):
     for r in (rep, rep["part_rule"], rep["part_rule"]["by_object"]["storage_furniture:6"]):
         assert {"accuracy", "balanced_accuracy", "precision", "recall", "n", "positives"} <= set(r)
         assert 0.0 <= r["accuracy"] <= 1.0
-    assert rep["part_rule"]["n"] == 6 and rep["part_rule"]["ratio"] == 0.6
+    assert rep["part_rule"]["n"] == 6 and rep["part_rule"]["ratio"] == 0.7 and rep["part_rule"]["measure"] == "displacement"
     # the cabinet's two doors open and close; its drawer's bar slips (measured): only what works is scripted
     tried = rep["scripted_interactions"]["storage_furniture:6"]
     assert tried["catalog"] == 6 and 1 <= tried["workable"] < 6, tried

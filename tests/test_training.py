@@ -1,0 +1,44 @@
+"""The shared training loop: minibatches drawn uniformly, or by each sample's weight."""
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from actaim2 import keys
+from actaim2.training import TrainConfig, fit
+
+
+class _Seen(torch.nn.Module):
+    """A one-parameter loss that records which samples each minibatch held."""
+
+    def __init__(self):
+        super().__init__()
+        self.w = torch.nn.Parameter(torch.zeros(()))
+        self.seen: list[int] = []
+
+    def forward(self, batch):
+        self.seen += batch.get("i").tolist()
+        return TensorDict({"loss_x": (self.w - batch.get("i").float()).pow(2).mean()}, [])
+
+
+def _data(weights=None):
+    td = TensorDict({"i": torch.arange(4)}, [4])
+    if weights is not None:
+        td.set(keys.SAMPLE_WEIGHT, torch.tensor(weights, dtype=torch.float32))
+    return td
+
+
+def test_fit_draws_minibatches_by_sample_weight():
+    cfg = TrainConfig(steps=50, batch_size=4, seed=0, progress=False, device="cpu")
+    uniform = _Seen()
+    fit(uniform, uniform, _data(), config=cfg)
+    assert set(uniform.seen) == {0, 1, 2, 3}
+    weighted = _Seen()
+    fit(weighted, weighted, _data([0.0, 1.0, 0.0, 3.0]), config=cfg)
+    counts = torch.bincount(torch.tensor(weighted.seen), minlength=4)
+    assert counts[0] == counts[2] == 0 and counts.sum() == 200
+    assert 2.0 < counts[3] / counts[1] < 4.5  # 3 to 1, from 200 draws
+    for bad in ([0.0, 0.0, 0.0, 0.0], [1.0, -1.0, 1.0, 1.0], [1.0, float("nan"), 1.0, 1.0]):
+        m = _Seen()
+        with pytest.raises(ValueError, match="sample_weight"):
+            fit(m, m, _data(bad), config=cfg)
