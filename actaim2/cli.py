@@ -26,13 +26,13 @@ from pathlib import Path
 
 from .robot import REACH
 
-PART_MEASURE_CHOICES = ("displacement", "blend", "motion", "score")  # actaim2.collectors.success.PART_MEASURES
+PART_MEASURE_CHOICES = ("blend", "displacement", "motion", "score")  # actaim2.collectors.success.PART_MEASURES
 GRASP_PROPOSERS = ("antipodal", "contact_graspnet")  # actaim2.collectors.iterative.GRASP_PROPOSERS, without torch
-PART_MEASURE_HELP = ("what the part rule compares: how far the surface seen before moved, in 3D (displacement, "
-                     "the default), how far the scene moved along the cameras' rays (motion), the task embedding's "
-                     "size (score), or a blend of the last two")
+PART_MEASURE_HELP = ("what the part rule compares: a blend (default) of the task embedding's size (score) and how "
+                     "far the surface seen before moved in 3D (displacement), either alone, or how far the scene "
+                     "moved along the cameras' rays (motion)")
 PART_RATIO_HELP = ("the part rule's share of a part's largest change (default: the measure's, 0.7 for the "
-                   "displacement, 0.6 for the others)")
+                   "blend and the displacement, 0.6 for the others)")
 CATEGORY_NAMES = ("faucet", "table", "storage_furniture", "door", "refrigerator", "switch")
 
 
@@ -482,7 +482,7 @@ def build_parser() -> argparse.ArgumentParser:
     se.add_argument("--part-ratio", type=float, default=None, help=PART_RATIO_HELP)
     se.add_argument("--part-directional", action=argparse.BooleanOptionalAction, default=True,
                     help="the part rule judges moves towards the cameras and away from them apart")
-    se.add_argument("--part-measure", choices=PART_MEASURE_CHOICES, default="displacement", help=PART_MEASURE_HELP)
+    se.add_argument("--part-measure", choices=PART_MEASURE_CHOICES, default="blend", help=PART_MEASURE_HELP)
     se.add_argument("--scripted-fraction", type=float, default=0.75,
                     help="share of trajectories that move a known handle (the rest: random key poses)")
     se.add_argument("--max-amount", type=float, default=0.7,
@@ -521,7 +521,7 @@ def build_parser() -> argparse.ArgumentParser:
     co.add_argument("--part-ratio", type=float, default=None, help=PART_RATIO_HELP)
     co.add_argument("--part-directional", action=argparse.BooleanOptionalAction, default=True,
                     help="the part rule judges moves towards the cameras and away from them apart")
-    co.add_argument("--part-measure", choices=PART_MEASURE_CHOICES, default="displacement", help=PART_MEASURE_HELP)
+    co.add_argument("--part-measure", choices=PART_MEASURE_CHOICES, default="blend", help=PART_MEASURE_HELP)
     co.add_argument("--threshold", type=float, default=None,
                     help="fixed success threshold (default: calibrated; overrides --success-rule)")
     co.add_argument("--encoder", default="pixels", choices=["pixels", "vgg19", "vgg19-random"])

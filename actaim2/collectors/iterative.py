@@ -104,14 +104,14 @@ class CollectionConfig:
             ``"threshold"`` compares every score with a calibrated threshold (see
             ``threshold_scope``). A given ``threshold`` overrides both.
         part_ratio: the ``"part"`` rule's share of a group's largest change (None: the measure's
-            default, :data:`~actaim2.collectors.success.PART_RATIOS`: 0.7 for the displacement).
+            default, :data:`~actaim2.collectors.success.PART_RATIOS`: 0.7 for the blend).
         part_directional: the ``"part"`` rule compares a move towards the cameras and
             one away from them each with its own direction's largest (``change_depth``).
         part_measure: what the ``"part"`` rule compares (:func:`~actaim2.collectors.success.change_size`):
-            ``"displacement"`` (default; how far the surface seen before moved, in 3D), ``"motion"``
-            (along the cameras' rays), ``"score"`` (the task embedding's size) or ``"blend"`` of the
-            last two. Records without the measure (a dataset older than it, without the cameras or the
-            images) fall back to the motion, then to the score.
+            ``"blend"`` (default) of the task embedding's size (``"score"``) and how far the surface
+            seen before moved in 3D (``"displacement"``), either alone, or ``"motion"`` (along the
+            cameras' rays). Records without a displacement (a dataset older than it, or without the
+            cameras or the images) fall back to the motion for ``"displacement"``, else to the score.
         threshold: a fixed success threshold; None calibrates one without labels.
         threshold_scope: ``"object"`` calibrates each object on its own scores once it has
             ``min_calibration`` of them (the scores' scale follows the moving part's size:
@@ -143,7 +143,7 @@ class CollectionConfig:
     success_rule: str = "part"
     part_ratio: float | None = None
     part_directional: bool = True
-    part_measure: str = "displacement"
+    part_measure: str = "blend"
     threshold: float | None = None
     threshold_scope: str = "object"
     min_calibration: int = 16
@@ -425,7 +425,8 @@ class IterativeCollector:
                 measure, ratio = self.config.part_measure, self._ratio
                 if measure == "displacement" and any(d is None for d in disp):
                     measure, ratio = "motion", part_ratio("motion", self.config.part_ratio)
-                if measure in ("motion", "blend") and any(m is None for m in motion):
+                if ((measure == "motion" and any(m is None for m in motion))
+                        or (measure == "blend" and any(d is None for d in disp))):
                     measure, ratio = "score", part_ratio("score", self.config.part_ratio)
                 size = change_size([r["score"] for r in own], motion, displacement=disp, measure=measure)
                 ok, part = partwise_success(size, np.stack([c[0] for c in changes]), ratio=ratio,

@@ -294,11 +294,11 @@ def partwise_success(scores, masks, *, ratio: float = 0.7, overlap: float = 0.5,
     they changed the scene (:func:`change_groups`), and one passes when its score
     reaches ``ratio`` times the largest score of its group. 30 % of the range is
     60 % of a move to the limit, so the score should grow in proportion to the
-    move: :class:`ChangeMask`'s ``change_displacement`` does, nearly, and it is
-    what the collection loop compares (:func:`change_size`); the task
-    embedding's ``success_score`` saturates, passing partial moves. The default
-    ``ratio`` is the displacement's (:data:`PART_RATIOS`). ``part`` is the group
-    (-1: nothing changed).
+    move: the task embedding's ``success_score`` saturates, passing partial
+    moves, and the collection loop compares a blend of it with
+    :class:`ChangeMask`'s ``change_displacement``, which grows with the move
+    (:func:`change_size`). The default ``ratio`` is the blend's
+    (:data:`PART_RATIOS`). ``part`` is the group (-1: nothing changed).
 
     With ``depth_change`` (``[N]``, :class:`ChangeMask`'s ``change_depth``) each
     group is split by the direction of the move, towards the cameras or away,
@@ -340,15 +340,16 @@ def partwise_success(scores, masks, *, ratio: float = 0.7, overlap: float = 0.5,
 
 
 #: What the part rule can compare (:func:`change_size`).
-PART_MEASURES = ("displacement", "blend", "motion", "score")
+PART_MEASURES = ("blend", "displacement", "motion", "score")
 
 #: The part rule's default ``ratio`` for each measure (:func:`part_ratio`). A move of 30 % of a range is
-#: 0.6 of a move from the middle to a limit; the displacement's is 0.7 because a group's largest move
-#: often falls short of its limit (a 0.6 of it then passes moves under 30 %), and the displacement
-#: grows a little slower than the move near the limit (a door's edge swings on an arc). It was chosen
-#: on instances 4 and 5 of each category, which the default evaluation does not score: the ratios
-#: 0.5, 0.6 and 0.7 gave accuracies 0.897, 0.922 and 0.941 there (204 trajectories).
-PART_RATIOS = {"displacement": 0.7, "blend": 0.6, "motion": 0.6, "score": 0.6}
+#: 0.6 of a move from the middle to a limit; the blend's and the displacement's is 0.7 because a group's
+#: largest move often falls short of its limit (0.6 of it then passes moves under 30 %) and both grow a
+#: little slower than the move near the limit. It was chosen on instances 4 and 5 of each category
+#: (204 trajectories), which the default evaluation does not score, and on three demo collections
+#: (208 trajectories of storage_furniture:2, :3 and faucet:1): the blend's accuracy was 0.902 and
+#: 0.922 there at 0.6 and 0.7 on the first, 0.861-0.986 at 0.7 on the others.
+PART_RATIOS = {"blend": 0.7, "displacement": 0.7, "motion": 0.6, "score": 0.6}
 
 
 def part_ratio(measure: str, ratio: float | None = None) -> float:
@@ -358,39 +359,41 @@ def part_ratio(measure: str, ratio: float | None = None) -> float:
     return PART_RATIOS[measure] if ratio is None else float(ratio)
 
 
-def change_size(scores, motion=None, *, displacement=None, measure: str = "displacement",
-                weight: float = 0.3) -> np.ndarray:
+def change_size(scores, motion=None, *, displacement=None, measure: str = "blend",
+                weight: float = 0.4) -> np.ndarray:
     """How much each trajectory changed the scene, as :func:`partwise_success` compares it: ``[N]``.
 
-    - ``"displacement"`` (default): how far the surface seen before moved, in 3D
-      (:class:`ChangeMask`'s ``change_displacement``, given as ``displacement``).
-      It grows with the move of a drawer and the angle of a door alike.
     - ``"score"``: the task embedding's size (``success_score``). A part that
       moved far changes more of the image, but the score saturates: a drawer
       pulled a tenth of its range changes most of what a full pull changes.
+    - ``"displacement"``: how far the surface seen before moved, in 3D
+      (:class:`ChangeMask`'s ``change_displacement``, given as ``displacement``).
+      It grows with the move of a drawer and the angle of a door alike, but not
+      with a faucet's lever: turned to its limit, the lever comes back near the
+      spout and the surfaces it left, so a full turn can read less than a half.
+    - ``"blend"`` (default): ``score ** (1 - weight) * displacement ** weight``,
+      which keeps the score's ranking where the displacement saturates (the
+      lever) and the displacement's where the score does (a drawer's pulls).
     - ``"motion"``: how far the scene moved along the cameras' rays
-      (:class:`ChangeMask`'s ``change_motion``), in proportion to the move; but
-      when a large part is nudged while another moves fully, the nudged part's
-      many pixels pull it down.
-    - ``"blend"``: ``score ** (1 - weight) * motion ** weight``, which keeps the
-      score's ranking of moves that changed different amounts of the image and
-      the motion's of moves that changed the same pixels by different amounts.
+      (:class:`ChangeMask`'s ``change_motion``, given as ``motion``); it jumps where
+      a ray leaves a part for the surface behind it.
 
-    Measured on held-out objects (``actaim2 success-filter evaluate``), the
-    displacement ranks moves the most like their share of a joint's range.
+    Measured by the part rule's accuracy (``actaim2 success-filter evaluate`` and
+    collected demo datasets), the blend does best across both; the displacement
+    alone does best where no faucet lever moves.
     """
     if measure not in PART_MEASURES:
         raise ValueError(f"unknown part measure {measure!r}; choose one of {PART_MEASURES}")
     s = np.clip(np.asarray(scores, dtype=np.float64).reshape(-1), 0.0, None)
     if measure == "score":
         return s
-    given = displacement if measure == "displacement" else motion
+    name = "motion" if measure == "motion" else "displacement"
+    given = motion if measure == "motion" else displacement
     if given is None:
-        raise ValueError(f"change_size: the {measure!r} measure needs "
-                         f"{'displacement' if measure == 'displacement' else 'motion'}")
+        raise ValueError(f"change_size: the {measure!r} measure needs {name}")
     m = np.clip(np.asarray(given, dtype=np.float64).reshape(-1), 0.0, None)
     if len(m) != len(s):
-        raise ValueError(f"change_size: {len(s)} scores but {len(m)} {'displacements' if measure == 'displacement' else 'motions'}")
+        raise ValueError(f"change_size: {len(s)} scores but {len(m)} {name} values")
     return s ** (1.0 - weight) * m ** weight if measure == "blend" else m
 
 

@@ -139,7 +139,7 @@ def collect_scored(objects, per_object: int, *, embedder: TaskEmbedder, scripted
 def evaluate_success_filter(eval_objects, calib_objects, *, trajectories: int, calib_trajectories: int,
                             embedder: TaskEmbedder | None = None, camera_size: int = 64, seed: int = 0,
                             gt_threshold: float = 0.3, part_ratio: float | None = None, part_directional: bool = True,
-                            part_measure: str = "displacement", scripted_fraction: float = 0.75,
+                            part_measure: str = "blend", scripted_fraction: float = 0.75,
                             max_amount: float = 0.7, progress: bool = True) -> dict:
     """Calibrate the threshold without labels on ``calib_objects``, score it on ``eval_objects``.
 
@@ -176,7 +176,7 @@ def evaluate_success_filter(eval_objects, calib_objects, *, trajectories: int, c
 
 
 def part_rule_report(scored: dict, *, ratio: float | None = None, directional: bool = True,
-                     measure: str = "displacement") -> dict:
+                     measure: str = "blend") -> dict:
     """The part rule's verdicts on :func:`collect_scored`'s trajectories, object by object, against their labels
     (``directional``: each direction of a part's move against its own largest change; ``measure``: what is
     compared, see :func:`~actaim2.collectors.success.change_size`; ``ratio`` None: the measure's default)."""

@@ -92,10 +92,11 @@ print("task embedding", tuple(first[keys.TASK_EMBEDDING].shape), "action", tuple
 # The filter's part rule by hand, on the stored robot-hidden images: where each trajectory
 # changed the scene (a 16 x 16 mask per camera), which way (towards the cameras or away) and
 # how far (the 3D displacement of the surface seen before the move: the cameras' intrinsics and
-# poses back-project its pixels), the parts that gives, and which trajectories moved by 0.7 of
-# the largest displacement of their part and direction. This is what the loop does after every
-# round (the small run uses a fixed threshold instead). Each record also stores its mask, depth
-# change, motion and displacement.
+# poses back-project its pixels), the parts that gives, and which trajectories changed the scene
+# by 0.7 of the largest change of their part and direction, the change being a blend of the task
+# embedding's score and the displacement. This is what the loop does after every round (the small
+# run uses a fixed threshold instead). Each record also stores its mask, depth change, motion and
+# displacement.
 masker = ChangeMask()
 infos = ds.infos()
 records = [ds.load(r["id"]) for r in infos]
@@ -104,7 +105,7 @@ masks = np.stack([c[keys.CHANGE_MASK][0].numpy() for c in changes])
 depth = [float(c[keys.CHANGE_DEPTH][0]) for c in changes]
 disp = [float(c[keys.CHANGE_DISPLACEMENT][0]) for c in changes]
 assert all((m == rec[keys.CHANGE_MASK].numpy()).all() for m, rec in zip(masks, records, strict=True))
-size = change_size([r["score"] for r in infos], displacement=disp)  # the loop's default measure
+size = change_size([r["score"] for r in infos], displacement=disp)  # the loop's default blend
 passed, part = partwise_success(size, masks, depth_change=depth)  # (ratio: the displacement's 0.7)
 print("changed cells:", masks.reshape(len(infos), -1).sum(1).tolist())
 print("depth change (> 0: away from the cameras):", [f"{d:+.1e}" for d in depth])

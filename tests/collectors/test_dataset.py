@@ -192,8 +192,8 @@ def test_part_rule_judges_each_moving_part_against_its_own_largest_change(tmp_pa
             .successes("cabinet:0")] == expected
     st = dataset_stats(ds)
     assert st["success_rule"] == "part" and st["filter"]["filter_gt_agreement"] == 1.0
-    # (the records have masks but no images: the rule fell back from the displacement to the score)
-    assert st["part_rule"] == {"ratio": 0.7, "directional": True, "measure": "displacement"}
+    # (the records have masks but no images: the rule fell back from the blend to the score)
+    assert st["part_rule"] == {"ratio": 0.7, "directional": True, "measure": "blend"}
     assert ds.state["parts"]["0000000"] == ds.state["parts"]["0000002"] != ds.state["parts"]["0000003"]
     assert ds.state["parts"]["0000006"] == -1  # nothing changed
     # the threshold rule on the same data, for comparison
@@ -236,7 +236,7 @@ def test_part_rule_compares_how_far_a_part_moved_not_its_embedding_score(tmp_pat
     # range scores 0.8 of a full pull), the motion and the displacement follow the pull
     rows = [(0.2, 0.1, 0.3, 0.5), (0.16, 0.04, 0.1, 0.2), (0.18, 0.08, 0.25, 0.4), (0.05, 0.01, 0.02, 0.05)]
     verdicts = {}
-    for measure in ("displacement", "motion", "score"):
+    for measure in ("blend", "displacement", "motion", "score"):
         root = tmp_path / measure
         col = IterativeCollector(["cabinet:0"], root, CollectionConfig(min_calibration=4, part_measure=measure),
                                  progress=False)
@@ -248,7 +248,7 @@ def test_part_rule_compares_how_far_a_part_moved_not_its_embedding_score(tmp_pat
         col.calibrate()
         verdicts[measure] = [r["id"][-1] for r in col.successes("cabinet:0")]
         assert TrajectoryDataset(root, create=False).state["part_measure"] == measure
-    assert verdicts == {"displacement": ["0", "2"], "motion": ["0", "2"], "score": ["0", "1", "2"]}
+    assert verdicts == {"blend": ["0", "2"], "displacement": ["0", "2"], "motion": ["0", "2"], "score": ["0", "1", "2"]}
     with pytest.raises(ValueError, match="part_measure"):
         IterativeCollector(["cabinet:0"], tmp_path / "x", CollectionConfig(part_measure="pixels"), progress=False)
 
