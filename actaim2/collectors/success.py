@@ -107,7 +107,7 @@ class ChangeMask(TensorDictModuleBase):
     with the move of a drawer's front and with the angle of a door alike. It
     needs ``obs_init``'s ``intrinsics`` and ``cam2world``; the cameras are
     fixed, so O_final's are the same. :func:`partwise_success` compares a
-    part's moves by it (:func:`change_size`).
+    part's moves by a blend of it and the task embedding's score (:func:`change_size`).
 
     Args:
         grid: cells per side of each view's mask.
@@ -258,6 +258,19 @@ class ChangeMask(TensorDictModuleBase):
         return tensordict
 
 
+#: What the part rule can compare (:func:`change_size`).
+PART_MEASURES = ("blend", "displacement", "motion", "score")
+
+#: The part rule's default ``ratio`` for each measure (:func:`part_ratio`). A move of 30 % of a range is
+#: 0.6 of a move from the middle to a limit; the blend's and the displacement's is 0.7 because a group's
+#: largest move often falls short of its limit (0.6 of it then passes moves under 30 %) and both grow a
+#: little slower than the move near the limit. It was chosen on instances 4 and 5 of each category
+#: (204 trajectories), which the default evaluation does not score, and on three demo collections
+#: (208 trajectories of storage_furniture:2, :3 and faucet:1): the blend's accuracy was 0.902 and
+#: 0.922 there at 0.6 and 0.7 on the first, 0.861-0.986 at 0.7 on the others.
+PART_RATIOS = {"blend": 0.7, "displacement": 0.7, "motion": 0.6, "score": 0.6}
+
+
 def change_groups(masks, *, overlap: float = 0.5) -> np.ndarray:
     """Group change masks by the part that moved: ``[N, ...]`` bool -> ``[N]`` group labels from 0.
 
@@ -283,7 +296,7 @@ def change_groups(masks, *, overlap: float = 0.5) -> np.ndarray:
     return np.array([first[lab] for lab in raw], dtype=np.int64)
 
 
-def partwise_success(scores, masks, *, ratio: float = 0.7, overlap: float = 0.5,
+def partwise_success(scores, masks, *, ratio: float = PART_RATIOS["blend"], overlap: float = 0.5,
                      floor: float = 1e-5, depth_change=None) -> tuple[np.ndarray, np.ndarray]:
     """Success per moving part, without labels: ``(passed [N] bool, part [N] int)`` for one object's trajectories.
 
@@ -337,19 +350,6 @@ def partwise_success(scores, masks, *, ratio: float = 0.7, overlap: float = 0.5,
             passed[members] = s[members] >= ratio * s[members].max()
         part[idx] = labels
     return passed, part
-
-
-#: What the part rule can compare (:func:`change_size`).
-PART_MEASURES = ("blend", "displacement", "motion", "score")
-
-#: The part rule's default ``ratio`` for each measure (:func:`part_ratio`). A move of 30 % of a range is
-#: 0.6 of a move from the middle to a limit; the blend's and the displacement's is 0.7 because a group's
-#: largest move often falls short of its limit (0.6 of it then passes moves under 30 %) and both grow a
-#: little slower than the move near the limit. It was chosen on instances 4 and 5 of each category
-#: (204 trajectories), which the default evaluation does not score, and on three demo collections
-#: (208 trajectories of storage_furniture:2, :3 and faucet:1): the blend's accuracy was 0.902 and
-#: 0.922 there at 0.6 and 0.7 on the first, 0.861-0.986 at 0.7 on the others.
-PART_RATIOS = {"blend": 0.7, "displacement": 0.7, "motion": 0.6, "score": 0.6}
 
 
 def part_ratio(measure: str, ratio: float | None = None) -> float:
