@@ -8,6 +8,14 @@ frozen image encoder, ``[V, D_o]``) and a task embedding ``eps`` (``[V, D_e]``):
     x | y, c, O ~ N(mu_c(y, O), sigma_c(y, O)^2)      per-view latent [V, D_x]
     eps | x, O ~ N(g(x, O), sigma_eps^2)               g: multi-view transformer decoder
 
+The networks see standardised inputs (``f`` and ``eps`` minus their training means, over their
+mean std, :meth:`ModeSelector.set_statistics`) and the decoder outputs a standardised
+embedding, so that ``sigma_eps`` is in units of the embeddings' spread. In the demo's data the
+raw features are about eight times larger per element than a cabinet's embedding, and a
+faucet's embedding six times smaller than a cabinet's: unstandardised, the networks did not
+tell the faucet's changes apart (relative reconstruction error 0.7-0.9, every faucet
+trajectory in one cluster, against 0.12-0.19 and its two ways in two clusters).
+
 Inference: ``q(x | eps, O)`` and ``q(y | eps, O)`` are residual MLPs (Gaussian);
 ``q(c | x, y, O)`` follows from Bayes' rule, ``q(c) ∝ pi_c N(x; mu_c, sigma_c)``.
 During training the cluster enters the prior through a Gumbel-softmax sample
@@ -55,7 +63,8 @@ class ModeSelectorConfig:
         hidden: width of the residual MLPs and the transformer.
         mlp_depth: residual blocks per MLP.
         decoder_layers, decoder_heads: the multi-view transformer decoder.
-        embedding_scale: sigma_eps of the Gaussian likelihood of eps.
+        embedding_scale: sigma_eps of the Gaussian likelihood of eps, in units of the training
+            embeddings' std (see :meth:`ModeSelector.set_statistics`).
         max_prior_scale: upper bound of the per-cluster prior scales.
     """
 
@@ -185,6 +194,38 @@ class MultiViewDecoder(nn.Module):
         return self.out(h).reshape(*lead, *h.shape[-2:-1], -1)
 
 
+class Standardise(nn.Module):
+    """``(v - mean) / scale`` with a per-element mean and one scale (the mean std over elements),
+    both buffers set from data by :meth:`set_statistics` (identity until then)."""
+
+    def __init__(self, shape: tuple[int, ...]):
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(shape))
+        self.register_buffer("scale", torch.ones(()))
+
+    @torch.no_grad()
+    def set_statistics(self, values: torch.Tensor) -> None:
+        if values.shape[1:] != self.mean.shape:
+            raise ValueError(f"statistics of shape {tuple(self.mean.shape)} from values {tuple(values.shape)}")
+        self.mean.copy_(values.mean(0))
+        spread = values.std(0).mean() if values.shape[0] > 1 else values.abs().mean()
+        self.scale.copy_(spread.clamp_min(1e-8))
+
+    def forward(self, v: torch.Tensor) -> torch.Tensor:
+        return (v - self.mean) / self.scale
+
+
+class Unstandardise(nn.Module):
+    """The inverse of a :class:`Standardise` (shares its buffers)."""
+
+    def __init__(self, standardise: Standardise):
+        super().__init__()
+        self.standardise = standardise
+
+    def forward(self, v: torch.Tensor) -> torch.Tensor:
+        return v * self.standardise.scale + self.standardise.mean
+
+
 class _SelectCluster(nn.Module):
     """Pick cluster ``c`` of the per-cluster prior parameters."""
 
@@ -228,31 +269,52 @@ class ModeSelector(nn.Module):
         super().__init__()
         self.config = cfg = config or ModeSelectorConfig()
         MS = keys.MODE_SELECTOR
-        self.q_y = TensorDictModule(PosteriorY(cfg), in_keys=[keys.TASK_EMBEDDING, keys.OBS_FEATURES],
-                                    out_keys=[(MS, "y_loc"), (MS, "y_scale")])
-        self.q_x = TensorDictModule(PosteriorX(cfg), in_keys=[keys.TASK_EMBEDDING, keys.OBS_FEATURES],
-                                    out_keys=[(MS, "x_loc"), (MS, "x_scale")])
-        self.prior = TensorDictModule(ClusterPrior(cfg), in_keys=[(MS, "y"), keys.OBS_FEATURES],
+        obs, eps = (MS, "obs_standardised"), (MS, "embedding_standardised")
+        self.obs_norm = TensorDictModule(Standardise((cfg.num_views, cfg.obs_dim)), in_keys=[keys.OBS_FEATURES],
+                                         out_keys=[obs])
+        self.embedding_norm = TensorDictModule(Standardise((cfg.num_views, cfg.embedding_dim)),
+                                               in_keys=[keys.TASK_EMBEDDING], out_keys=[eps])
+        self.q_y = TensorDictModule(PosteriorY(cfg), in_keys=[eps, obs], out_keys=[(MS, "y_loc"), (MS, "y_scale")])
+        self.q_x = TensorDictModule(PosteriorX(cfg), in_keys=[eps, obs], out_keys=[(MS, "x_loc"), (MS, "x_scale")])
+        self.prior = TensorDictModule(ClusterPrior(cfg), in_keys=[(MS, "y"), obs],
                                       out_keys=[(MS, "prior_loc"), (MS, "prior_scale")])
         self.q_c = TensorDictModule(ClusterPosterior(cfg), in_keys=[(MS, "x"), (MS, "prior_loc"), (MS, "prior_scale")],
                                     out_keys=[(MS, "cluster_logits")])
-        self.decoder = TensorDictModule(MultiViewDecoder(cfg), in_keys=[(MS, "x"), keys.OBS_FEATURES],
-                                        out_keys=[keys.GENERATED_EMBEDDING])
+        self.decoder = TensorDictModule(MultiViewDecoder(cfg), in_keys=[(MS, "x"), obs],
+                                        out_keys=[(MS, "generated_standardised")])
+        self.embedding_denorm = TensorDictModule(Unstandardise(self.embedding_norm.module),
+                                                 in_keys=[(MS, "generated_standardised")],
+                                                 out_keys=[keys.GENERATED_EMBEDDING])
         self.select = TensorDictModule(_SelectCluster(), in_keys=[(MS, "prior_loc"), (MS, "prior_scale"), keys.CLUSTER],
                                        out_keys=[(MS, "x_prior_loc"), (MS, "x_prior_scale")])
         #: training / clustering path: eps, O -> y, x, q(c | x, y, O), reconstruction
         self.inference = ProbabilisticTensorDictSequential(
+            self.obs_norm, self.embedding_norm,
             self.q_y, _prob((MS, "y_loc"), (MS, "y_scale"), (MS, "y")),
             self.q_x, _prob((MS, "x_loc"), (MS, "x_scale"), (MS, "x")),
-            self.prior, self.q_c, self.decoder, return_composite=True)
+            self.prior, self.q_c, self.decoder, self.embedding_denorm, return_composite=True)
         #: generation path: O, cluster c (and y, default N(0, I)) -> x -> eps
         self.generation = ProbabilisticTensorDictSequential(
-            self.prior, self.select, _prob((MS, "x_prior_loc"), (MS, "x_prior_scale"), (MS, "x")), self.decoder,
-            return_composite=True)
+            self.obs_norm, self.prior, self.select, _prob((MS, "x_prior_loc"), (MS, "x_prior_scale"), (MS, "x")),
+            self.decoder, self.embedding_denorm, return_composite=True)
         keys.assert_no_validation_keys(self.inference.in_keys + self.generation.in_keys, owner="ModeSelector")
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         return self.inference(tensordict)
+
+    def set_statistics(self, data: TensorDictBase) -> None:
+        """Standardise the networks' inputs and outputs with ``data``'s ``obs_features`` and
+        ``task_embedding`` (``[N, V, D]``): their per-element means, and their std averaged over elements."""
+        for k in (keys.OBS_FEATURES, keys.TASK_EMBEDDING):
+            if data.get(k, None) is None:
+                raise KeyError(f"ModeSelector.set_statistics needs {k!r} in the tensordict")
+        self.obs_norm.module.set_statistics(data.get(keys.OBS_FEATURES).float())
+        self.embedding_norm.module.set_statistics(data.get(keys.TASK_EMBEDDING).float())
+
+    @property
+    def embedding_std(self) -> torch.Tensor:
+        """The scale that standardises task embeddings (the likelihood's sigma is ``embedding_scale`` times it)."""
+        return self.embedding_norm.module.scale
 
     # --- inference API ------------------------------------------------------------------
     @torch.no_grad()
@@ -320,7 +382,8 @@ def init_clusters(model: ModeSelector, data: TensorDictBase, *, seed: int = 0, m
     sub = data[: min(max_samples, data.shape[0])]
     device = next(model.parameters()).device
     with set_interaction_type(InteractionType.DETERMINISTIC):
-        out = model.q_x(sub.select(keys.OBS_FEATURES, keys.TASK_EMBEDDING).to(device).clone(False))
+        td = sub.select(keys.OBS_FEATURES, keys.TASK_EMBEDDING).to(device).clone(False)
+        out = model.q_x(model.embedding_norm(model.obs_norm(td)))
     x = out.get((keys.MODE_SELECTOR, "x_loc")).flatten(1).cpu().double().numpy()
     gmm = GaussianMixture(cfg.num_clusters, covariance_type="diag", random_state=seed, reg_covar=1e-4).fit(x)
     means = torch.as_tensor(gmm.means_, dtype=torch.float32).reshape(cfg.num_clusters, cfg.num_views, cfg.x_dim)
@@ -369,6 +432,7 @@ def train_mode_selector(data: TensorDictBase, *, config: ModeSelectorConfig | No
         config = ModeSelectorConfig(**saved["config"]) if saved.get("config") else config
         resumed_step = int(saved.get("step", 0))
     model = ModeSelector(config)
+    model.set_statistics(data)
     loss = ModeSelectorLoss(model, temperature=temperature[0], min_temperature=temperature[1], anneal_rate=temperature[2])
     logger = make_logger(log_dir, "mode_selector")
     subset = data.select(keys.OBS_FEATURES, keys.TASK_EMBEDDING, keys.SAMPLE_WEIGHT, strict=False)
@@ -400,6 +464,9 @@ def load_mode_selector(checkpoint, map_location="cpu") -> ModeSelector:
     """Rebuild a trained :class:`ModeSelector` from a checkpoint written by :func:`train_mode_selector`."""
     state = torch.load(checkpoint, map_location=map_location, weights_only=False)
     model = ModeSelector(ModeSelectorConfig(**state["config"]))
+    if not any(k.startswith("obs_norm.") for k in state["model"]):
+        raise ValueError(f"{checkpoint}: a mode-selector checkpoint from before input standardisation "
+                         "(no obs_norm statistics); delete it and train again")
     model.load_state_dict(state["model"])
     return model.eval()
 

@@ -4,6 +4,9 @@ The two models: mode selector and action predictor
 
 The **mode selector** (a conditional Gaussian-mixture VAE) learns, without labels, clusters of
 task embeddings given the initial observation, and generates an embedding for a chosen cluster.
+It standardises its inputs and its output with the training data's statistics
+(``ModeSelector.set_statistics``, which ``train_mode_selector`` calls): a small object's changes
+(a faucet's) would otherwise be lost next to a cabinet's and next to the much larger features.
 The **action predictor** (an RVT-style multi-view transformer) turns orthographic views and a
 task embedding into a key pose. Both train here on synthetic data with known answers.
 """

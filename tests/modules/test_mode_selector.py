@@ -104,3 +104,72 @@ def test_cli_training_under_torchrun_ddp_and_resume(tmp_path):
                          capture_output=True, text=True, timeout=300)
     report = json.loads(res.stdout.strip().splitlines()[-1])
     assert {"nmi", "ari", "reconstruction_mse", "figure"} <= set(report) and os.path.exists(report["figure"])
+
+
+def _two_scenes(n_per_mode: int = 16, *, small: float = 0.5, large: float = 10.0, seed: int = 0) -> TensorDict:
+    """Two scenes, each rendered alike every time (as an object at its reset), with two modes each: one
+    scene's changes 20 times smaller than the other's and the features far larger than both (as a
+    faucet's next to a cabinet's, from a frozen encoder)."""
+    g = torch.Generator().manual_seed(seed)
+    scenes = 40.0 * torch.randn(2, 3, 8, generator=g)
+    dirs = torch.randn(2, 2, 3, 8, generator=g)
+    dirs = dirs / dirs.flatten(2).norm(dim=-1)[..., None, None]
+    obs, eps, scene, mode = [], [], [], []
+    for s, size in enumerate((large, small)):
+        for m in range(2):
+            obs.append(scenes[s].expand(n_per_mode, 3, 8))
+            eps.append(size * dirs[s, m] + 0.02 * size * torch.randn(n_per_mode, 3, 8, generator=g))
+            scene += [s] * n_per_mode
+            mode += [m] * n_per_mode
+    return TensorDict({keys.OBS_FEATURES: torch.cat(obs), keys.TASK_EMBEDDING: torch.cat(eps),
+                       (keys.VALIDATION, "object"): torch.tensor(scene), (keys.VALIDATION, "mode"): torch.tensor(mode)},
+                      [4 * n_per_mode])
+
+
+def test_standardise_round_trip_and_statistics_errors():
+    model = ModeSelector(ModeSelectorConfig(**SMALL))
+    data = _two_scenes()
+    model.set_statistics(data)
+    norm = model.embedding_norm.module
+    eps = data.get(keys.TASK_EMBEDDING)
+    assert torch.allclose(model.embedding_denorm.module(norm(eps)), eps, atol=1e-5)
+    assert norm(eps).std(0).mean() == pytest.approx(1.0, rel=1e-4)
+    assert model.embedding_std == pytest.approx(float(eps.std(0).mean()), rel=1e-5)
+    with pytest.raises(KeyError, match="task_embedding"):
+        model.set_statistics(data.exclude(keys.TASK_EMBEDDING))
+    with pytest.raises(ValueError, match="shape"):
+        norm.set_statistics(torch.randn(4, 2, 8))
+
+
+def test_checkpoint_without_statistics_is_refused(tmp_path):
+    model = ModeSelector(ModeSelectorConfig(**SMALL))
+    state = {k: v for k, v in model.state_dict().items() if "norm." not in k}
+    torch.save({"model": state, "config": ModeSelectorConfig(**SMALL).to_dict()}, tmp_path / "old.pt")
+    with pytest.raises(ValueError, match="before input standardisation"):
+        load_mode_selector(tmp_path / "old.pt")
+
+
+@pytest.mark.slow
+def test_a_small_scenes_modes_are_reconstructed_and_told_apart():
+    # without standardised inputs the small scene's changes drown in the features (relative
+    # reconstruction error about 0.8 on a demo faucet, all of its modes in one cluster)
+    torch.manual_seed(0)
+    data = _two_scenes()
+    model, _ = train_mode_selector(data, config=ModeSelectorConfig(**SMALL, num_clusters=4),
+                                   train=TrainConfig(steps=400, batch_size=32, lr=1e-3, progress=False))
+    with torch.no_grad():
+        from tensordict.nn import InteractionType, set_interaction_type
+
+        with set_interaction_type(InteractionType.DETERMINISTIC):
+            rec = model.inference(data.select(keys.OBS_FEATURES, keys.TASK_EMBEDDING).clone(False)).get(
+                keys.GENERATED_EMBEDDING)
+    eps = data.get(keys.TASK_EMBEDDING)
+    small = data.get((keys.VALIDATION, "object")) == 1
+    rel = (rec - eps).flatten(1).norm(dim=1) / eps.flatten(1).norm(dim=1)
+    assert rel[small].median() < 0.35, rel[small].median()
+    clusters = model.assign(data)
+    mode = data.get((keys.VALIDATION, "mode"))
+    for s in (0, 1):
+        a = clusters[(data.get((keys.VALIDATION, "object")) == s) & (mode == 0)]
+        b = clusters[(data.get((keys.VALIDATION, "object")) == s) & (mode == 1)]
+        assert a.mode().values != b.mode().values, (s, a, b)
