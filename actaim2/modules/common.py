@@ -12,6 +12,14 @@ def positive_scale(raw: torch.Tensor, *, minimum: float = 1e-3) -> torch.Tensor:
     return F.softplus(raw) + minimum
 
 
+@torch.no_grad()
+def standardisation(values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(mean, scale)`` that standardise ``values`` ``[N, ...]``: the per-element mean over the N samples,
+    and one scale, their std averaged over the elements (1 for a single sample, which has no spread)."""
+    spread = values.std(0).mean() if values.shape[0] > 1 else torch.ones((), dtype=values.dtype, device=values.device)
+    return values.mean(0), spread.clamp_min(1e-8)
+
+
 class ResidualBlock(nn.Module):
     def __init__(self, dim: int):
         super().__init__()

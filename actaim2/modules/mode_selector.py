@@ -47,7 +47,7 @@ from torch import nn
 from torch.distributions import Independent, Normal
 
 from .. import keys
-from .common import ResidualMLP, positive_scale
+from .common import ResidualMLP, positive_scale, standardisation
 
 
 @dataclass
@@ -195,8 +195,8 @@ class MultiViewDecoder(nn.Module):
 
 
 class Standardise(nn.Module):
-    """``(v - mean) / scale`` with a per-element mean and one scale (the mean std over elements),
-    both buffers set from data by :meth:`set_statistics` (identity until then)."""
+    """``(v - mean) / scale``, both buffers set from data by :meth:`set_statistics`
+    (:func:`~actaim2.modules.common.standardisation`; identity until then)."""
 
     def __init__(self, shape: tuple[int, ...]):
         super().__init__()
@@ -207,9 +207,9 @@ class Standardise(nn.Module):
     def set_statistics(self, values: torch.Tensor) -> None:
         if values.shape[1:] != self.mean.shape:
             raise ValueError(f"statistics of shape {tuple(self.mean.shape)} from values {tuple(values.shape)}")
-        self.mean.copy_(values.mean(0))
-        spread = values.std(0).mean() if values.shape[0] > 1 else values.abs().mean()
-        self.scale.copy_(spread.clamp_min(1e-8))
+        mean, scale = standardisation(values)
+        self.mean.copy_(mean)
+        self.scale.copy_(scale)
 
     def forward(self, v: torch.Tensor) -> torch.Tensor:
         return (v - self.mean) / self.scale

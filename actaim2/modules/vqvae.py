@@ -21,7 +21,7 @@ from tensordict import TensorDict, TensorDictBase
 from torch import nn
 
 from .. import keys
-from .common import ResidualMLP
+from .common import ResidualMLP, standardisation
 
 MS = keys.MODE_SELECTOR
 
@@ -72,9 +72,9 @@ class VQVAEModeSelector(nn.Module):
     @torch.no_grad()
     def set_embedding_statistics(self, embeddings: torch.Tensor) -> None:
         """Standardise with the training embeddings ``[N, V, D_e]``: their mean, and their std over dimensions."""
-        self.embedding_mean.copy_(embeddings.mean(0))
-        spread = embeddings.std(0).mean() if embeddings.shape[0] > 1 else torch.ones(())  # one sample: no spread
-        self.embedding_scale.copy_(spread.clamp_min(1e-8))
+        mean, scale = standardisation(embeddings)
+        self.embedding_mean.copy_(mean)
+        self.embedding_scale.copy_(scale)
 
     def standardise(self, embedding: torch.Tensor) -> torch.Tensor:
         return (embedding - self.embedding_mean) / self.embedding_scale
