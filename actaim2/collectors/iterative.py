@@ -355,6 +355,8 @@ class IterativeCollector:
             raise ValueError(f"part_measure must be one of {PART_MEASURES}, not {self.config.part_measure!r}")
         self._ratio = part_ratio(self.config.part_measure, self.config.part_ratio)
         self.change = ChangeMask()
+        # the same, for records saved without the cameras (no displacement)
+        self._change_without_cameras = ChangeMask(displacement=False)
         # record id -> (flat change mask, depth change, motion, displacement)
         self._masks: dict[str, tuple[np.ndarray, float | None, float | None, float | None]] = {}
         # the part rule's verdicts, record ids that passed (state.json keeps them; a new record waits for a calibration)
@@ -452,12 +454,9 @@ class IterativeCollector:
                      or info.get("change_quantile", self.change.displacement_quantile) != self.change.displacement_quantile)
             if mask is None or depth is None or motion is None or disp is None or stale:
                 td = self.dataset.load(rid)
-                images = self.change.in_keys[:4]
-                if all(td.get(k, None) is not None for k in images):
-                    cameras = all(td.get(k, None) is not None for k in self.change.in_keys[4:])
-                    change = self.change if cameras else ChangeMask(
-                        self.change.grid, depth_tol=self.change.depth_tol, colour_tol=self.change.colour_tol,
-                        min_neighbours=self.change.min_neighbours, displacement=False)
+                if all(td.get(k, None) is not None for k in self.change.image_keys):
+                    cameras = all(td.get(k, None) is not None for k in self.change.camera_keys)
+                    change = self.change if cameras else self._change_without_cameras
                     td = change(td.select(*change.in_keys).unsqueeze(0))
                     mask = td.get(keys.CHANGE_MASK)[0].numpy().ravel()
                     depth, motion = float(td.get(keys.CHANGE_DEPTH)[0]), float(td.get(keys.CHANGE_MOTION)[0])

@@ -152,12 +152,14 @@ class ChangeMask(TensorDictModuleBase):
         self.grid, self.depth_tol, self.colour_tol = int(grid), float(depth_tol), float(colour_tol)
         self.min_neighbours = int(min_neighbours)
         self.displacement_quantile = float(displacement_quantile)
-        self.in_keys = [(keys.OBS_INIT, keys.RGB), (keys.OBS_INIT, keys.DEPTH),
-                        (keys.OBS_FINAL, keys.RGB), (keys.OBS_FINAL, keys.DEPTH)]
-        self.out_keys = [keys.CHANGE_MASK, keys.CHANGE_DEPTH, keys.CHANGE_MOTION]
+        #: the robot-hidden images it compares, and the cameras the displacement needs
+        self.image_keys = [(keys.OBS_INIT, keys.RGB), (keys.OBS_INIT, keys.DEPTH),
+                           (keys.OBS_FINAL, keys.RGB), (keys.OBS_FINAL, keys.DEPTH)]
+        self.camera_keys = [(keys.OBS_INIT, keys.INTRINSICS), (keys.OBS_INIT, keys.CAM2WORLD)]
         self.with_displacement = bool(displacement)
+        self.in_keys = self.image_keys + (self.camera_keys if self.with_displacement else [])
+        self.out_keys = [keys.CHANGE_MASK, keys.CHANGE_DEPTH, keys.CHANGE_MOTION]
         if self.with_displacement:
-            self.in_keys += [(keys.OBS_INIT, keys.INTRINSICS), (keys.OBS_INIT, keys.CAM2WORLD)]
             self.out_keys += [keys.CHANGE_DISPLACEMENT]
 
     def _depth_moved(self, depth0: torch.Tensor, depth1: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -246,14 +248,14 @@ class ChangeMask(TensorDictModuleBase):
         if missing:
             cams = " and the cameras' intrinsics and cam2world (or displacement=False)" if self.with_displacement else ""
             raise KeyError(f"ChangeMask needs {missing} (robot-hidden O_init and O_final{cams})")
-        rgb0, d0, rgb1, d1 = (tensordict.get(k) for k in self.in_keys[:4])
+        rgb0, d0, rgb1, d1 = (tensordict.get(k) for k in self.image_keys)
         diff, moved = self._depth_moved(d0, d1)  # once, for every output
         tensordict.set(keys.CHANGE_MASK, self._cells(moved, rgb0, rgb1))
         net = self._net(diff, moved)
         tensordict.set(keys.CHANGE_DEPTH, net)
         tensordict.set(keys.CHANGE_MOTION, self._motion(diff, moved, net))
         if self.with_displacement:
-            intrinsics, cam2world = (tensordict.get(k) for k in self.in_keys[4:])
+            intrinsics, cam2world = (tensordict.get(k) for k in self.camera_keys)
             tensordict.set(keys.CHANGE_DISPLACEMENT, self._displacement(d0, d1, intrinsics, cam2world, moved))
         return tensordict
 
