@@ -28,6 +28,7 @@ from .robot import REACH
 
 PART_MEASURE_CHOICES = ("blend", "displacement", "motion", "score")  # actaim2.collectors.success.PART_MEASURES
 GRASP_PROPOSERS = ("antipodal", "contact_graspnet")  # actaim2.collectors.iterative.GRASP_PROPOSERS, without torch
+METHODS = ("actaim2", "vqvae", "ap_no_mode", "random", "grasp")  # actaim2.pipeline.METHODS, without torch
 PART_MEASURE_HELP = ("what the part rule compares: a blend (default) of the task embedding's size (score) and how "
                      "far the surface seen before moved in 3D (displacement), either alone, or how far the scene "
                      "moved along the cameras' rays (motion)")
@@ -336,7 +337,7 @@ def cmd_pipeline(args) -> int:
 def cmd_evaluate_policy(args) -> int:
     _quiet_sapien()
     from .collectors.iterative import make_collection_env
-    from .evaluation.closed_loop import evaluate_methods, markdown_tables
+    from .evaluation.closed_loop import compare_methods, evaluate_methods, markdown_tables
     from .pipeline import build_methods
 
     try:
@@ -345,10 +346,14 @@ def cmd_evaluate_policy(args) -> int:
     except FileNotFoundError as e:
         raise SystemExit(f"actaim2 evaluate policy: {e}") from None
     K = methods["actaim2"]["policy"].mode_selector.config.num_clusters
+    if args.methods:
+        methods = {name: methods[name] for name in args.methods}
     objects = args.objects or json.loads((Path(args.run) / "summary.json").read_text())["objects"]
     res = evaluate_methods(objects, methods, num_clusters=K, samples=args.samples, gt_threshold=args.gt_threshold,
                            env_fn=lambda o: make_collection_env(o, camera_size=args.camera_size, stepwise=True))
     res.pop("frames", None)
+    if "actaim2" in methods and len(methods) > 1:
+        res["comparison"] = compare_methods(res, "actaim2")
     if args.json:
         print(json.dumps(res))
     else:
@@ -433,6 +438,8 @@ def build_parser() -> argparse.ArgumentParser:
     ep.add_argument("--run", required=True, help="a pipeline output folder (its checkpoints)")
     ep.add_argument("--objects", nargs="*", default=None, help="default: the run's training objects")
     ep.add_argument("--samples", type=int, default=2, help="episodes per cluster")
+    ep.add_argument("--methods", nargs="+", default=None, choices=METHODS,
+                    help="which to run (default: all; the comparison needs actaim2 and another)")
     ep.add_argument("--camera-size", type=int, default=128)
     ep.add_argument("--gt-threshold", type=float, default=0.3)
     ep.add_argument("--seed", type=int, default=0)

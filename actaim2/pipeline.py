@@ -60,6 +60,7 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
     from .collectors.training_data import action_predictor_data, mode_selector_data
     from .evaluation.closed_loop import (
         cluster_video,
+        compare_methods,
         evaluate_methods,
         methods_figure,
     )
@@ -166,6 +167,7 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
         results[split] = evaluate_methods(objs, methods, env_fn=env_fn, num_clusters=cfg.clusters,
                                           samples=cfg.samples, gt_threshold=cfg.gt_threshold,
                                           video_object=objs[0] if split == "train" else None, progress=cfg.progress)
+        results[split]["comparison"] = compare_methods(results[split], "actaim2")
     timings["evaluate_s"] = round(time.perf_counter() - t, 1)
     frames = results["train"].pop("frames")
     video = cluster_video(frames["actaim2"], out / "clusters.gif") if frames.get("actaim2") else None
@@ -192,9 +194,14 @@ def _vq_eval(model, data) -> dict:
             "nmi": float(normalized_mutual_info_score(m, c)), "ari": float(adjusted_rand_score(m, c))}
 
 
+#: The methods :func:`build_methods` makes: ActAIM2, then its baselines.
+METHODS = ("actaim2", "vqvae", "ap_no_mode", "random", "grasp")
+
+
 def build_methods(run_dir: str | Path, *, encoder=None, seed: int = 0, reach: float | None = REACH,
                   grasp_proposer: str = "antipodal") -> dict:
-    """ActAIM2 and its baselines from a pipeline run's checkpoints, for :func:`~actaim2.evaluation.closed_loop.evaluate_methods`.
+    """ActAIM2 and its baselines (:data:`METHODS`) from a pipeline run's checkpoints, for
+    :func:`~actaim2.evaluation.closed_loop.evaluate_methods`.
 
     ``actaim2``: the CGMVAE mode selector plus the action predictor; ``vqvae``: the
     VQ-VAE mode selector plus the same action predictor; ``ap_no_mode``: an action

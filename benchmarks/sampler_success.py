@@ -2,7 +2,8 @@
 
 Runs each sampler for ``--per-object`` trajectories on each object, in this
 process, and prints JSON per sampler and object: ``success_rate`` (some joint
-moved by ``--gt-threshold`` of its range), ``all_reached_rate`` (the arm reached
+moved by ``--gt-threshold`` of its range), ``modes`` (the joints and directions its
+successes moved, e.g. ``["0+", "1-"]``), ``all_reached_rate`` (the arm reached
 all four key poses) and the success rate among the trajectories that did and
 that did not reach them. A key pose out of reach still drives the arm as far as
 its inverse kinematics allows, and that sweep moves parts too; the split shows
@@ -49,6 +50,7 @@ def main(argv=None) -> dict:
 
     from actaim2 import keys
     from actaim2.collectors.iterative import (
+        gt_mode,
         make_collection_env,
         make_grasp_sampler,
         sampler_bounds,
@@ -69,15 +71,17 @@ def main(argv=None) -> dict:
                 else:
                     proposer = "contact_graspnet" if name == "grasp_cgn" else "antipodal"
                     sampler = make_grasp_sampler(bounds, proposer, seed=args.seed, reach=args.reach, **grasp_options)
-                hit, reached = [], []
+                hit, reached, modes = [], [], set()
                 for _ in range(args.per_object):
                     td = sampler(env.reset())
                     nxt = env.step(td)["next"]
-                    hit.append(float(nxt.get(keys.GT_DELTA).abs().max()) >= args.gt_threshold)
+                    delta = nxt.get(keys.GT_DELTA).reshape(-1).tolist()
+                    hit.append(max(abs(d) for d in delta) >= args.gt_threshold)
+                    modes |= {m for m in gt_mode(delta, args.gt_threshold).split(",") if m}
                     reached.append(bool(nxt.get((keys.PRIMITIVE, "reached")).all()))
             finally:
                 env.close()
-            rows[obj] = {"success_rate": _rate(hit), "all_reached_rate": _rate(reached),
+            rows[obj] = {"success_rate": _rate(hit), "modes": sorted(modes), "all_reached_rate": _rate(reached),
                          "success_rate_all_reached": _rate([h for h, r in zip(hit, reached, strict=True) if r]),
                          "success_rate_missed_one": _rate([h for h, r in zip(hit, reached, strict=True) if not r])}
         rates = [v["success_rate"] for v in rows.values()]

@@ -46,6 +46,8 @@ def test_sampler_success_benchmark_reports_each_sampler_and_the_reach_split():
     for s in res["samplers"].values():
         row = s["by_object"]["switch:0"]
         assert row["success_rate"] in (0.0, 1.0) and row["all_reached_rate"] in (0.0, 1.0)
+        assert bool(row["modes"]) == (row["success_rate"] == 1.0)  # the modes of its one trajectory, if it succeeded
+        assert all(m[:-1].isdigit() and m[-1] in "+-" for m in row["modes"])
         split = [row["success_rate_all_reached"], row["success_rate_missed_one"]]
         assert split.count(None) == 1  # one trajectory: it reached all four key poses or it did not
 

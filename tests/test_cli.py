@@ -69,6 +69,20 @@ def test_cli_reach_matches_the_library_and_zero_turns_it_off():
     assert _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--reach", "0.7"])).reach == 0.7
 
 
+def test_cli_evaluate_policy_methods_match_the_library():
+    from actaim2.cli import METHODS as CLI_METHODS
+    from actaim2.cli import build_parser
+    from actaim2.pipeline import METHODS
+
+    assert CLI_METHODS == METHODS
+    parser = build_parser()
+    args = parser.parse_args(["evaluate", "policy", "--run", "r", "--methods", "actaim2", "grasp"])
+    assert args.methods == ["actaim2", "grasp"]
+    assert parser.parse_args(["evaluate", "policy", "--run", "r"]).methods is None  # all of them
+    with pytest.raises(SystemExit):
+        parser.parse_args(["evaluate", "policy", "--run", "r", "--methods", "oracle"])
+
+
 def test_cli_grasp_proposers_match_the_library():
     from actaim2.cli import GRASP_PROPOSERS as CLI_PROPOSERS
     from actaim2.cli import _pipeline_config, build_parser

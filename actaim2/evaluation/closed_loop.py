@@ -117,6 +117,102 @@ def _summary(rows: list[dict]) -> dict:
     return out
 
 
+#: The metrics :func:`compare_methods` compares (higher is better for each).
+COMPARED = ("ssr", "modes_found", "normalized_entropy")
+
+
+def resampled_metrics(deltas, index: np.ndarray, *, gt_threshold: float = 0.3) -> dict[str, np.ndarray]:
+    """:func:`mode_metrics`'s ``ssr``, ``modes_found`` and ``normalized_entropy`` of many resamples at once.
+
+    ``deltas`` ``[n, J]`` are one method's episodes on one object; ``index`` ``[B, m]``
+    picks the episodes of each of ``B`` resamples. Returns ``{metric: [B]}``; the
+    identity ``index`` (``np.arange(n)[None]``) gives :func:`mode_metrics`'s values.
+    """
+    d = np.asarray(deltas, dtype=np.float64)
+    if d.ndim != 2 or len(d) == 0:
+        raise ValueError(f"resampled_metrics needs deltas [episodes, joints], got shape {d.shape}")
+    D = d[np.asarray(index)]  # [B, m, J]
+    J = D.shape[-1]
+    moved = np.abs(D) >= gt_threshold
+    success = moved.any(-1)  # [B, m]
+    found = (moved & (D > 0)).any(1).sum(-1) + (moved & (D < 0)).any(1).sum(-1)
+    j = np.abs(D).argmax(-1)  # each episode's primary mode: its largest change, with its sign
+    primary = 2 * j + (np.take_along_axis(D, j[..., None], -1)[..., 0] <= 0)
+    counts = np.zeros((D.shape[0], 2 * J))
+    np.add.at(counts, (np.repeat(np.arange(D.shape[0]), D.shape[1]), primary.reshape(-1)), success.reshape(-1))
+    p = counts / np.maximum(counts.sum(-1, keepdims=True), 1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        plogp = np.where(p > 0, p * np.log(p), 0.0)
+    ent = np.maximum(0.0, -plogp.sum(-1) / math.log(2 * J))
+    return {"ssr": success.mean(-1), "modes_found": found.astype(np.float64), "normalized_entropy": ent}
+
+
+def compare_methods(result: dict, method: str = "actaim2", *, objects=None, resamples: int = 2000,
+                    level: float = 0.95, seed: int = 0) -> dict:
+    """How ``method`` stands against every other method of an :func:`evaluate_methods` result, with intervals.
+
+    For every other method and each metric of :data:`COMPARED`: the ``difference``
+    of the means over ``objects`` (all of the result's by default), ``method``
+    minus the other, and its bootstrap ``interval`` at ``level``: each object's
+    episodes are resampled with replacement, for each method on its own,
+    ``resamples`` times. The ``verdict`` is ``"ahead"`` when the interval lies
+    above 0, ``"behind"`` when it lies below, else ``"tied"``: a gap that a few
+    episodes more or less could close is a tie.
+
+    ``goal_met`` is the ActAIM2 issue's criterion: ahead of every other method on
+    ``modes_found`` and ``normalized_entropy`` and behind none on ``ssr``.
+
+    A resample repeats some episodes and leaves out others, so it finds fewer
+    distinct modes than the episodes did; both sides lose alike, so the
+    difference stays fair, but its interval is a cautious one.
+
+    Raises:
+        KeyError: ``method`` or an object is not in the result.
+        ValueError: the result has no episodes (``deltas``; made before they were kept).
+    """
+    per_object = result["objects"]
+    objects = list(objects or per_object)
+    missing = [o for o in objects if o not in per_object]
+    if missing:
+        raise KeyError(f"compare_methods: the result has no objects {missing}; it has {sorted(per_object)}")
+    names = list(per_object[objects[0]])
+    if method not in names:
+        raise KeyError(f"compare_methods: no method {method!r} in the result; it has {names}")
+    for o in objects:
+        for name in names:
+            if "deltas" not in per_object[o].get(name, {}):
+                raise ValueError(f"compare_methods: {name!r} on {o} has no episodes ('deltas'): evaluate again "
+                                 "with this version, whose evaluate_methods keeps them")
+    rng = np.random.default_rng(seed)
+    draws = {}  # {name: {metric: [B]}}, the means over objects of each resample
+    for name in names:
+        acc = {k: np.zeros(resamples) for k in COMPARED}
+        for o in objects:
+            d = per_object[o][name]["deltas"]
+            r = resampled_metrics(d, rng.integers(0, len(d), (resamples, len(d))), gt_threshold=result.get(
+                "gt_threshold", 0.3))
+            for k in COMPARED:
+                acc[k] += r[k] / len(objects)
+        draws[name] = acc
+    tail = (1 - level) / 2
+    out = {"method": method, "objects": objects, "resamples": resamples, "level": level, "baselines": {}}
+    for name in names:
+        if name == method:
+            continue
+        row = {}
+        for k in COMPARED:
+            diff = float(np.mean([per_object[o][method][k] - per_object[o][name][k] for o in objects]))
+            lo, hi = np.quantile(draws[method][k] - draws[name][k], [tail, 1 - tail])
+            verdict = "ahead" if lo > 0 else "behind" if hi < 0 else "tied"
+            row[k] = {"difference": round(diff, 4), "interval": [round(float(lo), 4), round(float(hi), 4)],
+                      "verdict": verdict}
+        out["baselines"][name] = row
+    out["goal_met"] = bool(out["baselines"]) and all(
+        r["modes_found"]["verdict"] == "ahead" and r["normalized_entropy"]["verdict"] == "ahead"
+        and r["ssr"]["verdict"] != "behind" for r in out["baselines"].values())
+    return out
+
+
 def evaluate_methods(objects, methods: dict[str, dict], *, env_fn: Callable, num_clusters: int, samples: int = 2,
                      gt_threshold: float = 0.3, video_object: str | None = None, progress: bool = True) -> dict:
     """Run every method on every object; returns per object and per category metrics.
@@ -132,7 +228,8 @@ def evaluate_methods(objects, methods: dict[str, dict], *, env_fn: Callable, num
 
     Returns:
         ``{"objects": {obj: {method: metrics}}, "categories": {cat: {method: means}},
-        "frames": {method: {cluster: [frames]}}}``.
+        "frames": {method: {cluster: [frames]}}}``; each object's metrics keep its episodes'
+        normalised joint changes under ``deltas`` (``[episodes, joints]``, cluster by cluster).
     """
     per_object: dict = {}
     frames: dict = defaultdict(dict)
@@ -158,6 +255,8 @@ def evaluate_methods(objects, methods: dict[str, dict], *, env_fn: Callable, num
                         deltas.append(d)
                         bar.update(1)
                 per_object[obj][name] = mode_metrics(deltas, gt_threshold=gt_threshold)
+                # the episodes themselves, for comparisons with intervals (compare_methods)
+                per_object[obj][name]["deltas"] = [[round(float(x), 4) for x in d] for d in deltas]
         finally:
             env.close()
     bar.close()
@@ -167,11 +266,13 @@ def evaluate_methods(objects, methods: dict[str, dict], *, env_fn: Callable, num
             cats[obj.split(":")[0]][name].append(r)
     categories = {c: {name: _summary(rows) for name, rows in ms.items()} for c, ms in cats.items()}
     overall = {name: _summary([r[name] for r in per_object.values()]) for name in methods}
-    return {"objects": per_object, "categories": categories, "overall": overall, "frames": dict(frames)}
+    return {"objects": per_object, "categories": categories, "overall": overall, "gt_threshold": gt_threshold,
+            "frames": dict(frames)}
 
 
 def markdown_tables(result: dict) -> str:
-    """One markdown table per category (methods as rows), then the overall means.
+    """One markdown table per category (methods as rows), then the overall means, then the result's
+    ``comparison`` (:func:`compare_methods`) where it has one.
 
     The ssr column gives the pooled episodes' 95 % interval after the mean, where the result has it.
     """
@@ -185,7 +286,26 @@ def markdown_tables(result: dict) -> str:
             lines.append(f"| {name} | {r['ssr']:.3f}{ci} | {r.get('n', '')} | {r['modes_found']:.2f} | "
                          f"{r['modes_total']:.2f} | {r['normalized_entropy']:.3f} |")
         lines.append("")
+    if result.get("comparison"):
+        lines += comparison_table(result["comparison"])
     return "\n".join(lines)
+
+
+def comparison_table(comparison: dict) -> list[str]:
+    """The markdown lines of a :func:`compare_methods` result: one row per baseline, then the verdict."""
+    c = comparison
+    lines = [f"### {c['method']} against each baseline", "",
+             f"Difference of the means over objects ({c['method']} minus the baseline), its "
+             f"{round(100 * c['level'])} % bootstrap interval ({c['resamples']} resamples of each object's "
+             "episodes) and the verdict: ahead or behind when the interval excludes 0, tied otherwise.", "",
+             "| baseline | ssr | modes found | normalised entropy |", "|---|---|---|---|"]
+    for name, row in c["baselines"].items():
+        cells = [f"{row[k]['difference']:+.3f} ({row[k]['interval'][0]:+.2f} to {row[k]['interval'][1]:+.2f}) "
+                 f"{row[k]['verdict']}" for k in COMPARED]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    lines += ["", f"Goal (ahead of every baseline on modes found and normalised entropy, behind none on ssr): "
+              f"**{'met' if c['goal_met'] else 'not met'}**.", ""]
+    return lines
 
 
 def methods_figure(result: dict, path) -> str:

@@ -11,7 +11,9 @@ From a collected dataset to the two models and a closed-loop comparison:
 3. :class:`~actaim2.modules.policy.ActAIM2Policy` chains encoder, mode selector and action
    predictor into a stepwise torchrl policy, and
    :func:`~actaim2.evaluation.closed_loop.evaluate_methods` executes it per cluster, next to
-   baselines, and scores success rate, modes found and the normalised entropy of the modes.
+   baselines, and scores success rate, modes found and the normalised entropy of the modes;
+   :func:`~actaim2.evaluation.closed_loop.compare_methods` says, with a bootstrap interval, where
+   ActAIM2 is ahead of a baseline, tied with it or behind it.
 
 :func:`actaim2.pipeline.run_pipeline` (``actaim2 pipeline`` / ``make demo``) runs all of it.
 """
@@ -24,7 +26,12 @@ from actaim2 import keys
 from actaim2.collectors import CollectionConfig, IterativeCollector, RandomSampler
 from actaim2.collectors.iterative import make_collection_env
 from actaim2.collectors.training_data import action_predictor_data, mode_selector_data
-from actaim2.evaluation.closed_loop import evaluate_methods, markdown_tables, methods_figure
+from actaim2.evaluation.closed_loop import (
+                       compare_methods,
+                       evaluate_methods,
+                       markdown_tables,
+                       methods_figure,
+)
 from actaim2.modules.action_predictor import ActionPredictorConfig, train_action_predictor
 from actaim2.modules.encoders import MultiViewEncoder, make_image_encoder
 from actaim2.modules.mode_selector import (
@@ -75,5 +82,8 @@ methods = {
 res = evaluate_methods([OBJ], methods, num_clusters=K, samples=1 if SMALL else 2, progress=not SMALL,
                        env_fn=lambda o: make_collection_env(o, camera_size=SIZE, stepwise=True))
 res.pop("frames")
+# ActAIM2 minus the baseline on each metric, with a bootstrap interval over the episodes: with this
+# few episodes a gap is mostly a tie (the verdict says so); markdown_tables prints it after the scores
+res["comparison"] = compare_methods(res, "actaim2")
 print(markdown_tables(res))
 print("wrote", methods_figure(res, OUT / "05_methods.png"))

@@ -10,7 +10,13 @@ import torch
 from tensordict import TensorDict
 
 from actaim2 import keys
-from actaim2.evaluation.closed_loop import markdown_tables, mode_metrics, wilson_interval
+from actaim2.evaluation.closed_loop import (
+    compare_methods,
+    markdown_tables,
+    mode_metrics,
+    resampled_metrics,
+    wilson_interval,
+)
 
 
 def test_mode_metrics():
@@ -41,6 +47,58 @@ def test_wilson_interval_narrows_with_episodes_and_stays_in_range():
     for bad in ((3, 0), (5, 4), (-1, 4)):
         with pytest.raises(ValueError):
             wilson_interval(*bad)
+
+
+def test_resampled_metrics_of_the_episodes_themselves_are_mode_metrics():
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        n, J = int(rng.integers(1, 20)), int(rng.integers(1, 4))
+        d = rng.uniform(-0.6, 0.6, (n, J)) * (rng.random((n, 1)) < 0.7)  # some episodes move nothing
+        m, r = mode_metrics(d.tolist()), resampled_metrics(d, np.arange(n)[None])
+        assert math.isclose(m["ssr"], r["ssr"][0], abs_tol=1e-4) and m["modes_found"] == r["modes_found"][0]
+        assert math.isclose(m["normalized_entropy"], r["normalized_entropy"][0], abs_tol=1e-4)
+    with pytest.raises(ValueError, match="episodes, joints"):
+        resampled_metrics([], np.zeros((1, 1), dtype=int))
+
+
+def _result(per_method: dict) -> dict:
+    """An evaluate_methods-shaped result with the same episodes on two objects."""
+    objects = {o: {name: {**mode_metrics(d), "deltas": d} for name, d in per_method.items()}
+               for o in ("door:0", "door:1")}
+    return {"objects": objects, "gt_threshold": 0.3}
+
+
+def test_compare_methods_tells_ahead_from_tied_and_judges_the_goal():
+    every_mode = [[0.5, 0.0], [-0.5, 0.0], [0.0, 0.5], [0.0, -0.5]] * 8  # 32 episodes, 4 modes, all succeed
+    one_mode = [[0.5, 0.0]] * 32
+    res = _result({"actaim2": every_mode, "grasp": one_mode, "twin": every_mode})
+    c = compare_methods(res, resamples=500)
+    g, t = c["baselines"]["grasp"], c["baselines"]["twin"]
+    assert g["modes_found"]["difference"] == 3.0 and g["modes_found"]["verdict"] == "ahead"
+    assert g["normalized_entropy"]["verdict"] == "ahead" and g["ssr"]["verdict"] == "tied"  # both always succeed
+    assert g["modes_found"]["interval"][0] > 0
+    assert all(t[k]["verdict"] == "tied" and t[k]["difference"] == 0.0 for k in t)
+    assert not c["goal_met"]  # tied with its twin on modes
+    assert compare_methods(_result({"actaim2": every_mode, "grasp": one_mode}), resamples=500)["goal_met"]
+    # half the successes of a baseline that always succeeds: behind on ssr, so the goal is not met
+    half = [[0.5, 0.0], [0.0, 0.0], [-0.5, 0.0], [0.0, 0.0], [0.0, 0.5], [0.0, 0.0], [0.0, -0.5], [0.0, 0.0]] * 4
+    worse = compare_methods(_result({"actaim2": half, "grasp": one_mode}), resamples=500)
+    assert worse["baselines"]["grasp"]["ssr"]["verdict"] == "behind" and not worse["goal_met"]
+    md = markdown_tables({"categories": {}, "overall": {}, "comparison": c})
+    assert "| grasp | +0.000" in md and "+3.000" in md and "**not met**" in md
+
+
+def test_compare_methods_says_what_is_missing():
+    res = _result({"actaim2": [[0.5]], "grasp": [[0.0]]})
+    with pytest.raises(KeyError, match="no method 'vqvae'"):
+        compare_methods(res, "vqvae")
+    with pytest.raises(KeyError, match="no objects"):
+        compare_methods(res, objects=["faucet:0"])
+    del res["objects"]["door:1"]["grasp"]["deltas"]
+    with pytest.raises(ValueError, match="no episodes"):
+        compare_methods(res)
 
 
 @pytest.mark.parametrize("scale", [1.0, 0.02])
@@ -124,9 +182,13 @@ def test_pipeline_quick_run_writes_the_report(tmp_path):
         assert 0.0 <= r["ssr"] <= 1.0 and 0 <= r["modes_found"] <= r["modes_total"]
         assert r["ssr_ci"][0] <= r["ssr"] <= r["ssr_ci"][1] and r["n"] == 2  # --quick: K = 2, 1 sample
     assert "K = 2 clusters" in report and "(2) in all" in report
-    # evaluate policy reuses the run's checkpoints
+    # evaluate policy reuses the run's checkpoints, here for two of the methods
     ev = subprocess.run([sys.executable, "-m", "actaim2.cli", "evaluate", "policy", "--run", str(out), "--samples", "1",
-                         "--camera-size", "64", "--json"], capture_output=True, text=True, timeout=900)
+                         "--camera-size", "64", "--methods", "actaim2", "grasp", "--json"],
+                        capture_output=True, text=True, timeout=900)
     assert ev.returncode == 0, ev.stderr[-3000:]
     got = json.loads(ev.stdout.strip().splitlines()[-1])
-    assert set(got["categories"]["storage_furniture"]) == set(cat)
+    assert set(got["categories"]["storage_furniture"]) == {"actaim2", "grasp"}
+    assert set(got["comparison"]["baselines"]) == {"grasp"}
+    assert len(got["objects"]["storage_furniture:2"]["grasp"]["deltas"]) == 2  # K = 2 episodes, one per cluster
+    assert summary["evaluation"]["train"]["comparison"]["method"] == "actaim2" and "against each baseline" in report
