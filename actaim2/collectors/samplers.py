@@ -351,6 +351,12 @@ class GraspHeuristicSampler(RandomSampler):
     grasp off; the faces are the heuristic's own observation, not ground truth.
     ``along_normal=0`` gives the paper's p2.
 
+    A part on a top is gripped either way with even odds (``top_roll``): from
+    either side, as the proposer's grasp, or turned a quarter about the approach,
+    one finger above the part and one below it. The cloud shows only a part's
+    upper side, so its antipodal pairs all close sideways; a lever that hinges up
+    and down is lifted only by a finger under it.
+
     Args:
         bounds: as :class:`RandomSampler`.
         proposer: an object with ``propose(points, normals, approach_hint)`` returning
@@ -371,13 +377,16 @@ class GraspHeuristicSampler(RandomSampler):
         door_turn: ``(min, max)`` angle (radians) an off-centre handle is turned about its
             likely hinge; the move's length follows from the handle's distance to the hinge.
         max_door_move: longest such move (metres).
+        top_roll: share of the grasps of a part on a top turned a quarter about the approach,
+            fingers above and below the part (0: always the proposer's grasp).
         **kwargs: :class:`RandomSampler`'s options.
     """
 
     def __init__(self, bounds: torch.Tensor, *, proposer=None, top_k: int = 3, along_normal: float = 0.75,
                  viewpoint=(0.0, 0.0, 0.6), move_distance: tuple[float, float] = (0.15, 0.3),
                  top_tilt: float = 0.5, side_reach: tuple[float, float] = (0.48, 0.95),
-                 door_turn: tuple[float, float] = (0.6, 1.0), max_door_move: float = 0.45, **kwargs):
+                 door_turn: tuple[float, float] = (0.6, 1.0), max_door_move: float = 0.45,
+                 top_roll: float = 0.5, **kwargs):
         super().__init__(bounds, move_distance=move_distance, **kwargs)
         self.proposer = proposer or AntipodalGraspProposer(seed=0 if self.generator is None else
                                                            int(torch.randint(0, 2**31, (1,), generator=self.generator)))
@@ -388,6 +397,9 @@ class GraspHeuristicSampler(RandomSampler):
         self.side_reach = tuple(side_reach)
         self.door_turn = tuple(door_turn)
         self.max_door_move = float(max_door_move)
+        if not 0.0 <= top_roll <= 1.0:
+            raise ValueError(f"top_roll must lie in [0, 1], got {top_roll}")
+        self.top_roll = float(top_roll)
 
     def reseed(self, seed: int) -> None:
         super().reseed(seed)
@@ -449,7 +461,14 @@ class GraspHeuristicSampler(RandomSampler):
             centre, approach, finger, _, face, hinge, lever = g
             p1 = torch.as_tensor(centre, dtype=torch.float32, device=cloud.device)
             a = torch.as_tensor(approach, dtype=torch.float32, device=cloud.device)
-            q = look_rotation(a, torch.as_tensor(finger, dtype=torch.float32, device=cloud.device))
+            f = torch.as_tensor(finger, dtype=torch.float32, device=cloud.device)
+            if abs(float(face[2])) > 0.7 and float(torch.rand((), generator=self.generator)) < self.top_roll:
+                # a part on a top, gripped from above and below rather than from either side: the
+                # cloud shows only a part's upper side, so its antipodal pairs all close sideways, and
+                # a lever that hinges up needs a finger under it to be lifted
+                f = torch.linalg.cross(a, f)
+                f = f / f.norm().clamp_min(1e-6)
+            q = look_rotation(a, f)
             p0 = (p1 - self.approach_distance * a).clamp(lo, hi)
             move = flat_act[b, 3, :3] - flat_act[b, 1, :3]
             gen = self.generator

@@ -177,20 +177,50 @@ def test_gmm_sampler_reverses_a_share_of_its_moves():
 
 
 def test_handle_segments_pairs_a_knob_on_a_top_with_the_top():
-    import numpy as np
-
     from actaim2.collectors import handle_segments
 
-    g = np.random.default_rng(0)
-    top = np.c_[g.uniform(0.5, 0.9, 4000), g.uniform(-0.2, 0.2, 4000), np.full(4000, 0.5)]
-    ang, h = g.uniform(0, 2 * np.pi, 800), g.uniform(0.0, 0.1, 800)
-    post = np.c_[0.7 + 0.01 * np.cos(ang), 0.01 * np.sin(ang), 0.5 + h]  # a post 10 cm tall on the top
-    found = handle_segments(np.concatenate([top, post]))
+    cloud = top_with_post().numpy()  # a post 10 cm tall on a top at z = 0.5
+    found = handle_segments(cloud)
     assert len(found) == 1
     segment, normal, _, _ = found[0]
     assert normal[2] > 0.999  # a top's normal points up
-    z = np.concatenate([top, post])[segment][:, 2]
+    z = cloud[segment][:, 2]
     assert z.min() > 0.555  # cut to the upper 4 cm a gripper from above can grasp
+
+
+def top_with_post(seed=0):
+    import numpy as np
+
+    g = np.random.default_rng(seed)
+    top = np.c_[g.uniform(0.5, 0.9, 4000), g.uniform(-0.2, 0.2, 4000), np.full(4000, 0.5)]
+    ang, h = g.uniform(0, 2 * np.pi, 800), g.uniform(0.0, 0.1, 800)
+    post = np.c_[0.7 + 0.01 * np.cos(ang), 0.01 * np.sin(ang), 0.5 + h]  # a post 10 cm tall on the top
+    return torch.as_tensor(np.concatenate([top, post]), dtype=torch.float32)
+
+
+@pytest.mark.parametrize("top_roll", [0.0, 1.0])
+def test_grasp_sampler_grips_a_part_on_a_top_from_either_side_or_from_above_and_below(top_roll):
+    from actaim2.collectors import GraspHeuristicSampler
+
+    pts = top_with_post()[None].expand(8, -1, -1)
+    td = TensorDict({keys.POINTS: pts, keys.POINT_MASK: torch.ones(pts.shape[:2], dtype=torch.bool)}, [8])
+    bounds = torch.tensor([[0.3, -0.5, 0.1], [1.0, 0.5, 1.0]])
+    out = GraspHeuristicSampler(bounds, seed=0, top_roll=top_roll)(td)
+    assert out[keys.SAMPLER_GRASP_FOUND].all()
+    rot = KeyPoses.from_action(out[keys.ACTION]).rotation_matrix()[:, 1]  # the grasp, [B, 3, 3]
+    approach, finger = rot[..., 2], rot[..., 1]
+    assert (approach[:, 2] < -0.3).all()  # from the robot's side, tilted down onto the top
+    if top_roll == 0.0:
+        assert (finger[:, 2].abs() < 0.3).all()  # the proposer's antipodal pairs close sideways
+    else:
+        assert (finger[:, 2].abs() > 0.85).all()  # one finger above the part, one below
+
+
+def test_grasp_sampler_rejects_a_top_roll_outside_0_1():
+    from actaim2.collectors import GraspHeuristicSampler
+
+    with pytest.raises(ValueError, match="top_roll"):
+        GraspHeuristicSampler(torch.tensor([[0.0, -1, 0], [1.0, 1, 1]]), top_roll=1.5)
 
 
 def test_grasp_sampler_moves_along_the_front_normal():
