@@ -12,7 +12,8 @@ Commands:
     actaim2 objects list [--json]            every procedural instance and its joints
     actaim2 objects render CATEGORY INDEX --out DIR
     actaim2 pipeline --out DIR               collect, train both models and the baselines, evaluate, report
-    actaim2 evaluate policy --run DIR [--objects ...] [--json]   closed loop, ActAIM2 against baselines
+    actaim2 evaluate policy --run DIR [--objects ...] [--methods ...] [--samples N] [--json]
+                                             closed loop, ActAIM2 against baselines, with intervals
     actaim2 demo [--out DIR]                 the main job on the embedded default (the pipeline, CPU size)
 """
 
