@@ -351,11 +351,11 @@ class GraspHeuristicSampler(RandomSampler):
     grasp off; the faces are the heuristic's own observation, not ground truth.
     ``along_normal=0`` gives the paper's p2.
 
-    A part on a top is gripped either way with even odds (``top_roll``): from
-    either side, as the proposer's grasp, or turned a quarter about the approach,
-    one finger above the part and one below it. The cloud shows only a part's
-    upper side, so its antipodal pairs all close sideways; a lever that hinges up
-    and down is lifted only by a finger under it.
+    A part on a top is gripped from either side, as the proposer's grasp, or,
+    with probability ``top_roll``, turned a quarter about the approach, one
+    finger above the part and one below it. The cloud shows only a part's upper
+    side, so its antipodal pairs all close sideways; a lever that hinges up and
+    down is lifted only by a finger under it.
 
     Args:
         bounds: as :class:`RandomSampler`.
