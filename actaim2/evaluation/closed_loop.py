@@ -21,7 +21,7 @@ Scores (ground truth, read after the episode for scoring only):
 from __future__ import annotations
 
 import math
-from collections import Counter, defaultdict
+from collections import defaultdict
 from collections.abc import Callable
 
 import numpy as np
@@ -88,22 +88,13 @@ def mode_metrics(deltas: list[list[float]], *, gt_threshold: float = 0.3) -> dic
     of a list of episodes' joint changes."""
     if not deltas:
         raise ValueError("mode_metrics needs at least one episode")
-    J = len(deltas[0])
     succ = [d for d in deltas if gt_mode(d, gt_threshold)]
     found = {a for d in succ for a in gt_mode(d, gt_threshold).split(",")}
-    primary = Counter()
-    for d in succ:
-        j = int(np.argmax(np.abs(d)))
-        primary[(j, d[j] > 0)] += 1
-    total = 2 * J
-    if primary and total > 1:
-        p = np.array(list(primary.values()), dtype=np.float64) / sum(primary.values())
-        ent = max(0.0, float(-(p * np.log(p)).sum() / math.log(total)))
-    else:
-        ent = 0.0
+    ent = float(resampled_metrics(deltas, np.arange(len(deltas))[None], gt_threshold=gt_threshold)
+                ["normalized_entropy"][0])
     return {"n": len(deltas), "ssr": round(len(succ) / len(deltas), 4), "successes": len(succ),
             "ssr_ci": wilson_interval(len(succ), len(deltas)), "modes_found": len(found),
-            "modes_total": total, "normalized_entropy": round(ent, 4), "modes": sorted(found)}
+            "modes_total": 2 * len(deltas[0]), "normalized_entropy": round(ent, 4), "modes": sorted(found)}
 
 
 _MEANS = ("ssr", "modes_found", "modes_total", "normalized_entropy")
@@ -133,6 +124,8 @@ def resampled_metrics(deltas, index: np.ndarray, *, gt_threshold: float = 0.3) -
         raise ValueError(f"resampled_metrics needs deltas [episodes, joints], got shape {d.shape}")
     D = d[np.asarray(index)]  # [B, m, J]
     J = D.shape[-1]
+    if J == 0:  # an object with no joint: nothing can move
+        return {k: np.zeros(D.shape[0]) for k in COMPARED}
     moved = np.abs(D) >= gt_threshold
     success = moved.any(-1)  # [B, m]
     found = (moved & (D > 0)).any(1).sum(-1) + (moved & (D < 0)).any(1).sum(-1)
@@ -143,7 +136,7 @@ def resampled_metrics(deltas, index: np.ndarray, *, gt_threshold: float = 0.3) -
     p = counts / np.maximum(counts.sum(-1, keepdims=True), 1)
     with np.errstate(divide="ignore", invalid="ignore"):
         plogp = np.where(p > 0, p * np.log(p), 0.0)
-    ent = np.maximum(0.0, -plogp.sum(-1) / math.log(2 * J))
+    ent = np.maximum(0.0, -plogp.sum(-1) / math.log(2 * J)) + 0.0  # + 0.0: a lone mode's -0.0 reads 0.0
     return {"ssr": success.mean(-1), "modes_found": found.astype(np.float64), "normalized_entropy": ent}
 
 
@@ -184,13 +177,13 @@ def compare_methods(result: dict, method: str = "actaim2", *, objects=None, resa
                 raise ValueError(f"compare_methods: {name!r} on {o} has no episodes ('deltas'): evaluate again "
                                  "with this version, whose evaluate_methods keeps them")
     rng = np.random.default_rng(seed)
+    threshold = result.get("gt_threshold", 0.3)
     draws = {}  # {name: {metric: [B]}}, the means over objects of each resample
     for name in names:
         acc = {k: np.zeros(resamples) for k in COMPARED}
         for o in objects:
             d = per_object[o][name]["deltas"]
-            r = resampled_metrics(d, rng.integers(0, len(d), (resamples, len(d))), gt_threshold=result.get(
-                "gt_threshold", 0.3))
+            r = resampled_metrics(d, rng.integers(0, len(d), (resamples, len(d))), gt_threshold=threshold)
             for k in COMPARED:
                 acc[k] += r[k] / len(objects)
         draws[name] = acc
