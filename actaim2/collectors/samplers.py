@@ -462,7 +462,9 @@ class GraspHeuristicSampler(RandomSampler):
             p1 = torch.as_tensor(centre, dtype=torch.float32, device=cloud.device)
             a = torch.as_tensor(approach, dtype=torch.float32, device=cloud.device)
             f = torch.as_tensor(finger, dtype=torch.float32, device=cloud.device)
-            if abs(float(face[2])) > 0.7 and float(torch.rand((), generator=self.generator)) < self.top_roll:
+            gen = self.generator
+            on_top = abs(float(face[2])) > 0.7  # the part stands on a top (a lever, a knob), not on a front
+            if on_top and float(torch.rand((), generator=gen)) < self.top_roll:
                 # a part on a top, gripped from above and below rather than from either side: the
                 # cloud shows only a part's upper side, so its antipodal pairs all close sideways, and
                 # a lever that hinges up needs a finger under it to be lifted
@@ -471,13 +473,12 @@ class GraspHeuristicSampler(RandomSampler):
             q = look_rotation(a, f)
             p0 = (p1 - self.approach_distance * a).clamp(lo, hi)
             move = flat_act[b, 3, :3] - flat_act[b, 1, :3]
-            gen = self.generator
             if float(torch.rand((), generator=gen)) < self.along_normal:
                 n = torch.as_tensor(face, dtype=torch.float32, device=cloud.device)
                 side = torch.randn(3, generator=gen).to(a)
                 side = side - (side @ n) * n
                 side = side / side.norm().clamp_min(1e-6)
-                if abs(float(n[2])) > 0.7:  # on a top (a lever, a knob): turn it, sideways over the top
+                if on_top:  # turn it, sideways over the top
                     move = side * move.norm()
                 elif lever > 0:
                     # an off-centre handle, likely on a hinged door: turn it by an angle drawn in
