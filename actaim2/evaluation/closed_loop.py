@@ -248,8 +248,9 @@ def evaluate_methods(objects, methods: dict[str, dict], *, env_fn: Callable, num
                         deltas.append(d)
                         bar.update(1)
                 per_object[obj][name] = mode_metrics(deltas, gt_threshold=gt_threshold)
-                # the episodes themselves, for comparisons with intervals (compare_methods)
-                per_object[obj][name]["deltas"] = [[round(float(x), 4) for x in d] for d in deltas]
+                # the episodes themselves, for comparisons with intervals (compare_methods); unrounded, so
+                # that a change just short of the threshold stays a failure there too
+                per_object[obj][name]["deltas"] = deltas
         finally:
             env.close()
     bar.close()
