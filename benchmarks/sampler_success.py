@@ -75,9 +75,9 @@ def main(argv=None) -> dict:
                 for _ in range(args.per_object):
                     td = sampler(env.reset())
                     nxt = env.step(td)["next"]
-                    delta = nxt.get(keys.GT_DELTA).reshape(-1).tolist()
-                    hit.append(max(abs(d) for d in delta) >= args.gt_threshold)
-                    modes |= {m for m in gt_mode(delta, args.gt_threshold).split(",") if m}
+                    mode = gt_mode(nxt.get(keys.GT_DELTA).reshape(-1).tolist(), args.gt_threshold)  # "" if none
+                    hit.append(bool(mode))
+                    modes |= set(mode.split(",")) - {""}
                     reached.append(bool(nxt.get((keys.PRIMITIVE, "reached")).all()))
             finally:
                 env.close()
