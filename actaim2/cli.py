@@ -144,7 +144,8 @@ def cmd_train_mode_selector(args) -> int:
                              num_clusters=args.clusters)
     _, history = train_mode_selector(data, config=cfg, checkpoint=args.out, log_dir=args.log_dir,
                                      train=TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr,
-                                                       device=args.device, seed=args.seed))
+                                                       device=args.device, seed=args.seed),
+                                     coverage_weight=args.coverage_weight, coverage=args.coverage)
     print(json.dumps({"checkpoint": args.out, "final": history[-1] if history else None}))
     return 0
 
@@ -310,7 +311,7 @@ def _pipeline_config(args):
 
     cfg = PipelineConfig()
     for name in ("objects", "heldout", "per_object", "round_size", "max_rounds", "workers", "clusters", "samples",
-                 "camera_size", "mode_selector_steps", "action_predictor_steps", "balance"):
+                 "camera_size", "mode_selector_steps", "action_predictor_steps", "balance", "mode_selector_coverage"):
         v = getattr(args, name, None)
         if v is not None:
             setattr(cfg, name, v)
@@ -407,6 +408,10 @@ def build_parser() -> argparse.ArgumentParser:
     tm.add_argument("--device", default="auto")
     tm.add_argument("--seed", type=int, default=0)
     tm.add_argument("--log-dir", default=None, help="CSV logs (torchrl CSVLogger)")
+    tm.add_argument("--coverage-weight", type=float, default=1.0,
+                    help="weight of the term that makes every cluster generate one of each scene's modes (0: none)")
+    tm.add_argument("--coverage", choices=["balanced", "nearest"], default="balanced",
+                    help="share the modes out evenly over the clusters, or pull each to its nearest")
     tm.set_defaults(func=cmd_train_mode_selector)
 
     ta = trs.add_parser("action-predictor", help="the RVT-style action predictor")
@@ -471,6 +476,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the grasp sampler's proposer, in collection and as a baseline (default antipodal)")
     pl.add_argument("--balance", action=argparse.BooleanOptionalAction, default=None,
                     help="train the models with each visual mode of an object drawn alike (default: on)")
+    pl.add_argument("--mode-selector-coverage", type=float, default=None,
+                    help="weight of the mode selector's coverage term (default 1; 0: the plain ELBO)")
     pl.add_argument("--quick", action="store_true", help="smoke-test sizes (about two minutes)")
     pl.add_argument("--json", action="store_true")
     pl.set_defaults(func=cmd_pipeline)

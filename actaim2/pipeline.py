@@ -44,6 +44,9 @@ class PipelineConfig:
     # the models draw each way the filter saw an object's parts move as often as every other (visual_mode_weights):
     # unbalanced, a mode the samplers found twice, against ten times for the other, was never generated
     balance: bool = True
+    # every cluster generates one of each training object's modes (ModeSelectorLoss's coverage term): with
+    # the plain ELBO (0) the clusters with no trajectory of an object generated off its modes, and failed
+    mode_selector_coverage: float = 1.0
     gt_threshold: float = 0.3
     seed: int = 0
     progress: bool = True
@@ -112,7 +115,7 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
         _log(f"training the mode selector on {ms_data.shape[0]} successes, K={cfg.clusters}")
         train_mode_selector(ms_data, config=ModeSelectorConfig(num_views=V, obs_dim=Do, embedding_dim=De,
                                                                num_clusters=cfg.clusters),
-                            train=train_ms, checkpoint=ms_path)
+                            train=train_ms, checkpoint=ms_path, coverage_weight=cfg.mode_selector_coverage)
     mode_selector = load_mode_selector(ms_path)
     if not vq_path.exists():
         _log("training the VQ-VAE mode selector (baseline)")
@@ -270,6 +273,9 @@ def write_report(path: Path, summary: dict) -> None:
     if cfg.get("balance"):
         lines += ["The mode selectors and the action predictors drew each way the success filter saw an object's "
                   "parts move as often as every other (no ground truth), however often the samplers found it.", ""]
+    if cfg.get("mode_selector_coverage"):
+        lines += ["While the mode selector trained, its clusters were matched to each training object's "
+                  "embeddings (its coverage term), so that every cluster generates one of the object's modes.", ""]
     for split, res in summary["evaluation"].items():
         lines += [f"### {split} instances", "", markdown_tables(res)]
     lines += [f"![methods]({Path(summary['figures']['methods']).name})", ""]

@@ -393,15 +393,18 @@ def init_clusters(model: ModeSelector, data: TensorDictBase, *, seed: int = 0, m
 
 def train_mode_selector(data: TensorDictBase, *, config: ModeSelectorConfig | None = None, train=None,
                         checkpoint=None, log_dir=None, warmup_fraction: float = 0.3,
-                        temperature: tuple[float, float, float] = (1.0, 0.5, 2e-3)):
+                        temperature: tuple[float, float, float] = (1.0, 0.5, 2e-3), coverage_weight: float = 1.0,
+                        coverage: str = "balanced"):
     """Fit a :class:`ModeSelector` on ``data`` (``obs_features``, ``task_embedding``).
 
     Training has two phases, as VaDE: a warm-up (``warmup_fraction`` of the
     steps) trains the encoder and decoder with x pulled to N(0, I); a Gaussian
     mixture fitted to the posterior means of x then initialises the per-cluster
     priors, and the full ELBO (Gumbel-softmax clusters, annealed temperature)
-    trains the rest. Without the warm-up, q(c | x, y, O) saturates onto one
-    cluster at initialisation and never leaves it.
+    trains the rest, with the coverage term that ties every cluster's generation,
+    for each observation seen several times, to one of its embeddings. Without
+    the warm-up, q(c | x, y, O) saturates onto one cluster at initialisation and
+    never leaves it.
 
     Args:
         data: TensorDict ``[N]``.
@@ -411,6 +414,8 @@ def train_mode_selector(data: TensorDictBase, *, config: ModeSelectorConfig | No
         log_dir: where the CSV logger writes (None: no logging).
         warmup_fraction: share of the steps spent warming up.
         temperature: Gumbel-softmax ``(initial, minimum, anneal rate per step)``.
+        coverage_weight, coverage: the loss's term that makes every cluster generate one of each
+            scene's modes (:class:`~actaim2.objectives.ModeSelectorLoss`; 0 leaves the plain ELBO).
 
     Returns:
         ``(model, history)``.
@@ -433,7 +438,8 @@ def train_mode_selector(data: TensorDictBase, *, config: ModeSelectorConfig | No
         resumed_step = int(saved.get("step", 0))
     model = ModeSelector(config)
     model.set_statistics(data)
-    loss = ModeSelectorLoss(model, temperature=temperature[0], min_temperature=temperature[1], anneal_rate=temperature[2])
+    loss = ModeSelectorLoss(model, temperature=temperature[0], min_temperature=temperature[1], anneal_rate=temperature[2],
+                            coverage_weight=coverage_weight, coverage=coverage)
     logger = make_logger(log_dir, "mode_selector")
     subset = data.select(keys.OBS_FEATURES, keys.TASK_EMBEDDING, keys.SAMPLE_WEIGHT, strict=False)
     warm = int(round(warmup_fraction * train.steps))

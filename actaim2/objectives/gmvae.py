@@ -13,6 +13,32 @@ from .. import keys
 from ..modules.mode_selector import ModeSelector
 
 
+def balanced_plan(cost: torch.Tensor, *, epsilon: float = 0.05, iterations: int = 100) -> torch.Tensor:
+    """Entropic optimal transport between the rows and columns of ``cost`` ``[K, n]``, each side uniform:
+    the plan ``[K, n]`` (summing to 1) that gives every row ``1 / K`` and every column ``1 / n``.
+
+    The cost is divided by its mean first, so ``epsilon`` is relative. Log-domain Sinkhorn iterations.
+
+    Examples:
+        >>> plan = balanced_plan(torch.tensor([[0.0, 1.0], [1.0, 0.0], [0.1, 1.0], [1.0, 0.1]]))
+        >>> plan.sum(1), plan.sum(0)
+        (tensor([0.2500, 0.2500, 0.2500, 0.2500]), tensor([0.5000, 0.5000]))
+        >>> (plan > 0.2).int()  # each column gets two rows, its two nearest
+        tensor([[1, 0],
+                [0, 1],
+                [1, 0],
+                [0, 1]], dtype=torch.int32)
+    """
+    K, n = cost.shape
+    logk = -cost / (cost.mean().clamp_min(1e-12) * epsilon)
+    a, b = torch.full((K,), -math.log(K), device=cost.device), torch.full((n,), -math.log(n), device=cost.device)
+    u, v = torch.zeros_like(a), torch.zeros_like(b)
+    for _ in range(iterations):
+        u = a - torch.logsumexp(logk + v[None, :], 1)
+        v = b - torch.logsumexp(logk + u[:, None], 0)
+    return (logk + u[:, None] + v[None, :]).exp()
+
+
 def gaussian_kl(loc_q, scale_q, loc_p, scale_p) -> torch.Tensor:
     """KL(N(loc_q, scale_q^2) || N(loc_p, scale_p^2)), elementwise."""
     return (torch.log(scale_p / scale_q) + (scale_q**2 + (loc_q - loc_p) ** 2) / (2 * scale_p**2) - 0.5)
@@ -25,7 +51,29 @@ class ModeSelectorLoss(LossModule):
     embedding), ``loss_kl_x`` (KL of q(x | eps, O) to the prior of the
     Gumbel-softmax-sampled cluster), ``loss_kl_y`` (KL of q(y | eps, O) to
     N(0, I)), ``loss_kl_c`` (KL of q(c | x, y, O) to pi), each averaged over
-    the batch, ``loss_cluster_balance`` (see ``balance_weight``), plus ``temperature`` and ``cluster_entropy`` (diagnostics, not losses).
+    the batch, ``loss_cluster_balance`` (see ``balance_weight``), ``loss_coverage`` (see
+    ``coverage_weight``), plus ``temperature`` and ``cluster_entropy`` (diagnostics, not losses).
+
+    The ELBO trains a cluster's prior p(x | c, O) only on the observations whose
+    embeddings it is assigned, so for another observation that cluster generates
+    whatever the networks extrapolate. In a demo run, four of the eight clusters
+    generated embeddings for storage_furniture:3 about as far from any of its real
+    ones as those lie from each other; their episodes succeeded 0-50 % of the time,
+    against 100 % for three of the four clusters next to a real embedding.
+    ``loss_coverage`` ties generation to the data, scene by scene: the samples of
+    a batch whose observations coincide (``scene_tolerance``) form a scene; the
+    cost of cluster c for sample j is -log p(x_j | c, O) under the generation's
+    prior (y at its mean), with x_j the posterior mean of the sample's latent (a
+    target: only the prior learns from it, the encoder and decoder do not). With
+    ``coverage="balanced"`` (default) the clusters and the scene's samples are
+    matched by entropic optimal transport with uniform marginals
+    (:func:`balanced_plan`), so that every cluster generates one of the scene's
+    modes and the modes share the clusters out evenly (minibatches drawn by
+    ``sample_weight`` make a rare mode as frequent as a common one);
+    ``"nearest"`` pulls each cluster to its nearest sample and each sample to its
+    nearest cluster (Chamfer), which lets the common modes take most clusters.
+    A scene of one sample (or of one sample drawn several times) is left out: it
+    would pull every cluster onto its one embedding.
 
     Args:
         model: the mode selector.
@@ -35,11 +83,21 @@ class ModeSelectorLoss(LossModule):
         kl_c_weight: weight of the cluster KL.
         balance_weight: weight of ``loss_cluster_balance = log K - H(mean_b q(c | x, y, O))``,
             which keeps the batch from collapsing onto one cluster (0 disables it).
+        coverage_weight: weight of ``loss_coverage`` (0 disables it).
+        scene_tolerance: two observations are one scene when their standardised features lie
+            closer than this share of their typical norm (renders of one scene differ by noise).
     """
 
     def __init__(self, model: ModeSelector, *, temperature: float = 1.0, min_temperature: float = 0.5,
-                 anneal_rate: float = 1e-3, kl_c_weight: float = 1.0, balance_weight: float = 1.0):
+                 anneal_rate: float = 1e-3, kl_c_weight: float = 1.0, balance_weight: float = 1.0,
+                 coverage_weight: float = 1.0, scene_tolerance: float = 0.01, coverage: str = "balanced"):
         super().__init__()
+        if coverage not in ("balanced", "nearest"):
+            raise ValueError(f"coverage is 'balanced' or 'nearest', got {coverage!r}")
+        self.coverage = coverage
+        if coverage_weight < 0 or scene_tolerance < 0:
+            raise ValueError(f"coverage_weight and scene_tolerance must be >= 0, got {coverage_weight}, {scene_tolerance}")
+        self.coverage_weight, self.scene_tolerance = float(coverage_weight), float(scene_tolerance)
         self.model = model
         self.tau0, self.min_tau, self.anneal_rate = temperature, min_temperature, anneal_rate
         self.kl_c_weight = kl_c_weight
@@ -48,6 +106,43 @@ class ModeSelectorLoss(LossModule):
         #: during warm-up the cluster terms are off and x is pulled towards N(0, I): an
         #: autoencoder whose latents then initialise the mixture prior (as VaDE does)
         self.warmup = False
+
+    def scenes(self, obs: torch.Tensor) -> torch.Tensor:
+        """Scene label ``[B]`` of standardised observations ``[B, ...]``: connected components of the
+        pairs closer than ``scene_tolerance`` times the observations' mean norm."""
+        flat = obs.detach().flatten(1)
+        near = torch.cdist(flat, flat) <= self.scene_tolerance * flat.norm(dim=-1).mean().clamp_min(1e-12)
+        label = torch.arange(len(flat), device=flat.device)
+        for _ in range(len(flat)):  # propagate the smallest label along the links
+            new = torch.where(near, label[None, :], len(flat)).amin(-1)
+            if torch.equal(new, label):
+                break
+            label = new
+        return label
+
+    def _coverage(self, td: TensorDictBase) -> torch.Tensor:
+        MS = keys.MODE_SELECTOR
+        obs = td.get((MS, "obs_standardised"))
+        x = td.get((MS, "x_loc")).detach().flatten(1)  # the posterior means: targets, not trained here
+        label = self.scenes(obs)
+        # a scene needs two different samples: minibatches drawn with replacement repeat one
+        ids = [i for i in torch.unique(label) if len(torch.unique(x[label == i], dim=0)) > 1]
+        if not ids:
+            return torch.zeros((), device=obs.device)
+        rep = torch.stack([torch.nonzero(label == i)[0, 0] for i in ids])  # one observation per scene
+        y = torch.zeros(len(rep), self.model.config.y_dim, device=obs.device)  # the generation's y at its mean
+        loc, scale = self.model.prior.module(y, obs[rep])  # [S, K, V, D_x]
+        loc, scale = loc.flatten(2), scale.flatten(2)
+        total = torch.zeros((), device=obs.device)
+        for s, i in enumerate(ids):
+            real = x[label == i]  # [n, V * D_x]
+            nll = (0.5 * ((real[None] - loc[s][:, None]) / scale[s][:, None]) ** 2
+                   + scale[s][:, None].log()).sum(-1)  # [K, n]: -log p(x_j | c) + const
+            if self.coverage == "nearest":
+                total = total + nll.amin(1).mean() + nll.amin(0).mean()
+            else:
+                total = total + 2 * (balanced_plan(nll.detach() - nll.detach().min()) * nll).sum()
+        return total / len(ids)
 
     def set_step(self, step: int) -> float:
         """Anneal the Gumbel-softmax temperature to training step ``step``; returns it."""
@@ -76,7 +171,7 @@ class ModeSelectorLoss(LossModule):
             kl_x0 = gaussian_kl(x_loc, x_scale, torch.zeros_like(x_loc), torch.ones_like(x_scale)).flatten(1).sum(-1)
             zero = torch.zeros((), device=nll.device)
             return TensorDict({"loss_reconstruction": nll.mean(), "loss_kl_x": kl_x0.mean(), "loss_kl_y": kl_y.mean(),
-                               "loss_kl_c": zero, "loss_cluster_balance": zero,
+                               "loss_kl_c": zero, "loss_cluster_balance": zero, "loss_coverage": zero,
                                "temperature": self.temperature.detach().clone(), "cluster_entropy": zero}, [])
         c = F.gumbel_softmax(logits, tau=float(self.temperature), hard=False)  # [B, K]
         w = c[..., None, None]
@@ -94,6 +189,8 @@ class ModeSelectorLoss(LossModule):
             "loss_kl_y": kl_y.mean(),
             "loss_kl_c": self.kl_c_weight * kl_c.mean(),
             "loss_cluster_balance": self.balance_weight * (math.log(logits.shape[-1]) - entropy),
+            "loss_coverage": self.coverage_weight * self._coverage(td) if self.coverage_weight else
+            torch.zeros((), device=nll.device),
             "temperature": self.temperature.detach().clone(),
             "cluster_entropy": entropy.detach(),
         }, batch_size=[])

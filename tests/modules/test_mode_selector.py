@@ -173,3 +173,49 @@ def test_a_small_scenes_modes_are_reconstructed_and_told_apart():
         a = clusters[(data.get((keys.VALIDATION, "object")) == s) & (mode == 0)]
         b = clusters[(data.get((keys.VALIDATION, "object")) == s) & (mode == 1)]
         assert a.mode().values != b.mode().values, (s, a, b)
+
+
+def test_scenes_group_renders_of_one_observation_and_lone_samples_add_no_coverage():
+    loss = ModeSelectorLoss(ModeSelector(ModeSelectorConfig(**SMALL)))
+    g = torch.Generator().manual_seed(0)
+    a, b = 40.0 * torch.randn(2, 3, 8, generator=g)
+    obs = torch.stack([a, a + 1e-3 * torch.randn(3, 8, generator=g), b, a, b + 1e-3, 3.0 * b])
+    assert loss.scenes(obs).tolist() == [0, 0, 2, 0, 2, 5]
+    # one sample per scene: nothing to cover (it would pull every cluster onto its one embedding)
+    lone = TensorDict({keys.OBS_FEATURES: torch.randn(4, 3, 8), keys.TASK_EMBEDDING: torch.randn(4, 3, 8)}, [4])
+    assert float(loss(lone)["loss_coverage"]) == 0.0
+    assert float(ModeSelectorLoss(loss.model, coverage_weight=0.0)(_two_scenes())["loss_coverage"]) == 0.0
+    assert float(loss(_two_scenes())["loss_coverage"]) > 0.0
+    with pytest.raises(ValueError, match="coverage"):
+        ModeSelectorLoss(loss.model, coverage="everywhere")
+
+
+@pytest.mark.slow
+def test_coverage_makes_every_cluster_generate_one_of_the_scenes_modes():
+    # the ELBO alone trains a cluster's prior only where its samples are: for the other scene it
+    # generates what the networks extrapolate, and such embeddings executed as failures in the demo
+    data = _two_scenes()
+    scene, mode = data.get((keys.VALIDATION, "object")), data.get((keys.VALIDATION, "mode"))
+    eps = data.get(keys.TASK_EMBEDDING)
+    K = 4
+
+    def generated_distances(coverage_weight):
+        torch.manual_seed(0)
+        model, _ = train_mode_selector(data, config=ModeSelectorConfig(**SMALL, num_clusters=K),
+                                       train=TrainConfig(steps=800, batch_size=32, lr=1e-3, progress=False),
+                                       coverage_weight=coverage_weight)
+        out = []
+        for s in (0, 1):  # [K, 2]: each cluster's embedding to the scene's two modes, in the modes' size
+            centres = torch.stack([eps[(scene == s) & (mode == m)].mean(0) for m in (0, 1)]).flatten(1)
+            first = torch.nonzero(scene == s)[0]
+            with torch.no_grad():
+                gen = model.generate_all(data.get(keys.OBS_FEATURES)[first], sample=False)[0].flatten(1)
+            out.append(torch.cdist(gen, centres) / centres.norm(dim=1).mean())
+        return out
+
+    for s, dist in enumerate(generated_distances(1.0)):
+        assert (dist.min(1).values < 0.5).all(), (s, dist)
+        # balanced: the clusters share the scene's two modes out, two each
+        assert dist.argmin(1).bincount(minlength=2).tolist() == [2, 2], (s, dist)
+    # without it, some cluster generates an embedding far from both of a scene's modes
+    assert max(float(d.min(1).values.max()) for d in generated_distances(0.0)) > 1.0
