@@ -98,3 +98,25 @@ def test_cli_grasp_proposers_match_the_library():
     assert PipelineConfig().grasp_proposer == "antipodal"
     assert _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--grasp-proposer", "contact_graspnet"])
                             ).grasp_proposer == "contact_graspnet"
+
+
+def test_cli_mode_selector_coverage_reaches_the_library():
+    import inspect
+
+    from actaim2.cli import _pipeline_config, build_parser
+    from actaim2.modules.mode_selector import train_mode_selector
+    from actaim2.objectives import ModeSelectorLoss
+    from actaim2.pipeline import PipelineConfig
+
+    defaults = inspect.signature(train_mode_selector).parameters
+    loss_defaults = inspect.signature(ModeSelectorLoss).parameters
+    parser = build_parser()
+    args = parser.parse_args(["train", "mode-selector", "--dataset", "d", "--out", "o"])
+    assert args.coverage_weight == defaults["coverage_weight"].default == loss_defaults["coverage_weight"].default \
+        == PipelineConfig().mode_selector_coverage == 1.0
+    assert args.coverage == defaults["coverage"].default == loss_defaults["coverage"].default == "balanced"
+    assert parser.parse_args(["train", "mode-selector", "--dataset", "d", "--out", "o", "--coverage", "nearest"]
+                             ).coverage == "nearest"
+    assert _pipeline_config(parser.parse_args(["pipeline", "--out", "x"])).mode_selector_coverage == 1.0
+    assert _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--mode-selector-coverage", "0"])
+                            ).mode_selector_coverage == 0.0

@@ -131,8 +131,8 @@ class ModeSelectorLoss(LossModule):
             return torch.zeros((), device=obs.device)
         rep = torch.stack([torch.nonzero(label == i)[0, 0] for i in ids])  # one observation per scene
         y = torch.zeros(len(rep), self.model.config.y_dim, device=obs.device)  # the generation's y at its mean
-        loc, scale = self.model.prior.module(y, obs[rep])  # [S, K, V, D_x]
-        loc, scale = loc.flatten(2), scale.flatten(2)
+        prior = self.model.prior(TensorDict({(MS, "y"): y, (MS, "obs_standardised"): obs[rep]}, [len(rep)]))
+        loc, scale = (prior.get((MS, k)).flatten(2) for k in ("prior_loc", "prior_scale"))  # [S, K, V * D_x]
         total = torch.zeros((), device=obs.device)
         for s, i in enumerate(ids):
             real = x[label == i]  # [n, V * D_x]

@@ -7,6 +7,10 @@ task embeddings given the initial observation, and generates an embedding for a 
 It standardises its inputs and its output with the training data's statistics
 (``ModeSelector.set_statistics``, which ``train_mode_selector`` calls): a small object's changes
 (a faucet's) would otherwise be lost next to a cabinet's and next to the much larger features.
+Beside its ELBO it trains a coverage term (``ModeSelectorLoss(coverage_weight=...)``): for an
+observation seen with several embeddings (an object at its reset, rendered alike every time), the
+clusters are matched to those embeddings so that each cluster generates one of them. The
+synthetic observations below are all distinct, so the term has nothing to match there.
 The **action predictor** (an RVT-style multi-view transformer) turns orthographic views and a
 task embedding into a key pose. Both train here on synthetic data with known answers.
 """
