@@ -19,6 +19,7 @@ from .mode_selector import (
     ModeSelectorConfig,
     evaluate_mode_selector,
     load_mode_selector,
+    scene_labels,
     train_mode_selector,
 )
 from .policy import ActAIM2Policy
@@ -47,6 +48,7 @@ __all__ = [
     "load_mode_selector",
     "load_vqvae_mode_selector",
     "make_image_encoder",
+    "scene_labels",
     "train_action_predictor",
     "train_mode_selector",
     "train_vqvae_mode_selector",

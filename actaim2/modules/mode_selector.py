@@ -373,6 +373,29 @@ def synthetic_modes(n: int, *, num_modes: int = 3, num_views: int = 5, obs_dim: 
     return TensorDict({keys.OBS_FEATURES: obs, keys.TASK_EMBEDDING: eps, (keys.VALIDATION, "mode"): mode}, [n])
 
 
+def scene_labels(obs: torch.Tensor, *, tolerance: float = 0.01) -> torch.Tensor:
+    """Scene label ``[B]`` of observations ``[B, ...]``: the connected components of the pairs closer than
+    ``tolerance`` times the observations' mean norm, each labelled by its first member.
+
+    An object at its reset is rendered alike every time, up to noise (in the demo's data two renders of
+    one object differ by at most 0.07, two objects by at least 44), so its trajectories share a scene.
+
+    Examples:
+        >>> a, b = torch.ones(8), -torch.ones(8)
+        >>> scene_labels(torch.stack([a, b, a + 1e-4, 3 * b])).tolist()
+        [0, 1, 0, 3]
+    """
+    flat = obs.detach().flatten(1).float()
+    near = torch.cdist(flat, flat) <= tolerance * flat.norm(dim=-1).mean().clamp_min(1e-12)
+    label = torch.arange(len(flat), device=flat.device)
+    for _ in range(len(flat)):  # propagate the smallest label along the links
+        new = torch.where(near, label[None, :], len(flat)).amin(-1)
+        if torch.equal(new, label):
+            break
+        label = new
+    return label
+
+
 @torch.no_grad()
 def init_clusters(model: ModeSelector, data: TensorDictBase, *, seed: int = 0, max_samples: int = 5000) -> None:
     """Fit a K-component Gaussian mixture to the posterior means of x and start the prior there."""
@@ -478,8 +501,20 @@ def load_mode_selector(checkpoint, map_location="cpu") -> ModeSelector:
 
 
 @torch.no_grad()
-def evaluate_mode_selector(model: ModeSelector, data: TensorDictBase, *, mode_key=(keys.VALIDATION, "mode")) -> dict:
-    """Reconstruction error, and (validation only) NMI / ARI of assigned clusters against ground-truth modes."""
+def evaluate_mode_selector(model: ModeSelector, data: TensorDictBase, *, mode_key=(keys.VALIDATION, "mode"),
+                           scene_tolerance: float = 0.01) -> dict:
+    """Reconstruction error, how close generation stays to the data, and (validation only) NMI / ARI of the
+    assigned clusters against ground-truth modes.
+
+    For every scene (observations that coincide, :func:`scene_labels`) with two different embeddings or
+    more, each cluster's generated embedding (at the prior's mean) is measured against the scene's real
+    ones: its distance to the nearest, over the median distance between the real ones (in the
+    standardised embedding space). ``generation_offset`` is the median of those ratios over scenes and
+    clusters, ``generation_offset_max`` the largest. No label is read. In a demo run trained without
+    the coverage term (``generation_offset`` 0.58, max 4.3), storage_furniture:3's clusters at
+    0.47-0.59 succeeded in 0-50 % of their closed-loop episodes, and three of its four at 0.07-0.11
+    in all of them; trained with it, the same data gave 0.28 (max 0.90).
+    """
     from sklearn.metrics import adjusted_rand_score, normalized_mutual_info_score
 
     model.eval()
@@ -494,6 +529,22 @@ def evaluate_mode_selector(model: ModeSelector, data: TensorDictBase, *, mode_ke
         "relative_reconstruction_error": float((rec - eps).norm() / eps.norm().clamp_min(1e-12)),
         "clusters_used": int(clusters.unique().numel()),
     }
+    norm = model.embedding_norm.module
+    std_eps = norm(eps.float()).flatten(1)
+    label = scene_labels(model.obs_norm.module(data.get(keys.OBS_FEATURES).float()), tolerance=scene_tolerance)
+    ratios = []
+    for i in torch.unique(label):
+        real = torch.unique(std_eps[label == i], dim=0)
+        if len(real) < 2:
+            continue
+        spread = torch.pdist(real).median().clamp_min(1e-12)
+        first = torch.nonzero(label == i)[0]
+        gen = norm(model.generate_all(data.get(keys.OBS_FEATURES)[first].float(), sample=False)[0]).flatten(1)
+        ratios.append(torch.cdist(gen, real).amin(1) / spread)
+    if ratios:
+        r = torch.cat(ratios)
+        res["generation_offset"] = float(r.median())
+        res["generation_offset_max"] = float(r.max())
     if data.get(mode_key, None) is not None:
         modes = data.get(mode_key).reshape(-1).cpu().numpy()
         res["nmi"] = float(normalized_mutual_info_score(modes, clusters.cpu().numpy()))

@@ -10,7 +10,7 @@ from torch.nn import functional as F
 from torchrl.objectives import LossModule
 
 from .. import keys
-from ..modules.mode_selector import ModeSelector
+from ..modules.mode_selector import ModeSelector, scene_labels
 
 
 def balanced_plan(cost: torch.Tensor, *, epsilon: float = 0.05, iterations: int = 100) -> torch.Tensor:
@@ -108,17 +108,9 @@ class ModeSelectorLoss(LossModule):
         self.warmup = False
 
     def scenes(self, obs: torch.Tensor) -> torch.Tensor:
-        """Scene label ``[B]`` of standardised observations ``[B, ...]``: connected components of the
-        pairs closer than ``scene_tolerance`` times the observations' mean norm."""
-        flat = obs.detach().flatten(1)
-        near = torch.cdist(flat, flat) <= self.scene_tolerance * flat.norm(dim=-1).mean().clamp_min(1e-12)
-        label = torch.arange(len(flat), device=flat.device)
-        for _ in range(len(flat)):  # propagate the smallest label along the links
-            new = torch.where(near, label[None, :], len(flat)).amin(-1)
-            if torch.equal(new, label):
-                break
-            label = new
-        return label
+        """Scene label ``[B]`` of standardised observations ``[B, ...]`` (:func:`~actaim2.modules.mode_selector.scene_labels`
+        at ``scene_tolerance``)."""
+        return scene_labels(obs, tolerance=self.scene_tolerance)
 
     def _coverage(self, td: TensorDictBase) -> torch.Tensor:
         MS = keys.MODE_SELECTOR

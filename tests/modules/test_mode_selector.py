@@ -198,12 +198,14 @@ def test_coverage_makes_every_cluster_generate_one_of_the_scenes_modes():
     scene, mode = data.get((keys.VALIDATION, "object")), data.get((keys.VALIDATION, "mode"))
     eps = data.get(keys.TASK_EMBEDDING)
     K = 4
+    report = {}
 
     def generated_distances(coverage_weight):
         torch.manual_seed(0)
         model, _ = train_mode_selector(data, config=ModeSelectorConfig(**SMALL, num_clusters=K),
                                        train=TrainConfig(steps=800, batch_size=32, lr=1e-3, progress=False),
                                        coverage_weight=coverage_weight)
+        report[coverage_weight] = evaluate_mode_selector(model, data)
         out = []
         for s in (0, 1):  # [K, 2]: each cluster's embedding to the scene's two modes, in the modes' size
             centres = torch.stack([eps[(scene == s) & (mode == m)].mean(0) for m in (0, 1)]).flatten(1)
@@ -219,3 +221,5 @@ def test_coverage_makes_every_cluster_generate_one_of_the_scenes_modes():
         assert dist.argmin(1).bincount(minlength=2).tolist() == [2, 2], (s, dist)
     # without it, some cluster generates an embedding far from both of a scene's modes
     assert max(float(d.min(1).values.max()) for d in generated_distances(0.0)) > 1.0
+    # and evaluate_mode_selector tells the two apart with no label
+    assert report[1.0]["generation_offset_max"] < 0.5 < 1.0 < report[0.0]["generation_offset_max"], report
