@@ -10,7 +10,7 @@ from torch.nn import functional as F
 from torchrl.objectives import LossModule
 
 from .. import keys
-from ..modules.mode_selector import ModeSelector, scene_labels
+from ..modules.mode_selector import ModeSelector, gaussian_log_prob, scene_labels
 
 
 def balanced_plan(cost: torch.Tensor, *, epsilon: float = 0.05, iterations: int = 100) -> torch.Tensor:
@@ -128,8 +128,7 @@ class ModeSelectorLoss(LossModule):
         total = torch.zeros((), device=obs.device)
         for s, i in enumerate(ids):
             real = x[label == i]  # [n, V * D_x]
-            nll = (0.5 * ((real[None] - loc[s][:, None]) / scale[s][:, None]) ** 2
-                   + scale[s][:, None].log()).sum(-1)  # [K, n]: -log p(x_j | c) + const
+            nll = -gaussian_log_prob(real[None], loc[s][:, None], scale[s][:, None]).sum(-1)  # [K, n]: -log p(x_j | c)
             if self.coverage == "nearest":
                 total = total + nll.amin(1).mean() + nll.amin(0).mean()
             else:
