@@ -538,8 +538,8 @@ def evaluate_mode_selector(model: ModeSelector, data: TensorDictBase, *, mode_ke
         if len(real) < 2:
             continue
         spread = torch.pdist(real).median().clamp_min(1e-12)
-        first = torch.nonzero(label == i)[0]
-        gen = norm(model.generate_all(data.get(keys.OBS_FEATURES)[first].float(), sample=False)[0]).flatten(1)
+        first = data.get(keys.OBS_FEATURES)[i : i + 1].float()  # a scene's label is its first sample's index
+        gen = norm(model.generate_all(first, sample=False)[0]).flatten(1)
         ratios.append(torch.cdist(gen, real).amin(1) / spread)
     if ratios:
         r = torch.cat(ratios)

@@ -121,7 +121,7 @@ class ModeSelectorLoss(LossModule):
         ids = [i for i in torch.unique(label) if len(torch.unique(x[label == i], dim=0)) > 1]
         if not ids:
             return torch.zeros((), device=obs.device)
-        rep = torch.stack([torch.nonzero(label == i)[0, 0] for i in ids])  # one observation per scene
+        rep = torch.stack(ids)  # a scene's label is its first sample's index: one observation per scene
         y = torch.zeros(len(rep), self.model.config.y_dim, device=obs.device)  # the generation's y at its mean
         prior = self.model.prior(TensorDict({(MS, "y"): y, (MS, "obs_standardised"): obs[rep]}, [len(rep)]))
         loc, scale = (prior.get((MS, k)).flatten(2) for k in ("prior_loc", "prior_scale"))  # [S, K, V * D_x]
