@@ -28,9 +28,11 @@ class PipelineConfig:
 
     objects: list = field(default_factory=lambda: ["storage_furniture:2", "storage_furniture:3", "faucet:1"])
     heldout: list = field(default_factory=lambda: ["storage_furniture:5", "faucet:5"])  # one per category
-    per_object: int = 12
+    # 24 successes per object (up to 48 attempts): with 12 (about 24 attempts) the collection missed modes that
+    # 48 draws of a sampler find, and ActAIM2 generates only the modes in its data
+    per_object: int = 24
     round_size: int = 12
-    max_rounds: int = 3
+    max_rounds: int = 4
     workers: int = 2
     camera_size: int = 128
     clusters: int = 8  # K of the CGMVAE, the VQ-VAE and the collection's GMM (the paper's 8)
@@ -42,7 +44,8 @@ class PipelineConfig:
     action_predictor_batch: int = 8
     action_predictor_dim: int = 96
     # the models draw each way the filter saw an object's parts move as often as every other (visual_mode_weights):
-    # unbalanced, a mode the samplers found twice, against ten times for the other, was never generated
+    # unbalanced, a mode the samplers found twice, against ten times for the other, was never generated (a way
+    # seen once counts half: two of one demo's three such ways had failed by ground truth)
     balance: bool = True
     # every cluster generates one of each training object's modes (ModeSelectorLoss's coverage term): with
     # the plain ELBO (0) the clusters with no trajectory of an object generated off its modes, and failed

@@ -311,10 +311,15 @@ def test_balanced_training_data_weighs_each_visual_mode_of_an_object_alike(tmp_p
         ids.append(ds.append(rec, {**_info(i, obj=obj, delta=(0.5,)), "change_depth": way}))
     ds.save_state({"success_rule": "part", "passed": ids, "parts": {r: p for r, (_, p, _) in zip(ids, rows, strict=True)}})
     recs = ds.infos()
-    assert visual_mode_weights(ds, recs).tolist() == pytest.approx([1 / 3, 1 / 3, 1 / 3, 1.0, 1.0, 1.0])
+    assert visual_mode_weights(ds, recs, min_count=1).tolist() == pytest.approx([1 / 3, 1 / 3, 1 / 3, 1.0, 1.0, 1.0])
+    # by default a lone way weighs as one of two (it may be the filter's mistake)
+    assert visual_mode_weights(ds, recs).tolist() == pytest.approx([1 / 3, 1 / 3, 1 / 3, 0.5, 0.5, 0.5])
+    assert visual_mode_weights(ds, recs, min_count=3).tolist() == pytest.approx([1 / 3] * 6)
     td = mode_selector_data(ds, balance=True)
-    assert td.get(keys.SAMPLE_WEIGHT).tolist() == pytest.approx([1 / 3, 1 / 3, 1 / 3, 1.0, 1.0, 1.0])
+    assert td.get(keys.SAMPLE_WEIGHT).tolist() == pytest.approx([1 / 3, 1 / 3, 1 / 3, 0.5, 0.5, 0.5])
     assert keys.SAMPLE_WEIGHT not in mode_selector_data(ds).keys()
+    with pytest.raises(ValueError, match="min_count must be at least 1"):
+        visual_mode_weights(ds, recs, min_count=0)
     # the same object judged without parts (a threshold): the way alone splits it
     ds.save_state({"success_rule": "threshold", "threshold": 0.0})
-    assert visual_mode_weights(ds, recs).tolist() == pytest.approx([0.25, 0.25, 0.25, 1.0, 0.25, 1.0])
+    assert visual_mode_weights(ds, recs, min_count=1).tolist() == pytest.approx([0.25, 0.25, 0.25, 1.0, 0.25, 1.0])
