@@ -336,6 +336,36 @@ def cmd_pipeline(args) -> int:
     return 0
 
 
+def _evaluation_result(path: str, split: str) -> dict:
+    """An ``evaluate policy --json`` output, or split ``split`` of a pipeline's ``summary.json``."""
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise SystemExit(f"actaim2 evaluate merge: cannot read {path}: {e}") from None
+    if "evaluation" in data:  # a pipeline run's summary
+        if split not in data["evaluation"]:
+            raise SystemExit(f"actaim2 evaluate merge: {path} has no {split!r} evaluation; it has "
+                             f"{sorted(data['evaluation'])}")
+        data = data["evaluation"][split]
+    if "objects" not in data:
+        raise SystemExit(f"actaim2 evaluate merge: {path} is not an evaluation result (no 'objects')")
+    return data
+
+
+def cmd_evaluate_merge(args) -> int:
+    from .evaluation.closed_loop import compare_methods, markdown_tables, merge_results
+
+    try:
+        res = merge_results(*(_evaluation_result(p, args.split) for p in args.results))
+    except ValueError as e:
+        raise SystemExit(f"actaim2 evaluate merge: {e}") from None
+    names = list(res["overall"])
+    if "actaim2" in names and len(names) > 1:
+        res["comparison"] = compare_methods(res, "actaim2")
+    print(json.dumps(res) if args.json else markdown_tables(res))
+    return 0
+
+
 def cmd_evaluate_policy(args) -> int:
     _quiet_sapien()
     from .collectors.iterative import make_collection_env
@@ -352,7 +382,8 @@ def cmd_evaluate_policy(args) -> int:
         methods = {name: methods[name] for name in args.methods}
     objects = args.objects or json.loads((Path(args.run) / "summary.json").read_text())["objects"]
     res = evaluate_methods(objects, methods, num_clusters=K, samples=args.samples, gt_threshold=args.gt_threshold,
-                           env_fn=lambda o: make_collection_env(o, camera_size=args.camera_size, stepwise=True))
+                           env_fn=lambda o: make_collection_env(o, camera_size=args.camera_size, stepwise=True),
+                           seed=args.seed)
     res.pop("frames", None)
     if "actaim2" in methods and len(methods) > 1:
         res["comparison"] = compare_methods(res, "actaim2")
@@ -448,13 +479,22 @@ def build_parser() -> argparse.ArgumentParser:
                     help="which to run (default: all; the comparison needs actaim2 and another)")
     ep.add_argument("--camera-size", type=int, default=128)
     ep.add_argument("--gt-threshold", type=float, default=0.3)
-    ep.add_argument("--seed", type=int, default=0)
+    ep.add_argument("--seed", type=int, default=0,
+                    help="the samplers' and the policies' draws (another seed repeats the evaluation "
+                         "independently; `actaim2 evaluate merge` pools repetitions)")
     ep.add_argument("--reach", type=float, default=REACH,
                     help=f"the random and grasp baselines' reach test (metres; default {REACH}; 0: none)")
     ep.add_argument("--grasp-proposer", choices=GRASP_PROPOSERS, default="antipodal",
                     help="the grasp baseline's proposer")
     ep.add_argument("--json", action="store_true")
     ep.set_defaults(func=cmd_evaluate_policy)
+
+    eg = evs.add_parser("merge", help="pool the episodes of several `evaluate policy --json` results and compare")
+    eg.add_argument("results", nargs="+", help="`evaluate policy --json` outputs or pipeline summary.json files")
+    eg.add_argument("--split", choices=("train", "heldout"), default="train",
+                    help="which evaluation of a pipeline summary.json to take")
+    eg.add_argument("--json", action="store_true")
+    eg.set_defaults(func=cmd_evaluate_merge)
 
     pl = sub.add_parser("pipeline", help="collect, train, evaluate and write a report (resumes --out)")
     pl.add_argument("--out", required=True)

@@ -171,7 +171,7 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
             continue
         _log(f"closed-loop evaluation on {split} objects {objs}")
         results[split] = evaluate_methods(objs, methods, env_fn=env_fn, num_clusters=cfg.clusters,
-                                          samples=cfg.samples, gt_threshold=cfg.gt_threshold,
+                                          samples=cfg.samples, gt_threshold=cfg.gt_threshold, seed=cfg.seed,
                                           video_object=objs[0] if split == "train" else None, progress=cfg.progress)
         results[split]["comparison"] = compare_methods(results[split], "actaim2")
     timings["evaluate_s"] = round(time.perf_counter() - t, 1)

@@ -29,6 +29,29 @@ def test_doctor_json_reports_a_render_device():
     assert out.returncode == 0
 
 
+def test_evaluate_merge_pools_results_and_pipeline_summaries(tmp_path, capsys):
+    def result(deltas):
+        from actaim2.evaluation.closed_loop import mode_metrics
+
+        return {"objects": {"door:0": {n: {**mode_metrics(d), "deltas": d} for n, d in deltas.items()}},
+                "gt_threshold": 0.3}
+
+    modes = [[0.5], [-0.5]] * 8
+    (tmp_path / "a.json").write_text(json.dumps(result({"actaim2": modes, "grasp": [[0.5]] * 16})))
+    (tmp_path / "summary.json").write_text(json.dumps({"evaluation": {"train": result({"actaim2": modes,
+                                                                                       "grasp": [[0.0]] * 16})}}))
+    assert main(["evaluate", "merge", str(tmp_path / "a.json"), str(tmp_path / "summary.json"), "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["objects"]["door:0"]["grasp"]["n"] == 32 and res["objects"]["door:0"]["grasp"]["ssr"] == 0.5
+    assert res["comparison"]["baselines"]["grasp"]["modes_found"]["difference"] == 1.0
+    assert main(["evaluate", "merge", str(tmp_path / "a.json")]) == 0
+    assert "| actaim2 | 1.000" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="no 'heldout' evaluation"):
+        main(["evaluate", "merge", str(tmp_path / "summary.json"), "--split", "heldout"])
+    with pytest.raises(SystemExit, match="cannot read"):
+        main(["evaluate", "merge", str(tmp_path / "missing.json")])
+
+
 @pytest.mark.slow
 def test_objects_render_writes_views_and_contact_sheet(tmp_path, capsys):
     assert main(["objects", "render", "switch", "1", "--out", str(tmp_path), "--width", "64", "--height", "64"]) == 0

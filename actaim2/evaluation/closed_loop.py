@@ -21,6 +21,7 @@ Scores (ground truth, read after the episode for scoring only):
 from __future__ import annotations
 
 import math
+import zlib
 from collections import defaultdict
 from collections.abc import Callable
 
@@ -207,7 +208,8 @@ def compare_methods(result: dict, method: str = "actaim2", *, objects=None, resa
 
 
 def evaluate_methods(objects, methods: dict[str, dict], *, env_fn: Callable, num_clusters: int, samples: int = 2,
-                     gt_threshold: float = 0.3, video_object: str | None = None, progress: bool = True) -> dict:
+                     gt_threshold: float = 0.3, video_object: str | None = None, progress: bool = True,
+                     seed: int = 0) -> dict:
     """Run every method on every object; returns per object and per category metrics.
 
     Args:
@@ -218,6 +220,12 @@ def evaluate_methods(objects, methods: dict[str, dict], *, env_fn: Callable, num
         num_clusters: K; conditioned policies run ``samples`` episodes per cluster,
             the others ``K * samples`` episodes.
         video_object: record per-cluster frames of the conditioned methods on this object.
+        seed: the policies' draws (a mode selector's latent, the points a policy fuses) on each
+            object come from torch's generator seeded with :func:`episode_seed` of ``seed``, the
+            object and the method, inside :func:`torch.random.fork_rng` (the caller's generator
+            is left as it was). So a method's episodes do not depend on which other methods ran,
+            and another ``seed`` gives an independent repetition (:func:`merge_results` pools
+            them). The samplers of the baselines take their own seed when ``methods`` is built.
 
     Returns:
         ``{"objects": {obj: {method: metrics}}, "categories": {cat: {method: means}},
@@ -235,18 +243,10 @@ def evaluate_methods(objects, methods: dict[str, dict], *, env_fn: Callable, num
             for name, m in methods.items():
                 deltas = []
                 sampler = m["sampler"](env) if "sampler" in m else None
-                for k in range(num_clusters):
-                    for s in range(samples):
-                        fr = [] if (obj == video_object and s == 0 and m.get("conditioned")) else None
-                        if sampler is not None:
-                            d = run_episode(env, trajectory=lambda td, smp=sampler: smp(td).get(keys.ACTION))
-                        else:
-                            d = run_episode(env, policy=m["policy"], cluster=k if m.get("conditioned") else 0,
-                                            frames=fr)
-                        if fr is not None:
-                            frames[name][k] = fr
-                        deltas.append(d)
-                        bar.update(1)
+                with torch.random.fork_rng():
+                    torch.manual_seed(episode_seed(seed, obj, name))
+                    _episodes(env, m, sampler, deltas, frames[name], num_clusters=num_clusters, samples=samples,
+                              record=obj == video_object and bool(m.get("conditioned")), bar=bar)
                 per_object[obj][name] = mode_metrics(deltas, gt_threshold=gt_threshold)
                 # the episodes themselves, for comparisons with intervals (compare_methods); unrounded, so
                 # that a change just short of the threshold stays a failure there too
@@ -254,14 +254,85 @@ def evaluate_methods(objects, methods: dict[str, dict], *, env_fn: Callable, num
         finally:
             env.close()
     bar.close()
+    out = _summarised(per_object, gt_threshold)
+    out["frames"] = {name: fr for name, fr in frames.items() if fr}
+    return out
+
+
+def episode_seed(seed: int, obj: str, method: str) -> int:
+    """The seed of ``method``'s draws on ``obj`` in :func:`evaluate_methods`: ``seed`` mixed with a CRC-32
+    of the two names (stable across processes and Python versions, unlike ``hash``)."""
+    return (int(seed) * 1_000_003 + zlib.crc32(f"{obj}/{method}".encode())) % (2**63)
+
+
+def _episodes(env, m: dict, sampler, deltas: list, frames: dict, *, num_clusters: int, samples: int,
+              record: bool, bar) -> None:
+    """One method's episodes on one object, cluster by cluster, appended to ``deltas``; with ``record``
+    the first episode of each cluster keeps its frames in ``frames[cluster]``."""
+    for k in range(num_clusters):
+        for s in range(samples):
+            fr = [] if record and s == 0 else None
+            if sampler is not None:
+                d = run_episode(env, trajectory=lambda td, smp=sampler: smp(td).get(keys.ACTION))
+            else:
+                d = run_episode(env, policy=m["policy"], cluster=k if m.get("conditioned") else 0, frames=fr)
+            if fr is not None:
+                frames[k] = fr
+            deltas.append(d)
+            bar.update(1)
+
+
+def _summarised(per_object: dict, gt_threshold: float) -> dict:
+    """The result of :func:`evaluate_methods` around its per-object metrics: the means per category and over all."""
     cats: dict = defaultdict(lambda: defaultdict(list))
     for obj, res in per_object.items():
         for name, r in res.items():
             cats[obj.split(":")[0]][name].append(r)
+    names = list(next(iter(per_object.values()), {}))
     categories = {c: {name: _summary(rows) for name, rows in ms.items()} for c, ms in cats.items()}
-    overall = {name: _summary([r[name] for r in per_object.values()]) for name in methods}
-    return {"objects": per_object, "categories": categories, "overall": overall, "gt_threshold": gt_threshold,
-            "frames": dict(frames)}
+    overall = {name: _summary([r[name] for r in per_object.values()]) for name in names}
+    return {"objects": per_object, "categories": categories, "overall": overall, "gt_threshold": gt_threshold}
+
+
+def merge_results(*results: dict) -> dict:
+    """Pool the episodes of several :func:`evaluate_methods` results (JSON-loaded or not) into one.
+
+    Each object's metrics are computed again from the pooled episodes (``deltas``) of every
+    result that ran that method on it: repetitions with another ``seed``, or methods evaluated
+    apart (``actaim2 evaluate policy --methods ...``). A ``comparison`` in the inputs is
+    dropped (run :func:`compare_methods` on the merge).
+
+    Raises:
+        ValueError: no results; thresholds that differ; a method on an object without episodes,
+            or with episodes of another number of joints; objects left with different methods.
+    """
+    if not results:
+        raise ValueError("merge_results needs at least one result")
+    thresholds = {float(r.get("gt_threshold", 0.3)) for r in results}
+    if len(thresholds) > 1:
+        raise ValueError(f"merge_results: the results were scored at different gt_thresholds {sorted(thresholds)}")
+    threshold = thresholds.pop()
+    pooled: dict = {}
+    for i, r in enumerate(results):
+        for obj, ms in r["objects"].items():
+            for name, m in ms.items():
+                if "deltas" not in m:
+                    raise ValueError(f"merge_results: {name!r} on {obj} in result {i} has no episodes ('deltas')")
+                pooled.setdefault(obj, {}).setdefault(name, []).extend(m["deltas"])
+    per_object = {}
+    for obj, ms in pooled.items():
+        per_object[obj] = {}
+        for name, deltas in ms.items():
+            joints = {len(d) for d in deltas}
+            if len(joints) > 1:
+                raise ValueError(f"merge_results: {name!r} on {obj} has episodes of {sorted(joints)} joints: "
+                                 "the results are of different objects under one name")
+            per_object[obj][name] = mode_metrics(deltas, gt_threshold=threshold)
+            per_object[obj][name]["deltas"] = deltas
+    sets = {obj: sorted(ms) for obj, ms in per_object.items()}
+    if len({tuple(v) for v in sets.values()}) > 1:
+        raise ValueError(f"merge_results: the objects were evaluated with different methods {sets}")
+    return _summarised(per_object, threshold)
 
 
 def markdown_tables(result: dict) -> str:

@@ -12,7 +12,9 @@ from tensordict import TensorDict
 from actaim2 import keys
 from actaim2.evaluation.closed_loop import (
     compare_methods,
+    evaluate_methods,
     markdown_tables,
+    merge_results,
     mode_metrics,
     resampled_metrics,
     wilson_interval,
@@ -88,6 +90,67 @@ def test_compare_methods_tells_ahead_from_tied_and_judges_the_goal():
     assert worse["baselines"]["grasp"]["ssr"]["verdict"] == "behind" and not worse["goal_met"]
     md = markdown_tables({"categories": {}, "overall": {}, "comparison": c})
     assert "| grasp | +0.000" in md and "+3.000" in md and "**not met**" in md
+
+
+class _OneJointEnv:
+    """A stepwise env stand-in: the last key pose's first action value, clipped, is the joint's change."""
+
+    def reset(self):
+        return TensorDict({}, [1])
+
+    def step(self, td):
+        delta = td.get(keys.ACTION)[..., :1].clamp(-0.5, 0.5)
+        return td.set("next", TensorDict({keys.GT_DELTA: delta, keys.GT_DOF_MASK: torch.ones(1, 1, dtype=torch.bool)},
+                                         [1]))
+
+    def close(self):
+        pass
+
+
+def _noisy_policy(td):
+    """A policy that draws its key pose from torch's generator, as a sampling mode selector does."""
+    return td.set(keys.ACTION, torch.randn(1, 8))
+
+
+def _evaluate(methods, seed):
+    return evaluate_methods(["door:0"], methods, env_fn=lambda o: _OneJointEnv(), num_clusters=2, samples=4,
+                            progress=False, seed=seed)
+
+
+def test_evaluate_methods_seeds_each_method_apart_and_leaves_the_callers_generator():
+    noisy = {"policy": _noisy_policy, "conditioned": True}
+    torch.manual_seed(5)
+    expected = torch.rand(3)
+    torch.manual_seed(5)
+    alone = _evaluate({"actaim2": noisy}, seed=0)
+    assert torch.equal(torch.rand(3), expected)  # the caller's draws go on as if nothing ran
+    after_another = _evaluate({"other": {"policy": _noisy_policy}, "actaim2": noisy}, seed=0)
+    d = alone["objects"]["door:0"]["actaim2"]["deltas"]
+    assert len(d) == 8 and d == after_another["objects"]["door:0"]["actaim2"]["deltas"]
+    assert after_another["objects"]["door:0"]["other"]["deltas"] != d  # each method its own stream
+    assert _evaluate({"actaim2": noisy}, seed=1)["objects"]["door:0"]["actaim2"]["deltas"] != d
+
+
+def test_merge_results_pools_the_episodes_of_repetitions_and_of_methods_run_apart():
+    noisy = {"policy": _noisy_policy, "conditioned": True}
+    a, b = _evaluate({"actaim2": noisy}, seed=0), _evaluate({"actaim2": noisy}, seed=1)
+    other = _evaluate({"grasp": {"policy": _noisy_policy}}, seed=0)
+    merged = merge_results(json.loads(json.dumps(a)), b, other)  # JSON-loaded or not
+    m = merged["objects"]["door:0"]["actaim2"]
+    assert m["deltas"] == a["objects"]["door:0"]["actaim2"]["deltas"] + b["objects"]["door:0"]["actaim2"]["deltas"]
+    assert m == {**mode_metrics(m["deltas"]), "deltas": m["deltas"]} and m["n"] == 16
+    assert merged["overall"]["actaim2"]["n"] == 16 and merged["categories"]["door"]["grasp"]["n"] == 8
+    assert set(compare_methods(merged)["baselines"]) == {"grasp"}
+    with pytest.raises(ValueError, match="gt_thresholds"):
+        merge_results(a, {**b, "gt_threshold": 0.5})
+    no_episodes = json.loads(json.dumps(b))
+    del no_episodes["objects"]["door:0"]["actaim2"]["deltas"]
+    with pytest.raises(ValueError, match="no episodes"):
+        merge_results(a, no_episodes)
+    with pytest.raises(ValueError, match="different methods"):
+        merge_results(a, {"objects": {"door:1": other["objects"]["door:0"]}, "gt_threshold": 0.3})
+    with pytest.raises(ValueError, match="at least one"):
+        merge_results()
 
 
 def test_compare_methods_says_what_is_missing():
