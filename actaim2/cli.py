@@ -336,6 +336,15 @@ def cmd_pipeline(args) -> int:
     return 0
 
 
+def _add_comparison(res: dict) -> None:
+    """Add ActAIM2's comparison with the other methods of an evaluation result, where it has both."""
+    from .evaluation.closed_loop import compare_methods
+
+    names = list(res["overall"])
+    if "actaim2" in names and len(names) > 1:
+        res["comparison"] = compare_methods(res, "actaim2")
+
+
 def _evaluation_result(path: str, split: str) -> dict:
     """An ``evaluate policy --json`` output, or split ``split`` of a pipeline's ``summary.json``."""
     try:
@@ -353,15 +362,13 @@ def _evaluation_result(path: str, split: str) -> dict:
 
 
 def cmd_evaluate_merge(args) -> int:
-    from .evaluation.closed_loop import compare_methods, markdown_tables, merge_results
+    from .evaluation.closed_loop import markdown_tables, merge_results
 
     try:
         res = merge_results(*(_evaluation_result(p, args.split) for p in args.results))
     except ValueError as e:
         raise SystemExit(f"actaim2 evaluate merge: {e}") from None
-    names = list(res["overall"])
-    if "actaim2" in names and len(names) > 1:
-        res["comparison"] = compare_methods(res, "actaim2")
+    _add_comparison(res)
     print(json.dumps(res) if args.json else markdown_tables(res))
     return 0
 
@@ -369,7 +376,7 @@ def cmd_evaluate_merge(args) -> int:
 def cmd_evaluate_policy(args) -> int:
     _quiet_sapien()
     from .collectors.iterative import make_collection_env
-    from .evaluation.closed_loop import compare_methods, evaluate_methods, markdown_tables
+    from .evaluation.closed_loop import evaluate_methods, markdown_tables
     from .pipeline import build_methods
 
     try:
@@ -385,8 +392,7 @@ def cmd_evaluate_policy(args) -> int:
                            env_fn=lambda o: make_collection_env(o, camera_size=args.camera_size, stepwise=True),
                            seed=args.seed)
     res.pop("frames", None)
-    if "actaim2" in methods and len(methods) > 1:
-        res["comparison"] = compare_methods(res, "actaim2")
+    _add_comparison(res)
     if args.json:
         print(json.dumps(res))
     else:

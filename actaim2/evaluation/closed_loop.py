@@ -241,12 +241,11 @@ def evaluate_methods(objects, methods: dict[str, dict], *, env_fn: Callable, num
         try:
             per_object[obj] = {}
             for name, m in methods.items():
-                deltas = []
                 sampler = m["sampler"](env) if "sampler" in m else None
                 with torch.random.fork_rng():
                     torch.manual_seed(episode_seed(seed, obj, name))
-                    _episodes(env, m, sampler, deltas, frames[name], num_clusters=num_clusters, samples=samples,
-                              record=obj == video_object and bool(m.get("conditioned")), bar=bar)
+                    deltas = _episodes(env, m, sampler, frames[name], num_clusters=num_clusters, samples=samples,
+                                       record=obj == video_object and bool(m.get("conditioned")), bar=bar)
                 per_object[obj][name] = mode_metrics(deltas, gt_threshold=gt_threshold)
                 # the episodes themselves, for comparisons with intervals (compare_methods); unrounded, so
                 # that a change just short of the threshold stays a failure there too
@@ -265,10 +264,11 @@ def episode_seed(seed: int, obj: str, method: str) -> int:
     return (int(seed) * 1_000_003 + zlib.crc32(f"{obj}/{method}".encode())) % (2**63)
 
 
-def _episodes(env, m: dict, sampler, deltas: list, frames: dict, *, num_clusters: int, samples: int,
-              record: bool, bar) -> None:
-    """One method's episodes on one object, cluster by cluster, appended to ``deltas``; with ``record``
+def _episodes(env, m: dict, sampler, frames: dict, *, num_clusters: int, samples: int, record: bool,
+              bar) -> list[list[float]]:
+    """One method's episodes on one object, cluster by cluster: their joint changes; with ``record``
     the first episode of each cluster keeps its frames in ``frames[cluster]``."""
+    deltas = []
     for k in range(num_clusters):
         for s in range(samples):
             fr = [] if record and s == 0 else None
@@ -280,6 +280,7 @@ def _episodes(env, m: dict, sampler, deltas: list, frames: dict, *, num_clusters
                 frames[k] = fr
             deltas.append(d)
             bar.update(1)
+    return deltas
 
 
 def _summarised(per_object: dict, gt_threshold: float) -> dict:
