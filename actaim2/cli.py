@@ -179,7 +179,9 @@ def cmd_train_action_predictor(args) -> int:
         data.set(keys.TASK_EMBEDDING, rec.reshape(eps.shape))
     V, C, S = data.get(keys.ORTHO_VIEWS).shape[1:4]
     cfg = ActionPredictorConfig.paper() if args.paper else ActionPredictorConfig()
-    cfg.image_size, cfg.embedding_dim = int(S), int(data.get(keys.TASK_EMBEDDING)[0].numel())
+    eps = data.get(keys.TASK_EMBEDDING)
+    cfg.image_size, cfg.embedding_dim = int(S), int(eps[0].numel())
+    cfg.embedding_views = int(eps.shape[1]) if eps.dim() == 3 else 1  # one size per camera's part
     if args.workspace:
         cx, cy, cz, half = args.workspace
         cfg.workspace_center, cfg.workspace_half_size = [cx, cy, cz], half

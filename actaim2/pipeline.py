@@ -39,7 +39,10 @@ class PipelineConfig:
     reach: float | None = REACH  # the random and grasp samplers' reach test, in collection and as baselines
     grasp_proposer: str = "antipodal"  # the grasp sampler's proposer, in collection and as a baseline
     samples: int = 1  # closed-loop episodes per cluster (K * samples per object and method)
-    mode_selector_steps: int = 600
+    # both mode selectors' steps: at 600 the faucet's two ways, 30 times smaller changes than a cabinet's, were
+    # reconstructed no closer than their spread and three of its clusters generated 1.1-4.3 spreads off its data
+    # (0.5-1.9 at 1200); ActAIM2's ssr 0.82 against 0.85 at 1200 (144 episodes on the same data and predictor)
+    mode_selector_steps: int = 1200
     action_predictor_steps: int = 1500  # 500 underfits the demo's data: the conditioned policies lose half their ssr
     action_predictor_batch: int = 8
     action_predictor_dim: int = 96
@@ -137,8 +140,8 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
 
     # 3. action predictors: conditioned on z, and the unconditioned baseline (z = 0)
     t = time.perf_counter()
-    ap_cfg = ActionPredictorConfig(embedding_dim=V * De, dim=cfg.action_predictor_dim, view_layers=1, joint_layers=3,
-                                   cond_layers=2)
+    ap_cfg = ActionPredictorConfig(embedding_dim=V * De, embedding_views=V, dim=cfg.action_predictor_dim, view_layers=1,
+                                   joint_layers=3, cond_layers=2)
     ap_data = action_predictor_data(collector.dataset, ap_cfg.ortho_views(), progress=cfg.progress, balance=cfg.balance)
     train_ap = TrainConfig(steps=cfg.action_predictor_steps, batch_size=cfg.action_predictor_batch, lr=5e-4,
                            seed=cfg.seed, progress=cfg.progress, device="cpu")

@@ -37,7 +37,14 @@ AP = keys.ACTION_PREDICTOR
 
 @dataclass
 class ActionPredictorConfig:
-    """Sizes of the multi-view transformer. ``paper()`` gives the paper's size."""
+    """Sizes of the multi-view transformer. ``paper()`` gives the paper's size.
+
+    ``embedding_norm``: the task embedding enters as its direction, each of its ``embedding_views``
+    equal parts divided by its root mean square, plus the log of that size (:func:`condition_input`).
+    Raw, a faucet's embeddings differ between its two ways by about a thirtieth of a cabinet's: the
+    predictor fed them raw executed the faucet's real embeddings of one way as the other's
+    initiation pose, and none of them succeeded.
+    """
 
     image_size: int = 64
     patch_size: int = 8
@@ -50,6 +57,8 @@ class ActionPredictorConfig:
     joint_layers: int = 4
     cond_layers: int = 2
     rotation_bins: int = 72
+    embedding_norm: bool = True
+    embedding_views: int = 1
     workspace_center: list[float] = field(default_factory=lambda: [0.7, 0.0, 0.6])
     workspace_half_size: float = 0.5
 
@@ -67,6 +76,20 @@ class ActionPredictorConfig:
 
     def ortho_views(self) -> OrthoViews:
         return OrthoViews(torch.tensor(self.workspace_center), self.workspace_half_size, self.image_size, tuple(self.views))
+
+
+def condition_input(embedding: torch.Tensor, views: int, *, eps: float = 1e-6) -> torch.Tensor:
+    """``[B, E]`` -> ``[B, E + views]``: each of the ``views`` parts of the embedding over its root mean
+    square, then the log of each part's root mean square (a zero embedding stays zero, its sizes at
+    ``log(eps)``).
+
+    Examples:
+        >>> condition_input(torch.tensor([[3.0, 4.0, 0.0, 0.0]]), 2)
+        tensor([[  0.8485,   1.1314,   0.0000,   0.0000,   1.2629, -13.8155]])
+    """
+    parts = embedding.reshape(embedding.shape[0], views, -1)
+    rms = parts.pow(2).mean(-1, keepdim=True).sqrt()
+    return torch.cat([(parts / rms.clamp_min(eps)).flatten(1), rms.clamp_min(eps).log().flatten(1)], -1)
 
 
 def _layer(cfg: ActionPredictorConfig) -> nn.TransformerEncoderLayer:
@@ -87,7 +110,10 @@ class MultiViewTransformer(nn.Module):
         self.patch = nn.Conv2d(cfg.in_channels, cfg.dim, cfg.patch_size, stride=cfg.patch_size)
         self.pos = nn.Parameter(torch.randn(1, 1, g * g, cfg.dim) * 0.02)
         self.view_embed = nn.Parameter(torch.randn(1, V, 1, cfg.dim) * 0.02)
-        self.cond = nn.Sequential(nn.Linear(cfg.embedding_dim, cfg.dim), nn.GELU(), nn.Linear(cfg.dim, cfg.dim))
+        if cfg.embedding_norm and cfg.embedding_dim % cfg.embedding_views:
+            raise ValueError(f"embedding_dim {cfg.embedding_dim} is not a multiple of embedding_views {cfg.embedding_views}")
+        cond_in = cfg.embedding_dim + (cfg.embedding_views if cfg.embedding_norm else 0)
+        self.cond = nn.Sequential(nn.Linear(cond_in, cfg.dim), nn.GELU(), nn.Linear(cfg.dim, cfg.dim))
         self.stage = nn.Embedding(NUM_STAGES, cfg.dim)
         self.view_layers = nn.ModuleList([_layer(cfg) for _ in range(cfg.view_layers)])
         self.joint_layers = nn.ModuleList([_layer(cfg) for _ in range(cfg.joint_layers)])
@@ -102,7 +128,9 @@ class MultiViewTransformer(nn.Module):
         B, V = views.shape[:2]
         tok = self.patch(views.flatten(0, 1)).flatten(2).transpose(1, 2).reshape(B, V, g * g, cfg.dim)
         tok = tok + self.pos + self.view_embed
-        cond = (self.cond(embedding.flatten(1)) + self.stage(stage.long().clamp(0, NUM_STAGES - 1)))[:, None, None]
+        e = embedding.flatten(1)
+        e = condition_input(e, cfg.embedding_views) if cfg.embedding_norm else e
+        cond = (self.cond(e) + self.stage(stage.long().clamp(0, NUM_STAGES - 1)))[:, None, None]
         for layer in self.view_layers:
             tok = layer((tok + cond).flatten(0, 1)).reshape(B, V, g * g, cfg.dim)
         tok = tok.reshape(B, V * g * g, cfg.dim)
@@ -191,7 +219,7 @@ class ActionPredictor(nn.Module):
 
 def load_action_predictor(checkpoint: str | os.PathLike, map_location="cpu") -> ActionPredictor:
     state = torch.load(checkpoint, map_location=map_location, weights_only=False)
-    cfg = dict(state["config"])
+    cfg = {"embedding_norm": False, **state["config"]}  # checkpoints from before it: raw embeddings
     cfg["views"] = tuple(cfg["views"])
     model = ActionPredictor(ActionPredictorConfig(**cfg))
     model.load_state_dict(state["model"])
@@ -251,7 +279,7 @@ def train_action_predictor(data: TensorDictBase, *, config: ActionPredictorConfi
     if checkpoint is not None and os.path.exists(checkpoint):
         saved = torch.load(checkpoint, map_location="cpu", weights_only=False).get("config")
         if saved:
-            config = ActionPredictorConfig(**{**saved, "views": tuple(saved["views"])})
+            config = ActionPredictorConfig(**{"embedding_norm": False, **saved, "views": tuple(saved["views"])})
     model = ActionPredictor(config)
     loss = ActionPredictorLoss(model, sigma=sigma)
     sel = data.select(keys.ORTHO_VIEWS, keys.TASK_EMBEDDING, keys.STAGE, keys.ACTION, keys.SAMPLE_WEIGHT, strict=False)

@@ -66,7 +66,7 @@ print("mode selector:", evaluate_mode_selector(ms, ms_data))
 
 # %%
 # The action predictor on the key-pose samples (views of what the robot sees before each key pose).
-apc = ActionPredictorConfig(embedding_dim=V * D, dim=32 if SMALL else 96, view_layers=1, joint_layers=2)
+apc = ActionPredictorConfig(embedding_dim=V * D, embedding_views=V, dim=32 if SMALL else 96, view_layers=1, joint_layers=2)
 ap_data = action_predictor_data(collector.dataset, apc.ortho_views(), progress=not SMALL)
 print("key-pose samples:", ap_data.shape, "views", tuple(ap_data[keys.ORTHO_VIEWS].shape[1:]))
 ap, _ = train_action_predictor(ap_data, config=apc, train=TrainConfig(steps=10 if SMALL else 600, batch_size=8,

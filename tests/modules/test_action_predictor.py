@@ -1,5 +1,7 @@
 """The RVT-style action predictor on small synthetic scenes."""
 
+import math
+
 import pytest
 import torch
 
@@ -7,6 +9,7 @@ from actaim2 import keys
 from actaim2.modules.action_predictor import (
     ActionPredictor,
     ActionPredictorConfig,
+    condition_input,
     evaluate_action_predictor,
     load_action_predictor,
     synthetic_keypose_data,
@@ -79,6 +82,43 @@ def test_overfits_a_small_synthetic_dataset(tmp_path):
     path = heatmap_figure(model, a[0][keys.ORTHO_VIEWS], torch.cat([a[keys.TASK_EMBEDDING], b[keys.TASK_EMBEDDING]]),
                           path=tmp_path / "heat.png", stage=int(a[0][keys.STAGE]))
     assert (tmp_path / "heat.png").stat().st_size > 1000 and path.endswith("heat.png")
+
+
+def test_condition_input_keeps_the_embeddings_direction_and_size_apart(tmp_path):
+    e = torch.randn(3, 16)
+    big, small = condition_input(e, 2), condition_input(1e-3 * e, 2)
+    assert torch.allclose(big[:, :16], small[:, :16], atol=1e-5)  # the direction, part by part
+    assert torch.allclose(big[:, 16:] - small[:, 16:], torch.full((3, 2), 3 * math.log(10)), atol=1e-4)
+    with pytest.raises(ValueError, match="embedding_views"):
+        ActionPredictor(ActionPredictorConfig(**{**CFG, "embedding_views": 3}))
+    # a checkpoint from before the normalisation had raw embeddings: it loads as it was trained
+    old = ActionPredictor(ActionPredictorConfig(**CFG, embedding_norm=False))
+    cfg = old.config.to_dict()
+    del cfg["embedding_norm"], cfg["embedding_views"]
+    torch.save({"model": old.state_dict(), "config": cfg}, tmp_path / "old.pt")
+    assert load_action_predictor(tmp_path / "old.pt").config.embedding_norm is False
+
+
+@pytest.mark.slow
+def test_a_scene_with_thirty_times_smaller_embeddings_is_learnt_as_well():
+    # a faucet's two ways differ by about a thirtieth of a cabinet's: fed raw, the predictor did not
+    # execute one of them from its own training embeddings
+    scores = {}
+    for norm in (False, True):
+        torch.manual_seed(0)
+        cfg = ActionPredictorConfig(**CFG, embedding_norm=norm, embedding_views=2)
+        data = synthetic_keypose_data(64, config=cfg, scenes=2)
+        scene = data[keys.VALIDATION, "scene"]
+        eps = data[keys.TASK_EMBEDDING].clone()
+        eps[scene == 1] *= 0.03
+        data[keys.TASK_EMBEDDING] = eps
+        model, _ = train_action_predictor(data, config=cfg, train=TrainConfig(steps=500, batch_size=16, lr=5e-4,
+                                                                              progress=False))
+        scores[norm] = [evaluate_action_predictor(model, data[scene == s]) for s in (0, 1)]
+    for res in scores[True]:
+        assert res["within_1cm"] == 1.0 and res["rotation_within_one_bin"] == 1.0, scores
+        assert res["gripper_accuracy"] == 1.0, scores
+    assert scores[False][1]["rotation_within_one_bin"] < 0.9, scores  # raw, the small scene's are confused
 
 
 def test_cli_train_action_predictor_and_bad_dataset(tmp_path, capsys):
