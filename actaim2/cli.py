@@ -608,7 +608,7 @@ def build_parser() -> argparse.ArgumentParser:
     sm.add_argument("--seed", type=int, default=0)
     sm.set_defaults(func=cmd_dataset_synthetic_modes)
 
-    dm = sub.add_parser("demo", help="the whole pipeline on the embedded default (about 15 minutes on a CPU)")
+    dm = sub.add_parser("demo", help="the whole pipeline on the embedded default (about 16 minutes on a CPU)")
     dm.add_argument("--out", default="outputs", help="the report goes to OUT/demo/report.md")
     dm.add_argument("--objects", nargs="+", default=None, help="training objects (default: the demo's three)")
     dm.add_argument("--heldout", nargs="*", default=None)

@@ -24,7 +24,7 @@ from .robot import REACH
 
 @dataclass
 class PipelineConfig:
-    """Sizes of a pipeline run (defaults: the CPU demo, about 15 minutes on 2 cores)."""
+    """Sizes of a pipeline run (defaults: the CPU demo, about 16 minutes on 2 cores)."""
 
     objects: list = field(default_factory=lambda: ["storage_furniture:2", "storage_furniture:3", "faucet:1"])
     heldout: list = field(default_factory=lambda: ["storage_furniture:5", "faucet:5"])  # one per category

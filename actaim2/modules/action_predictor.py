@@ -41,9 +41,10 @@ class ActionPredictorConfig:
 
     ``embedding_norm``: the task embedding enters as its direction, each of its ``embedding_views``
     equal parts divided by its root mean square, plus the log of that size (:func:`condition_input`).
-    Raw, a faucet's embeddings differ between its two ways by about a thirtieth of a cabinet's: the
-    predictor fed them raw executed the faucet's real embeddings of one way as the other's
-    initiation pose, and none of them succeeded.
+    Raw, a faucet's embeddings differ between its two ways by about a thirtieth of a cabinet's. A demo's
+    predictor fed them raw turned its initiation pose for one of the faucet's ways away from eight of
+    that way's nine trajectories (to the ninth one's roll and yaw), and conditioned on the way's real
+    embeddings it succeeded in none of 18 episodes; normalised, in all 56 of the faucet's.
     """
 
     image_size: int = 64
