@@ -75,6 +75,12 @@ class ActionPredictorConfig:
         d["views"] = list(self.views)
         return d
 
+    @classmethod
+    def from_dict(cls, d: dict) -> ActionPredictorConfig:
+        """The inverse of :meth:`to_dict`, for a checkpoint's config; one saved before ``embedding_norm``
+        existed was trained on raw embeddings and gets ``embedding_norm=False``."""
+        return cls(**{"embedding_norm": False, **d, "views": tuple(d["views"])})
+
     def ortho_views(self) -> OrthoViews:
         return OrthoViews(torch.tensor(self.workspace_center), self.workspace_half_size, self.image_size, tuple(self.views))
 
@@ -220,9 +226,7 @@ class ActionPredictor(nn.Module):
 
 def load_action_predictor(checkpoint: str | os.PathLike, map_location="cpu") -> ActionPredictor:
     state = torch.load(checkpoint, map_location=map_location, weights_only=False)
-    cfg = {"embedding_norm": False, **state["config"]}  # checkpoints from before it: raw embeddings
-    cfg["views"] = tuple(cfg["views"])
-    model = ActionPredictor(ActionPredictorConfig(**cfg))
+    model = ActionPredictor(ActionPredictorConfig.from_dict(state["config"]))
     model.load_state_dict(state["model"])
     return model.eval()
 
@@ -280,7 +284,7 @@ def train_action_predictor(data: TensorDictBase, *, config: ActionPredictorConfi
     if checkpoint is not None and os.path.exists(checkpoint):
         saved = torch.load(checkpoint, map_location="cpu", weights_only=False).get("config")
         if saved:
-            config = ActionPredictorConfig(**{"embedding_norm": False, **saved, "views": tuple(saved["views"])})
+            config = ActionPredictorConfig.from_dict(saved)
     model = ActionPredictor(config)
     loss = ActionPredictorLoss(model, sigma=sigma)
     sel = data.select(keys.ORTHO_VIEWS, keys.TASK_EMBEDDING, keys.STAGE, keys.ACTION, keys.SAMPLE_WEIGHT, strict=False)
