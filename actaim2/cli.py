@@ -338,13 +338,25 @@ def cmd_pipeline(args) -> int:
     return 0
 
 
-def _add_comparison(res: dict) -> None:
-    """Add ActAIM2's comparison with the other methods of an evaluation result, where it has both."""
+def _add_comparison(res: dict, budget: int | None = None) -> None:
+    """Add ActAIM2's comparison with the other methods of an evaluation result, where it has both
+    (``budget``: the episodes its modes-found-in-a-budget column counts; default the result's clusters)."""
     from .evaluation.closed_loop import compare_methods
 
     names = list(res["overall"])
     if "actaim2" in names and len(names) > 1:
-        res["comparison"] = compare_methods(res, "actaim2")
+        res["comparison"] = compare_methods(res, "actaim2", budget=budget)
+
+
+def _budget(value: str) -> int:
+    """``--budget``: a whole number of episodes, at least one."""
+    try:
+        n = int(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--budget takes a number of episodes, got {value!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"--budget must be at least one episode, got {n}")
+    return n
 
 
 def _evaluation_result(path: str, split: str) -> dict:
@@ -370,8 +382,12 @@ def cmd_evaluate_merge(args) -> int:
         res = merge_results(*(_evaluation_result(p, args.split) for p in args.results))
     except ValueError as e:
         raise SystemExit(f"actaim2 evaluate merge: {e}") from None
-    _add_comparison(res)
-    print(json.dumps(res) if args.json else markdown_tables(res))
+    _add_comparison(res, args.budget)
+    if args.figure:
+        from .evaluation.closed_loop import methods_figure
+
+        print(f"wrote {methods_figure(res, args.figure, budget=args.budget)}", file=sys.stderr)
+    print(json.dumps(res) if args.json else markdown_tables(res, budget=args.budget))
     return 0
 
 
@@ -394,11 +410,11 @@ def cmd_evaluate_policy(args) -> int:
                            env_fn=lambda o: make_collection_env(o, camera_size=args.camera_size, stepwise=True),
                            seed=args.seed)
     res.pop("frames", None)
-    _add_comparison(res)
+    _add_comparison(res, args.budget)
     if args.json:
         print(json.dumps(res))
     else:
-        print(markdown_tables(res))
+        print(markdown_tables(res, budget=args.budget))
     return 0
 
 
@@ -494,6 +510,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help=f"the random and grasp baselines' reach test (metres; default {REACH}; 0: none)")
     ep.add_argument("--grasp-proposer", choices=GRASP_PROPOSERS, default="antipodal",
                     help="the grasp baseline's proposer")
+    ep.add_argument("--budget", type=_budget, default=None,
+                    help="also compare the modes found in this many episodes per object (default: the number "
+                         "of clusters, one episode per cluster; shown where the objects had more)")
     ep.add_argument("--json", action="store_true")
     ep.set_defaults(func=cmd_evaluate_policy)
 
@@ -501,6 +520,10 @@ def build_parser() -> argparse.ArgumentParser:
     eg.add_argument("results", nargs="+", help="`evaluate policy --json` outputs or pipeline summary.json files")
     eg.add_argument("--split", choices=("train", "heldout"), default="train",
                     help="which evaluation of a pipeline summary.json to take")
+    eg.add_argument("--budget", type=_budget, default=None,
+                    help="also compare the modes found in this many episodes per object (default: the "
+                         "results' number of clusters, where they say it: one episode per cluster)")
+    eg.add_argument("--figure", default=None, help="write the methods' bar charts and discovery curves here (PNG)")
     eg.add_argument("--json", action="store_true")
     eg.set_defaults(func=cmd_evaluate_merge)
 

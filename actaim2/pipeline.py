@@ -284,7 +284,11 @@ def write_report(path: Path, summary: dict) -> None:
                   "embeddings (its coverage term), so that every cluster generates one of the object's modes.", ""]
     for split, res in summary["evaluation"].items():
         lines += [f"### {split} instances", "", markdown_tables(res)]
-    lines += [f"![methods]({Path(summary['figures']['methods']).name})", ""]
+    lines += [f"![methods]({Path(summary['figures']['methods']).name})", "",
+              "The last panel is each method's discovery curve on the training objects: the modes found in b "
+              "episodes per object, expected over every choice of b of its episodes (means over objects). Given "
+              "enough episodes, a sampler finds every mode it can reach; the curve shows how many episodes that "
+              "takes.", ""]
     if summary["figures"].get("video"):
         lines += ["Each cluster's execution on the first object (one frame per key pose):", "",
                   f"![clusters]({Path(summary['figures']['video']).name})", ""]

@@ -45,7 +45,15 @@ def test_evaluate_merge_pools_results_and_pipeline_summaries(tmp_path, capsys):
     assert res["objects"]["door:0"]["grasp"]["n"] == 32 and res["objects"]["door:0"]["grasp"]["ssr"] == 0.5
     assert res["comparison"]["baselines"]["grasp"]["modes_found"]["difference"] == 1.0
     assert main(["evaluate", "merge", str(tmp_path / "a.json")]) == 0
-    assert "| actaim2 | 1.000" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "| actaim2 | 1.000" in out and "modes found in" not in out  # no budget said, none kept
+    fig = tmp_path / "methods.png"
+    assert main(["evaluate", "merge", str(tmp_path / "a.json"), "--budget", "2", "--figure", str(fig)]) == 0
+    out = capsys.readouterr().out
+    assert "modes found in 2 episodes |" in out and fig.stat().st_size > 0
+    assert "| actaim2 | 1.000 (0.81-1.00) | 16 | 2.00 | 2.00 | 1.000 | 1.53 |" in out  # 2 of 16: 1 + 8/15
+    with pytest.raises(SystemExit):
+        main(["evaluate", "merge", str(tmp_path / "a.json"), "--budget", "0"])
     with pytest.raises(SystemExit, match="no 'heldout' evaluation"):
         main(["evaluate", "merge", str(tmp_path / "summary.json"), "--split", "heldout"])
     with pytest.raises(SystemExit, match="cannot read"):

@@ -15,7 +15,12 @@ Scores (ground truth, read after the episode for scoring only):
   by successful episodes, out of two per joint;
 - ``normalized_entropy``: entropy of the successful episodes' modes (the
   largest joint change of each) divided by ``log(modes_total)``; 1 when the
-  successes spread evenly over every mode, 0 when they all do the same thing.
+  successes spread evenly over every mode, 0 when they all do the same thing;
+- ``discovery``: the modes found in ``b`` of the episodes, expected over every way of
+  choosing them, for ``b`` = 1 to all (:func:`discovery_curve`): how fast a method finds
+  the modes, where ``modes_found`` says only how many all its episodes found. Given
+  enough episodes a random sampler finds every mode it can reach at all; the curve
+  tells a method that finds them in a few episodes from one that needs many.
 """
 
 from __future__ import annotations
@@ -84,28 +89,66 @@ def wilson_interval(successes: int, n: int, *, z: float = 1.96) -> list[float]:
     return [round(max(0.0, centre - half), 4), round(min(1.0, centre + half), 4)]
 
 
+def discovery_curve(deltas, *, gt_threshold: float = 0.3) -> np.ndarray:
+    """``[n]``: the modes found by ``b`` of ``n`` episodes, ``b`` = 1 ... n, expected over every choice of them.
+
+    The rarefaction curve of ``modes_found``, exact rather than resampled: a mode that ``c``
+    of the episodes reach (a joint moved by ``gt_threshold`` of its range, in one direction)
+    is among ``b`` episodes drawn without replacement with probability
+    ``1 - C(n - c, b) / C(n, b)``, and the curve sums that over the modes. Its last value is
+    :func:`mode_metrics`'s ``modes_found``. Two methods are compared at one budget ``b``
+    whatever their numbers of episodes; at ``b`` = K, one episode per cluster, the budget
+    of a cluster-conditioned policy that tries each of its K clusters once.
+
+    Examples:
+        >>> discovery_curve([[0.5], [0.5], [-0.5], [0.0]]).round(3).tolist()  # 0+ twice, 0- once
+        [0.75, 1.333, 1.75, 2.0]
+    """
+    d = np.asarray(deltas, dtype=np.float64)
+    if d.ndim != 2 or len(d) == 0:
+        raise ValueError(f"discovery_curve needs deltas [episodes, joints], got shape {d.shape}")
+    moved = np.abs(d) >= gt_threshold
+    reach = np.concatenate([(moved & (d > 0)).sum(0), (moved & (d < 0)).sum(0)])  # [2 J] episodes per mode
+    return _expected_found(reach, len(d), len(d))
+
+
+def _expected_found(reach: np.ndarray, n: int, upto: int) -> np.ndarray:
+    """``[..., upto]``: modes expected among ``b`` = 1 ... ``upto`` of ``n`` episodes, ``reach`` ``[..., modes]``
+    of them reaching each mode. ``b`` episodes all miss a mode that ``c`` reach with probability
+    ``prod_{i < b} (n - c - i) / (n - i)``."""
+    i = np.arange(upto)
+    miss = np.cumprod(np.clip(n - reach[..., None] - i, 0, None) / (n - i), axis=-1)  # [..., modes, upto]
+    return (1.0 - miss).sum(-2)
+
+
 def mode_metrics(deltas: list[list[float]], *, gt_threshold: float = 0.3) -> dict:
     """``ssr`` (with ``successes`` and ``ssr_ci``), ``modes_found``, ``modes_total``, ``normalized_entropy``
-    of a list of episodes' joint changes."""
+    and ``discovery`` (:func:`discovery_curve`) of a list of episodes' joint changes."""
     if not deltas:
         raise ValueError("mode_metrics needs at least one episode")
     succ = [d for d in deltas if gt_mode(d, gt_threshold)]
     found = {a for d in succ for a in gt_mode(d, gt_threshold).split(",")}
     ent = float(resampled_metrics(deltas, np.arange(len(deltas))[None], gt_threshold=gt_threshold)
                 ["normalized_entropy"][0])
+    curve = [round(float(v), 4) for v in discovery_curve(deltas, gt_threshold=gt_threshold)]
     return {"n": len(deltas), "ssr": round(len(succ) / len(deltas), 4), "successes": len(succ),
             "ssr_ci": wilson_interval(len(succ), len(deltas)), "modes_found": len(found),
-            "modes_total": 2 * len(deltas[0]), "normalized_entropy": round(ent, 4), "modes": sorted(found)}
+            "modes_total": 2 * len(deltas[0]), "normalized_entropy": round(ent, 4), "modes": sorted(found),
+            "discovery": curve}
 
 
 _MEANS = ("ssr", "modes_found", "modes_total", "normalized_entropy")
 
 
 def _summary(rows: list[dict]) -> dict:
-    """Means over objects of the per-object metrics; ``n``, ``successes`` and ``ssr_ci`` of the pooled episodes."""
+    """Means over objects of the per-object metrics (``discovery``: up to the fewest episodes any object had);
+    ``n``, ``successes`` and ``ssr_ci`` of the pooled episodes."""
     out = {k: round(float(np.mean([r[k] for r in rows])), 4) for k in _MEANS}
     n, won = sum(r["n"] for r in rows), sum(r["successes"] for r in rows)
     out.update(n=n, successes=won, ssr_ci=wilson_interval(won, n))
+    if all("discovery" in r for r in rows):  # results saved before the curve was kept have none
+        b = min(len(r["discovery"]) for r in rows)
+        out["discovery"] = [round(float(v), 4) for v in np.mean([r["discovery"][:b] for r in rows], axis=0)]
     return out
 
 
@@ -113,23 +156,32 @@ def _summary(rows: list[dict]) -> dict:
 COMPARED = ("ssr", "modes_found", "normalized_entropy")
 
 
-def resampled_metrics(deltas, index: np.ndarray, *, gt_threshold: float = 0.3) -> dict[str, np.ndarray]:
+def resampled_metrics(deltas, index: np.ndarray, *, gt_threshold: float = 0.3,
+                      budget: int | None = None) -> dict[str, np.ndarray]:
     """:func:`mode_metrics`'s ``ssr``, ``modes_found`` and ``normalized_entropy`` of many resamples at once.
 
     ``deltas`` ``[n, J]`` are one method's episodes on one object; ``index`` ``[B, m]``
     picks the episodes of each of ``B`` resamples. Returns ``{metric: [B]}``; the
     identity ``index`` (``np.arange(n)[None]``) gives :func:`mode_metrics`'s values.
+    With ``budget`` (at most ``m``), also ``modes_at_budget``: each resample's
+    :func:`discovery_curve` at ``budget`` episodes.
     """
     d = np.asarray(deltas, dtype=np.float64)
     if d.ndim != 2 or len(d) == 0:
         raise ValueError(f"resampled_metrics needs deltas [episodes, joints], got shape {d.shape}")
     D = d[np.asarray(index)]  # [B, m, J]
     J = D.shape[-1]
+    if budget is not None and not 1 <= budget <= D.shape[1]:
+        raise ValueError(f"resampled_metrics: budget {budget} is not between 1 and the {D.shape[1]} episodes drawn")
     if J == 0:  # an object with no joint: nothing can move
-        return {k: np.zeros(D.shape[0]) for k in COMPARED}
+        return {k: np.zeros(D.shape[0]) for k in COMPARED + (() if budget is None else ("modes_at_budget",))}
     moved = np.abs(D) >= gt_threshold
     success = moved.any(-1)  # [B, m]
     found = (moved & (D > 0)).any(1).sum(-1) + (moved & (D < 0)).any(1).sum(-1)
+    extra = {}
+    if budget is not None:  # discovery_curve's formula on each resample's counts
+        reach = np.concatenate([(moved & (D > 0)).sum(1), (moved & (D < 0)).sum(1)], -1)  # [B, 2 J]
+        extra["modes_at_budget"] = _expected_found(reach, D.shape[1], budget)[:, -1]
     j = np.abs(D).argmax(-1)  # each episode's primary mode: its largest change, with its sign
     primary = 2 * j + (np.take_along_axis(D, j[..., None], -1)[..., 0] <= 0)
     counts = np.zeros((D.shape[0], 2 * J))
@@ -138,11 +190,11 @@ def resampled_metrics(deltas, index: np.ndarray, *, gt_threshold: float = 0.3) -
     with np.errstate(divide="ignore", invalid="ignore"):
         plogp = np.where(p > 0, p * np.log(p), 0.0)
     ent = np.maximum(0.0, -plogp.sum(-1) / math.log(2 * J)) + 0.0  # + 0.0: a lone mode's -0.0 reads 0.0
-    return {"ssr": success.mean(-1), "modes_found": found.astype(np.float64), "normalized_entropy": ent}
+    return {"ssr": success.mean(-1), "modes_found": found.astype(np.float64), "normalized_entropy": ent, **extra}
 
 
 def compare_methods(result: dict, method: str = "actaim2", *, objects=None, resamples: int = 2000,
-                    level: float = 0.95, seed: int = 0) -> dict:
+                    level: float = 0.95, seed: int = 0, budget: int | None = None) -> dict:
     """How ``method`` stands against every other method of an :func:`evaluate_methods` result, with intervals.
 
     For every other method and each metric of :data:`COMPARED`: the ``difference``
@@ -155,6 +207,13 @@ def compare_methods(result: dict, method: str = "actaim2", *, objects=None, resa
 
     ``goal_met`` is the ActAIM2 issue's criterion: ahead of every other method on
     ``modes_found`` and ``normalized_entropy`` and behind none on ``ssr``.
+
+    Each row also has ``modes_at_budget``, compared alike but not part of the goal: the
+    modes found in ``budget`` episodes per object, expected (:func:`discovery_curve`); by
+    default the result's ``num_clusters`` (one episode per cluster); none where it has
+    none, where an object had fewer episodes, or where none had more. ``modes_found``
+    counts what all the episodes found, so enough episodes of any sampler reach its
+    ceiling; this tells how fast.
 
     A resample repeats some episodes and leaves out others, so it finds fewer
     distinct modes than the episodes did; both sides lose alike, so the
@@ -179,23 +238,38 @@ def compare_methods(result: dict, method: str = "actaim2", *, objects=None, resa
                                  "with this version, whose evaluate_methods keeps them")
     rng = np.random.default_rng(seed)
     threshold = result.get("gt_threshold", 0.3)
+    budget = result.get("num_clusters") if budget is None else budget
+    lengths = [len(per_object[o][name]["deltas"]) for o in objects for name in names]
+    if budget is not None and budget < 1:
+        raise ValueError(f"compare_methods: budget must be at least one episode, got {budget}")
+    if budget is not None and (budget > min(lengths) or budget >= max(lengths)):
+        budget = None  # some object has fewer episodes than that, or none more: modes_found says it all
+    metrics = COMPARED + (() if budget is None else ("modes_at_budget",))
+
+    def value(o, name, k):
+        if k == "modes_at_budget":
+            return float(discovery_curve(per_object[o][name]["deltas"], gt_threshold=threshold)[budget - 1])
+        return per_object[o][name][k]
+
     draws = {}  # {name: {metric: [B]}}, the means over objects of each resample
     for name in names:
-        acc = {k: np.zeros(resamples) for k in COMPARED}
+        acc = {k: np.zeros(resamples) for k in metrics}
         for o in objects:
             d = per_object[o][name]["deltas"]
-            r = resampled_metrics(d, rng.integers(0, len(d), (resamples, len(d))), gt_threshold=threshold)
-            for k in COMPARED:
+            r = resampled_metrics(d, rng.integers(0, len(d), (resamples, len(d))), gt_threshold=threshold,
+                                  budget=budget)
+            for k in metrics:
                 acc[k] += r[k] / len(objects)
         draws[name] = acc
     tail = (1 - level) / 2
-    out = {"method": method, "objects": objects, "resamples": resamples, "level": level, "baselines": {}}
+    out = {"method": method, "objects": objects, "resamples": resamples, "level": level, "budget": budget,
+           "baselines": {}}
     for name in names:
         if name == method:
             continue
         row = {}
-        for k in COMPARED:
-            diff = float(np.mean([per_object[o][method][k] - per_object[o][name][k] for o in objects]))
+        for k in metrics:
+            diff = float(np.mean([value(o, method, k) - value(o, name, k) for o in objects]))
             lo, hi = np.quantile(draws[method][k] - draws[name][k], [tail, 1 - tail])
             verdict = "ahead" if lo > 0 else "behind" if hi < 0 else "tied"
             row[k] = {"difference": round(diff, 4), "interval": [round(float(lo), 4), round(float(hi), 4)],
@@ -229,8 +303,9 @@ def evaluate_methods(objects, methods: dict[str, dict], *, env_fn: Callable, num
 
     Returns:
         ``{"objects": {obj: {method: metrics}}, "categories": {cat: {method: means}},
-        "frames": {method: {cluster: [frames]}}}``; each object's metrics keep its episodes'
-        normalised joint changes under ``deltas`` (``[episodes, joints]``, cluster by cluster).
+        "overall": {method: means}, "gt_threshold", "num_clusters", "frames": {method: {cluster:
+        [frames]}}}``; each object's metrics keep its episodes' normalised joint changes under
+        ``deltas`` (``[episodes, joints]``, cluster by cluster).
     """
     per_object: dict = {}
     frames: dict = defaultdict(dict)
@@ -254,6 +329,7 @@ def evaluate_methods(objects, methods: dict[str, dict], *, env_fn: Callable, num
             env.close()
     bar.close()
     out = _summarised(per_object, gt_threshold)
+    out["num_clusters"] = num_clusters  # the budget of one episode per cluster, for markdown_tables
     out["frames"] = {name: fr for name, fr in frames.items() if fr}
     return out
 
@@ -333,24 +409,38 @@ def merge_results(*results: dict) -> dict:
     sets = {obj: sorted(ms) for obj, ms in per_object.items()}
     if len({tuple(v) for v in sets.values()}) > 1:
         raise ValueError(f"merge_results: the objects were evaluated with different methods {sets}")
-    return _summarised(per_object, threshold)
+    out = _summarised(per_object, threshold)
+    clusters = {r.get("num_clusters") for r in results}
+    if len(clusters) == 1 and None not in clusters:  # kept only where every result agrees on it
+        out["num_clusters"] = clusters.pop()
+    return out
 
 
-def markdown_tables(result: dict) -> str:
+def markdown_tables(result: dict, *, budget: int | None = None) -> str:
     """One markdown table per category (methods as rows), then the overall means, then the result's
     ``comparison`` (:func:`compare_methods`) where it has one.
 
     The ssr column gives the pooled episodes' 95 % interval after the mean, where the result has it.
+    A column gives the modes found in ``budget`` episodes per object, expected
+    (:func:`discovery_curve`), where every object had that many and some more; by default the
+    result's ``num_clusters``, one episode per cluster.
     """
+    budget = result.get("num_clusters") if budget is None else budget
+    if budget is not None and budget < 1:
+        raise ValueError(f"markdown_tables: budget must be at least one episode, got {budget}")
     lines = []
     blocks = list(result["categories"].items()) + [("all objects", result["overall"])]
     for cat, ms in blocks:
+        lengths = [len(r.get("discovery", ())) for r in ms.values()]
+        at = budget is not None and bool(lengths) and min(lengths) >= budget and max(lengths) > budget
+        head = f" modes found in {budget} episodes |" if at else ""
         lines += [f"### {cat}", "", "| method | ssr (95 % interval) | episodes | modes found | modes total "
-                  "| normalised entropy |", "|---|---|---|---|---|---|"]
+                  f"| normalised entropy |{head}", "|---|---|---|---|---|---|" + ("---|" if at else "")]
         for name, r in ms.items():
             ci = f" ({r['ssr_ci'][0]:.2f}-{r['ssr_ci'][1]:.2f})" if "ssr_ci" in r else ""
+            cell = f" {r['discovery'][budget - 1]:.2f} |" if at else ""
             lines.append(f"| {name} | {r['ssr']:.3f}{ci} | {r.get('n', '')} | {r['modes_found']:.2f} | "
-                         f"{r['modes_total']:.2f} | {r['normalized_entropy']:.3f} |")
+                         f"{r['modes_total']:.2f} | {r['normalized_entropy']:.3f} |{cell}")
         lines.append("")
     if result.get("comparison"):
         lines += comparison_table(result["comparison"])
@@ -363,19 +453,29 @@ def comparison_table(comparison: dict) -> list[str]:
     lines = [f"### {c['method']} against each baseline", "",
              f"Difference of the means over objects ({c['method']} minus the baseline), its "
              f"{round(100 * c['level'])} % bootstrap interval ({c['resamples']} resamples of each object's "
-             "episodes) and the verdict: ahead or behind when the interval excludes 0, tied otherwise.", "",
-             "| baseline | ssr | modes found | normalised entropy |", "|---|---|---|---|"]
+             "episodes) and the verdict: ahead or behind when the interval excludes 0, tied otherwise.", ""]
+    at = c.get("budget") is not None and all("modes_at_budget" in r for r in c["baselines"].values())
+    cols = COMPARED + (("modes_at_budget",) if at else ())
+    if at:
+        lines += [f"The last column compares the modes found in {c['budget']} episodes per object, expected over "
+                  "every choice of them (not part of the goal): what all the episodes found, a sampler that "
+                  "draws enough of them reaches too.", ""]
+    lines += ["| baseline | ssr | modes found | normalised entropy |" + (f" modes found in {c['budget']} episodes |"
+                                                                       if at else ""),
+              "|---|---|---|---|" + ("---|" if at else "")]
     for name, row in c["baselines"].items():
         cells = [f"{row[k]['difference']:+.3f} ({row[k]['interval'][0]:+.2f} to {row[k]['interval'][1]:+.2f}) "
-                 f"{row[k]['verdict']}" for k in COMPARED]
+                 f"{row[k]['verdict']}" for k in cols]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     lines += ["", f"Goal (ahead of every baseline on modes found and normalised entropy, behind none on ssr): "
               f"**{'met' if c['goal_met'] else 'not met'}**.", ""]
     return lines
 
 
-def methods_figure(result: dict, path) -> str:
-    """Bar charts of ssr, modes found / total and normalised entropy per method (all objects)."""
+def methods_figure(result: dict, path, *, budget: int | None = None) -> str:
+    """Bar charts of ssr, modes found / total and normalised entropy per method (all objects), and, where
+    the result has them, the methods' discovery curves (:func:`discovery_curve`, means over objects),
+    ``budget`` episodes marked (by default the result's ``num_clusters``, one per cluster)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -383,7 +483,22 @@ def methods_figure(result: dict, path) -> str:
 
     ov = result["overall"]
     names = list(ov)
-    fig, axes = plt.subplots(1, 3, figsize=(12, 3.4))
+    budget = result.get("num_clusters") if budget is None else budget
+    curves = all("discovery" in ov[n] for n in names)
+    fig, axes = plt.subplots(1, 4 if curves else 3, figsize=(16 if curves else 12, 3.4))
+    if curves:
+        ax = axes[3]
+        for i, n in enumerate(names):
+            c = ov[n]["discovery"]
+            ax.plot(range(1, len(c) + 1), c, color=f"C{i}", label=n)
+        ax.axhline(np.mean([ov[n]["modes_total"] for n in names]), color="k", ls="--", lw=1)
+        if budget:
+            ax.axvline(budget, color="grey", ls=":", lw=1)
+        ax.set_xscale("log")  # where the methods differ: the first few episodes
+        ax.set_xlabel("episodes per object")
+        ax.set_title("modes found in b episodes (expected)")
+        ax.legend(fontsize=7)
+        axes = axes[:3]
     for ax, (key, title) in zip(axes, [("ssr", "sample success rate"), ("modes_found", "modes found"),
                                        ("normalized_entropy", "normalised entropy")], strict=True):
         vals = [ov[n][key] for n in names]

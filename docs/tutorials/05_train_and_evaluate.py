@@ -13,7 +13,9 @@ From a collected dataset to the two models and a closed-loop comparison:
    :func:`~actaim2.evaluation.closed_loop.evaluate_methods` executes it per cluster, next to
    baselines, and scores success rate, modes found and the normalised entropy of the modes;
    :func:`~actaim2.evaluation.closed_loop.compare_methods` says, with a bootstrap interval, where
-   ActAIM2 is ahead of a baseline, tied with it or behind it.
+   ActAIM2 is ahead of a baseline, tied with it or behind it;
+   :func:`~actaim2.evaluation.closed_loop.discovery_curve` tells how many episodes each method
+   needed to find its modes (``modes_found`` counts what all of them found).
 
 :func:`actaim2.pipeline.run_pipeline` (``actaim2 pipeline`` / ``make demo``) runs all of it.
 """
@@ -86,4 +88,7 @@ res.pop("frames")
 # few episodes a gap is mostly a tie (the verdict says so); markdown_tables prints it after the scores
 res["comparison"] = compare_methods(res, "actaim2")
 print(markdown_tables(res))
+# the modes found in b episodes, expected over every choice of b of them: the figure's last panel
+for name, r in res["overall"].items():
+    print(f"{name}: modes found in 1..{len(r['discovery'])} episodes", r["discovery"])
 print("wrote", methods_figure(res, OUT / "05_methods.png"))

@@ -12,6 +12,7 @@ from tensordict import TensorDict
 from actaim2 import keys
 from actaim2.evaluation.closed_loop import (
     compare_methods,
+    discovery_curve,
     evaluate_methods,
     markdown_tables,
     merge_results,
@@ -92,6 +93,49 @@ def test_compare_methods_tells_ahead_from_tied_and_judges_the_goal():
     assert "| grasp | +0.000" in md and "+3.000" in md and "**not met**" in md
 
 
+def test_discovery_curve_is_the_mean_over_every_choice_of_episodes():
+    import itertools
+
+    import numpy as np
+
+    rng = np.random.default_rng(1)
+    for _ in range(10):
+        n, J = int(rng.integers(1, 8)), int(rng.integers(1, 3))
+        d = rng.uniform(-0.6, 0.6, (n, J)) * (rng.random((n, 1)) < 0.7)
+        curve = discovery_curve(d)
+        for b in range(1, n + 1):  # every subset of b episodes, counted out
+            found = [mode_metrics(d[list(sub)].tolist())["modes_found"] for sub in itertools.combinations(range(n), b)]
+            assert math.isclose(curve[b - 1], float(np.mean(found)), abs_tol=1e-9)
+            assert math.isclose(resampled_metrics(d, np.arange(n)[None], budget=b)["modes_at_budget"][0],
+                                curve[b - 1], abs_tol=1e-9)
+        assert np.all(np.diff(curve) >= -1e-12) and curve[-1] == mode_metrics(d.tolist())["modes_found"]
+    assert mode_metrics([[0.5], [-0.5]])["discovery"] == [1.0, 2.0]
+    with pytest.raises(ValueError, match="episodes, joints"):
+        discovery_curve([])
+    with pytest.raises(ValueError, match="budget 3"):
+        resampled_metrics([[0.5], [0.0]], np.arange(2)[None], budget=3)
+
+
+def test_modes_found_in_a_budget_tells_a_fast_finder_from_a_slow_one():
+    fast = [[0.5, 0.0], [-0.5, 0.0], [0.0, 0.5], [0.0, -0.5]] * 8  # 4 modes, each in 8 of the 32 episodes
+    slow = [[0.5, 0.0]] * 29 + [[-0.5, 0.0], [0.0, 0.5], [0.0, -0.5]]  # the same 4 modes, 3 of them once
+    res = {**_result({"actaim2": fast, "grasp": slow}), "num_clusters": 4}
+    c = compare_methods(res, resamples=500)
+    assert c["budget"] == 4
+    row = c["baselines"]["grasp"]
+    assert row["modes_found"]["difference"] == 0.0 and row["modes_found"]["verdict"] == "tied"  # both find all 4
+    assert row["modes_at_budget"]["verdict"] == "ahead" and row["modes_at_budget"]["difference"] > 1.2
+    assert not c["goal_met"]  # the budget is reported, not judged
+    md = markdown_tables({**merge_results(res), "comparison": c})
+    assert "modes found in 4 episodes |" in md and "| grasp |" in md
+    assert compare_methods(res, resamples=50, budget=32)["budget"] is None  # every episode: modes_found says it
+    assert compare_methods(res, resamples=50, budget=33)["budget"] is None  # more than any object had
+    with pytest.raises(ValueError, match="at least one episode"):
+        compare_methods(res, resamples=50, budget=0)
+    one_each = _result({"actaim2": fast[:4], "grasp": slow[:4]})
+    assert "modes found in" not in markdown_tables({**merge_results(one_each), "num_clusters": 4})
+
+
 class _OneJointEnv:
     """A stepwise env stand-in: the last key pose's first action value, clipped, is the joint's change."""
 
@@ -141,6 +185,7 @@ def test_merge_results_pools_the_episodes_of_repetitions_and_of_methods_run_apar
     assert m == {**mode_metrics(m["deltas"]), "deltas": m["deltas"]} and m["n"] == 16
     assert merged["overall"]["actaim2"]["n"] == 16 and merged["categories"]["door"]["grasp"]["n"] == 8
     assert set(compare_methods(merged)["baselines"]) == {"grasp"}
+    assert merged["num_clusters"] == 2 and "num_clusters" not in merge_results(a, {**b, "num_clusters": 3})
     with pytest.raises(ValueError, match="gt_thresholds"):
         merge_results(a, {**b, "gt_threshold": 0.5})
     no_episodes = json.loads(json.dumps(b))
