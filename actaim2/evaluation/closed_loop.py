@@ -494,7 +494,12 @@ def methods_figure(result: dict, path, *, budget: int | None = None) -> str:
         ax.axhline(np.mean([ov[n]["modes_total"] for n in names]), color="k", ls="--", lw=1)
         if budget:
             ax.axvline(budget, color="grey", ls=":", lw=1)
-        ax.set_xscale("log")  # where the methods differ: the first few episodes
+        if max(len(ov[n]["discovery"]) for n in names) > 16:  # where the methods differ: the first few episodes
+            from matplotlib.ticker import NullFormatter, ScalarFormatter
+
+            ax.set_xscale("log")
+            ax.xaxis.set_major_formatter(ScalarFormatter())
+            ax.xaxis.set_minor_formatter(NullFormatter())
         ax.set_xlabel("episodes per object")
         ax.set_title("modes found in b episodes (expected)")
         ax.legend(fontsize=7)
