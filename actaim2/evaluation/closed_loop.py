@@ -193,6 +193,18 @@ def resampled_metrics(deltas, index: np.ndarray, *, gt_threshold: float = 0.3,
     return {"ssr": success.mean(-1), "modes_found": found.astype(np.float64), "normalized_entropy": ent, **extra}
 
 
+def _budget(result: dict, budget: int | None, lengths: list[int], caller: str) -> int | None:
+    """The budget a comparison or a table counts: ``budget``, or the result's ``num_clusters`` when it is
+    None; None where it has none, where some object had fewer episodes than that, or where none had more
+    (there modes_found says it all)."""
+    budget = result.get("num_clusters") if budget is None else budget
+    if budget is None:
+        return None
+    if budget < 1:
+        raise ValueError(f"{caller}: budget must be at least one episode, got {budget}")
+    return budget if lengths and min(lengths) >= budget and max(lengths) > budget else None
+
+
 def compare_methods(result: dict, method: str = "actaim2", *, objects=None, resamples: int = 2000,
                     level: float = 0.95, seed: int = 0, budget: int | None = None) -> dict:
     """How ``method`` stands against every other method of an :func:`evaluate_methods` result, with intervals.
@@ -238,18 +250,15 @@ def compare_methods(result: dict, method: str = "actaim2", *, objects=None, resa
                                  "with this version, whose evaluate_methods keeps them")
     rng = np.random.default_rng(seed)
     threshold = result.get("gt_threshold", 0.3)
-    budget = result.get("num_clusters") if budget is None else budget
-    lengths = [len(per_object[o][name]["deltas"]) for o in objects for name in names]
-    if budget is not None and budget < 1:
-        raise ValueError(f"compare_methods: budget must be at least one episode, got {budget}")
-    if budget is not None and (budget > min(lengths) or budget >= max(lengths)):
-        budget = None  # some object has fewer episodes than that, or none more: modes_found says it all
+    budget = _budget(result, budget, [len(per_object[o][name]["deltas"]) for o in objects for name in names],
+                     "compare_methods")
     metrics = COMPARED + (() if budget is None else ("modes_at_budget",))
+    at_budget = {} if budget is None else {
+        (o, name): float(discovery_curve(per_object[o][name]["deltas"], gt_threshold=threshold)[budget - 1])
+        for o in objects for name in names}
 
     def value(o, name, k):
-        if k == "modes_at_budget":
-            return float(discovery_curve(per_object[o][name]["deltas"], gt_threshold=threshold)[budget - 1])
-        return per_object[o][name][k]
+        return at_budget[o, name] if k == "modes_at_budget" else per_object[o][name][k]
 
     draws = {}  # {name: {metric: [B]}}, the means over objects of each resample
     for name in names:
@@ -425,20 +434,16 @@ def markdown_tables(result: dict, *, budget: int | None = None) -> str:
     (:func:`discovery_curve`), where every object had that many and some more; by default the
     result's ``num_clusters``, one episode per cluster.
     """
-    budget = result.get("num_clusters") if budget is None else budget
-    if budget is not None and budget < 1:
-        raise ValueError(f"markdown_tables: budget must be at least one episode, got {budget}")
     lines = []
     blocks = list(result["categories"].items()) + [("all objects", result["overall"])]
     for cat, ms in blocks:
-        lengths = [len(r.get("discovery", ())) for r in ms.values()]
-        at = budget is not None and bool(lengths) and min(lengths) >= budget and max(lengths) > budget
-        head = f" modes found in {budget} episodes |" if at else ""
+        at = _budget(result, budget, [len(r.get("discovery", ())) for r in ms.values()], "markdown_tables")
+        head = f" modes found in {at} episodes |" if at else ""
         lines += [f"### {cat}", "", "| method | ssr (95 % interval) | episodes | modes found | modes total "
                   f"| normalised entropy |{head}", "|---|---|---|---|---|---|" + ("---|" if at else "")]
         for name, r in ms.items():
             ci = f" ({r['ssr_ci'][0]:.2f}-{r['ssr_ci'][1]:.2f})" if "ssr_ci" in r else ""
-            cell = f" {r['discovery'][budget - 1]:.2f} |" if at else ""
+            cell = f" {r['discovery'][at - 1]:.2f} |" if at else ""
             lines.append(f"| {name} | {r['ssr']:.3f}{ci} | {r.get('n', '')} | {r['modes_found']:.2f} | "
                          f"{r['modes_total']:.2f} | {r['normalized_entropy']:.3f} |{cell}")
         lines.append("")
