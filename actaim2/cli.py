@@ -311,7 +311,7 @@ def cmd_dataset_stats(args) -> int:
 def _pipeline_config(args):
     from .pipeline import PipelineConfig
 
-    cfg = PipelineConfig()
+    cfg = PipelineConfig.large() if getattr(args, "large", False) else PipelineConfig()
     for name in ("objects", "heldout", "per_object", "round_size", "max_rounds", "workers", "clusters", "samples",
                  "camera_size", "mode_selector_steps", "action_predictor_steps", "balance", "mode_selector_coverage"):
         v = getattr(args, name, None)
@@ -549,7 +549,12 @@ def build_parser() -> argparse.ArgumentParser:
                     help="train the models with each visual mode of an object drawn alike (default: on)")
     pl.add_argument("--mode-selector-coverage", type=float, default=None,
                     help="weight of the mode selector's coverage term (default 1; 0: the plain ELBO)")
-    pl.add_argument("--quick", action="store_true", help="smoke-test sizes (about two minutes)")
+    size = pl.add_mutually_exclusive_group()
+    size.add_argument("--quick", action="store_true", help="smoke-test sizes (about two minutes)")
+    size.add_argument("--large", action="store_true",
+                      help="the sizes that measure ActAIM2 against its baselines (PipelineConfig.large: 64 "
+                           "successes per object, 3000 action-predictor steps, 6 episodes per cluster; about an "
+                           "hour on 2 cores); the other options still override them")
     pl.add_argument("--json", action="store_true")
     pl.set_defaults(func=cmd_pipeline)
 

@@ -57,6 +57,21 @@ class PipelineConfig:
     seed: int = 0
     progress: bool = True
 
+    @classmethod
+    def large(cls, **overrides) -> PipelineConfig:
+        """The demo's objects at the sizes that measure ActAIM2 against its baselines (about an hour on 2 cores).
+
+        The demo collects up to 48 attempts per object, no more than one baseline's 48 closed-loop
+        episodes, and ActAIM2 generates only the modes in its data: there the samplers tie with it
+        on the modes found. This preset collects 64 successes per object (up to 144 attempts) and
+        evaluates 6 episodes per cluster. The action predictors train 3000 steps: at the demo's 1500,
+        on about three times the demo's successes, both clusters that generate storage_furniture:2's
+        drawer opening failed every episode (at 3000, one of them none). ``overrides`` set any other
+        field.
+        """
+        sizes = {"per_object": 64, "max_rounds": 12, "action_predictor_steps": 3000, "samples": 6}
+        return cls(**{**sizes, **overrides})
+
 
 def _log(msg: str) -> None:
     print(f"[actaim2 pipeline] {msg}", flush=True)

@@ -151,3 +151,20 @@ def test_cli_mode_selector_coverage_reaches_the_library():
     assert _pipeline_config(parser.parse_args(["pipeline", "--out", "x"])).mode_selector_coverage == 1.0
     assert _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--mode-selector-coverage", "0"])
                             ).mode_selector_coverage == 0.0
+
+
+def test_cli_large_preset_sets_the_sizes_and_the_options_override_them():
+    from actaim2.cli import _pipeline_config, build_parser
+    from actaim2.pipeline import PipelineConfig
+
+    parser = build_parser()
+    demo, large = PipelineConfig(), _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--large"]))
+    assert large == PipelineConfig.large()
+    assert (large.per_object, large.max_rounds, large.action_predictor_steps, large.samples) == (64, 12, 3000, 6)
+    assert large.per_object > demo.per_object and large.max_rounds * large.round_size > 48
+    assert large.objects == demo.objects and large.mode_selector_steps == demo.mode_selector_steps
+    tuned = _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--large", "--samples", "2", "--heldout"]))
+    assert (tuned.samples, tuned.heldout, tuned.per_object) == (2, [], 64)
+    assert PipelineConfig.large(seed=3).seed == 3
+    with pytest.raises(SystemExit):  # one size at a time
+        parser.parse_args(["pipeline", "--out", "x", "--large", "--quick"])

@@ -155,6 +155,9 @@ def _summary(rows: list[dict]) -> dict:
 #: The metrics :func:`compare_methods` compares (higher is better for each).
 COMPARED = ("ssr", "modes_found", "normalized_entropy")
 
+#: How far from 0 an interval's bound must lie for :func:`compare_methods` to call a gap ahead or behind.
+_TIE = 1e-9
+
 
 def resampled_metrics(deltas, index: np.ndarray, *, gt_threshold: float = 0.3,
                       budget: int | None = None) -> dict[str, np.ndarray]:
@@ -280,7 +283,8 @@ def compare_methods(result: dict, method: str = "actaim2", *, objects=None, resa
         for k in metrics:
             diff = float(np.mean([value(o, method, k) - value(o, name, k) for o in objects]))
             lo, hi = np.quantile(draws[method][k] - draws[name][k], [tail, 1 - tail])
-            verdict = "ahead" if lo > 0 else "behind" if hi < 0 else "tied"
+            # the means add up floats (three thirds less one is 1e-16, not 0): a bound within _TIE of 0 is 0
+            verdict = "ahead" if lo > _TIE else "behind" if hi < -_TIE else "tied"
             row[k] = {"difference": round(diff, 4), "interval": [round(float(lo), 4), round(float(hi), 4)],
                       "verdict": verdict}
         out["baselines"][name] = row

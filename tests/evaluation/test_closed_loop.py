@@ -93,6 +93,19 @@ def test_compare_methods_tells_ahead_from_tied_and_judges_the_goal():
     assert "| grasp | +0.000" in md and "+3.000" in md and "**not met**" in md
 
 
+def test_compare_methods_calls_a_float_residue_a_tie():
+    # modes found 0, 2, 4 against 1, 4, 1: the same mean, but a third added up in that order leaves 2e-16
+    ways = {0: [[0.0, 0.0]], 1: [[0.5, 0.0]], 2: [[0.5, 0.0], [-0.5, 0.0]],
+            4: [[0.5, 0.0], [-0.5, 0.0], [0.0, 0.5], [0.0, -0.5]]}
+    objects = {}
+    for o, (a, b) in enumerate([(0, 1), (2, 4), (4, 1)]):
+        da, db = ways[a] * (200 // len(ways[a])), ways[b] * (200 // len(ways[b]))  # no resample misses a way
+        objects[f"door:{o}"] = {"actaim2": {**mode_metrics(da), "deltas": da}, "grasp": {**mode_metrics(db), "deltas": db}}
+    row = compare_methods({"objects": objects, "gt_threshold": 0.3}, resamples=200)["baselines"]["grasp"]
+    assert row["modes_found"]["difference"] == 0.0 and row["modes_found"]["interval"] == [0.0, 0.0]
+    assert row["modes_found"]["verdict"] == "tied"
+
+
 def test_discovery_curve_is_the_mean_over_every_choice_of_episodes():
     import itertools
 
