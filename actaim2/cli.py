@@ -313,7 +313,8 @@ def _pipeline_config(args):
 
     cfg = PipelineConfig.large() if getattr(args, "large", False) else PipelineConfig()
     for name in ("objects", "heldout", "per_object", "round_size", "max_rounds", "workers", "clusters", "samples",
-                 "camera_size", "mode_selector_steps", "action_predictor_steps", "balance", "mode_selector_coverage"):
+                 "camera_size", "mode_selector_steps", "action_predictor_steps", "balance", "mode_selector_coverage",
+                 "min_share"):
         v = getattr(args, name, None)
         if v is not None:
             setattr(cfg, name, v)
@@ -549,11 +550,15 @@ def build_parser() -> argparse.ArgumentParser:
                     help="train the models with each visual mode of an object drawn alike (default: on)")
     pl.add_argument("--mode-selector-coverage", type=float, default=None,
                     help="weight of the mode selector's coverage term (default 1; 0: the plain ELBO)")
+    pl.add_argument("--min-share", type=float, default=None,
+                    help="train the models only on the successes whose change is at least this share of the "
+                         "largest of their visual way (0 to 1; default: every success the filter passed)")
     size = pl.add_mutually_exclusive_group()
     size.add_argument("--quick", action="store_true", help="smoke-test sizes (about two minutes)")
     size.add_argument("--large", action="store_true",
                       help="the sizes that measure ActAIM2 against its baselines (PipelineConfig.large: 64 "
-                           "successes per object, 3000 action-predictor steps, 6 episodes per cluster; about an "
+                           "successes per object, 3000 action-predictor steps, 6 episodes per cluster, models trained "
+                           "on --min-share 0.8; about an "
                            "hour on 2 cores); the other options still override them")
     pl.add_argument("--json", action="store_true")
     pl.set_defaults(func=cmd_pipeline)

@@ -53,6 +53,9 @@ class PipelineConfig:
     # every cluster generates one of each training object's modes (ModeSelectorLoss's coverage term): with
     # the plain ELBO (0) the clusters with no trajectory of an object generated off its modes, and failed
     mode_selector_coverage: float = 1.0
+    # the models train on each visual way's largest changes only (successful_records' min_share; None: every
+    # success the filter passed, whose part rule lets 0.7 of a way's largest through)
+    min_share: float | None = None
     gt_threshold: float = 0.3
     seed: int = 0
     progress: bool = True
@@ -66,10 +69,12 @@ class PipelineConfig:
         on the modes found. This preset collects 64 successes per object (up to 144 attempts) and
         evaluates 6 episodes per cluster. The action predictors train 3000 steps: at the demo's 1500,
         on about three times the demo's successes, both clusters that generate storage_furniture:2's
-        drawer opening failed every episode (at 3000, one of them none). ``overrides`` set any other
-        field.
+        drawer opening failed every episode (at 3000, one of them none). The models train on the
+        successes whose change is at least 0.8 of their visual way's largest (``min_share``): on one
+        such collection ActAIM2 scored 0.875 ssr trained on every success the filter passed, 0.993
+        trained on those (144 episodes each). ``overrides`` set any other field.
         """
-        sizes = {"per_object": 64, "max_rounds": 12, "action_predictor_steps": 3000, "samples": 6}
+        sizes = {"per_object": 64, "max_rounds": 12, "action_predictor_steps": 3000, "samples": 6, "min_share": 0.8}
         return cls(**{**sizes, **overrides})
 
 
@@ -105,6 +110,8 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
     from .training import TrainConfig
 
     cfg = config or PipelineConfig()
+    if cfg.min_share is not None and not 0.0 <= cfg.min_share <= 1.0:  # before an hour of collection, not after
+        raise ValueError(f"PipelineConfig.min_share is a share of a way's largest change: 0 to 1, got {cfg.min_share}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     timings: dict = {}
@@ -126,7 +133,8 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
 
     # 2. mode selectors: the CGMVAE and the VQ-VAE baseline
     t = time.perf_counter()
-    ms_data = mode_selector_data(collector.dataset, gt_threshold=cfg.gt_threshold, balance=cfg.balance)
+    ms_data = mode_selector_data(collector.dataset, gt_threshold=cfg.gt_threshold, balance=cfg.balance,
+                                 min_share=cfg.min_share)
     V, Do = ms_data.get(keys.OBS_FEATURES).shape[-2:]
     De = ms_data.get(keys.TASK_EMBEDDING).shape[-1]
     train_ms = TrainConfig(steps=cfg.mode_selector_steps, batch_size=64, lr=1e-3, seed=cfg.seed,
@@ -157,7 +165,8 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
     t = time.perf_counter()
     ap_cfg = ActionPredictorConfig(embedding_dim=V * De, embedding_views=V, dim=cfg.action_predictor_dim, view_layers=1,
                                    joint_layers=3, cond_layers=2)
-    ap_data = action_predictor_data(collector.dataset, ap_cfg.ortho_views(), progress=cfg.progress, balance=cfg.balance)
+    ap_data = action_predictor_data(collector.dataset, ap_cfg.ortho_views(), progress=cfg.progress, balance=cfg.balance,
+                                    min_share=cfg.min_share)
     train_ap = TrainConfig(steps=cfg.action_predictor_steps, batch_size=cfg.action_predictor_batch, lr=5e-4,
                            seed=cfg.seed, progress=cfg.progress, device="cpu")
     ap_path, ap0_path = out / "action_predictor.pt", out / "action_predictor_no_mode.pt"

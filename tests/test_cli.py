@@ -165,6 +165,17 @@ def test_cli_large_preset_sets_the_sizes_and_the_options_override_them():
     assert large.objects == demo.objects and large.mode_selector_steps == demo.mode_selector_steps
     tuned = _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--large", "--samples", "2", "--heldout"]))
     assert (tuned.samples, tuned.heldout, tuned.per_object) == (2, [], 64)
+    # the models learn from each visual way's fuller moves there (0 keeps every success the filter passed)
+    assert (demo.min_share, large.min_share) == (None, 0.8)
+    assert _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--large", "--min-share", "0"])).min_share == 0
     assert PipelineConfig.large(seed=3).seed == 3
     with pytest.raises(SystemExit):  # one size at a time
         parser.parse_args(["pipeline", "--out", "x", "--large", "--quick"])
+
+
+def test_pipeline_refuses_a_min_share_out_of_range_before_collecting(tmp_path):
+    from actaim2.pipeline import PipelineConfig, run_pipeline
+
+    with pytest.raises(ValueError, match="min_share is a share"):
+        run_pipeline(tmp_path / "run", PipelineConfig(min_share=1.5))
+    assert not (tmp_path / "run").exists()

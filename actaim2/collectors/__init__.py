@@ -15,7 +15,14 @@ from .samplers import (
     handle_segments,
     reverse_move,
 )
-from .success import ChangeMask, SuccessFilter, TaskEmbedder, change_size, partwise_success
+from .success import (
+    ChangeMask,
+    SuccessFilter,
+    TaskEmbedder,
+    change_size,
+    group_shares,
+    partwise_success,
+)
 
 __all__ = [
     "CollectionConfig",
@@ -38,6 +45,7 @@ __all__ = [
     "handle_segments",
     "partwise_success",
     "change_size",
+    "group_shares",
     "random_unit_quaternions",
     "reverse_move",
     "use_file_system_sharing",

@@ -54,6 +54,7 @@ from .success import (
     PART_MEASURES,
     ChangeMask,
     TaskEmbedder,
+    available_measure,
     change_size,
     part_ratio,
     partwise_success,
@@ -425,11 +426,9 @@ class IterativeCollector:
                 depth, motion, disp = ([c[k] for c in changes] for k in (1, 2, 3))
                 directional = self.config.part_directional and all(d is not None for d in depth)
                 measure, ratio = self.config.part_measure, self._ratio
-                if measure == "displacement" and any(d is None for d in disp):
-                    measure, ratio = "motion", part_ratio("motion", self.config.part_ratio)
-                if ((measure == "motion" and any(m is None for m in motion))
-                        or (measure == "blend" and any(d is None for d in disp))):
-                    measure, ratio = "score", part_ratio("score", self.config.part_ratio)
+                if available_measure(measure, motion, disp) != measure:
+                    measure = available_measure(measure, motion, disp)
+                    ratio = part_ratio(measure, self.config.part_ratio)
                 size = change_size([r["score"] for r in own], motion, displacement=disp, measure=measure)
                 ok, part = partwise_success(size, np.stack([c[0] for c in changes]), ratio=ratio,
                                             depth_change=depth if directional else None)

@@ -339,19 +339,60 @@ def partwise_success(scores, masks, *, ratio: float = PART_RATIOS["blend"], over
     m = np.asarray(masks, dtype=bool).reshape(len(s), -1)
     passed, part = np.zeros(len(s), dtype=bool), np.full(len(s), -1, dtype=np.int64)
     idx = np.flatnonzero((s > floor) & m.any(1))
+    d = None if depth_change is None else np.asarray(depth_change, dtype=np.float64).reshape(-1)
+    if d is not None and len(d) != len(s):
+        raise ValueError(f"partwise_success: {len(s)} scores but {len(d)} depth changes")
     if len(idx):
-        labels = change_groups(m[idx], overlap=overlap)
-        mode = labels
-        if depth_change is not None:
-            d = np.asarray(depth_change, dtype=np.float64).reshape(-1)
-            if len(d) != len(s):
-                raise ValueError(f"partwise_success: {len(s)} scores but {len(d)} depth changes")
-            mode = 2 * labels + (d[idx] > 0)
-        for g in np.unique(mode):
-            members = idx[mode == g]
-            passed[members] = s[members] >= ratio * s[members].max()
-        part[idx] = labels
+        part[idx] = change_groups(m[idx], overlap=overlap)
+        passed[idx] = group_shares(s[idx], part[idx], None if d is None else d[idx]) >= ratio
     return passed, part
+
+
+def group_shares(sizes, parts, depth_change=None) -> np.ndarray:
+    """Each change over the largest of its group: ``[N]`` in [0, 1], what :func:`partwise_success` compares
+    with its ``ratio``.
+
+    A group is a part (``parts`` ``[N]``, -1: nothing changed, share 0) and, with ``depth_change``
+    (``[N]``), the direction of the move (towards the cameras or away). A group's largest change has
+    share 1. The models' training sets can keep the changes with a share above the filter's ratio
+    (:func:`~actaim2.collectors.training_data.successful_records`'s ``min_share``).
+
+    Examples:
+        >>> group_shares([0.2, 0.1, 0.05, 0.3], [0, 0, 1, -1]).tolist()
+        [1.0, 0.5, 1.0, 0.0]
+        >>> group_shares([0.2, 0.1], [0, 0], depth_change=[0.01, -0.01]).tolist()  # two directions, two groups
+        [1.0, 1.0]
+    """
+    s = np.asarray(sizes, dtype=np.float64).reshape(-1)
+    p = np.asarray(parts, dtype=np.int64).reshape(-1)
+    if len(p) != len(s):
+        raise ValueError(f"group_shares: {len(s)} sizes but {len(p)} parts")
+    key = p
+    if depth_change is not None:
+        d = np.asarray(depth_change, dtype=np.float64).reshape(-1)
+        if len(d) != len(s):
+            raise ValueError(f"group_shares: {len(s)} sizes but {len(d)} depth changes")
+        key = 2 * p + (d > 0)
+    share = np.zeros(len(s))
+    for g in np.unique(key[p >= 0]):
+        members = np.flatnonzero((key == g) & (p >= 0))
+        top = s[members].max()
+        share[members] = s[members] / top if top > 0 else 1.0
+    return share
+
+
+def available_measure(measure: str, motion=None, displacement=None) -> str:
+    """The part measure :func:`change_size` can compute from what was recorded: ``measure``, or ``"motion"``
+    when a ``"displacement"`` is missing (None), else ``"score"`` when what it needs is."""
+    if measure not in PART_MEASURES:
+        raise ValueError(f"unknown part measure {measure!r}; choose one of {PART_MEASURES}")
+    disp_missing = displacement is None or any(d is None for d in displacement)
+    if measure == "displacement" and disp_missing:
+        measure = "motion"
+    if ((measure == "motion" and (motion is None or any(m is None for m in motion)))
+            or (measure == "blend" and disp_missing)):
+        measure = "score"
+    return measure
 
 
 def part_ratio(measure: str, ratio: float | None = None) -> float:

@@ -5,7 +5,9 @@ Training on collected data and evaluating in closed loop
 From a collected dataset to the two models and a closed-loop comparison:
 
 1. :func:`~actaim2.collectors.training_data.mode_selector_data` gives (E(O_init), z) of every
-   success; the conditional GMVAE learns clusters of z given the observation;
+   success (``min_share=0.8``: only those whose change reaches 0.8 of the largest of their visual
+   way, what ``PipelineConfig.large()`` trains on); the conditional GMVAE learns clusters of z
+   given the observation;
 2. :func:`~actaim2.collectors.training_data.action_predictor_data` renders the orthographic views
    the policy sees before each key pose; the action predictor learns a_i from them and z;
 3. :class:`~actaim2.modules.policy.ActAIM2Policy` chains encoder, mode selector and action

@@ -323,3 +323,39 @@ def test_balanced_training_data_weighs_each_visual_mode_of_an_object_alike(tmp_p
     # the same object judged without parts (a threshold): the way alone splits it
     ds.save_state({"success_rule": "threshold", "threshold": 0.0})
     assert visual_mode_weights(ds, recs, min_count=1).tolist() == pytest.approx([0.25, 0.25, 0.25, 1.0, 0.25, 1.0])
+
+
+def test_training_data_can_keep_each_visual_ways_largest_changes(tmp_path):
+    """``min_share``: what the filter passed, less the moves that fall short of ``min_share`` of their way's
+    largest: the models imitate full moves, not the partial ones the part rule's 0.7 lets through."""
+    from actaim2.collectors.training_data import (
+        change_shares,
+        mode_selector_data,
+        successful_records,
+    )
+
+    ds = TrajectoryDataset(tmp_path / "d", meta={"camera_size": 64})
+    # a door pulled (towards the cameras) three times, by a full, a 0.9 and a 0.75 move; pushed once, a small
+    # move that is that way's largest; a drawer pulled once
+    rows = [(0, -0.02, 0.2), (0, -0.02, 0.18), (0, -0.02, 0.15), (0, 0.01, 0.05), (1, -0.01, 0.1)]
+    ids = []
+    for i, (_, way, size) in enumerate(rows):
+        rec = TensorDict({keys.OBS_FEATURES: torch.randn(3, 4), keys.TASK_EMBEDDING: torch.randn(3, 5)}, [])
+        ids.append(ds.append(rec, {**_info(i, score=size, delta=(0.5,)), "change_depth": way,
+                                   "change_displacement": size}))
+    ds.save_state({"success_rule": "part", "passed": ids, "parts": dict(zip(ids, [r[0] for r in rows], strict=True)),
+                   "part_directional": True, "part_measure": "blend"})
+    recs = ds.infos()
+    assert change_shares(ds, recs).tolist() == pytest.approx([1.0, 0.9, 0.75, 1.0, 1.0])
+    assert [r["id"] for r in successful_records(ds, min_share=0.8)] == [ids[0], ids[1], ids[3], ids[4]]
+    assert len(successful_records(ds)) == len(successful_records(ds, min_share=0.0)) == 5
+    td = mode_selector_data(ds, balance=True, min_share=0.8)  # the weights count what is kept
+    assert td.get(keys.SAMPLE_WEIGHT).tolist() == pytest.approx([0.5, 0.5, 0.5, 0.5])
+    with pytest.raises(ValueError, match="min_share is a share"):
+        successful_records(ds, min_share=1.5)
+    # judged without the part rule's directions, the push is a small move of the door
+    ds.save_state({**ds.state, "part_directional": False})
+    assert change_shares(ds, recs).tolist() == pytest.approx([1.0, 0.9, 0.75, 0.25, 1.0])
+    # judged by a threshold: one way per object, its scores compared
+    ds.save_state({"success_rule": "threshold", "threshold": 0.0})
+    assert change_shares(ds, recs).tolist() == pytest.approx([1.0, 0.9, 0.75, 0.25, 0.5])

@@ -334,3 +334,33 @@ def test_success_filter_evaluate_reports_both_rules(capsys):
     # the cabinet's two doors open and close; its drawer's bar slips (measured): only what works is scripted
     tried = rep["scripted_interactions"]["storage_furniture:6"]
     assert tried["catalog"] == 6 and 1 <= tried["workable"] < 6, tried
+
+
+def test_group_shares_and_the_part_rule_agree():
+    """:func:`partwise_success` passes what :func:`group_shares` puts at or above its ratio."""
+    from actaim2.collectors.success import available_measure, group_shares
+
+    rng = np.random.default_rng(0)
+    sizes, parts, depth = rng.random(40), rng.integers(-1, 3, 40), rng.normal(size=40)
+    share = group_shares(sizes, parts, depth)
+    assert ((share >= 0) & (share <= 1)).all() and (share[parts < 0] == 0).all()
+    for g in range(3):
+        for d in (True, False):
+            m = (parts == g) & ((depth > 0) == d)
+            if m.any():
+                assert share[m].max() == 1.0
+                assert share[m] == pytest.approx(sizes[m] / sizes[m].max())
+    masks = np.zeros((40, 16), bool)  # three parts where the scene changed, and one trajectory that changed nothing
+    for i, g in enumerate(parts):
+        if g >= 0:
+            masks[i, 4 * g:4 * g + 4] = True
+    passed, part = partwise_success(sizes, masks, ratio=0.7, depth_change=depth)
+    assert (part[parts < 0] == -1).all() and passed.tolist() == (group_shares(sizes, part, depth) >= 0.7).tolist()
+    with pytest.raises(ValueError, match="40 sizes but 3 parts"):
+        group_shares(sizes, parts[:3])
+    assert available_measure("blend", displacement=[0.1, None]) == "score"
+    assert available_measure("displacement", motion=[0.1], displacement=[None]) == "motion"
+    assert available_measure("displacement", motion=[None], displacement=[None]) == "score"
+    assert available_measure("blend", displacement=[0.1]) == "blend"
+    with pytest.raises(ValueError, match="unknown part measure"):
+        available_measure("size")
