@@ -45,7 +45,7 @@ def successful_records(ds: TrajectoryDataset, threshold: float | None = None, *,
     passes a change of 0.7 of its way's largest (the blend's ratio), and a model imitates what it
     is trained on: one collection's door, never opened to its limit, had 11 of its 15 passed
     openings short of 0.3 of its range. Trained on every success, ActAIM2 scored 0.79 ssr on that
-    object (48 episodes; its door openings 0.18 to 0.38 of the range), on ``min_share=0.8`` 0.98.
+    object (48 episodes; five of its ten failures door openings short of 0.3), on ``min_share=0.8`` 0.98.
     """
     if threshold is None and ds.state.get("threshold") is None and "passed" not in ds.state:
         raise ValueError(f"{ds.root} has no calibrated success filter yet (collect a round first, or pass threshold=)")
