@@ -86,7 +86,7 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
     """Run every stage into ``out``; returns the summary written to ``out/summary.json``."""
     from .collectors import TaskEmbedder, dataset_stats
     from .collectors.iterative import CollectionConfig, IterativeCollector, make_collection_env
-    from .collectors.training_data import action_predictor_data, mode_selector_data
+    from .collectors.training_data import action_predictor_data, check_min_share, mode_selector_data
     from .evaluation.closed_loop import (
         cluster_video,
         compare_methods,
@@ -110,8 +110,7 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
     from .training import TrainConfig
 
     cfg = config or PipelineConfig()
-    if cfg.min_share is not None and not 0.0 <= cfg.min_share <= 1.0:  # before an hour of collection, not after
-        raise ValueError(f"PipelineConfig.min_share is a share of a way's largest change: 0 to 1, got {cfg.min_share}")
+    check_min_share(cfg.min_share)  # before an hour of collection, not after
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     timings: dict = {}

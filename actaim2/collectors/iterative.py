@@ -425,9 +425,8 @@ class IterativeCollector:
                 changes = [self._change(r) for r in own]
                 depth, motion, disp = ([c[k] for c in changes] for k in (1, 2, 3))
                 directional = self.config.part_directional and all(d is not None for d in depth)
-                measure, ratio = self.config.part_measure, self._ratio
-                if available_measure(measure, motion, disp) != measure:
-                    measure = available_measure(measure, motion, disp)
+                measure, ratio = available_measure(self.config.part_measure, motion, disp), self._ratio
+                if measure != self.config.part_measure:
                     ratio = part_ratio(measure, self.config.part_ratio)
                 size = change_size([r["score"] for r in own], motion, displacement=disp, measure=measure)
                 ok, part = partwise_success(size, np.stack([c[0] for c in changes]), ratio=ratio,

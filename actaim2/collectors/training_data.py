@@ -54,12 +54,17 @@ def successful_records(ds: TrajectoryDataset, threshold: float | None = None, *,
     else:
         passed = ds.success_test()
         recs = [r for r in ds.infos() if passed(r)]
-    if min_share is None or not recs:
+    if check_min_share(min_share) is None or not recs:
         return recs
-    if not 0.0 <= float(min_share) <= 1.0:
-        raise ValueError(f"min_share is a share of a way's largest change: 0 to 1, got {min_share}")
     share = change_shares(ds, recs)
     return [r for r, v in zip(recs, share, strict=True) if v >= float(min_share)]
+
+
+def check_min_share(min_share: float | None) -> float | None:
+    """``min_share`` as :func:`successful_records` takes it (None, or 0 to 1), else ValueError."""
+    if min_share is not None and not 0.0 <= float(min_share) <= 1.0:
+        raise ValueError(f"min_share is a share of a way's largest change: 0 to 1, got {min_share}")
+    return min_share
 
 
 def _visual_way(ds: TrajectoryDataset, rec: dict, *, directional: bool = True) -> tuple:
