@@ -553,8 +553,11 @@ class GMMAdaptiveSampler(TensorDictModuleBase):
     starts half-open). A move that mostly follows the approach direction (a pull
     or a push) has that component reflected and keeps its sideways part, which
     turns a door's chord into the reverse arc (both bend towards the hinge); any
-    other move (a turn across a top) is reflected through the grasp point. Such
-    draws are flagged in ``("sampler", "reversed")``.
+    other move (a turn across a top) is reflected through the grasp point. The
+    hand's turn from the grasp to the last key pose is reversed too (a door's
+    handle turns back the other way, see ``follow_door`` of
+    :class:`GraspHeuristicSampler`). Such draws are flagged in
+    ``("sampler", "reversed")``.
 
     The fitted action mixtures live in fixed-size buffers (``means``, ``stds``,
     ``log_weights``, ``active``) and are sampled with torch, so a copy of the
@@ -675,8 +678,15 @@ class GMMAdaptiveSampler(TensorDictModuleBase):
         act[:, :3, 3:7] = act[:, 1:2, 3:7]
         reversed_ = torch.rand(n, generator=g) < self.reverse_share
         if reversed_.any():
+            from ..envs.keypose import matrix_to_quat, quat_to_matrix
+
             p0, p1, p3 = act[reversed_, 0, :3], act[reversed_, 1, :3], act[reversed_, 3, :3]
             act[reversed_, 3, :3] = p1 + reverse_move(p3 - p1, p1 - p0)
+            # the hand's turn over the move is undone the other way (a door turned back: R1 R3^T R1)
+            q1, q3 = (q / q.norm(dim=-1, keepdim=True).clamp_min(1e-6) for q in (act[reversed_, 1, 3:7],
+                                                                                  act[reversed_, 3, 3:7]))
+            R1, R3 = quat_to_matrix(q1), quat_to_matrix(q3)
+            act[reversed_, 3, 3:7] = matrix_to_quat(R1 @ R3.transpose(-1, -2) @ R1)
         lo, hi = self.bounds[0].cpu(), self.bounds[1].cpu()
         act[..., :3] = act[..., :3].clamp(lo, hi)
         q = act[..., 3:7]

@@ -1,5 +1,7 @@
 """Samplers write valid key poses from the observation alone."""
 
+import math
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -170,6 +172,17 @@ def test_gmm_sampler_reverses_a_share_of_its_moves():
     half = GMMAdaptiveSampler(bounds, num_clusters=1, reverse_share=0.5, seed=0)
     half.fit(emb, torch.stack(acts))
     assert 0.3 < float(half(TensorDict({}, [200]))[keys.SAMPLER_REVERSED].float().mean()) < 0.7
+    # a hand that turned by 0.5 rad about the vertical over the move turns back by 0.5 rad when reversed
+    from actaim2.envs.keypose import quat_to_matrix
+
+    turned = torch.stack(acts).clone()
+    turned[:, 3, 3:7] = torch.tensor([math.cos(0.25), 0.0, 0.0, math.sin(0.25)])
+    for share, want in ((0.0, 0.5), (1.0, -0.5)):
+        s = GMMAdaptiveSampler(bounds, num_clusters=1, reverse_share=share, seed=0, std_floor=1e-4)
+        s.fit(emb, turned)
+        a = s(TensorDict({}, [16]))[keys.ACTION]
+        rel = quat_to_matrix(a[:, 3, 3:7]) @ quat_to_matrix(a[:, 1, 3:7]).transpose(-1, -2)
+        assert (torch.atan2(rel[:, 1, 0], rel[:, 0, 0]) - want).abs().max() < 0.02
     turn = reverse_move(torch.tensor([0.0, 0.1, 0.02]), torch.tensor([1.0, 0, -1]))
     assert torch.allclose(turn, torch.tensor([0.0, -0.1, -0.02]))  # a turn across a top: negated
     with pytest.raises(ValueError, match="reverse_share"):
