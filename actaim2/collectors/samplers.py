@@ -330,13 +330,6 @@ def handle_segments(points, *, plane_distance: float = 0.01, eps: float = 0.02, 
     return out
 
 
-def _rotate(v: torch.Tensor, axis: torch.Tensor, angle: float) -> torch.Tensor:
-    """``v [3]`` turned by ``angle`` (radians) about the unit ``axis [3]`` (Rodrigues)."""
-    axis = axis / axis.norm().clamp_min(1e-9)
-    c, s = math.cos(angle), math.sin(angle)
-    return v * c + torch.linalg.cross(axis, v) * s + axis * (axis @ v) * (1 - c)
-
-
 class GraspHeuristicSampler(RandomSampler):
     """ActAIM2's heuristic grasp sampling: grasp a handle- or button-like segment of the cloud.
 
@@ -511,7 +504,10 @@ class GraspHeuristicSampler(RandomSampler):
                          + 0.1 * float(2 * torch.rand((), generator=gen) - 1) * along_axis)
                     move = d / d.norm() * length
                     if self.follow_door:  # the hand turns with the door (slerped along the move)
-                        q_end = look_rotation(_rotate(a, along_axis, sign * turn), _rotate(f, along_axis, sign * turn))
+                        from ..envs.objects.loader import _axis_angle
+
+                        R = torch.as_tensor(_axis_angle(along_axis.cpu().numpy(), sign * turn)).to(a)
+                        q_end = look_rotation(R @ a, R @ f)
                 else:  # a centred handle (a drawer's): pull or push along the normal, a little sideways
                     sign = 1.0 if float(torch.rand((), generator=gen)) < 0.5 else -1.0
                     d = sign * n + 0.3 * float(torch.rand((), generator=gen)) * side
@@ -678,19 +674,17 @@ class GMMAdaptiveSampler(TensorDictModuleBase):
         act[:, :3, 3:7] = act[:, 1:2, 3:7]
         reversed_ = torch.rand(n, generator=g) < self.reverse_share
         if reversed_.any():
-            from ..envs.keypose import matrix_to_quat, quat_to_matrix
-
             p0, p1, p3 = act[reversed_, 0, :3], act[reversed_, 1, :3], act[reversed_, 3, :3]
             act[reversed_, 3, :3] = p1 + reverse_move(p3 - p1, p1 - p0)
-            # the hand's turn over the move is undone the other way (a door turned back: R1 R3^T R1)
-            q1, q3 = (q / q.norm(dim=-1, keepdim=True).clamp_min(1e-6) for q in (act[reversed_, 1, 3:7],
-                                                                                  act[reversed_, 3, 3:7]))
-            R1, R3 = quat_to_matrix(q1), quat_to_matrix(q3)
-            act[reversed_, 3, 3:7] = matrix_to_quat(R1 @ R3.transpose(-1, -2) @ R1)
         lo, hi = self.bounds[0].cpu(), self.bounds[1].cpu()
         act[..., :3] = act[..., :3].clamp(lo, hi)
         q = act[..., 3:7]
         act[..., 3:7] = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+        if reversed_.any():  # the hand's turn over the move is undone the other way (a door turned back)
+            from ..envs.keypose import matrix_to_quat, quat_to_matrix
+
+            R1, R3 = quat_to_matrix(act[reversed_, 1, 3:7]), quat_to_matrix(act[reversed_, 3, 3:7])
+            act[reversed_, 3, 3:7] = matrix_to_quat(R1 @ R3.transpose(-1, -2) @ R1)
         act[..., 7] = torch.tensor([OPEN, OPEN, CLOSED, CLOSED])
         return act, clusters, reversed_
 
