@@ -8,7 +8,9 @@ the tokens of all views. eps and the stage enter every token (added to the
 tokens before every per-view layer and the first ``cond_layers`` joint
 layers). Outputs: a translation heatmap per view at full resolution
 (upsampled from the patch tokens), rotation as 72 bins per XYZ Euler axis,
-and gripper open / closed logits. :func:`decode` turns them into a key pose.
+and gripper open / closed logits. :func:`decode` turns them into a key pose; trained by
+:func:`train_action_predictor`, it picks the rotation among the training data's
+(:meth:`ActionPredictor.set_rotation_vocabulary`) rather than axis by axis.
 """
 
 from __future__ import annotations
@@ -177,6 +179,56 @@ class ActionPredictor(nn.Module):
         self.views = cfg.ortho_views()
         bins = cfg.rotation_bins
         self.register_buffer("bin_centres", -math.pi + (torch.arange(bins) + 0.5) * (2 * math.pi / bins))
+        # the rotation vocabulary (set_rotation_vocabulary): the training rotations of each stage; while it
+        # is empty, rotations decode bin by bin
+        self.register_buffer("rotation_vocabulary", torch.zeros(0, 4))
+        self.register_buffer("rotation_vocabulary_stage", torch.zeros(0, dtype=torch.long))
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # the vocabulary's size is the training data's; a checkpoint from before it existed has none
+        for name in ("rotation_vocabulary", "rotation_vocabulary_stage"):
+            value = state_dict.setdefault(prefix + name, getattr(self, name).detach().clone())
+            setattr(self, name, torch.empty_like(value, device=getattr(self, name).device))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    @torch.no_grad()
+    def set_rotation_vocabulary(self, data: TensorDictBase) -> int:
+        """Decode rotations among the training rotations of ``data`` (``stage``, ``action``); returns how many.
+
+        The network scores each Euler axis's bins apart. Where a scene has several ways to
+        hold the hand (two doors, a parallel gripper's two rolls), the three best bins may
+        come from different ones: the hand then turns to a rotation none of the data had. On
+        one double-door cabinet such mixtures were 2.4-2.7 rad from every training rotation,
+        and two clusters generated for closing one door closed the other; given the
+        training rotations instead, they closed the door they were meant to. So
+        :meth:`decode_rotation` takes, of the stage's training rotations (the first of each
+        distinct bin triple), the one whose three bins score best together.
+        """
+        missing = [k for k in (keys.STAGE, keys.ACTION) if data.get(k, None) is None]
+        if missing:
+            raise KeyError(f"ActionPredictor.set_rotation_vocabulary needs {missing} in the training data")
+        stage = data.get(keys.STAGE).reshape(-1).long().cpu()
+        q = data.get(keys.ACTION).reshape(-1, KEYPOSE_DIM)[:, 3:7].float().cpu()
+        q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        keep = _first_of_each(torch.cat([stage[:, None], self.rotation_to_bins(q)], -1))
+        dev = self.bin_centres.device
+        self.rotation_vocabulary, self.rotation_vocabulary_stage = q[keep].to(dev), stage[keep].to(dev)
+        return int(len(keep))
+
+    def decode_rotation(self, rotation_logits: torch.Tensor, stage: torch.Tensor) -> torch.Tensor:
+        """``[B, 3, bins]`` logits -> ``[B, 4]`` quaternions: the best bin of each axis, or, with a rotation
+        vocabulary (:meth:`set_rotation_vocabulary`), the stage's training rotation that scores best."""
+        plain = self.bins_to_rotation(rotation_logits.argmax(-1))
+        if not len(self.rotation_vocabulary):
+            return plain
+        logp = rotation_logits.float().log_softmax(-1)  # [B, 3, bins]
+        vbins = self.rotation_to_bins(self.rotation_vocabulary)  # [M, 3]
+        score = logp.gather(2, vbins.T[None].expand(logp.shape[0], -1, -1)).sum(1)  # [B, M]
+        other = self.rotation_vocabulary_stage[None] != stage.reshape(-1, 1).long()
+        score = score.masked_fill(other, float("-inf"))
+        best = score.argmax(-1)
+        has = torch.isfinite(score.gather(1, best[:, None])).reshape(-1)  # a stage the data never had: bins
+        return torch.where(has[:, None], self.rotation_vocabulary[best].to(plain), plain)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         missing = [k for k in self.net.in_keys if tensordict.get(k, None) is None]
@@ -203,7 +255,7 @@ class ActionPredictor(nn.Module):
         B = heat.shape[0]
         prob = heat.flatten(2).softmax(-1).reshape_as(heat)
         point = self.views.heatmaps_to_point(prob.float())
-        q = self.bins_to_rotation(tensordict.get((AP, "rotation_logits")).argmax(-1))
+        q = self.decode_rotation(tensordict.get((AP, "rotation_logits")), tensordict.get(keys.STAGE))
         grip = tensordict.get((AP, "gripper_logits")).argmax(-1).float()
         out = torch.cat([point, q.to(point), grip[:, None]], -1)
         assert out.shape == (B, KEYPOSE_DIM)
@@ -222,6 +274,13 @@ class ActionPredictor(nn.Module):
                          keys.TASK_EMBEDDING: embedding.repeat_interleave(NUM_STAGES, 0),
                          keys.STAGE: torch.arange(NUM_STAGES, device=views.device).repeat(B)}, [B * NUM_STAGES])
         return self.predict_keypose(td).reshape(B, NUM_STAGES, KEYPOSE_DIM)
+
+
+def _first_of_each(rows: torch.Tensor) -> torch.Tensor:
+    """Indices (ascending) of the first occurrence of each distinct row of ``rows`` ``[N, k]``."""
+    uniq, inverse = torch.unique(rows, dim=0, return_inverse=True)
+    first = torch.full((len(uniq),), len(rows), dtype=torch.long)
+    return first.scatter_reduce(0, inverse, torch.arange(len(rows)), reduce="amin").sort().values
 
 
 def load_action_predictor(checkpoint: str | os.PathLike, map_location="cpu") -> ActionPredictor:
@@ -286,6 +345,7 @@ def train_action_predictor(data: TensorDictBase, *, config: ActionPredictorConfi
         if saved:
             config = ActionPredictorConfig.from_dict(saved)
     model = ActionPredictor(config)
+    model.set_rotation_vocabulary(data)
     loss = ActionPredictorLoss(model, sigma=sigma)
     sel = data.select(keys.ORTHO_VIEWS, keys.TASK_EMBEDDING, keys.STAGE, keys.ACTION, keys.SAMPLE_WEIGHT, strict=False)
     history = fit(model, loss, sel, config=train or TrainConfig(), checkpoint=checkpoint,

@@ -48,6 +48,40 @@ def test_rotation_bins_round_trip():
     assert quat_angle(q, back).max() < 3 * (2 * torch.pi / 72)  # within the bins' diagonal
 
 
+def test_rotation_vocabulary_keeps_decoded_rotations_among_the_training_ones(tmp_path):
+    from tensordict import TensorDict
+
+    from actaim2.collectors import random_unit_quaternions
+    from actaim2.envs.keypose import quat_angle
+
+    cfg = ActionPredictorConfig(**CFG)
+    model = ActionPredictor(cfg)
+    held = random_unit_quaternions(2, generator=torch.Generator().manual_seed(3))  # two ways to hold the hand
+    a = torch.zeros(6, 3, 8)  # three stages only: the fourth has no vocabulary
+    a[:, :, 3:7] = held[torch.arange(6) % 2][:, None]
+    data = TensorDict({keys.ACTION: a.reshape(-1, 8), keys.STAGE: torch.arange(3).repeat(6)}, [18])
+    assert model.set_rotation_vocabulary(data) == 6  # two distinct rotations per stage
+    # logits whose per-axis best bins mix the two rotations: the vocabulary gives one of them whole
+    b0, b1 = model.rotation_to_bins(held)
+    logits = torch.zeros(1, 3, cfg.rotation_bins)
+    logits[0, torch.arange(3), b0] = 2.0
+    logits[0, torch.arange(3), b1] = 2.0
+    logits[0, 0, b1[0]] = 2.5  # axis 0 prefers the second, axes 1 and 2 tie
+    plain = model.bins_to_rotation(logits.argmax(-1))
+    assert quat_angle(plain, held[:1]).item() > 0.3 and quat_angle(plain, held[1:]).item() > 0.3
+    assert torch.allclose(model.decode_rotation(logits, torch.tensor([1])), held[1:], atol=1e-6)
+    assert torch.allclose(model.decode_rotation(logits, torch.tensor([3])), plain)  # a stage it never saw
+    # saved and loaded with its size; a checkpoint from before the vocabulary decodes bin by bin
+    path = tmp_path / "ap.pt"
+    torch.save({"config": cfg.to_dict(), "model": model.state_dict()}, path)
+    assert torch.equal(load_action_predictor(path).rotation_vocabulary, model.rotation_vocabulary)
+    old = {k: v for k, v in model.state_dict().items() if not k.startswith("rotation_")}
+    torch.save({"config": cfg.to_dict(), "model": old}, path)
+    assert torch.allclose(load_action_predictor(path).decode_rotation(logits, torch.tensor([1])), plain)
+    with pytest.raises(KeyError, match="action"):
+        model.set_rotation_vocabulary(data.exclude(keys.ACTION))
+
+
 def test_gaussian_targets_peak_at_the_pixel():
     h = gaussian_heatmaps(torch.tensor([[[10.5, 20.5]]]), 32, 1.5)
     assert torch.isclose(h.sum(), torch.tensor(1.0))
