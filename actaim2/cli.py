@@ -25,7 +25,7 @@ import os
 import sys
 from pathlib import Path
 
-from .robot import REACH
+from .robot import MOVE_GAIN, REACH
 
 PART_MEASURE_CHOICES = ("blend", "displacement", "motion", "score")  # actaim2.collectors.success.PART_MEASURES
 GRASP_PROPOSERS = ("antipodal", "contact_graspnet")  # actaim2.collectors.iterative.GRASP_PROPOSERS, without torch
@@ -314,7 +314,7 @@ def _pipeline_config(args):
     cfg = PipelineConfig.large() if getattr(args, "large", False) else PipelineConfig()
     for name in ("objects", "heldout", "per_object", "round_size", "max_rounds", "workers", "clusters", "samples",
                  "camera_size", "mode_selector_steps", "action_predictor_steps", "balance", "mode_selector_coverage",
-                 "min_share"):
+                 "min_share", "move_gain"):
         v = getattr(args, name, None)
         if v is not None:
             setattr(cfg, name, v)
@@ -347,6 +347,17 @@ def _add_comparison(res: dict, budget: int | None = None) -> None:
     names = list(res["overall"])
     if "actaim2" in names and len(names) > 1:
         res["comparison"] = compare_methods(res, "actaim2", budget=budget)
+
+
+def _move_gain(value: str) -> float:
+    """``--move-gain``: a positive factor."""
+    try:
+        g = float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--move-gain takes a number, got {value!r}") from None
+    if not g > 0 or g == float("inf"):
+        raise argparse.ArgumentTypeError(f"--move-gain must be a positive number, got {value}")
+    return g
 
 
 def _budget(value: str) -> int:
@@ -400,7 +411,7 @@ def cmd_evaluate_policy(args) -> int:
 
     try:
         methods = build_methods(args.run, seed=args.seed, reach=args.reach or None,
-                                grasp_proposer=args.grasp_proposer)
+                                grasp_proposer=args.grasp_proposer, move_gain=args.move_gain)
     except FileNotFoundError as e:
         raise SystemExit(f"actaim2 evaluate policy: {e}") from None
     K = methods["actaim2"]["policy"].mode_selector.config.num_clusters
@@ -514,6 +525,9 @@ def build_parser() -> argparse.ArgumentParser:
     ep.add_argument("--budget", type=_budget, default=None,
                     help="also compare the modes found in this many episodes per object (default: the number "
                          "of clusters, one episode per cluster; shown where the objects had more)")
+    ep.add_argument("--move-gain", type=_move_gain, default=None,
+                    help="the policies stretch their last key pose's move from the grasp by this factor "
+                         f"(default {MOVE_GAIN}; 1: the predictors' poses as they are)")
     ep.add_argument("--json", action="store_true")
     ep.set_defaults(func=cmd_evaluate_policy)
 
@@ -550,6 +564,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="train the models with each visual mode of an object drawn alike (default: on)")
     pl.add_argument("--mode-selector-coverage", type=float, default=None,
                     help="weight of the mode selector's coverage term (default 1; 0: the plain ELBO)")
+    pl.add_argument("--move-gain", type=_move_gain, default=None,
+                    help=f"the evaluated policies stretch their last key pose's move by this factor (default {MOVE_GAIN})")
     pl.add_argument("--min-share", type=float, default=None,
                     help="train the models only on the successes whose change is at least this share of the "
                          "largest of their visual way (0 to 1; default: every success the filter passed)")

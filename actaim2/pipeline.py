@@ -19,7 +19,7 @@ from pathlib import Path
 import torch
 
 from . import keys
-from .robot import REACH
+from .robot import MOVE_GAIN, REACH
 
 
 @dataclass
@@ -39,6 +39,9 @@ class PipelineConfig:
     reach: float | None = REACH  # the random and grasp samplers' reach test, in collection and as baselines
     grasp_proposer: str = "antipodal"  # the grasp sampler's proposer, in collection and as a baseline
     samples: int = 1  # closed-loop episodes per cluster (K * samples per object and method)
+    # the policies stretch their last key pose's move from the grasp by this (ActAIM2Policy's move_gain; 1.0: the
+    # predictors' poses as they are): the arm falls short of a move a part resists
+    move_gain: float = MOVE_GAIN
     # both mode selectors' steps: at 600 the faucet's two ways, 30 times smaller changes than a cabinet's, were
     # reconstructed no closer than their spread and three of its clusters generated 1.1-4.3 spreads off its data
     # (0.5-1.9 at 1200); ActAIM2's ssr 0.82 against 0.85 at 1200 (144 episodes on the same data and predictor)
@@ -186,7 +189,8 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
 
     # 4. closed-loop evaluation against the baselines, on training and held-out instances
     t = time.perf_counter()
-    methods = build_methods(out, encoder=encoder, seed=cfg.seed, reach=cfg.reach, grasp_proposer=cfg.grasp_proposer)
+    methods = build_methods(out, encoder=encoder, seed=cfg.seed, reach=cfg.reach, grasp_proposer=cfg.grasp_proposer,
+                            move_gain=cfg.move_gain)
 
     def env_fn(obj):
         return make_collection_env(obj, camera_size=cfg.camera_size, stepwise=True)
@@ -231,7 +235,7 @@ METHODS = ("actaim2", "vqvae", "ap_no_mode", "random", "grasp")
 
 
 def build_methods(run_dir: str | Path, *, encoder=None, seed: int = 0, reach: float | None = REACH,
-                  grasp_proposer: str = "antipodal") -> dict:
+                  grasp_proposer: str = "antipodal", move_gain: float | None = None) -> dict:
     """ActAIM2 and its baselines (:data:`METHODS`) from a pipeline run's checkpoints, for
     :func:`~actaim2.evaluation.closed_loop.evaluate_methods`.
 
@@ -239,7 +243,9 @@ def build_methods(run_dir: str | Path, *, encoder=None, seed: int = 0, reach: fl
     VQ-VAE mode selector plus the same action predictor; ``ap_no_mode``: an action
     predictor trained with no mode conditioning; ``random`` and ``grasp``: the
     collection samplers, with the collection's ``reach`` test (None: without it) and the grasp
-    sampler's ``grasp_proposer`` (:func:`~actaim2.collectors.iterative.make_grasp_sampler`).
+    sampler's ``grasp_proposer`` (:func:`~actaim2.collectors.iterative.make_grasp_sampler`). The three
+    policies stretch their last move by ``move_gain`` (default
+    :data:`~actaim2.robot.MOVE_GAIN`; 1.0: the predictors' poses as they are).
     """
     from .collectors.iterative import make_grasp_sampler
     from .collectors.samplers import RandomSampler
@@ -261,12 +267,13 @@ def build_methods(run_dir: str | Path, *, encoder=None, seed: int = 0, reach: fl
     def bounds(env):
         return env.base_env.base_env.workspace_bounds(margin=0.05)
 
+    gain = MOVE_GAIN if move_gain is None else move_gain
     return {
-        "actaim2": {"policy": ActAIM2Policy(ap, encoder, load_mode_selector(run_dir / "mode_selector.pt")),
-                    "conditioned": True},
-        "vqvae": {"policy": ActAIM2Policy(ap, encoder, load_vqvae_mode_selector(run_dir / "vqvae.pt")),
-                  "conditioned": True},
-        "ap_no_mode": {"policy": ActAIM2Policy(ap0, encoder, None)},
+        "actaim2": {"policy": ActAIM2Policy(ap, encoder, load_mode_selector(run_dir / "mode_selector.pt"),
+                                            move_gain=gain), "conditioned": True},
+        "vqvae": {"policy": ActAIM2Policy(ap, encoder, load_vqvae_mode_selector(run_dir / "vqvae.pt"),
+                                          move_gain=gain), "conditioned": True},
+        "ap_no_mode": {"policy": ActAIM2Policy(ap0, encoder, None, move_gain=gain)},
         "random": {"sampler": lambda env: RandomSampler(bounds(env), seed=seed, reach=reach)},
         "grasp": {"sampler": lambda env: make_grasp_sampler(bounds(env), grasp_proposer, seed=seed, reach=reach)},
     }

@@ -173,6 +173,22 @@ def test_cli_large_preset_sets_the_sizes_and_the_options_override_them():
         parser.parse_args(["pipeline", "--out", "x", "--large", "--quick"])
 
 
+def test_cli_move_gain_defaults_to_the_pipelines_and_refuses_a_non_positive_one(capsys):
+    from actaim2.cli import _pipeline_config, build_parser
+    from actaim2.pipeline import PipelineConfig
+    from actaim2.robot import MOVE_GAIN
+
+    parser = build_parser()
+    assert PipelineConfig().move_gain == PipelineConfig.large().move_gain == MOVE_GAIN
+    assert _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--move-gain", "1"])).move_gain == 1.0
+    assert parser.parse_args(["evaluate", "policy", "--run", "x"]).move_gain is None  # build_methods' default
+    assert parser.parse_args(["evaluate", "policy", "--run", "x", "--move-gain", "1.5"]).move_gain == 1.5
+    for bad in ("0", "-1", "nan", "inf", "long"):
+        with pytest.raises(SystemExit):
+            parser.parse_args(["evaluate", "policy", "--run", "x", "--move-gain", bad])
+    assert "--move-gain" in capsys.readouterr().err
+
+
 def test_pipeline_refuses_a_min_share_out_of_range_before_collecting(tmp_path):
     from actaim2.pipeline import PipelineConfig, run_pipeline
 

@@ -284,6 +284,43 @@ def test_policy_keeps_one_embedding_per_episode_and_writes_a_keypose():
         policy(TensorDict({}, [1]))
 
 
+def test_move_gain_stretches_only_the_last_move_from_the_key_pose_before():
+    from torchrl.envs.utils import step_mdp
+
+    from actaim2.modules.action_predictor import ActionPredictor, ActionPredictorConfig
+    from actaim2.modules.encoders import MultiViewEncoder, PixelEncoder
+    from actaim2.modules.policy import ActAIM2Policy
+
+    torch.manual_seed(0)
+    enc = MultiViewEncoder(PixelEncoder(size=4))
+    ap = ActionPredictor(ActionPredictorConfig(image_size=16, patch_size=8, embedding_dim=3 * 64, dim=16,
+                                               view_layers=1, joint_layers=1, cond_layers=1))
+    plain, stretched = (ActAIM2Policy(ap, enc, None, num_points=256, move_gain=g) for g in (1.0, 1.5))
+    td_plain, td_gain = _obs(), _obs()
+    actions = []
+    for stage in range(4):
+        for td in (td_plain, td_gain):
+            td.set(keys.STAGE, torch.full((2,), stage, dtype=torch.long))
+        a, b = plain(td_plain)[keys.ACTION].clone(), stretched(td_gain)[keys.ACTION].clone()
+        actions.append((a, b))
+        assert torch.equal(td_gain[keys.PREVIOUS_POSITION], b[:, :3])
+        # a torchrl step carries it to the next step's root, as it does the embedding
+        nxt = td_gain.clone()
+        nxt.set("next", td_gain.exclude(keys.PREVIOUS_POSITION, keys.GENERATED_EMBEDDING, keys.ACTION).clone())
+        assert torch.equal(step_mdp(nxt)[keys.PREVIOUS_POSITION], b[:, :3])
+    for a, b in actions[:3]:  # the key poses before the last are the predictor's
+        assert torch.equal(a, b)
+    (grasp, _), (last, last_gain) = actions[2], actions[3]
+    views = ap.views
+    want = (grasp[:, :3] + 1.5 * (last[:, :3] - grasp[:, :3])).clamp(views.center - views.half_size,
+                                                                      views.center + views.half_size)
+    assert (last[:, :3] - grasp[:, :3]).norm(dim=-1).min() > 1e-3  # there is a move to stretch
+    assert torch.allclose(last_gain[:, :3], want) and torch.equal(last_gain[:, 3:], last[:, 3:])
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="move_gain must be a positive number"):
+            ActAIM2Policy(ap, enc, None, move_gain=bad)
+
+
 @pytest.mark.slow
 def test_pipeline_quick_run_writes_the_report(tmp_path):
     out = tmp_path / "run"
