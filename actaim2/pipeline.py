@@ -306,6 +306,9 @@ def write_report(path: Path, summary: dict) -> None:
         lines += [f"ActAIM2 and the VQ-VAE variant run {n} episode{'s' if n != 1 else ''} for each of their "
                   f"K = {k} clusters on every object; the other methods run as many ({k * n}) in all. The ssr "
                   "interval is the 95 % Wilson interval of the pooled episodes.", ""]
+    if cfg.get("move_gain", 1.0) != 1.0:  # runs from before the option executed the predictors' poses as they were
+        lines += [f"The three policies stretched their last key pose's move from the grasp by {cfg['move_gain']} "
+                  "(move_gain): the arm falls short of a move that a part resists.", ""]
     if cfg.get("balance"):
         lines += ["The mode selectors and the action predictors drew each way the success filter saw an object's "
                   "parts move as often as every other (no ground truth), however often the samplers found it.", ""]

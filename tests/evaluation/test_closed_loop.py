@@ -331,6 +331,7 @@ def test_pipeline_quick_run_writes_the_report(tmp_path):
     report = (out / "report.md").read_text()
     for method in ("actaim2", "vqvae", "ap_no_mode", "random", "grasp"):
         assert f"| {method} |" in report
+    assert "stretched their last key pose's move from the grasp by 1.3" in report
     for fig in ("tsne.png", "heatmaps.png", "methods.png", "clusters.gif"):
         assert (out / fig).stat().st_size > 1000
     summary = json.loads((out / "summary.json").read_text())
