@@ -25,7 +25,7 @@ import os
 import sys
 from pathlib import Path
 
-from .robot import MOVE_GAIN, REACH
+from .robot import REACH
 
 PART_MEASURE_CHOICES = ("blend", "displacement", "motion", "score")  # actaim2.collectors.success.PART_MEASURES
 GRASP_PROPOSERS = ("antipodal", "contact_graspnet")  # actaim2.collectors.iterative.GRASP_PROPOSERS, without torch
@@ -525,9 +525,9 @@ def build_parser() -> argparse.ArgumentParser:
     ep.add_argument("--budget", type=_budget, default=None,
                     help="also compare the modes found in this many episodes per object (default: the number "
                          "of clusters, one episode per cluster; shown where the objects had more)")
-    ep.add_argument("--move-gain", type=_move_gain, default=None,
+    ep.add_argument("--move-gain", type=_move_gain, default=1.0,
                     help="the policies stretch their last key pose's move from the grasp by this factor "
-                         f"(default {MOVE_GAIN}; 1: the predictors' poses as they are)")
+                         "(default 1: the predictors' poses as they are)")
     ep.add_argument("--json", action="store_true")
     ep.set_defaults(func=cmd_evaluate_policy)
 
@@ -565,7 +565,7 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--mode-selector-coverage", type=float, default=None,
                     help="weight of the mode selector's coverage term (default 1; 0: the plain ELBO)")
     pl.add_argument("--move-gain", type=_move_gain, default=None,
-                    help=f"the evaluated policies stretch their last key pose's move by this factor (default {MOVE_GAIN})")
+                    help="the evaluated policies stretch their last key pose's move by this factor (default 1)")
     pl.add_argument("--min-share", type=float, default=None,
                     help="train the models only on the successes whose change is at least this share of the "
                          "largest of their visual way (0 to 1; default: every success the filter passed)")

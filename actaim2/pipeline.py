@@ -19,7 +19,7 @@ from pathlib import Path
 import torch
 
 from . import keys
-from .robot import MOVE_GAIN, REACH
+from .robot import REACH
 
 
 @dataclass
@@ -40,8 +40,9 @@ class PipelineConfig:
     grasp_proposer: str = "antipodal"  # the grasp sampler's proposer, in collection and as a baseline
     samples: int = 1  # closed-loop episodes per cluster (K * samples per object and method)
     # the policies stretch their last key pose's move from the grasp by this (ActAIM2Policy's move_gain; 1.0: the
-    # predictors' poses as they are): the arm falls short of a move a part resists
-    move_gain: float = MOVE_GAIN
+    # predictors' poses as they are). 1.3 raised ActAIM2's ssr on one demo's models (0.917 -> 0.958) and lowered it
+    # on a large run's (0.938 -> 0.826: a stretched faucet turn slips off the lever)
+    move_gain: float = 1.0
     # both mode selectors' steps: at 600 the faucet's two ways, 30 times smaller changes than a cabinet's, were
     # reconstructed no closer than their spread and three of its clusters generated 1.1-4.3 spreads off its data
     # (0.5-1.9 at 1200); ActAIM2's ssr 0.82 against 0.85 at 1200 (144 episodes on the same data and predictor)
@@ -235,7 +236,7 @@ METHODS = ("actaim2", "vqvae", "ap_no_mode", "random", "grasp")
 
 
 def build_methods(run_dir: str | Path, *, encoder=None, seed: int = 0, reach: float | None = REACH,
-                  grasp_proposer: str = "antipodal", move_gain: float | None = None) -> dict:
+                  grasp_proposer: str = "antipodal", move_gain: float = 1.0) -> dict:
     """ActAIM2 and its baselines (:data:`METHODS`) from a pipeline run's checkpoints, for
     :func:`~actaim2.evaluation.closed_loop.evaluate_methods`.
 
@@ -244,8 +245,8 @@ def build_methods(run_dir: str | Path, *, encoder=None, seed: int = 0, reach: fl
     predictor trained with no mode conditioning; ``random`` and ``grasp``: the
     collection samplers, with the collection's ``reach`` test (None: without it) and the grasp
     sampler's ``grasp_proposer`` (:func:`~actaim2.collectors.iterative.make_grasp_sampler`). The three
-    policies stretch their last move by ``move_gain`` (default
-    :data:`~actaim2.robot.MOVE_GAIN`; 1.0: the predictors' poses as they are).
+    policies stretch their last move by ``move_gain`` (see
+    :class:`~actaim2.modules.policy.ActAIM2Policy`; 1.0: the predictors' poses as they are).
     """
     from .collectors.iterative import make_grasp_sampler
     from .collectors.samplers import RandomSampler
@@ -267,13 +268,12 @@ def build_methods(run_dir: str | Path, *, encoder=None, seed: int = 0, reach: fl
     def bounds(env):
         return env.base_env.base_env.workspace_bounds(margin=0.05)
 
-    gain = MOVE_GAIN if move_gain is None else move_gain
     return {
         "actaim2": {"policy": ActAIM2Policy(ap, encoder, load_mode_selector(run_dir / "mode_selector.pt"),
-                                            move_gain=gain), "conditioned": True},
+                                            move_gain=move_gain), "conditioned": True},
         "vqvae": {"policy": ActAIM2Policy(ap, encoder, load_vqvae_mode_selector(run_dir / "vqvae.pt"),
-                                          move_gain=gain), "conditioned": True},
-        "ap_no_mode": {"policy": ActAIM2Policy(ap0, encoder, None, move_gain=gain)},
+                                          move_gain=move_gain), "conditioned": True},
+        "ap_no_mode": {"policy": ActAIM2Policy(ap0, encoder, None, move_gain=move_gain)},
         "random": {"sampler": lambda env: RandomSampler(bounds(env), seed=seed, reach=reach)},
         "grasp": {"sampler": lambda env: make_grasp_sampler(bounds(env), grasp_proposer, seed=seed, reach=reach)},
     }
@@ -308,7 +308,7 @@ def write_report(path: Path, summary: dict) -> None:
                   "interval is the 95 % Wilson interval of the pooled episodes.", ""]
     if cfg.get("move_gain", 1.0) != 1.0:  # runs from before the option executed the predictors' poses as they were
         lines += [f"The three policies stretched their last key pose's move from the grasp by {cfg['move_gain']} "
-                  "(move_gain): the arm falls short of a move that a part resists.", ""]
+                  "(move_gain).", ""]
     if cfg.get("balance"):
         lines += ["The mode selectors and the action predictors drew each way the success filter saw an object's "
                   "parts move as often as every other (no ground truth), however often the samplers found it.", ""]

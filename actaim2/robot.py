@@ -5,7 +5,3 @@ SHOULDER = (0.0, 0.0, 0.333)
 #: How far from the :data:`SHOULDER` the samplers of the collection loop place key poses (metres): the
 #: Panda's 855 mm maximum reach (Franka Emika's datasheet), rounded down.
 REACH = 0.85
-#: How much the policies stretch their last key pose's move from the grasp before executing it
-#: (:class:`~actaim2.modules.policy.ActAIM2Policy`'s ``move_gain`` in the pipeline and the evaluation):
-#: the arm falls short of a move that a part resists.
-MOVE_GAIN = 1.3

@@ -173,15 +173,14 @@ def test_cli_large_preset_sets_the_sizes_and_the_options_override_them():
         parser.parse_args(["pipeline", "--out", "x", "--large", "--quick"])
 
 
-def test_cli_move_gain_defaults_to_the_pipelines_and_refuses_a_non_positive_one(capsys):
+def test_cli_move_gain_defaults_to_the_predictors_poses_and_refuses_a_non_positive_one(capsys):
     from actaim2.cli import _pipeline_config, build_parser
     from actaim2.pipeline import PipelineConfig
-    from actaim2.robot import MOVE_GAIN
 
     parser = build_parser()
-    assert PipelineConfig().move_gain == PipelineConfig.large().move_gain == MOVE_GAIN
-    assert _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--move-gain", "1"])).move_gain == 1.0
-    assert parser.parse_args(["evaluate", "policy", "--run", "x"]).move_gain is None  # build_methods' default
+    assert PipelineConfig().move_gain == PipelineConfig.large().move_gain == 1.0
+    assert _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--move-gain", "1.3"])).move_gain == 1.3
+    assert parser.parse_args(["evaluate", "policy", "--run", "x"]).move_gain == 1.0
     assert parser.parse_args(["evaluate", "policy", "--run", "x", "--move-gain", "1.5"]).move_gain == 1.5
     for bad in ("0", "-1", "nan", "inf", "long"):
         with pytest.raises(SystemExit):

@@ -13,12 +13,12 @@ the tensordict, so a torchrl rollout (which carries root keys from step to
 step) keeps one embedding per episode.
 
 ``move_gain`` stretches the last key pose's move from the grasp (the
-manipulating pose minus the key pose before it) before it is executed. The arm
-falls short of a move that a part resists: on the demo's models, 8 of
-ActAIM2's 12 failed episodes of 144 moved a part by 0.10 to 0.27 of its range,
-short of ground truth's 0.3. With a gain of 1.3 it failed 6 (ssr 0.917 ->
-0.958), and the unconditioned predictor's ssr stayed 0.667
-(:data:`actaim2.robot.MOVE_GAIN`, the pipeline's and the evaluation's default).
+manipulating pose minus the key pose before it) before it is executed; 1.0, the
+default, executes the predictor's poses. Most failed episodes move a part, only
+not far enough. On one demo's models a gain of 1.3 raised ActAIM2's ssr from
+0.917 to 0.958 (144 episodes each); on a large run's models it lowered it from
+0.938 to 0.826, turning the faucet in 29 of 48 episodes instead of 45: a
+stretched turn slips off the lever.
 """
 
 from __future__ import annotations

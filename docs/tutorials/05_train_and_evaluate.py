@@ -11,8 +11,7 @@ From a collected dataset to the two models and a closed-loop comparison:
 2. :func:`~actaim2.collectors.training_data.action_predictor_data` renders the orthographic views
    the policy sees before each key pose; the action predictor learns a_i from them and z;
 3. :class:`~actaim2.modules.policy.ActAIM2Policy` chains encoder, mode selector and action
-   predictor into a stepwise torchrl policy (``move_gain``: its last move from the grasp stretched,
-   1.3 as in the pipeline, since the arm falls short of a move that a part resists), and
+   predictor into a stepwise torchrl policy, and
    :func:`~actaim2.evaluation.closed_loop.evaluate_methods` executes it per cluster, next to
    baselines, and scores success rate, modes found and the normalised entropy of the modes;
    :func:`~actaim2.evaluation.closed_loop.compare_methods` says, with a bootstrap interval, where
@@ -45,7 +44,6 @@ from actaim2.modules.mode_selector import (
                        train_mode_selector,
 )
 from actaim2.modules.policy import ActAIM2Policy
-from actaim2.robot import MOVE_GAIN
 from actaim2.training import TrainConfig
 
 SMALL = os.environ.get("ACTAIM2_DOCS_SMALL") == "1"
@@ -82,7 +80,7 @@ ap, _ = train_action_predictor(ap_data, config=apc, train=TrainConfig(steps=10 i
 # Closed loop: the policy per cluster against the random sampler, on the same object.
 encoder = MultiViewEncoder(make_image_encoder("pixels"))
 methods = {
-    "actaim2": {"policy": ActAIM2Policy(ap, encoder, ms, move_gain=MOVE_GAIN), "conditioned": True},
+    "actaim2": {"policy": ActAIM2Policy(ap, encoder, ms), "conditioned": True},
     "random": {"sampler": lambda env: RandomSampler(env.base_env.base_env.workspace_bounds(margin=0.05), seed=0)},
 }
 res = evaluate_methods([OBJ], methods, num_clusters=K, samples=1 if SMALL else 2, progress=not SMALL,

@@ -325,7 +325,7 @@ def test_move_gain_stretches_only_the_last_move_from_the_key_pose_before():
 def test_pipeline_quick_run_writes_the_report(tmp_path):
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "actaim2.cli", "pipeline", "--out", str(out), "--quick", "--objects",
-           "storage_furniture:2", "--heldout", "--json"]
+           "storage_furniture:2", "--heldout", "--move-gain", "1.3", "--json"]
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
     assert res.returncode == 0, res.stderr[-3000:]
     report = (out / "report.md").read_text()
