@@ -41,7 +41,7 @@ class PipelineConfig:
     samples: int = 1  # closed-loop episodes per cluster (K * samples per object and method)
     # the policies stretch their last key pose's move from the grasp by this (ActAIM2Policy's move_gain; 1.0: the
     # predictors' poses as they are). 1.3 raised ActAIM2's ssr on one demo's models (0.917 -> 0.958) and lowered it
-    # on a large run's (0.938 -> 0.826: a stretched faucet turn slips off the lever)
+    # on a large run's (0.938 -> 0.826: the stretched faucet turns went less far)
     move_gain: float = 1.0
     # both mode selectors' steps: at 600 the faucet's two ways, 30 times smaller changes than a cabinet's, were
     # reconstructed no closer than their spread and three of its clusters generated 1.1-4.3 spreads off its data

@@ -17,8 +17,8 @@ manipulating pose minus the key pose before it) before it is executed; 1.0, the
 default, executes the predictor's poses. Most failed episodes move a part, only
 not far enough. On one demo's models a gain of 1.3 raised ActAIM2's ssr from
 0.917 to 0.958 (144 episodes each); on a large run's models it lowered it from
-0.938 to 0.826, turning the faucet in 29 of 48 episodes instead of 45: a
-stretched turn slips off the lever.
+0.938 to 0.826: the faucet succeeded in 29 of 48 episodes instead of 45, its
+19 failures turning it 0.24 to 0.29 of its range.
 """
 
 from __future__ import annotations
