@@ -14,9 +14,10 @@ step) keeps one embedding per episode.
 
 ``move_gain`` stretches the last key pose's move from the grasp (the
 manipulating pose minus the key pose before it) before it is executed; 1.0, the
-default, executes the predictor's poses. Most failed episodes move a part, only
-not far enough. On one demo's models a gain of 1.3 raised ActAIM2's ssr from
-0.917 to 0.958 (144 episodes each); on a large run's models it lowered it from
+default, executes the predictor's poses. On one demo's models 8 of ActAIM2's 12
+failed episodes (of 144) moved a part by 0.1 to 0.3 of its range, short of
+success, and a gain of 1.3 raised its ssr from 0.917 to 0.958; on a large run's
+models, where 3 of its 9 failures had moved a part that far, it lowered it from
 0.938 to 0.826: the faucet succeeded in 29 of 48 episodes instead of 45, its
 19 failures turning it 0.24 to 0.29 of its range.
 """
