@@ -29,6 +29,7 @@ from .robot import REACH
 
 PART_MEASURE_CHOICES = ("blend", "displacement", "motion", "score")  # actaim2.collectors.success.PART_MEASURES
 GRASP_PROPOSERS = ("antipodal", "contact_graspnet")  # actaim2.collectors.iterative.GRASP_PROPOSERS, without torch
+BALANCE_WAYS = ("embedding", "visual")  # actaim2.collectors.training_data.BALANCE_WAYS, without torch
 METHODS = ("actaim2", "vqvae", "ap_no_mode", "random", "grasp")  # actaim2.pipeline.METHODS, without torch
 PART_MEASURE_HELP = ("what the part rule compares: a blend (default) of the task embedding's size (score) and how "
                      "far the surface seen before moved in 3D (displacement), either alone, or how far the scene "
@@ -313,8 +314,8 @@ def _pipeline_config(args):
 
     cfg = PipelineConfig.large() if getattr(args, "large", False) else PipelineConfig()
     for name in ("objects", "heldout", "per_object", "round_size", "max_rounds", "workers", "clusters", "samples",
-                 "camera_size", "mode_selector_steps", "action_predictor_steps", "balance", "mode_selector_coverage",
-                 "min_share", "move_gain"):
+                 "camera_size", "mode_selector_steps", "action_predictor_steps", "balance", "balance_ways",
+                 "mode_selector_coverage", "min_share", "move_gain"):
         v = getattr(args, name, None)
         if v is not None:
             setattr(cfg, name, v)
@@ -562,6 +563,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the grasp sampler's proposer, in collection and as a baseline (default antipodal)")
     pl.add_argument("--balance", action=argparse.BooleanOptionalAction, default=None,
                     help="train the models with each visual mode of an object drawn alike (default: on)")
+    pl.add_argument("--balance-ways", choices=BALANCE_WAYS, default=None,
+                    help="how --balance tells an object's ways apart: groups of the task embeddings, as many as "
+                         "the filter saw ways (default), or the filter's own part-and-direction groups")
     pl.add_argument("--mode-selector-coverage", type=float, default=None,
                     help="weight of the mode selector's coverage term (default 1; 0: the plain ELBO)")
     pl.add_argument("--move-gain", type=_move_gain, default=None,

@@ -3,7 +3,7 @@
 Runs each sampler for ``--per-object`` trajectories on each object, in this
 process, and prints JSON per sampler and object: ``success_rate`` (some joint
 moved by ``--gt-threshold`` of its range), ``modes`` (the joints and directions its
-successes moved, e.g. ``["0+", "1-"]``), ``all_reached_rate`` (the arm reached
+successes moved, e.g. ``["0+", "1-"]``, and ``mode_counts``, how many trajectories moved each), ``all_reached_rate`` (the arm reached
 all four key poses) and the success rate among the trajectories that did and
 that did not reach them. A key pose out of reach still drives the arm as far as
 its inverse kinematics allows, and that sweep moves parts too; the split shows
@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from collections import Counter
 
 
 def _rate(hits: list[bool]) -> float | None:
@@ -71,17 +72,18 @@ def main(argv=None) -> dict:
                 else:
                     proposer = "contact_graspnet" if name == "grasp_cgn" else "antipodal"
                     sampler = make_grasp_sampler(bounds, proposer, seed=args.seed, reach=args.reach, **grasp_options)
-                hit, reached, modes = [], [], set()
+                hit, reached, modes = [], [], Counter()
                 for _ in range(args.per_object):
                     td = sampler(env.reset())
                     nxt = env.step(td)["next"]
                     mode = gt_mode(nxt.get(keys.GT_DELTA).reshape(-1).tolist(), args.gt_threshold)  # "" if none
                     hit.append(bool(mode))
-                    modes |= set(mode.split(",")) - {""}
+                    modes.update(set(mode.split(",")) - {""})
                     reached.append(bool(nxt.get((keys.PRIMITIVE, "reached")).all()))
             finally:
                 env.close()
-            rows[obj] = {"success_rate": _rate(hit), "modes": sorted(modes), "all_reached_rate": _rate(reached),
+            rows[obj] = {"success_rate": _rate(hit), "modes": sorted(modes), "mode_counts": dict(sorted(modes.items())),
+                         "all_reached_rate": _rate(reached),
                          "success_rate_all_reached": _rate([h for h, r in zip(hit, reached, strict=True) if r]),
                          "success_rate_missed_one": _rate([h for h, r in zip(hit, reached, strict=True) if not r])}
         rates = [v["success_rate"] for v in rows.values()]

@@ -194,3 +194,29 @@ def test_pipeline_refuses_a_min_share_out_of_range_before_collecting(tmp_path):
     with pytest.raises(ValueError, match="min_share is a share"):
         run_pipeline(tmp_path / "run", PipelineConfig(min_share=1.5))
     assert not (tmp_path / "run").exists()
+
+
+def test_cli_balance_ways_reach_the_pipeline_and_a_wrong_one_is_refused_before_collecting(tmp_path):
+    import inspect
+
+    from actaim2.cli import BALANCE_WAYS as CLI_WAYS
+    from actaim2.cli import _pipeline_config, build_parser
+    from actaim2.collectors.training_data import (
+        BALANCE_WAYS,
+        mode_selector_data,
+        visual_mode_weights,
+    )
+    from actaim2.pipeline import PipelineConfig, run_pipeline
+
+    parser = build_parser()
+    assert _pipeline_config(parser.parse_args(["pipeline", "--out", "x"])).balance_ways == "embedding" \
+        == PipelineConfig.large().balance_ways == inspect.signature(visual_mode_weights).parameters["ways"].default \
+        == inspect.signature(mode_selector_data).parameters["ways"].default == BALANCE_WAYS[0]
+    assert _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--balance-ways", "visual"])
+                            ).balance_ways == "visual"
+    choices = next(a for a in parser._subparsers._group_actions[0].choices["pipeline"]._actions
+                   if a.dest == "balance_ways").choices
+    assert tuple(choices) == CLI_WAYS == BALANCE_WAYS
+    with pytest.raises(ValueError, match="balance_ways is one of"):
+        run_pipeline(tmp_path / "run", PipelineConfig(balance_ways="parts"))
+    assert not (tmp_path / "run").exists()

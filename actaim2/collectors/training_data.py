@@ -8,10 +8,11 @@
   pose for the others), z, the stage and a_i as the target.
 
 With ``balance=True`` both add a ``sample_weight`` (:func:`visual_mode_weights`)
-that :func:`~actaim2.training.fit` draws minibatches by: every way the filter saw an
-object's parts move counts as much as every other, however often the samplers
-found it, so that a mode found twice is learnt as well as one found ten times (a way
-seen only once counts half: it is as often the filter's mistake).
+that :func:`~actaim2.training.fit` draws minibatches by: every way an object was seen
+to move counts as much as every other, however often the samplers found it, so that a
+mode found twice is learnt as well as one found ten times (a way seen only once counts
+half: it is as often the filter's mistake). By default the ways are groups of the task
+embeddings, as many per object as the filter saw it move ways (:func:`embedding_ways`).
 
 The observation the policy sees is rendered by :class:`~actaim2.envs.transforms.ObservationViews`, the
 same module the closed-loop policy uses, so training and execution match.
@@ -99,26 +100,81 @@ def change_shares(ds: TrajectoryDataset, recs: list[dict]) -> np.ndarray:
     return group_shares(size, parts, depth)
 
 
-def visual_mode_weights(ds: TrajectoryDataset, recs: list[dict], *, min_count: int = 2) -> torch.Tensor:
-    """``[M]`` weights of records ``recs``: 1 / the number of them that moved the same part of the same object
-    the same way, as the visual filter saw it, or 1 / ``min_count`` if fewer did.
+#: how :func:`visual_mode_weights` tells an object's ways apart (its ``ways``)
+BALANCE_WAYS = ("embedding", "visual")
 
-    The part is the record's group in the part rule (``ds.state["parts"]``, see
-    :func:`~actaim2.collectors.success.partwise_success`; one group per object when the
-    dataset was judged by a threshold) and the way is the sign of its ``change_depth``
-    (towards the cameras or away). No ground truth is read. Each (object, part, way)
-    then weighs 1 in all, so an object counts as many times as it has ways to move.
+
+def embedding_ways(ds: TrajectoryDataset, recs: list[dict], *, seed: int = 0) -> list[tuple]:
+    """Each record's way as ``(object, group)``: a K-means group of its object's task embeddings.
+
+    An object gets as many groups as the visual filter saw it move ways (parts and, when the
+    rule is directional, directions: :func:`_visual_way`), and each record goes to the group
+    its task embedding z (cosine distance, so a move's size matters less than its kind) lies in.
+    The count comes from what the filter saw; which records make one way comes from the frozen
+    encoder's change. No ground truth is read.
+
+    The filter's part groups split a way it saw from several cameras, or with the drawer
+    beside it, into several: in one large run's data a close of one drawer fell into three of
+    storage_furniture:3's four visual ways (adjusted Rand index 0.49 against the ground-truth
+    modes) and the K-means groups matched them nearly one to one (0.93).
+    """
+    from sklearn.cluster import KMeans
+
+    if not recs:
+        return []
+    z = ds.stack([r["id"] for r in recs], select=[keys.TASK_EMBEDDING]).get(keys.TASK_EMBEDDING)
+    z = z.flatten(1).double().numpy()
+    z = z / np.clip(np.linalg.norm(z, axis=1, keepdims=True), 1e-12, None)
+    by_object: dict[str, list[int]] = {}
+    for i, r in enumerate(recs):
+        by_object.setdefault(r["object"], []).append(i)
+    ways: list[tuple] = [()] * len(recs)
+    for obj, idx in by_object.items():
+        distinct = len(np.unique(z[idx].round(9), axis=0))
+        k = min(len({_visual_way(ds, recs[i]) for i in idx}), distinct)
+        labels = np.zeros(len(idx), dtype=int) if k <= 1 else \
+            KMeans(k, n_init=8, random_state=seed).fit_predict(z[idx])
+        for i, group in zip(idx, labels, strict=True):
+            ways[i] = (obj, int(group))
+    return ways
+
+
+def visual_mode_weights(ds: TrajectoryDataset, recs: list[dict], *, min_count: int = 2,
+                        ways: str = "embedding") -> torch.Tensor:
+    """``[M]`` weights of records ``recs``: 1 / the number of them that moved their object the same way,
+    or 1 / ``min_count`` if fewer did. Each way of an object then weighs 1 in all, so an object
+    counts as many times as it has ways to move. No ground truth is read.
+
+    ``ways`` says which records moved an object the same way:
+
+    - ``"embedding"`` (default): the :func:`embedding_ways` groups, as many per object as it has
+      visual ways, formed by the records' task embeddings.
+    - ``"visual"``: the filter's own (object, part, towards-the-cameras-or-not): the part is the
+      record's group in the part rule (``ds.state["parts"]``, see
+      :func:`~actaim2.collectors.success.partwise_success`; one group per object when the
+      dataset was judged by a threshold) and the way is the sign of its ``change_depth``.
+
+    On one large run's data (3 objects, 185 successes), the share of weight each ground-truth
+    mode got had a normalised entropy of 0.86 and 0.93 on its two cabinets with ``"visual"`` and
+    0.92 and 1.00 with ``"embedding"``. Both mode selectors retrained on those weights (same data,
+    same action predictor, 144 episodes each): ActAIM2 went from ssr 0.87 and entropy 0.82 to
+    0.91 and 0.89, the VQ-VAE from 0.71 and 0.86 to 0.61 and 0.66.
 
     A way seen fewer than ``min_count`` times weighs less: a lone trajectory is as often the
     filter's mistake as a mode. In one demo's data two of its three lone ways had failed by ground
     truth, and the mode selector gave each its own clusters, which failed in closed loop. Trained
     on that data (one training seed, 144 episodes), ActAIM2 scored ssr 0.67, 3.33 modes and
     normalised entropy 0.76 with ``min_count=1`` (every way alike, however rare), 0.76, 3.67 and 0.80
-    with 2, and 0.84, 3.00 and 0.68 with 3.
+    with 2, and 0.84, 3.00 and 0.68 with 3 (visual ways).
+
+    Raises:
+        ValueError: ``min_count`` below 1, or ``ways`` not one of :data:`BALANCE_WAYS`.
     """
     if min_count < 1:
         raise ValueError(f"visual_mode_weights: min_count must be at least 1, got {min_count}")
-    group = [_visual_way(ds, r) for r in recs]
+    if ways not in BALANCE_WAYS:
+        raise ValueError(f"visual_mode_weights: ways is one of {BALANCE_WAYS}, got {ways!r}")
+    group = embedding_ways(ds, recs) if ways == "embedding" else [_visual_way(ds, r) for r in recs]
     count = Counter(group)
     return torch.tensor([1.0 / max(count[g], min_count) for g in group], dtype=torch.float32)
 
@@ -132,16 +188,16 @@ def _primary_mode(delta, gt_threshold: float) -> int:
 
 
 def mode_selector_data(ds: TrajectoryDataset, *, threshold: float | None = None, gt_threshold: float = 0.3,
-                       balance: bool = False, min_share: float | None = None) -> TensorDict:
+                       balance: bool = False, min_share: float | None = None, ways: str = "embedding") -> TensorDict:
     """``obs_features`` and ``task_embedding`` ``[M, V, D]`` of the successes, plus validation labels
-    (``balance``: and their ``sample_weight``, :func:`visual_mode_weights`; ``min_share``: only each
-    visual way's largest changes, see :func:`successful_records`)."""
+    (``balance``: and their ``sample_weight``, :func:`visual_mode_weights` with ``ways``; ``min_share``:
+    only each visual way's largest changes, see :func:`successful_records`)."""
     recs = successful_records(ds, threshold, min_share=min_share)
     if not recs:
         raise ValueError(f"{ds.root}: no trajectory passed the success filter")
     td = ds.stack([r["id"] for r in recs], select=[keys.OBS_FEATURES, keys.TASK_EMBEDDING])
     if balance:
-        td.set(keys.SAMPLE_WEIGHT, visual_mode_weights(ds, recs))
+        td.set(keys.SAMPLE_WEIGHT, visual_mode_weights(ds, recs, ways=ways))
     objects = sorted({r["object"] for r in recs})
     td.set((keys.VALIDATION, "mode"), torch.tensor([_primary_mode(r["validation"]["delta"], gt_threshold)
                                                     for r in recs]))
@@ -151,15 +207,15 @@ def mode_selector_data(ds: TrajectoryDataset, *, threshold: float | None = None,
 
 def action_predictor_data(ds: TrajectoryDataset, views: OrthoViews, *, threshold: float | None = None,
                           num_points: int = 8192, progress: bool = True, balance: bool = False,
-                          min_share: float | None = None) -> TensorDict:
+                          min_share: float | None = None, ways: str = "embedding") -> TensorDict:
     """Key-pose samples ``[4 M]``: ``ortho_views``, ``task_embedding`` (flattened), ``stage``, ``action`` ``[8]``,
     ``obs_features`` and the record's index under ``("validation", "record")`` (``balance``: and the
-    record's ``sample_weight``, :func:`visual_mode_weights`, on each of its key poses; ``min_share``:
+    record's ``sample_weight``, :func:`visual_mode_weights` with ``ways``, on each of its key poses; ``min_share``:
     only each visual way's largest changes, see :func:`successful_records`)."""
     recs = successful_records(ds, threshold, min_share=min_share)
     if not recs:
         raise ValueError(f"{ds.root}: no trajectory passed the success filter")
-    weights = visual_mode_weights(ds, recs) if balance else None
+    weights = visual_mode_weights(ds, recs, ways=ways) if balance else None
     render_init = ObservationViews(views, prefix=keys.OBS_INIT, num_points=num_points)
     render_kp = ObservationViews(views, prefix=keys.OBS_KEYPOSES, num_points=num_points)
     out = []

@@ -311,18 +311,51 @@ def test_balanced_training_data_weighs_each_visual_mode_of_an_object_alike(tmp_p
         ids.append(ds.append(rec, {**_info(i, obj=obj, delta=(0.5,)), "change_depth": way}))
     ds.save_state({"success_rule": "part", "passed": ids, "parts": {r: p for r, (_, p, _) in zip(ids, rows, strict=True)}})
     recs = ds.infos()
-    assert visual_mode_weights(ds, recs, min_count=1).tolist() == pytest.approx([1 / 3, 1 / 3, 1 / 3, 1.0, 1.0, 1.0])
+    v = {"ways": "visual"}
+    assert visual_mode_weights(ds, recs, min_count=1, **v).tolist() == pytest.approx([1 / 3, 1 / 3, 1 / 3, 1.0, 1.0, 1.0])
     # by default a lone way weighs as one of two (it may be the filter's mistake)
-    assert visual_mode_weights(ds, recs).tolist() == pytest.approx([1 / 3, 1 / 3, 1 / 3, 0.5, 0.5, 0.5])
-    assert visual_mode_weights(ds, recs, min_count=3).tolist() == pytest.approx([1 / 3] * 6)
-    td = mode_selector_data(ds, balance=True)
+    assert visual_mode_weights(ds, recs, **v).tolist() == pytest.approx([1 / 3, 1 / 3, 1 / 3, 0.5, 0.5, 0.5])
+    assert visual_mode_weights(ds, recs, min_count=3, **v).tolist() == pytest.approx([1 / 3] * 6)
+    td = mode_selector_data(ds, balance=True, **v)
     assert td.get(keys.SAMPLE_WEIGHT).tolist() == pytest.approx([1 / 3, 1 / 3, 1 / 3, 0.5, 0.5, 0.5])
     assert keys.SAMPLE_WEIGHT not in mode_selector_data(ds).keys()
     with pytest.raises(ValueError, match="min_count must be at least 1"):
         visual_mode_weights(ds, recs, min_count=0)
+    with pytest.raises(ValueError, match="ways is one of"):
+        visual_mode_weights(ds, recs, ways="parts")
     # the same object judged without parts (a threshold): the way alone splits it
     ds.save_state({"success_rule": "threshold", "threshold": 0.0})
-    assert visual_mode_weights(ds, recs, min_count=1).tolist() == pytest.approx([0.25, 0.25, 0.25, 1.0, 0.25, 1.0])
+    assert visual_mode_weights(ds, recs, min_count=1, **v).tolist() == pytest.approx([0.25, 0.25, 0.25, 1.0, 0.25, 1.0])
+
+
+def test_embedding_ways_regroup_the_filters_ways_by_task_embedding(tmp_path):
+    """Three ways of a cabinet, each a tight group of task embeddings; the filter saw three ways too but put
+    one of the second way's moves with the first's. The default weights count the embeddings' groups: each
+    way weighs 1, where the filter's groups give the second way 1.25 and the first 0.75."""
+    from actaim2.collectors.training_data import embedding_ways, visual_mode_weights
+
+    g = torch.Generator().manual_seed(0)
+    centres = torch.randn(3, 3, 5, generator=g)
+    truth = [0, 0, 0, 1, 1, 1, 2, 2]
+    seen = [(0, -0.01), (0, -0.01), (0, -0.01), (0, -0.01), (1, -0.01), (1, -0.01), (0, 0.01), (0, 0.01)]
+    ds = TrajectoryDataset(tmp_path / "d", meta={"camera_size": 64})
+    ids = []
+    for i, (t, (_, way)) in enumerate(zip(truth, seen, strict=True)):
+        z = centres[t] * (1 + 0.5 * i / len(truth)) + 0.01 * torch.randn(3, 5, generator=g)  # sizes differ
+        rec = TensorDict({keys.OBS_FEATURES: torch.randn(3, 4, generator=g), keys.TASK_EMBEDDING: z}, [])
+        ids.append(ds.append(rec, {**_info(i, obj="cabinet:0", delta=(0.5,)), "change_depth": way}))
+    ds.save_state({"success_rule": "part", "passed": ids, "parts": {r: p for r, (p, _) in zip(ids, seen, strict=True)}})
+    recs = ds.infos()
+    groups = [w[1] for w in embedding_ways(ds, recs)]
+    assert len(set(groups)) == 3 and all((groups[i] == groups[j]) == (truth[i] == truth[j])
+                                         for i in range(8) for j in range(8))
+
+    def mass(w):
+        return [round(sum(float(w[i]) for i in range(8) if truth[i] == t), 4) for t in range(3)]
+
+    assert mass(visual_mode_weights(ds, recs, ways="visual")) == [0.75, 1.25, 1.0]
+    assert mass(visual_mode_weights(ds, recs)) == pytest.approx([1.0, 1.0, 1.0])
+    assert embedding_ways(ds, []) == []
 
 
 def test_training_data_can_keep_each_visual_ways_largest_changes(tmp_path):
@@ -349,7 +382,7 @@ def test_training_data_can_keep_each_visual_ways_largest_changes(tmp_path):
     assert change_shares(ds, recs).tolist() == pytest.approx([1.0, 0.9, 0.75, 1.0, 1.0])
     assert [r["id"] for r in successful_records(ds, min_share=0.8)] == [ids[0], ids[1], ids[3], ids[4]]
     assert len(successful_records(ds)) == len(successful_records(ds, min_share=0.0)) == 5
-    td = mode_selector_data(ds, balance=True, min_share=0.8)  # the weights count what is kept
+    td = mode_selector_data(ds, balance=True, min_share=0.8, ways="visual")  # the weights count what is kept
     assert td.get(keys.SAMPLE_WEIGHT).tolist() == pytest.approx([0.5, 0.5, 0.5, 0.5])
     with pytest.raises(ValueError, match="min_share is a share"):
         successful_records(ds, min_share=1.5)
