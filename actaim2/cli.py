@@ -29,7 +29,7 @@ from .robot import REACH
 
 PART_MEASURE_CHOICES = ("blend", "displacement", "motion", "score")  # actaim2.collectors.success.PART_MEASURES
 GRASP_PROPOSERS = ("antipodal", "contact_graspnet")  # actaim2.collectors.iterative.GRASP_PROPOSERS, without torch
-BALANCE_WAYS = ("embedding", "visual")  # actaim2.collectors.training_data.BALANCE_WAYS, without torch
+BALANCE_WAYS = ("visual", "embedding")  # actaim2.collectors.training_data.BALANCE_WAYS, without torch
 METHODS = ("actaim2", "vqvae", "ap_no_mode", "random", "grasp")  # actaim2.pipeline.METHODS, without torch
 PART_MEASURE_HELP = ("what the part rule compares: a blend (default) of the task embedding's size (score) and how "
                      "far the surface seen before moved in 3D (displacement), either alone, or how far the scene "
@@ -564,8 +564,8 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--balance", action=argparse.BooleanOptionalAction, default=None,
                     help="train the models with each visual mode of an object drawn alike (default: on)")
     pl.add_argument("--balance-ways", choices=BALANCE_WAYS, default=None,
-                    help="how --balance tells an object's ways apart: groups of the task embeddings, as many as "
-                         "the filter saw ways (default), or the filter's own part-and-direction groups")
+                    help="how --balance tells an object's ways apart: the filter's own part-and-direction groups "
+                         "(default), or groups of the task embeddings, as many as the filter saw ways")
     pl.add_argument("--mode-selector-coverage", type=float, default=None,
                     help="weight of the mode selector's coverage term (default 1; 0: the plain ELBO)")
     pl.add_argument("--move-gain", type=_move_gain, default=None,

@@ -54,12 +54,11 @@ class PipelineConfig:
     # unbalanced, a mode the samplers found twice, against ten times for the other, was never generated (a way
     # seen once counts half: two of one demo's three such ways had failed by ground truth)
     balance: bool = True
-    # which records moved an object the same way, for that balance (visual_mode_weights' ways): "embedding",
-    # groups of the task embeddings, as many per object as the filter saw it move ways; "visual", the filter's
-    # own part-and-direction groups, which split one drawer's close into three of a cabinet's four ways. On a
-    # large run's data, both mode selectors retrained each way: ActAIM2 ssr 0.87 -> 0.91 and entropy 0.82 ->
-    # 0.89, the VQ-VAE 0.71 -> 0.61 and 0.86 -> 0.66
-    balance_ways: str = "embedding"
+    # which records moved an object the same way, for that balance (visual_mode_weights' ways): "visual", the
+    # filter's own part-and-direction groups; "embedding", groups of the task embeddings, as many per object as
+    # the filter saw it move ways. Both mode selectors retrained each way on two large runs' data: ActAIM2's
+    # entropy 0.82 -> 0.89 on one and 0.84 -> 0.75 on the other, the VQ-VAE's 0.86 -> 0.66 and 0.60 -> 0.31
+    balance_ways: str = "visual"
     # every cluster generates one of each training object's modes (ModeSelectorLoss's coverage term): with
     # the plain ELBO (0) the clusters with no trajectory of an object generated off its modes, and failed
     mode_selector_coverage: float = 1.0
@@ -324,7 +323,7 @@ def write_report(path: Path, summary: dict) -> None:
                   "(move_gain).", ""]
     if cfg.get("balance"):
         grouped = ("grouped by their task embeddings, as many groups per object as the filter saw it move ways"
-                   if cfg.get("balance_ways", "visual") == "embedding" else "as the success filter saw its parts move")
+                   if cfg.get("balance_ways") == "embedding" else "as the success filter saw its parts move")
         lines += ["The mode selectors and the action predictors drew each way an object moved as often as every "
                   f"other (no ground truth), however often the samplers found it: the ways {grouped}.", ""]
     if cfg.get("mode_selector_coverage"):

@@ -209,11 +209,11 @@ def test_cli_balance_ways_reach_the_pipeline_and_a_wrong_one_is_refused_before_c
     from actaim2.pipeline import PipelineConfig, run_pipeline
 
     parser = build_parser()
-    assert _pipeline_config(parser.parse_args(["pipeline", "--out", "x"])).balance_ways == "embedding" \
+    assert _pipeline_config(parser.parse_args(["pipeline", "--out", "x"])).balance_ways == "visual" \
         == PipelineConfig.large().balance_ways == inspect.signature(visual_mode_weights).parameters["ways"].default \
         == inspect.signature(mode_selector_data).parameters["ways"].default == BALANCE_WAYS[0]
-    assert _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--balance-ways", "visual"])
-                            ).balance_ways == "visual"
+    assert _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--balance-ways", "embedding"])
+                            ).balance_ways == "embedding"
     choices = next(a for a in parser._subparsers._group_actions[0].choices["pipeline"]._actions
                    if a.dest == "balance_ways").choices
     assert tuple(choices) == CLI_WAYS == BALANCE_WAYS

@@ -11,8 +11,9 @@ With ``balance=True`` both add a ``sample_weight`` (:func:`visual_mode_weights`)
 that :func:`~actaim2.training.fit` draws minibatches by: every way an object was seen
 to move counts as much as every other, however often the samplers found it, so that a
 mode found twice is learnt as well as one found ten times (a way seen only once counts
-half: it is as often the filter's mistake). By default the ways are groups of the task
-embeddings, as many per object as the filter saw it move ways (:func:`embedding_ways`).
+half: it is as often the filter's mistake). The ways are the filter's own part-and-direction
+groups, or (``ways="embedding"``) groups of the task embeddings, as many per object as the
+filter saw it move ways (:func:`embedding_ways`).
 
 The observation the policy sees is rendered by :class:`~actaim2.envs.transforms.ObservationViews`, the
 same module the closed-loop policy uses, so training and execution match.
@@ -101,7 +102,7 @@ def change_shares(ds: TrajectoryDataset, recs: list[dict]) -> np.ndarray:
 
 
 #: how :func:`visual_mode_weights` tells an object's ways apart (its ``ways``)
-BALANCE_WAYS = ("embedding", "visual")
+BALANCE_WAYS = ("visual", "embedding")
 
 
 def embedding_ways(ds: TrajectoryDataset, recs: list[dict], *, seed: int = 0) -> list[tuple]:
@@ -113,10 +114,10 @@ def embedding_ways(ds: TrajectoryDataset, recs: list[dict], *, seed: int = 0) ->
     The count comes from what the filter saw; which records make one way comes from the frozen
     encoder's change. No ground truth is read.
 
-    The filter's part groups split a way it saw from several cameras, or with the drawer
-    beside it, into several: in one large run's data a close of one drawer fell into three of
-    storage_furniture:3's four visual ways (adjusted Rand index 0.49 against the ground-truth
-    modes) and the K-means groups matched them nearly one to one (0.93).
+    The filter's part groups can split one way into several and merge others: in one large
+    run's data the close of one drawer fell into three of storage_furniture:3's four visual
+    ways (adjusted Rand index 0.49 against the ground-truth modes), and the K-means groups
+    matched the modes nearly one to one (0.93).
     """
     from sklearn.cluster import KMeans
 
@@ -140,25 +141,28 @@ def embedding_ways(ds: TrajectoryDataset, recs: list[dict], *, seed: int = 0) ->
 
 
 def visual_mode_weights(ds: TrajectoryDataset, recs: list[dict], *, min_count: int = 2,
-                        ways: str = "embedding") -> torch.Tensor:
+                        ways: str = "visual") -> torch.Tensor:
     """``[M]`` weights of records ``recs``: 1 / the number of them that moved their object the same way,
     or 1 / ``min_count`` if fewer did. Each way of an object then weighs 1 in all, so an object
     counts as many times as it has ways to move. No ground truth is read.
 
     ``ways`` says which records moved an object the same way:
 
-    - ``"embedding"`` (default): the :func:`embedding_ways` groups, as many per object as it has
-      visual ways, formed by the records' task embeddings.
-    - ``"visual"``: the filter's own (object, part, towards-the-cameras-or-not): the part is the
-      record's group in the part rule (``ds.state["parts"]``, see
+    - ``"visual"`` (default): the filter's own (object, part, towards-the-cameras-or-not): the
+      part is the record's group in the part rule (``ds.state["parts"]``, see
       :func:`~actaim2.collectors.success.partwise_success`; one group per object when the
       dataset was judged by a threshold) and the way is the sign of its ``change_depth``.
+    - ``"embedding"``: the :func:`embedding_ways` groups, as many per object as it has visual
+      ways, formed by the records' task embeddings.
 
     On one large run's data (3 objects, 185 successes), the share of weight each ground-truth
-    mode got had a normalised entropy of 0.86 and 0.93 on its two cabinets with ``"visual"`` and
-    0.92 and 1.00 with ``"embedding"``. Both mode selectors retrained on those weights (same data,
-    same action predictor, 144 episodes each): ActAIM2 went from ssr 0.87 and entropy 0.82 to
-    0.91 and 0.89, the VQ-VAE from 0.71 and 0.86 to 0.61 and 0.66.
+    mode got (the filter's false passes counted as one more) had a normalised entropy of 0.86 and
+    0.93 on its two cabinets with ``"visual"`` and 0.92 and 1.00 with ``"embedding"``. Both mode
+    selectors retrained each way (same data, same action predictor, 144 episodes each): ActAIM2
+    went from ssr 0.87 and entropy 0.82 to 0.91 and 0.89, the VQ-VAE from 0.71 and 0.86 to 0.61
+    and 0.66. On a second large run's data ActAIM2 went from 0.90 and 0.84 to 0.90 and 0.75, the
+    VQ-VAE from 0.77 and 0.60 to 0.87 and 0.31: no steady gain for ActAIM2, and its baseline lost entropy
+    both times, so ``"visual"`` stays the default.
 
     A way seen fewer than ``min_count`` times weighs less: a lone trajectory is as often the
     filter's mistake as a mode. In one demo's data two of its three lone ways had failed by ground
@@ -188,7 +192,7 @@ def _primary_mode(delta, gt_threshold: float) -> int:
 
 
 def mode_selector_data(ds: TrajectoryDataset, *, threshold: float | None = None, gt_threshold: float = 0.3,
-                       balance: bool = False, min_share: float | None = None, ways: str = "embedding") -> TensorDict:
+                       balance: bool = False, min_share: float | None = None, ways: str = "visual") -> TensorDict:
     """``obs_features`` and ``task_embedding`` ``[M, V, D]`` of the successes, plus validation labels
     (``balance``: and their ``sample_weight``, :func:`visual_mode_weights` with ``ways``; ``min_share``:
     only each visual way's largest changes, see :func:`successful_records`)."""
@@ -207,7 +211,7 @@ def mode_selector_data(ds: TrajectoryDataset, *, threshold: float | None = None,
 
 def action_predictor_data(ds: TrajectoryDataset, views: OrthoViews, *, threshold: float | None = None,
                           num_points: int = 8192, progress: bool = True, balance: bool = False,
-                          min_share: float | None = None, ways: str = "embedding") -> TensorDict:
+                          min_share: float | None = None, ways: str = "visual") -> TensorDict:
     """Key-pose samples ``[4 M]``: ``ortho_views``, ``task_embedding`` (flattened), ``stage``, ``action`` ``[8]``,
     ``obs_features`` and the record's index under ``("validation", "record")`` (``balance``: and the
     record's ``sample_weight``, :func:`visual_mode_weights` with ``ways``, on each of its key poses; ``min_share``:

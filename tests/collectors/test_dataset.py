@@ -330,9 +330,13 @@ def test_balanced_training_data_weighs_each_visual_mode_of_an_object_alike(tmp_p
 
 def test_embedding_ways_regroup_the_filters_ways_by_task_embedding(tmp_path):
     """Three ways of a cabinet, each a tight group of task embeddings; the filter saw three ways too but put
-    one of the second way's moves with the first's. The default weights count the embeddings' groups: each
-    way weighs 1, where the filter's groups give the second way 1.25 and the first 0.75."""
-    from actaim2.collectors.training_data import embedding_ways, visual_mode_weights
+    one of the second way's moves with the first's. Counted by the embeddings' groups, each way weighs 1,
+    where the filter's groups (the default) give the second way 1.25 and the first 0.75."""
+    from actaim2.collectors.training_data import (
+        embedding_ways,
+        mode_selector_data,
+        visual_mode_weights,
+    )
 
     g = torch.Generator().manual_seed(0)
     centres = torch.randn(3, 3, 5, generator=g)
@@ -353,8 +357,10 @@ def test_embedding_ways_regroup_the_filters_ways_by_task_embedding(tmp_path):
     def mass(w):
         return [round(sum(float(w[i]) for i in range(8) if truth[i] == t), 4) for t in range(3)]
 
-    assert mass(visual_mode_weights(ds, recs, ways="visual")) == [0.75, 1.25, 1.0]
-    assert mass(visual_mode_weights(ds, recs)) == pytest.approx([1.0, 1.0, 1.0])
+    assert mass(visual_mode_weights(ds, recs)) == mass(visual_mode_weights(ds, recs, ways="visual")) == [0.75, 1.25, 1.0]
+    assert mass(visual_mode_weights(ds, recs, ways="embedding")) == pytest.approx([1.0, 1.0, 1.0])
+    assert mode_selector_data(ds, balance=True, ways="embedding").get(keys.SAMPLE_WEIGHT).tolist() == \
+        pytest.approx(visual_mode_weights(ds, recs, ways="embedding").tolist())
     assert embedding_ways(ds, []) == []
 
 
