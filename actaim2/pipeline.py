@@ -96,9 +96,9 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
     from .collectors import TaskEmbedder, dataset_stats
     from .collectors.iterative import CollectionConfig, IterativeCollector, make_collection_env
     from .collectors.training_data import (
-        BALANCE_WAYS,
         action_predictor_data,
         check_min_share,
+        check_ways,
         mode_selector_data,
     )
     from .evaluation.closed_loop import (
@@ -125,8 +125,7 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
 
     cfg = config or PipelineConfig()
     check_min_share(cfg.min_share)  # before an hour of collection, not after
-    if cfg.balance_ways not in BALANCE_WAYS:
-        raise ValueError(f"balance_ways is one of {BALANCE_WAYS}, got {cfg.balance_ways!r}")
+    check_ways(cfg.balance_ways, "balance_ways")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     timings: dict = {}

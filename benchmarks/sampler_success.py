@@ -3,8 +3,8 @@
 Runs each sampler for ``--per-object`` trajectories on each object, in this
 process, and prints JSON per sampler and object: ``success_rate`` (some joint
 moved by ``--gt-threshold`` of its range), ``modes`` (the joints and directions its
-successes moved, e.g. ``["0+", "1-"]``, and ``mode_counts``, how many trajectories moved each), ``all_reached_rate`` (the arm reached
-all four key poses) and the success rate among the trajectories that did and
+successes moved, e.g. ``["0+", "1-"]``), ``mode_counts`` (how many trajectories moved
+each), ``all_reached_rate`` (the arm reached all four key poses) and the success rate among the trajectories that did and
 that did not reach them. A key pose out of reach still drives the arm as far as
 its inverse kinematics allows, and that sweep moves parts too; the split shows
 how much of a sampler's success comes from it. Sampler options go in as JSON.

@@ -69,6 +69,18 @@ def check_min_share(min_share: float | None) -> float | None:
     return min_share
 
 
+#: how :func:`visual_mode_weights` tells an object's ways apart (its ``ways``)
+BALANCE_WAYS = ("visual", "embedding")
+
+
+def check_ways(ways: str, name: str = "ways") -> str:
+    """``ways`` as :func:`visual_mode_weights` takes it (one of :data:`BALANCE_WAYS`), else ValueError
+    naming the option ``name``."""
+    if ways not in BALANCE_WAYS:
+        raise ValueError(f"{name} is one of {BALANCE_WAYS}, got {ways!r}")
+    return ways
+
+
 def _visual_way(ds: TrajectoryDataset, rec: dict, *, directional: bool = True) -> tuple:
     """(object, part, towards-the-cameras-or-not) of a record, as the visual filter saw it (no ground truth)."""
     part = ds.state.get("parts", {}).get(rec["id"], -1)
@@ -99,10 +111,6 @@ def change_shares(ds: TrajectoryDataset, recs: list[dict]) -> np.ndarray:
     parts = [index[w[:2]] if (w[1] >= 0 or not part_rule) else -1 for w in ways]
     depth = [1.0 if w[2] else -1.0 for w in ways] if directional else None
     return group_shares(size, parts, depth)
-
-
-#: how :func:`visual_mode_weights` tells an object's ways apart (its ``ways``)
-BALANCE_WAYS = ("visual", "embedding")
 
 
 def embedding_ways(ds: TrajectoryDataset, recs: list[dict], *, seed: int = 0) -> list[tuple]:
@@ -176,8 +184,7 @@ def visual_mode_weights(ds: TrajectoryDataset, recs: list[dict], *, min_count: i
     """
     if min_count < 1:
         raise ValueError(f"visual_mode_weights: min_count must be at least 1, got {min_count}")
-    if ways not in BALANCE_WAYS:
-        raise ValueError(f"visual_mode_weights: ways is one of {BALANCE_WAYS}, got {ways!r}")
+    check_ways(ways)
     group = embedding_ways(ds, recs) if ways == "embedding" else [_visual_way(ds, r) for r in recs]
     count = Counter(group)
     return torch.tensor([1.0 / max(count[g], min_count) for g in group], dtype=torch.float32)
