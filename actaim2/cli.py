@@ -312,10 +312,11 @@ def cmd_dataset_stats(args) -> int:
 def _pipeline_config(args):
     from .pipeline import PipelineConfig
 
-    cfg = PipelineConfig.large() if getattr(args, "large", False) else PipelineConfig()
+    cfg = PipelineConfig.large() if getattr(args, "large", False) else \
+        PipelineConfig.categories() if getattr(args, "categories", False) else PipelineConfig()
     for name in ("objects", "heldout", "per_object", "round_size", "max_rounds", "workers", "clusters", "samples",
                  "camera_size", "mode_selector_steps", "action_predictor_steps", "balance", "balance_ways",
-                 "mode_selector_coverage", "min_share", "move_gain"):
+                 "mode_selector_coverage", "min_share", "min_way_share", "move_gain"):
         v = getattr(args, name, None)
         if v is not None:
             setattr(cfg, name, v)
@@ -573,6 +574,9 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--min-share", type=float, default=None,
                     help="train the models only on the successes whose change is at least this share of the "
                          "largest of their visual way (0 to 1; default: every success the filter passed)")
+    pl.add_argument("--min-way-share", type=float, default=None,
+                    help="leave out of the models' data the visual ways whose largest change is under this share of "
+                         "their object's largest, the ways that only nudged it (0 to 1; default: every way)")
     size = pl.add_mutually_exclusive_group()
     size.add_argument("--quick", action="store_true", help="smoke-test sizes (about two minutes)")
     size.add_argument("--large", action="store_true",
@@ -580,6 +584,10 @@ def build_parser() -> argparse.ArgumentParser:
                            "successes per object, 3000 action-predictor steps, 6 episodes per cluster, models trained "
                            "on --min-share 0.8; about an "
                            "hour on 2 cores); the other options still override them")
+    size.add_argument("--categories", action="store_true",
+                      help="all six categories, one training and one held-out instance of each "
+                           "(PipelineConfig.categories: 32 successes per object, 2000 action-predictor steps, 3 "
+                           "episodes per cluster, --min-share 0.8; about 50 minutes on 2 cores)")
     pl.add_argument("--json", action="store_true")
     pl.set_defaults(func=cmd_pipeline)
 

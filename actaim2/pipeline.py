@@ -65,6 +65,12 @@ class PipelineConfig:
     # the models train on each visual way's largest changes only (successful_records' min_share; None: every
     # success the filter passed, whose part rule lets 0.7 of a way's largest through)
     min_share: float | None = None
+    # the models leave out the visual ways that only nudged their object (successful_records' min_way_share: the
+    # way's largest change under this share of the object's largest; None or 0: every way). In four collections the
+    # ways under 0.1 (8 trajectories) had all failed by ground truth. Both mode selectors retrained without them on
+    # the six categories' data: ssr up on the training objects (ActAIM2 0.70 -> 0.76, the VQ-VAE 0.57 -> 0.78), but
+    # ActAIM2's held-out modes found 1.83 -> 1.50; measured with the same action predictors, so not yet the default
+    min_way_share: float | None = None
     gt_threshold: float = 0.3
     seed: int = 0
     progress: bool = True
@@ -85,6 +91,27 @@ class PipelineConfig:
         """
         sizes = {"per_object": 64, "max_rounds": 12, "action_predictor_steps": 3000, "samples": 6, "min_share": 0.8}
         return cls(**{**sizes, **overrides})
+
+    @classmethod
+    def categories(cls, **overrides) -> PipelineConfig:
+        """All six categories: one training and one held-out instance of each (about 50 minutes on 2 cores).
+
+        The training instances are :data:`CATEGORY_OBJECTS`, the held-out ones
+        :data:`CATEGORY_HELDOUT`. 32 successes per object (up to 72 attempts), 2000 action-predictor
+        steps, 3 episodes per cluster (24 per object and method), models trained on ``min_share``
+        0.8. One such run took 47 minutes: collection 6, mode selectors 2, action predictors 9,
+        evaluation 30 (1440 closed-loop episodes). ``overrides`` set any other field.
+        """
+        sizes = {"objects": list(CATEGORY_OBJECTS), "heldout": list(CATEGORY_HELDOUT), "per_object": 32,
+                 "max_rounds": 6, "action_predictor_steps": 2000, "samples": 3, "min_share": 0.8}
+        return cls(**{**sizes, **overrides})
+
+
+#: :meth:`PipelineConfig.categories`' training instances, one per category: two joints each but the faucet
+#: (the demo's lever)
+CATEGORY_OBJECTS = ("faucet:1", "storage_furniture:3", "table:1", "door:0", "refrigerator:1", "switch:3")
+#: its held-out instances, another of each category
+CATEGORY_HELDOUT = ("faucet:5", "storage_furniture:5", "table:5", "door:5", "refrigerator:5", "switch:4")
 
 
 def _log(msg: str) -> None:
@@ -125,6 +152,7 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
 
     cfg = config or PipelineConfig()
     check_min_share(cfg.min_share)  # before an hour of collection, not after
+    check_min_share(cfg.min_way_share, "min_way_share")
     check_ways(cfg.balance_ways, "balance_ways")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -148,7 +176,7 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
     # 2. mode selectors: the CGMVAE and the VQ-VAE baseline
     t = time.perf_counter()
     ms_data = mode_selector_data(collector.dataset, gt_threshold=cfg.gt_threshold, balance=cfg.balance,
-                                 min_share=cfg.min_share, ways=cfg.balance_ways)
+                                 min_share=cfg.min_share, ways=cfg.balance_ways, min_way_share=cfg.min_way_share)
     V, Do = ms_data.get(keys.OBS_FEATURES).shape[-2:]
     De = ms_data.get(keys.TASK_EMBEDDING).shape[-1]
     train_ms = TrainConfig(steps=cfg.mode_selector_steps, batch_size=64, lr=1e-3, seed=cfg.seed,
@@ -180,7 +208,8 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
     ap_cfg = ActionPredictorConfig(embedding_dim=V * De, embedding_views=V, dim=cfg.action_predictor_dim, view_layers=1,
                                    joint_layers=3, cond_layers=2)
     ap_data = action_predictor_data(collector.dataset, ap_cfg.ortho_views(), progress=cfg.progress, balance=cfg.balance,
-                                    min_share=cfg.min_share, ways=cfg.balance_ways)
+                                    min_share=cfg.min_share, ways=cfg.balance_ways,
+                                    min_way_share=cfg.min_way_share)
     train_ap = TrainConfig(steps=cfg.action_predictor_steps, batch_size=cfg.action_predictor_batch, lr=5e-4,
                            seed=cfg.seed, progress=cfg.progress, device="cpu")
     ap_path, ap0_path = out / "action_predictor.pt", out / "action_predictor_no_mode.pt"
@@ -325,6 +354,9 @@ def write_report(path: Path, summary: dict) -> None:
                    if cfg.get("balance_ways") == "embedding" else "as the success filter saw its parts move")
         lines += ["The mode selectors and the action predictors drew each way an object moved as often as every "
                   f"other (no ground truth), however often the samplers found it: the ways {grouped}.", ""]
+    if cfg.get("min_way_share"):
+        lines += [f"The models left out the visual ways whose largest change was under {cfg['min_way_share']} of "
+                  "their object's largest (min_way_share): ways that only nudged the object.", ""]
     if cfg.get("mode_selector_coverage"):
         lines += ["While the mode selector trained, its clusters were matched to each training object's "
                   "embeddings (its coverage term), so that every cluster generates one of the object's modes.", ""]

@@ -173,6 +173,28 @@ def test_cli_large_preset_sets_the_sizes_and_the_options_override_them():
         parser.parse_args(["pipeline", "--out", "x", "--large", "--quick"])
 
 
+def test_cli_categories_preset_trains_and_holds_out_an_instance_of_every_category():
+    from actaim2.cli import _pipeline_config, build_parser
+    from actaim2.envs.objects import CATEGORIES, list_procedural
+    from actaim2.pipeline import PipelineConfig
+
+    parser = build_parser()
+    cfg = _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--categories"]))
+    assert cfg == PipelineConfig.categories()
+    instances = {f"{c}:{i}" for c, i in list_procedural()}
+    for split in (cfg.objects, cfg.heldout):
+        assert sorted(o.split(":")[0] for o in split) == sorted(CATEGORIES)  # each category once
+        assert set(split) <= instances
+    assert not set(cfg.objects) & set(cfg.heldout)
+    assert (cfg.per_object, cfg.samples, cfg.min_share) == (32, 3, 0.8)
+    # the demo's own objects and sizes are left alone; the other options still override the preset's
+    assert PipelineConfig().objects == ["storage_furniture:2", "storage_furniture:3", "faucet:1"]
+    tuned = _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--categories", "--samples", "1"]))
+    assert (tuned.samples, tuned.objects) == (1, cfg.objects)
+    with pytest.raises(SystemExit):
+        parser.parse_args(["pipeline", "--out", "x", "--categories", "--large"])
+
+
 def test_cli_move_gain_defaults_to_the_predictors_poses_and_refuses_a_non_positive_one(capsys):
     from actaim2.cli import _pipeline_config, build_parser
     from actaim2.pipeline import PipelineConfig
@@ -193,7 +215,21 @@ def test_pipeline_refuses_a_min_share_out_of_range_before_collecting(tmp_path):
 
     with pytest.raises(ValueError, match="min_share is a share"):
         run_pipeline(tmp_path / "run", PipelineConfig(min_share=1.5))
+    with pytest.raises(ValueError, match="min_way_share is a share"):
+        run_pipeline(tmp_path / "run", PipelineConfig(min_way_share=-0.1))
     assert not (tmp_path / "run").exists()
+
+
+def test_cli_min_way_share_reaches_the_pipeline_and_every_way_is_kept_by_default():
+    from actaim2.cli import _pipeline_config, build_parser
+    from actaim2.pipeline import PipelineConfig
+
+    parser = build_parser()
+    assert _pipeline_config(parser.parse_args(["pipeline", "--out", "x"])).min_way_share is None
+    assert PipelineConfig.large().min_way_share is PipelineConfig.categories().min_way_share is None
+    assert _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--min-way-share", "0.1"])).min_way_share == 0.1
+    assert _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--large", "--min-way-share", "0.1"])
+                            ).min_way_share == 0.1
 
 
 def test_cli_balance_ways_reach_the_pipeline_and_a_wrong_one_is_refused_before_collecting(tmp_path):

@@ -15,6 +15,9 @@ half: it is as often the filter's mistake). The ways are the filter's own part-a
 groups, or (``ways="embedding"``) groups of the task embeddings, as many per object as the
 filter saw it move ways (:func:`embedding_ways`).
 
+``min_way_share`` leaves out the visual ways that only nudged their object (:func:`way_shares`),
+and ``min_share`` the moves that fall short of their way's largest (:func:`successful_records`).
+
 The observation the policy sees is rendered by :class:`~actaim2.envs.transforms.ObservationViews`, the
 same module the closed-loop policy uses, so training and execution match.
 Ground truth is copied under ``validation`` for evaluation only.
@@ -39,7 +42,7 @@ from .success import available_measure, change_size, group_shares
 
 
 def successful_records(ds: TrajectoryDataset, threshold: float | None = None, *,
-                       min_share: float | None = None) -> list[dict]:
+                       min_share: float | None = None, min_way_share: float | None = None) -> list[dict]:
     """Infos of the trajectories the visual filter kept (its calibrated verdicts by default, else ``score >= threshold``).
 
     ``min_share``: keep only those whose change is at least this share of the largest change of
@@ -48,6 +51,11 @@ def successful_records(ds: TrajectoryDataset, threshold: float | None = None, *,
     is trained on: one collection's door, never opened to its limit, had 11 of its 15 passed
     openings short of 0.3 of its range. Trained on every success, ActAIM2 scored 0.79 ssr on that
     object (48 episodes; five of its ten failures door openings short of 0.3), on ``min_share=0.8`` 0.98.
+
+    ``min_way_share``: keep only the visual ways whose largest change is at least this share of
+    their object's largest (:func:`way_shares`); None keeps every way. A way the samplers only
+    nudged is passed whole by the part rule, which compares each change with its own way's largest.
+    ``min_share`` then applies to the ways kept.
     """
     if threshold is None and ds.state.get("threshold") is None and "passed" not in ds.state:
         raise ValueError(f"{ds.root} has no calibrated success filter yet (collect a round first, or pass threshold=)")
@@ -56,16 +64,21 @@ def successful_records(ds: TrajectoryDataset, threshold: float | None = None, *,
     else:
         passed = ds.success_test()
         recs = [r for r in ds.infos() if passed(r)]
+    if check_min_share(min_way_share, "min_way_share") is not None and recs:
+        way = way_shares(ds, recs)
+        recs = [r for r, v in zip(recs, way, strict=True) if v >= float(min_way_share)]
     if check_min_share(min_share) is None or not recs:
         return recs
     share = change_shares(ds, recs)
     return [r for r, v in zip(recs, share, strict=True) if v >= float(min_share)]
 
 
-def check_min_share(min_share: float | None) -> float | None:
-    """``min_share`` as :func:`successful_records` takes it (None, or 0 to 1), else ValueError."""
+def check_min_share(min_share: float | None, name: str = "min_share") -> float | None:
+    """``min_share`` (or ``min_way_share``, by ``name``) as :func:`successful_records` takes it (None, or
+    0 to 1), else ValueError."""
     if min_share is not None and not 0.0 <= float(min_share) <= 1.0:
-        raise ValueError(f"min_share is a share of a way's largest change: 0 to 1, got {min_share}")
+        whose = "its object's" if name == "min_way_share" else "a way's"
+        raise ValueError(f"{name} is a share of {whose} largest change: 0 to 1, got {min_share}")
     return min_share
 
 
@@ -96,6 +109,50 @@ def change_shares(ds: TrajectoryDataset, recs: list[dict]) -> np.ndarray:
     (:func:`~actaim2.collectors.success.group_shares`). A dataset judged by a threshold has one
     part per object and its scores are compared. No ground truth is read.
     """
+    size, parts, depth = _change_sizes(ds, recs)
+    return group_shares(size, parts, depth)
+
+
+def way_shares(ds: TrajectoryDataset, recs: list[dict]) -> np.ndarray:
+    """``[M]``: the largest change of each record's visual way over the largest change of its object's ``recs``.
+
+    The changes and the ways are :func:`change_shares`'; an object's largest change is the
+    largest of all its ways. A way whose largest change is a small share of its object's only
+    nudged the object: the part rule passes a way's own largest change, however small (see
+    :func:`~actaim2.collectors.success.partwise_success`), so a way the samplers never moved
+    far is passed as a mode. No ground truth is read.
+
+    In four collections (six categories, two large runs and a demo), the eight trajectories of
+    the ways under 0.1 (shares 0.02 to 0.05) had all failed by ground truth, and every way with a
+    real move had 0.17 or more. Both mode selectors retrained without them on the six categories'
+    data (the same action predictors, 288 episodes each) raised their ssr on the training objects,
+    ActAIM2 from 0.70 to 0.76 and the VQ-VAE from 0.57 to 0.78 (door:0 from 0.73 and 0.65 to 1.00:
+    the clusters that had generated the nudges generated closes), but on the held-out objects
+    ActAIM2 went from 0.57 to 0.55 and from 1.83 modes found to 1.50.
+
+    Examples:
+        >>> from types import SimpleNamespace
+        >>> ds = SimpleNamespace(state={"parts": {"a": 0, "b": 0, "c": 1}})
+        >>> recs = [{"id": i, "object": "drawer:0", "score": s, "change_depth": 1.0}
+        ...         for i, s in zip("abc", (0.2, 0.1, 0.01))]
+        >>> way_shares(ds, recs).round(2).tolist()  # part 1 only ever changed a twentieth as much
+        [1.0, 1.0, 0.05]
+    """
+    if not recs:
+        return np.zeros(0)
+    size, parts, depth = _change_sizes(ds, recs)
+    way = [(r["object"], p, d) for r, p, d in zip(recs, parts, depth or [None] * len(recs), strict=True)]
+    largest_way: dict = {}
+    largest_object: dict = {}
+    for w, v in zip(way, size, strict=True):
+        largest_way[w] = max(largest_way.get(w, 0.0), float(v))
+        largest_object[w[0]] = max(largest_object.get(w[0], 0.0), float(v))
+    return np.array([largest_way[w] / largest_object[w[0]] if largest_object[w[0]] > 0 else 1.0 for w in way])
+
+
+def _change_sizes(ds: TrajectoryDataset, recs: list[dict]) -> tuple[np.ndarray, list[int], list[float] | None]:
+    """The records' change sizes, their part indices (-1: none) and their directions (None when the
+    rule was not directional), as :func:`change_shares` compares them."""
     st = ds.state
     part_rule = st.get("success_rule") == "part"
     directional = bool(st.get("part_directional", True)) if part_rule else False
@@ -110,7 +167,7 @@ def change_shares(ds: TrajectoryDataset, recs: list[dict]) -> np.ndarray:
     index = {w[:2]: k for k, w in enumerate(dict.fromkeys(w[:2] for w in ways))}
     parts = [index[w[:2]] if (w[1] >= 0 or not part_rule) else -1 for w in ways]
     depth = [1.0 if w[2] else -1.0 for w in ways] if directional else None
-    return group_shares(size, parts, depth)
+    return np.asarray(size, dtype=np.float64), parts, depth
 
 
 def embedding_ways(ds: TrajectoryDataset, recs: list[dict], *, seed: int = 0) -> list[tuple]:
@@ -199,11 +256,13 @@ def _primary_mode(delta, gt_threshold: float) -> int:
 
 
 def mode_selector_data(ds: TrajectoryDataset, *, threshold: float | None = None, gt_threshold: float = 0.3,
-                       balance: bool = False, min_share: float | None = None, ways: str = "visual") -> TensorDict:
+                       balance: bool = False, min_share: float | None = None, ways: str = "visual",
+                       min_way_share: float | None = None) -> TensorDict:
     """``obs_features`` and ``task_embedding`` ``[M, V, D]`` of the successes, plus validation labels
     (``balance``: and their ``sample_weight``, :func:`visual_mode_weights` with ``ways``; ``min_share``:
-    only each visual way's largest changes, see :func:`successful_records`)."""
-    recs = successful_records(ds, threshold, min_share=min_share)
+    only each visual way's largest changes, ``min_way_share``: only the ways that moved their object
+    more than a nudge, see :func:`successful_records`)."""
+    recs = successful_records(ds, threshold, min_share=min_share, min_way_share=min_way_share)
     if not recs:
         raise ValueError(f"{ds.root}: no trajectory passed the success filter")
     td = ds.stack([r["id"] for r in recs], select=[keys.OBS_FEATURES, keys.TASK_EMBEDDING])
@@ -218,12 +277,14 @@ def mode_selector_data(ds: TrajectoryDataset, *, threshold: float | None = None,
 
 def action_predictor_data(ds: TrajectoryDataset, views: OrthoViews, *, threshold: float | None = None,
                           num_points: int = 8192, progress: bool = True, balance: bool = False,
-                          min_share: float | None = None, ways: str = "visual") -> TensorDict:
+                          min_share: float | None = None, ways: str = "visual",
+                          min_way_share: float | None = None) -> TensorDict:
     """Key-pose samples ``[4 M]``: ``ortho_views``, ``task_embedding`` (flattened), ``stage``, ``action`` ``[8]``,
     ``obs_features`` and the record's index under ``("validation", "record")`` (``balance``: and the
     record's ``sample_weight``, :func:`visual_mode_weights` with ``ways``, on each of its key poses; ``min_share``:
-    only each visual way's largest changes, see :func:`successful_records`)."""
-    recs = successful_records(ds, threshold, min_share=min_share)
+    only each visual way's largest changes, ``min_way_share``: only the ways that moved their object more
+    than a nudge, see :func:`successful_records`)."""
+    recs = successful_records(ds, threshold, min_share=min_share, min_way_share=min_way_share)
     if not recs:
         raise ValueError(f"{ds.root}: no trajectory passed the success filter")
     weights = visual_mode_weights(ds, recs, ways=ways) if balance else None

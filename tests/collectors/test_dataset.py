@@ -398,3 +398,34 @@ def test_training_data_can_keep_each_visual_ways_largest_changes(tmp_path):
     # judged by a threshold: one way per object, its scores compared
     ds.save_state({"success_rule": "threshold", "threshold": 0.0})
     assert change_shares(ds, recs).tolist() == pytest.approx([1.0, 0.9, 0.75, 0.25, 0.5])
+
+
+def test_training_data_can_leave_out_the_ways_that_only_nudged_their_object(tmp_path):
+    """``min_way_share``: a way whose largest change is a small share of its object's largest only nudged the
+    object, and the part rule passes it whole (each change is compared with its own way's largest)."""
+    from actaim2.collectors.training_data import mode_selector_data, successful_records, way_shares
+
+    ds = TrajectoryDataset(tmp_path / "d", meta={"camera_size": 64})
+    # a cabinet's door pulled twice (a full and a 0.75 move) and its drawer twice nudged, a twentieth as much;
+    # a faucet's only way, whose changes are all small: shares are taken within an object
+    rows = [("cabinet:0", 0, 0.2), ("cabinet:0", 0, 0.15), ("cabinet:0", 1, 0.01), ("cabinet:0", 1, 0.008),
+            ("faucet:0", 0, 0.01)]
+    ids = []
+    for i, (obj, _, size) in enumerate(rows):
+        rec = TensorDict({keys.OBS_FEATURES: torch.randn(3, 4), keys.TASK_EMBEDDING: torch.randn(3, 5)}, [])
+        ids.append(ds.append(rec, {**_info(i, obj=obj, score=size, delta=(0.5,)), "change_depth": -0.01,
+                                   "change_displacement": size}))
+    ds.save_state({"success_rule": "part", "passed": ids, "parts": dict(zip(ids, [r[1] for r in rows], strict=True)),
+                   "part_directional": True, "part_measure": "blend"})
+    recs = ds.infos()
+    assert way_shares(ds, recs).tolist() == pytest.approx([1.0, 1.0, 0.05, 0.05, 1.0])
+    assert way_shares(ds, []).tolist() == []
+    kept = successful_records(ds, min_way_share=0.1)
+    assert [r["id"] for r in kept] == [ids[0], ids[1], ids[4]]
+    assert len(successful_records(ds)) == len(successful_records(ds, min_way_share=0.0)) == 5
+    # min_share then applies to the ways kept: the 0.75 pull goes, the nudges' own largest do not come back
+    assert [r["id"] for r in successful_records(ds, min_share=0.8, min_way_share=0.1)] == [ids[0], ids[4]]
+    td = mode_selector_data(ds, balance=True, min_way_share=0.1)  # the weights count what is kept
+    assert td.get(keys.SAMPLE_WEIGHT).tolist() == pytest.approx([0.5, 0.5, 0.5])
+    with pytest.raises(ValueError, match="min_way_share is a share of its object's largest change"):
+        successful_records(ds, min_way_share=1.5)
