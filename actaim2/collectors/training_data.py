@@ -128,7 +128,9 @@ def way_shares(ds: TrajectoryDataset, recs: list[dict]) -> np.ndarray:
     data (the same action predictors, 288 episodes each) raised their ssr on the training objects,
     ActAIM2 from 0.70 to 0.76 and the VQ-VAE from 0.57 to 0.78 (door:0 from 0.73 and 0.65 to 1.00:
     the clusters that had generated the nudges generated closes), but on the held-out objects
-    ActAIM2 went from 0.57 to 0.55 and from 1.83 modes found to 1.50.
+    ActAIM2 went from 0.57 to 0.55 and from 1.83 modes found to 1.50. A whole pipeline run with
+    ``min_way_share=0.1``, every model retrained, raised ActAIM2's ssr on the training objects from
+    0.72 to 0.82 and its entropy from 0.48 to 0.55 (144 episodes; its held-out objects not evaluated).
 
     Examples:
         >>> from types import SimpleNamespace
