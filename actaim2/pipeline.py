@@ -69,8 +69,9 @@ class PipelineConfig:
     # way's largest change under this share of the object's largest; None or 0: every way). In four collections the
     # ways under 0.1 (8 trajectories) had all failed by ground truth. Both mode selectors retrained without them on
     # the six categories' data: ssr up on the training objects (ActAIM2 0.70 -> 0.76, the VQ-VAE 0.57 -> 0.78), but
-    # ActAIM2's held-out modes found 1.83 -> 1.50. A whole run with 0.1 (training objects only) gave ActAIM2 ssr
-    # 0.72 -> 0.82 and entropy 0.48 -> 0.55; not the default until a whole run measures the held-out objects too
+    # ActAIM2's held-out modes found 1.83 -> 1.50. A whole run with 0.1 gave ActAIM2 ssr 0.72 -> 0.82 and entropy
+    # 0.48 -> 0.55 on the training objects, but on the held-out ones ssr 0.58 -> 0.51 and modes found 1.67 -> 1.17,
+    # behind the VQ-VAE on both (seed 0): off by default
     min_way_share: float | None = None
     gt_threshold: float = 0.3
     seed: int = 0

@@ -130,7 +130,8 @@ def way_shares(ds: TrajectoryDataset, recs: list[dict]) -> np.ndarray:
     the clusters that had generated the nudges generated closes), but on the held-out objects
     ActAIM2 went from 0.57 to 0.55 and from 1.83 modes found to 1.50. A whole pipeline run with
     ``min_way_share=0.1``, every model retrained, raised ActAIM2's ssr on the training objects from
-    0.72 to 0.82 and its entropy from 0.48 to 0.55 (144 episodes; its held-out objects not evaluated).
+    0.72 to 0.82 and its entropy from 0.48 to 0.55 (144 episodes), but on the held-out objects lowered
+    its ssr from 0.58 to 0.51 and its modes found from 1.67 to 1.17, behind the VQ-VAE's 0.59 and 1.83.
 
     Examples:
         >>> from types import SimpleNamespace
