@@ -16,6 +16,13 @@ faucet's embedding six times smaller than a cabinet's: unstandardised, the netwo
 tell the faucet's changes apart (relative reconstruction error 0.7-0.9, every faucet
 trajectory in one cluster, against 0.12-0.19 and its two ways in two clusters).
 
+With ``embedding_direction`` (the default) the embedding the networks see is each view's direction
+and the log of its size, each standardised (:class:`DirectionStandardise`), as the action predictor
+reads it. One standardisation for all left a switch's flips, a hundredth the size of a
+refrigerator door's swing, closer together than the posterior's noise: on the six categories' data
+every switch trajectory was reconstructed as the same flip and every cluster generated it. Seen as
+directions, each was reconstructed as its own flip and the clusters' draws generated all four.
+
 Inference: ``q(x | eps, O)`` and ``q(y | eps, O)`` are residual MLPs (Gaussian);
 ``q(c | x, y, O)`` follows from Bayes' rule, ``q(c) ∝ pi_c N(x; mu_c, sigma_c)``.
 During training the cluster enters the prior through a Gumbel-softmax sample
@@ -66,6 +73,9 @@ class ModeSelectorConfig:
         embedding_scale: sigma_eps of the Gaussian likelihood of eps, in units of the training
             embeddings' std (see :meth:`ModeSelector.set_statistics`).
         max_prior_scale: upper bound of the per-cluster prior scales.
+        embedding_direction: the networks see and generate each view's task embedding as its direction
+            (the view's embedding over its root mean square) plus the log of that size, both
+            standardised (:class:`DirectionStandardise`), instead of the embedding itself standardised.
     """
 
     num_views: int = 5
@@ -80,9 +90,22 @@ class ModeSelectorConfig:
     decoder_heads: int = 4
     embedding_scale: float = 0.1
     max_prior_scale: float = 0.5
+    embedding_direction: bool = True
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ModeSelectorConfig:
+        """The inverse of :meth:`to_dict`, for a checkpoint's config; one saved before
+        ``embedding_direction`` existed was trained on standardised embeddings and gets False."""
+        return cls(**{"embedding_direction": False, **d})
+
+    @property
+    def token_dim(self) -> int:
+        """Per-view size of the embedding the networks see: ``embedding_dim`` (+1, the log size, with
+        ``embedding_direction``)."""
+        return self.embedding_dim + int(self.embedding_direction)
 
 
 # --- networks ----------------------------------------------------------------------------------
@@ -92,7 +115,7 @@ class PosteriorY(nn.Module):
 
     def __init__(self, cfg: ModeSelectorConfig):
         super().__init__()
-        self.net = ResidualMLP(cfg.num_views * (cfg.embedding_dim + cfg.obs_dim), 2 * cfg.y_dim, cfg.hidden,
+        self.net = ResidualMLP(cfg.num_views * (cfg.token_dim + cfg.obs_dim), 2 * cfg.y_dim, cfg.hidden,
                                cfg.mlp_depth)
 
     def forward(self, eps: torch.Tensor, obs: torch.Tensor):
@@ -106,8 +129,8 @@ class PosteriorX(nn.Module):
 
     def __init__(self, cfg: ModeSelectorConfig):
         super().__init__()
-        self.view_embed = nn.Parameter(torch.zeros(cfg.num_views, cfg.embedding_dim + cfg.obs_dim))
-        self.net = ResidualMLP(cfg.embedding_dim + cfg.obs_dim, 2 * cfg.x_dim, cfg.hidden, cfg.mlp_depth)
+        self.view_embed = nn.Parameter(torch.zeros(cfg.num_views, cfg.token_dim + cfg.obs_dim))
+        self.net = ResidualMLP(cfg.token_dim + cfg.obs_dim, 2 * cfg.x_dim, cfg.hidden, cfg.mlp_depth)
 
     def forward(self, eps: torch.Tensor, obs: torch.Tensor):
         h = self.net(torch.cat([eps, obs], -1) + self.view_embed)
@@ -185,7 +208,7 @@ class MultiViewDecoder(nn.Module):
         layer = nn.TransformerEncoderLayer(cfg.hidden, cfg.decoder_heads, dim_feedforward=2 * cfg.hidden,
                                            dropout=0.0, batch_first=True, norm_first=True)
         self.transformer = nn.TransformerEncoder(layer, cfg.decoder_layers, enable_nested_tensor=False)
-        self.out = nn.Sequential(nn.LayerNorm(cfg.hidden), nn.Linear(cfg.hidden, cfg.embedding_dim))
+        self.out = nn.Sequential(nn.LayerNorm(cfg.hidden), nn.Linear(cfg.hidden, cfg.token_dim))
 
     def forward(self, x: torch.Tensor, obs: torch.Tensor):
         lead = x.shape[:-2]
@@ -224,6 +247,65 @@ class Unstandardise(nn.Module):
 
     def forward(self, v: torch.Tensor) -> torch.Tensor:
         return v * self.standardise.scale + self.standardise.mean
+
+
+class DirectionStandardise(nn.Module):
+    """``[..., V, D]`` -> ``[..., V, D + 1]``: each view's direction (the view over its root mean square)
+    and the log of that size, each standardised with statistics set from data by :meth:`set_statistics`.
+
+    A switch's flips change its embedding a hundredth as much as a cabinet's drawers change theirs; in
+    one standardisation for all, the switch's modes lie closer together than the posterior's noise and
+    the decoder's error, and the mode selector generates one of them only. Their directions differ as
+    much as the drawers' do.
+
+    Examples:
+        >>> norm = DirectionStandardise((1, 2))
+        >>> v = norm(torch.tensor([[[3.0, 4.0]]]))
+        >>> v.shape, torch.allclose(norm.inverse(v), torch.tensor([[[3.0, 4.0]]]))
+        (torch.Size([1, 1, 3]), True)
+    """
+
+    def __init__(self, shape: tuple[int, ...], *, eps: float = 1e-6):
+        super().__init__()
+        self.eps = eps
+        self.register_buffer("mean", torch.zeros(shape))
+        self.register_buffer("scale", torch.ones(()))
+        self.register_buffer("log_mean", torch.zeros(shape[:-1]))
+        self.register_buffer("log_scale", torch.ones(()))
+
+    def _parts(self, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        rms = v.pow(2).mean(-1, keepdim=True).sqrt().clamp_min(self.eps)
+        return v / rms, rms.log().squeeze(-1)
+
+    @torch.no_grad()
+    def set_statistics(self, values: torch.Tensor) -> None:
+        if values.shape[1:] != self.mean.shape:
+            raise ValueError(f"statistics of shape {tuple(self.mean.shape)} from values {tuple(values.shape)}")
+        direction, log_size = self._parts(values)
+        for (mean, scale), values in (((self.mean, self.scale), direction), ((self.log_mean, self.log_scale), log_size)):
+            m, sc = standardisation(values)
+            mean.copy_(m)
+            scale.copy_(sc)
+
+    def forward(self, v: torch.Tensor) -> torch.Tensor:
+        direction, log_size = self._parts(v)
+        return torch.cat([(direction - self.mean) / self.scale,
+                          ((log_size - self.log_mean) / self.log_scale).unsqueeze(-1)], -1)
+
+    def inverse(self, v: torch.Tensor) -> torch.Tensor:
+        direction, _ = self._parts(v[..., :-1] * self.scale + self.mean)
+        return direction * (v[..., -1] * self.log_scale + self.log_mean).exp().unsqueeze(-1)
+
+
+class _Inverse(nn.Module):
+    """The inverse of a :class:`DirectionStandardise` (shares its buffers)."""
+
+    def __init__(self, standardise: DirectionStandardise):
+        super().__init__()
+        self.standardise = standardise
+
+    def forward(self, v: torch.Tensor) -> torch.Tensor:
+        return self.standardise.inverse(v)
 
 
 class _SelectCluster(nn.Module):
@@ -272,8 +354,8 @@ class ModeSelector(nn.Module):
         obs, eps = (MS, "obs_standardised"), (MS, "embedding_standardised")
         self.obs_norm = TensorDictModule(Standardise((cfg.num_views, cfg.obs_dim)), in_keys=[keys.OBS_FEATURES],
                                          out_keys=[obs])
-        self.embedding_norm = TensorDictModule(Standardise((cfg.num_views, cfg.embedding_dim)),
-                                               in_keys=[keys.TASK_EMBEDDING], out_keys=[eps])
+        norm = (DirectionStandardise if cfg.embedding_direction else Standardise)((cfg.num_views, cfg.embedding_dim))
+        self.embedding_norm = TensorDictModule(norm, in_keys=[keys.TASK_EMBEDDING], out_keys=[eps])
         self.q_y = TensorDictModule(PosteriorY(cfg), in_keys=[eps, obs], out_keys=[(MS, "y_loc"), (MS, "y_scale")])
         self.q_x = TensorDictModule(PosteriorX(cfg), in_keys=[eps, obs], out_keys=[(MS, "x_loc"), (MS, "x_scale")])
         self.prior = TensorDictModule(ClusterPrior(cfg), in_keys=[(MS, "y"), obs],
@@ -282,7 +364,7 @@ class ModeSelector(nn.Module):
                                     out_keys=[(MS, "cluster_logits")])
         self.decoder = TensorDictModule(MultiViewDecoder(cfg), in_keys=[(MS, "x"), obs],
                                         out_keys=[(MS, "generated_standardised")])
-        self.embedding_denorm = TensorDictModule(Unstandardise(self.embedding_norm.module),
+        self.embedding_denorm = TensorDictModule((_Inverse if cfg.embedding_direction else Unstandardise)(norm),
                                                  in_keys=[(MS, "generated_standardised")],
                                                  out_keys=[keys.GENERATED_EMBEDDING])
         self.select = TensorDictModule(_SelectCluster(), in_keys=[(MS, "prior_loc"), (MS, "prior_scale"), keys.CLUSTER],
@@ -313,7 +395,7 @@ class ModeSelector(nn.Module):
 
     @property
     def embedding_std(self) -> torch.Tensor:
-        """The scale that standardises task embeddings (the likelihood's sigma is ``embedding_scale`` times it)."""
+        """The scale that standardises task embeddings (with ``embedding_direction``: their directions)."""
         return self.embedding_norm.module.scale
 
     # --- inference API ------------------------------------------------------------------
@@ -457,7 +539,7 @@ def train_mode_selector(data: TensorDictBase, *, config: ModeSelectorConfig | No
     resumed_step = 0
     if checkpoint is not None and os.path.exists(checkpoint):
         saved = torch.load(checkpoint, map_location="cpu", weights_only=False)
-        config = ModeSelectorConfig(**saved["config"]) if saved.get("config") else config
+        config = ModeSelectorConfig.from_dict(saved["config"]) if saved.get("config") else config
         resumed_step = int(saved.get("step", 0))
     model = ModeSelector(config)
     model.set_statistics(data)
@@ -492,7 +574,7 @@ def train_mode_selector(data: TensorDictBase, *, config: ModeSelectorConfig | No
 def load_mode_selector(checkpoint, map_location="cpu") -> ModeSelector:
     """Rebuild a trained :class:`ModeSelector` from a checkpoint written by :func:`train_mode_selector`."""
     state = torch.load(checkpoint, map_location=map_location, weights_only=False)
-    model = ModeSelector(ModeSelectorConfig(**state["config"]))
+    model = ModeSelector(ModeSelectorConfig.from_dict(state["config"]))
     if not any(k.startswith("obs_norm.") for k in state["model"]):
         raise ValueError(f"{checkpoint}: a mode-selector checkpoint from before input standardisation "
                          "(no obs_norm statistics); delete it and train again")

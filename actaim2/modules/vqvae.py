@@ -5,7 +5,9 @@ vectors (straight-through gradients); the decoder maps (code, O) back to z. The
 model works on standardised embeddings (``embedding_mean`` and
 ``embedding_scale``, set from the training data): raw task embeddings vary by
 about 0.02 a dimension against the observation features' 1, and on that scale
-the encoder saw the observation alone and put every sample on one code.
+the encoder saw the observation alone and put every sample on one code. With
+``embedding_direction`` (the default, as the CGMVAE's) it works on each view's direction and
+log size instead (:class:`~actaim2.modules.mode_selector.DirectionStandardise`).
 A cluster is a codebook entry: :meth:`VQVAEModeSelector.generate` decodes
 code k with the observation. It has the :class:`~actaim2.modules.mode_selector.ModeSelector`'s
 interface (``generate``, ``generate_all``, ``assign``), so a policy takes either.
@@ -22,6 +24,7 @@ from torch import nn
 
 from .. import keys
 from .common import ResidualMLP, standardisation
+from .mode_selector import DirectionStandardise
 
 MS = keys.MODE_SELECTOR
 
@@ -35,9 +38,20 @@ class VQVAEConfig:
     code_dim: int = 8
     hidden: int = 256
     commitment: float = 0.25
+    #: see ModeSelectorConfig.embedding_direction
+    embedding_direction: bool = True
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> VQVAEConfig:
+        """The inverse of :meth:`to_dict`; a checkpoint from before ``embedding_direction`` gets False."""
+        return cls(**{"embedding_direction": False, **d})
+
+    @property
+    def token_dim(self) -> int:
+        return self.embedding_dim + int(self.embedding_direction)
 
 
 class VQVAEModeSelector(nn.Module):
@@ -60,7 +74,7 @@ class VQVAEModeSelector(nn.Module):
         self.in_keys = [keys.OBS_FEATURES, keys.TASK_EMBEDDING]
         self.out_keys = [keys.GENERATED_EMBEDDING, keys.CLUSTER, (MS, "z_e"), (MS, "z_q"),
                          (MS, "standardised_reconstruction")]
-        obs, emb = c.num_views * c.obs_dim, c.num_views * c.embedding_dim
+        obs, emb = c.num_views * c.obs_dim, c.num_views * c.token_dim
         self.obs_proj = nn.Sequential(nn.LayerNorm(obs), nn.Linear(obs, c.hidden))
         self.encoder = ResidualMLP(emb + c.hidden, c.code_dim, hidden=c.hidden)
         self.codebook = nn.Embedding(c.num_clusters, c.code_dim)
@@ -68,6 +82,7 @@ class VQVAEModeSelector(nn.Module):
         self.decoder = ResidualMLP(c.code_dim + c.hidden, emb, hidden=c.hidden)
         self.register_buffer("embedding_mean", torch.zeros(c.num_views, c.embedding_dim))
         self.register_buffer("embedding_scale", torch.ones(()))
+        self.direction = DirectionStandardise((c.num_views, c.embedding_dim)) if c.embedding_direction else None
 
     @torch.no_grad()
     def set_embedding_statistics(self, embeddings: torch.Tensor) -> None:
@@ -75,20 +90,26 @@ class VQVAEModeSelector(nn.Module):
         mean, scale = standardisation(embeddings)
         self.embedding_mean.copy_(mean)
         self.embedding_scale.copy_(scale)
+        if self.direction is not None:
+            self.direction.set_statistics(embeddings.float())
 
     def standardise(self, embedding: torch.Tensor) -> torch.Tensor:
+        if self.direction is not None:
+            return self.direction(embedding)
         return (embedding - self.embedding_mean) / self.embedding_scale
 
     def unstandardise(self, standardised: torch.Tensor) -> torch.Tensor:
+        if self.direction is not None:
+            return self.direction.inverse(standardised)
         return self.embedding_mean + self.embedding_scale * standardised
 
     def _obs(self, obs_features: torch.Tensor) -> torch.Tensor:
         return self.obs_proj(obs_features.flatten(1))
 
     def _decode(self, code: torch.Tensor, o: torch.Tensor) -> torch.Tensor:
-        """A standardised embedding ``[B, V, D_e]``."""
+        """A standardised embedding ``[B, V, D_e]`` (``[B, V, D_e + 1]`` with ``embedding_direction``)."""
         c = self.config
-        return self.decoder(torch.cat([code, o], -1)).reshape(-1, c.num_views, c.embedding_dim)
+        return self.decoder(torch.cat([code, o], -1)).reshape(-1, c.num_views, c.token_dim)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         missing = [k for k in self.in_keys if tensordict.get(k, None) is None]
@@ -183,7 +204,7 @@ def train_vqvae_mode_selector(data: TensorDictBase, *, config: VQVAEConfig | Non
 
 def load_vqvae_mode_selector(checkpoint: str | os.PathLike, map_location="cpu") -> VQVAEModeSelector:
     state = torch.load(checkpoint, map_location=map_location, weights_only=False)
-    model = VQVAEModeSelector(VQVAEConfig(**state["config"]))
+    model = VQVAEModeSelector(VQVAEConfig.from_dict(state["config"]))
     if "embedding_mean" not in state["model"]:
         raise ValueError(f"{checkpoint}: a VQ-VAE checkpoint from before embedding standardisation "
                          "(no embedding_mean); delete it and train again")

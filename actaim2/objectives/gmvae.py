@@ -146,14 +146,15 @@ class ModeSelectorLoss(LossModule):
         return [keys.OBS_FEATURES, keys.TASK_EMBEDDING]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        MS = keys.MODE_SELECTOR
         missing = [k for k in self.in_keys if tensordict.get(k, None) is None]
         if missing:
             raise KeyError(f"ModeSelectorLoss needs {missing} in the tensordict")
         td = self.model(tensordict.select(*self.in_keys).clone(False))
-        MS = keys.MODE_SELECTOR
-        sigma = self.model.config.embedding_scale * self.model.embedding_std  # sigma_eps in the embeddings' std
-        eps, rec = td.get(keys.TASK_EMBEDDING), td.get(keys.GENERATED_EMBEDDING)
-        nll = (0.5 * ((eps - rec) / sigma) ** 2 + sigma.log() + 0.5 * math.log(2 * math.pi)).flatten(1).sum(-1)
+        # the likelihood of the embedding as the networks see it (standardised): sigma_eps in its std
+        eps, rec = td.get((MS, "embedding_standardised")), td.get((MS, "generated_standardised"))
+        sigma = self.model.config.embedding_scale
+        nll = (0.5 * ((eps - rec) / sigma) ** 2 + math.log(sigma) + 0.5 * math.log(2 * math.pi)).flatten(1).sum(-1)
         logits = td.get((MS, "cluster_logits"))
         y_loc, y_scale = td.get((MS, "y_loc")), td.get((MS, "y_scale"))
         kl_y = gaussian_kl(y_loc, y_scale, torch.zeros_like(y_loc), torch.ones_like(y_scale)).sum(-1)

@@ -127,7 +127,7 @@ def _two_scenes(n_per_mode: int = 16, *, small: float = 0.5, large: float = 10.0
 
 
 def test_standardise_round_trip_and_statistics_errors():
-    model = ModeSelector(ModeSelectorConfig(**SMALL))
+    model = ModeSelector(ModeSelectorConfig(**SMALL, embedding_direction=False))
     data = _two_scenes()
     model.set_statistics(data)
     norm = model.embedding_norm.module
@@ -200,9 +200,10 @@ def test_coverage_makes_every_cluster_generate_one_of_the_scenes_modes():
     K = 4
     report = {}
 
-    def generated_distances(coverage_weight):
+    def generated_distances(coverage_weight, direction=True):
         torch.manual_seed(0)
-        model, _ = train_mode_selector(data, config=ModeSelectorConfig(**SMALL, num_clusters=K),
+        model, _ = train_mode_selector(data, config=ModeSelectorConfig(**SMALL, num_clusters=K,
+                                                                       embedding_direction=direction),
                                        train=TrainConfig(steps=800, batch_size=32, lr=1e-3, progress=False),
                                        coverage_weight=coverage_weight)
         report[coverage_weight] = evaluate_mode_selector(model, data)
@@ -219,7 +220,69 @@ def test_coverage_makes_every_cluster_generate_one_of_the_scenes_modes():
         assert (dist.min(1).values < 0.5).all(), (s, dist)
         # balanced: the clusters share the scene's two modes out, two each
         assert dist.argmin(1).bincount(minlength=2).tolist() == [2, 2], (s, dist)
-    # without it, some cluster generates an embedding far from both of a scene's modes
-    assert max(float(d.min(1).values.max()) for d in generated_distances(0.0)) > 1.0
+    # without it, some cluster generates an embedding far from both of a scene's modes (with the plain
+    # standardisation; seen as directions the extrapolations stay nearer, 0.68 of the modes' size here)
+    assert max(float(d.min(1).values.max()) for d in generated_distances(0.0, direction=False)) > 1.0
     # and evaluate_mode_selector tells the two apart with no label
     assert report[1.0]["generation_offset_max"] < 0.5 < 1.0 < report[0.0]["generation_offset_max"], report
+
+
+def test_direction_standardise_round_trip_and_old_checkpoints_keep_the_plain_standardisation(tmp_path):
+    from actaim2.modules.mode_selector import DirectionStandardise
+
+    data = _two_scenes(small=0.05)
+    eps = data.get(keys.TASK_EMBEDDING)
+    norm = DirectionStandardise((3, 8))
+    norm.set_statistics(eps)
+    v = norm(eps)
+    assert v.shape == (eps.shape[0], 3, 9)
+    assert torch.allclose(norm.inverse(v), eps, rtol=1e-4, atol=1e-6)
+    # a scene 200 times smaller than the other: its directions spread as far as the other's
+    small = data.get((keys.VALIDATION, "object")) == 1
+    spread = [v[m, :, :8].flatten(1).std(0).mean() for m in (small, ~small)]
+    assert 0.5 < float(spread[0] / spread[1]) < 2.0, spread
+    model = ModeSelector(ModeSelectorConfig(**SMALL))
+    model.set_statistics(data)
+    assert model.generate(data.get(keys.OBS_FEATURES)[:4], 1).shape == (4, 3, 8)
+    # a checkpoint from before the option was trained on the plain standardisation
+    old = ModeSelectorConfig(**SMALL, embedding_direction=False).to_dict()
+    del old["embedding_direction"]
+    plain = ModeSelector(ModeSelectorConfig(**SMALL, embedding_direction=False))
+    plain.set_statistics(data)
+    torch.save({"model": plain.state_dict(), "config": old}, tmp_path / "old.pt")
+    assert load_mode_selector(tmp_path / "old.pt").config.embedding_direction is False
+    # the VQ-VAE baseline too
+    from actaim2.modules.vqvae import VQVAEConfig, VQVAEModeSelector, load_vqvae_mode_selector
+
+    vq_cfg = dict(num_views=3, obs_dim=8, embedding_dim=8, num_clusters=2, hidden=16)
+    vq = VQVAEModeSelector(VQVAEConfig(**vq_cfg))
+    vq.set_embedding_statistics(eps)
+    assert torch.allclose(vq.unstandardise(vq.standardise(eps)), eps, rtol=1e-4, atol=1e-6)
+    assert vq.generate(data.get(keys.OBS_FEATURES)[:4], 1).shape == (4, 3, 8)
+    old_vq = VQVAEModeSelector(VQVAEConfig(**vq_cfg, embedding_direction=False))
+    saved = VQVAEConfig(**vq_cfg, embedding_direction=False).to_dict()
+    del saved["embedding_direction"]
+    torch.save({"model": old_vq.state_dict(), "config": saved}, tmp_path / "old_vq.pt")
+    assert load_vqvae_mode_selector(tmp_path / "old_vq.pt").config.embedding_direction is False
+
+
+@pytest.mark.slow
+def test_direction_mode_selector_tells_apart_the_modes_of_a_scene_whose_changes_are_tiny():
+    # a switch's flips change its embedding about a hundredth as much as a refrigerator's door does
+    # (on the six categories' data the plain standardisation generated one flip only; these two small
+    # synthetic scenes it still separates): the direction path trains, assigns and generates each mode
+    torch.manual_seed(0)
+    data = _two_scenes(small=0.05)
+    model, _ = train_mode_selector(data, config=ModeSelectorConfig(**SMALL, num_clusters=4, embedding_direction=True),
+                                   train=TrainConfig(steps=400, batch_size=32, lr=1e-3, progress=False))
+    clusters = model.assign(data)
+    scene, mode = data.get((keys.VALIDATION, "object")), data.get((keys.VALIDATION, "mode"))
+    for s in (0, 1):
+        a, b = clusters[(scene == s) & (mode == 0)], clusters[(scene == s) & (mode == 1)]
+        assert a.mode().values != b.mode().values, (s, a, b)
+    # and generation: every cluster's embedding for the small scene lies next to one of its modes
+    small = scene == 1
+    gen = model.generate_all(data.get(keys.OBS_FEATURES)[small][:1], sample=False)[0].flatten(1)
+    real = data.get(keys.TASK_EMBEDDING)[small].flatten(1)
+    nearest = mode[small][torch.cdist(gen, real).argmin(1)]
+    assert set(nearest.tolist()) == {0, 1}, nearest
