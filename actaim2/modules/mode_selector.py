@@ -70,8 +70,8 @@ class ModeSelectorConfig:
         hidden: width of the residual MLPs and the transformer.
         mlp_depth: residual blocks per MLP.
         decoder_layers, decoder_heads: the multi-view transformer decoder.
-        embedding_scale: sigma_eps of the Gaussian likelihood of eps, in units of the training
-            embeddings' std (see :meth:`ModeSelector.set_statistics`).
+        embedding_scale: sigma_eps of the Gaussian likelihood of eps as the networks see it, standardised
+            (in units of the training embeddings' std, see :meth:`ModeSelector.set_statistics`).
         max_prior_scale: upper bound of the per-cluster prior scales.
         embedding_direction: the networks see and generate each view's task embedding as its direction
             (the view's embedding over its root mean square) plus the log of that size, both
@@ -282,8 +282,8 @@ class DirectionStandardise(nn.Module):
         if values.shape[1:] != self.mean.shape:
             raise ValueError(f"statistics of shape {tuple(self.mean.shape)} from values {tuple(values.shape)}")
         direction, log_size = self._parts(values)
-        for (mean, scale), values in (((self.mean, self.scale), direction), ((self.log_mean, self.log_scale), log_size)):
-            m, sc = standardisation(values)
+        for (mean, scale), part in (((self.mean, self.scale), direction), ((self.log_mean, self.log_scale), log_size)):
+            m, sc = standardisation(part)
             mean.copy_(m)
             scale.copy_(sc)
 

@@ -48,7 +48,7 @@ class ModeSelectorLoss(LossModule):
     """Negative ELBO of :class:`~actaim2.modules.mode_selector.ModeSelector`, one key per term.
 
     Returns a TensorDict with ``loss_reconstruction`` (Gaussian NLL of the task
-    embedding), ``loss_kl_x`` (KL of q(x | eps, O) to the prior of the
+    embedding, standardised as the networks see it), ``loss_kl_x`` (KL of q(x | eps, O) to the prior of the
     Gumbel-softmax-sampled cluster), ``loss_kl_y`` (KL of q(y | eps, O) to
     N(0, I)), ``loss_kl_c`` (KL of q(c | x, y, O) to pi), each averaged over
     the batch, ``loss_cluster_balance`` (see ``balance_weight``), ``loss_coverage`` (see
