@@ -33,6 +33,7 @@ from ..envs.keypose import (
     matrix_to_quat,
     quat_to_euler_xyz,
 )
+from .common import direction_and_log_size
 
 AP = keys.ACTION_PREDICTOR
 
@@ -96,9 +97,8 @@ def condition_input(embedding: torch.Tensor, views: int, *, eps: float = 1e-6) -
         >>> condition_input(torch.tensor([[3.0, 4.0, 0.0, 0.0]]), 2)
         tensor([[  0.8485,   1.1314,   0.0000,   0.0000,   1.2629, -13.8155]])
     """
-    parts = embedding.reshape(embedding.shape[0], views, -1)
-    rms = parts.pow(2).mean(-1, keepdim=True).sqrt()
-    return torch.cat([(parts / rms.clamp_min(eps)).flatten(1), rms.clamp_min(eps).log().flatten(1)], -1)
+    direction, log_size = direction_and_log_size(embedding.reshape(embedding.shape[0], views, -1), eps=eps)
+    return torch.cat([direction.flatten(1), log_size], -1)
 
 
 def _layer(cfg: ActionPredictorConfig) -> nn.TransformerEncoderLayer:

@@ -12,6 +12,13 @@ def positive_scale(raw: torch.Tensor, *, minimum: float = 1e-3) -> torch.Tensor:
     return F.softplus(raw) + minimum
 
 
+def direction_and_log_size(v: torch.Tensor, *, eps: float = 1e-6) -> tuple[torch.Tensor, torch.Tensor]:
+    """``v`` ``[..., D]`` over its root mean square along the last dimension, and the log of that size
+    ``[...]`` (sizes under ``eps`` count as ``eps``: a zero vector stays zero, its size ``log(eps)``)."""
+    rms = v.pow(2).mean(-1, keepdim=True).sqrt().clamp_min(eps)
+    return v / rms, rms.log().squeeze(-1)
+
+
 @torch.no_grad()
 def standardisation(values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """``(mean, scale)`` that standardise ``values`` ``[N, ...]``: the per-element mean over the N samples,

@@ -54,7 +54,7 @@ from torch import nn
 from torch.distributions import Independent, Normal
 
 from .. import keys
-from .common import ResidualMLP, positive_scale, standardisation
+from .common import ResidualMLP, direction_and_log_size, positive_scale, standardisation
 
 
 @dataclass
@@ -237,16 +237,19 @@ class Standardise(nn.Module):
     def forward(self, v: torch.Tensor) -> torch.Tensor:
         return (v - self.mean) / self.scale
 
+    def inverse(self, v: torch.Tensor) -> torch.Tensor:
+        return v * self.scale + self.mean
+
 
 class Unstandardise(nn.Module):
-    """The inverse of a :class:`Standardise` (shares its buffers)."""
+    """The inverse of a :class:`Standardise` or a :class:`DirectionStandardise` (shares its buffers)."""
 
-    def __init__(self, standardise: Standardise):
+    def __init__(self, standardise: Standardise | DirectionStandardise):
         super().__init__()
         self.standardise = standardise
 
     def forward(self, v: torch.Tensor) -> torch.Tensor:
-        return v * self.standardise.scale + self.standardise.mean
+        return self.standardise.inverse(v)
 
 
 class DirectionStandardise(nn.Module):
@@ -274,8 +277,7 @@ class DirectionStandardise(nn.Module):
         self.register_buffer("log_scale", torch.ones(()))
 
     def _parts(self, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        rms = v.pow(2).mean(-1, keepdim=True).sqrt().clamp_min(self.eps)
-        return v / rms, rms.log().squeeze(-1)
+        return direction_and_log_size(v, eps=self.eps)
 
     @torch.no_grad()
     def set_statistics(self, values: torch.Tensor) -> None:
@@ -295,17 +297,6 @@ class DirectionStandardise(nn.Module):
     def inverse(self, v: torch.Tensor) -> torch.Tensor:
         direction, _ = self._parts(v[..., :-1] * self.scale + self.mean)
         return direction * (v[..., -1] * self.log_scale + self.log_mean).exp().unsqueeze(-1)
-
-
-class _Inverse(nn.Module):
-    """The inverse of a :class:`DirectionStandardise` (shares its buffers)."""
-
-    def __init__(self, standardise: DirectionStandardise):
-        super().__init__()
-        self.standardise = standardise
-
-    def forward(self, v: torch.Tensor) -> torch.Tensor:
-        return self.standardise.inverse(v)
 
 
 class _SelectCluster(nn.Module):
@@ -364,7 +355,7 @@ class ModeSelector(nn.Module):
                                     out_keys=[(MS, "cluster_logits")])
         self.decoder = TensorDictModule(MultiViewDecoder(cfg), in_keys=[(MS, "x"), obs],
                                         out_keys=[(MS, "generated_standardised")])
-        self.embedding_denorm = TensorDictModule((_Inverse if cfg.embedding_direction else Unstandardise)(norm),
+        self.embedding_denorm = TensorDictModule(Unstandardise(norm),
                                                  in_keys=[(MS, "generated_standardised")],
                                                  out_keys=[keys.GENERATED_EMBEDDING])
         self.select = TensorDictModule(_SelectCluster(), in_keys=[(MS, "prior_loc"), (MS, "prior_scale"), keys.CLUSTER],
