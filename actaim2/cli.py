@@ -313,7 +313,7 @@ def _pipeline_config(args):
     from .pipeline import PipelineConfig
 
     cfg = PipelineConfig.large() if getattr(args, "large", False) else \
-        PipelineConfig.categories() if getattr(args, "categories", False) else PipelineConfig()
+        PipelineConfig.categories(args.categories) if getattr(args, "categories", None) else PipelineConfig()
     for name in ("objects", "heldout", "per_object", "round_size", "max_rounds", "workers", "clusters", "samples",
                  "camera_size", "mode_selector_steps", "action_predictor_steps", "balance", "balance_ways",
                  "mode_selector_coverage", "min_share", "min_way_share", "move_gain"):
@@ -584,10 +584,11 @@ def build_parser() -> argparse.ArgumentParser:
                            "successes per object, 3000 action-predictor steps, 6 episodes per cluster, models trained "
                            "on --min-share 0.8; about an "
                            "hour on 2 cores); the other options still override them")
-    size.add_argument("--categories", action="store_true",
-                      help="all six categories, one training and one held-out instance of each "
-                           "(PipelineConfig.categories: 32 successes per object, 2000 action-predictor steps, 3 "
-                           "episodes per cluster, --min-share 0.8; about 50 minutes on 2 cores)")
+    size.add_argument("--categories", type=int, nargs="?", const=1, default=None, choices=(1, 2), metavar="N",
+                      help="all six categories, N training instances (1, the default, or 2) and one held-out "
+                           "instance of each (PipelineConfig.categories: 32 successes per object, 2000 "
+                           "action-predictor steps, 3 episodes per cluster, --min-share 0.8; on 2 cores about 50 "
+                           "minutes with one instance, 71 with two)")
     pl.add_argument("--json", action="store_true")
     pl.set_defaults(func=cmd_pipeline)
 

@@ -95,16 +95,21 @@ class PipelineConfig:
         return cls(**{**sizes, **overrides})
 
     @classmethod
-    def categories(cls, **overrides) -> PipelineConfig:
-        """All six categories: one training and one held-out instance of each (about 50 minutes on 2 cores).
+    def categories(cls, instances: int = 1, **overrides) -> PipelineConfig:
+        """All six categories: ``instances`` training instances and one held-out instance of each.
 
-        The training instances are :data:`CATEGORY_OBJECTS`, the held-out ones
-        :data:`CATEGORY_HELDOUT`. 32 successes per object (up to 72 attempts), 2000 action-predictor
-        steps, 3 episodes per cluster (24 per object and method), models trained on ``min_share``
-        0.8. One such run took 47 minutes: collection 6, mode selectors 2, action predictors 9,
-        evaluation 30 (1440 closed-loop episodes). ``overrides`` set any other field.
+        The training instances are :data:`CATEGORY_OBJECTS` (with ``instances=2``, also
+        :data:`CATEGORY_OBJECTS_SECOND`), the held-out ones :data:`CATEGORY_HELDOUT`. 32 successes
+        per object (up to 72 attempts), 2000 action-predictor steps, 3 episodes per cluster (24 per
+        object and method), models trained on ``min_share`` 0.8. One such run with one instance took
+        47 minutes: collection 6, mode selectors 2, action predictors 9, evaluation 30 (1440
+        closed-loop episodes); one with two, 71 minutes (collection 14, evaluation 45: 2160 episodes).
+        ``overrides`` set any other field.
         """
-        sizes = {"objects": list(CATEGORY_OBJECTS), "heldout": list(CATEGORY_HELDOUT), "per_object": 32,
+        if instances not in (1, 2):
+            raise ValueError(f"PipelineConfig.categories trains on 1 or 2 instances of each category, got {instances}")
+        objects = list(CATEGORY_OBJECTS) + (list(CATEGORY_OBJECTS_SECOND) if instances == 2 else [])
+        sizes = {"objects": objects, "heldout": list(CATEGORY_HELDOUT), "per_object": 32,
                  "max_rounds": 6, "action_predictor_steps": 2000, "samples": 3, "min_share": 0.8}
         return cls(**{**sizes, **overrides})
 
@@ -114,6 +119,9 @@ class PipelineConfig:
 CATEGORY_OBJECTS = ("faucet:1", "storage_furniture:3", "table:1", "door:0", "refrigerator:1", "switch:3")
 #: its held-out instances, another of each category
 CATEGORY_HELDOUT = ("faucet:5", "storage_furniture:5", "table:5", "door:5", "refrigerator:5", "switch:4")
+#: ``PipelineConfig.categories(instances=2)``'s second training instance of each category: its
+#: lowest-numbered instance in neither tuple above (chosen by that rule, not by looking at the held-out ones)
+CATEGORY_OBJECTS_SECOND = ("faucet:0", "storage_furniture:0", "table:0", "door:1", "refrigerator:0", "switch:0")
 
 
 def _log(msg: str) -> None:

@@ -173,7 +173,7 @@ def test_cli_large_preset_sets_the_sizes_and_the_options_override_them():
         parser.parse_args(["pipeline", "--out", "x", "--large", "--quick"])
 
 
-def test_cli_categories_preset_trains_and_holds_out_an_instance_of_every_category():
+def test_cli_categories_preset_trains_on_one_or_two_instances_and_holds_out_another_of_every_category():
     from actaim2.cli import _pipeline_config, build_parser
     from actaim2.envs.objects import CATEGORIES, list_procedural
     from actaim2.pipeline import PipelineConfig
@@ -193,6 +193,17 @@ def test_cli_categories_preset_trains_and_holds_out_an_instance_of_every_categor
     assert (tuned.samples, tuned.objects) == (1, cfg.objects)
     with pytest.raises(SystemExit):
         parser.parse_args(["pipeline", "--out", "x", "--categories", "--large"])
+    # two training instances of each category, the same held-out ones
+    two = _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--categories", "2"]))
+    assert two == PipelineConfig.categories(2) and two.heldout == cfg.heldout
+    assert sorted(o.split(":")[0] for o in two.objects) == sorted(2 * list(CATEGORIES))
+    assert len(set(two.objects)) == 12 and set(two.objects) <= instances and set(cfg.objects) < set(two.objects)
+    assert not set(two.objects) & set(two.heldout)
+    assert (two.per_object, two.samples, two.min_share) == (32, 3, 0.8)
+    with pytest.raises(ValueError, match="1 or 2 instances"):
+        PipelineConfig.categories(3)
+    with pytest.raises(SystemExit):
+        parser.parse_args(["pipeline", "--out", "x", "--categories", "3"])
 
 
 def test_cli_move_gain_defaults_to_the_predictors_poses_and_refuses_a_non_positive_one(capsys):
