@@ -176,7 +176,7 @@ def test_cli_large_preset_sets_the_sizes_and_the_options_override_them():
 def test_cli_categories_preset_trains_on_one_or_two_instances_and_holds_out_another_of_every_category():
     from actaim2.cli import _pipeline_config, build_parser
     from actaim2.envs.objects import CATEGORIES, list_procedural
-    from actaim2.pipeline import PipelineConfig
+    from actaim2.pipeline import CATEGORY_OBJECTS_SECOND, PipelineConfig
 
     parser = build_parser()
     cfg = _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--categories"]))
@@ -199,6 +199,10 @@ def test_cli_categories_preset_trains_on_one_or_two_instances_and_holds_out_anot
     assert sorted(o.split(":")[0] for o in two.objects) == sorted(2 * list(CATEGORIES))
     assert len(set(two.objects)) == 12 and set(two.objects) <= instances and set(cfg.objects) < set(two.objects)
     assert not set(two.objects) & set(two.heldout)
+    for spec in CATEGORY_OBJECTS_SECOND:  # each category's lowest-numbered instance not used above
+        cat, idx = spec.split(":")
+        used = {int(o.split(":")[1]) for o in (*cfg.objects, *cfg.heldout) if o.split(":")[0] == cat}
+        assert int(idx) == min(i for c, i in list_procedural([cat]) if i not in used)
     assert (two.per_object, two.samples, two.min_share) == (32, 3, 0.8)
     with pytest.raises(ValueError, match="1 or 2 instances"):
         PipelineConfig.categories(3)
