@@ -187,7 +187,7 @@ def cmd_train_action_predictor(args) -> int:
         cx, cy, cz, half = args.workspace
         cfg.workspace_center, cfg.workspace_half_size = [cx, cy, cz], half
     data.set(keys.TASK_EMBEDDING, data.get(keys.TASK_EMBEDDING).flatten(1))
-    _, history = train_action_predictor(data, config=cfg, checkpoint=args.out, log_dir=args.log_dir,
+    _, history = train_action_predictor(data, config=cfg, checkpoint=args.out, log_dir=args.log_dir, shift=args.shift,
                                         train=TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                                                           device=args.device, amp=args.amp, seed=args.seed))
     print(json.dumps({"checkpoint": args.out, "final": history[-1] if history else None}))
@@ -315,7 +315,7 @@ def _pipeline_config(args):
     cfg = PipelineConfig.large() if getattr(args, "large", False) else \
         PipelineConfig.categories(args.categories) if getattr(args, "categories", None) else PipelineConfig()
     for name in ("objects", "heldout", "per_object", "round_size", "max_rounds", "workers", "clusters", "samples",
-                 "camera_size", "mode_selector_steps", "action_predictor_steps", "balance", "balance_ways",
+                 "camera_size", "mode_selector_steps", "action_predictor_steps", "action_predictor_shift", "balance", "balance_ways",
                  "mode_selector_coverage", "min_share", "min_way_share", "move_gain"):
         v = getattr(args, name, None)
         if v is not None:
@@ -362,15 +362,25 @@ def _move_gain(value: str) -> float:
     return g
 
 
-def _budget(value: str) -> int:
-    """``--budget``: a whole number of episodes, at least one."""
-    try:
-        n = int(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--budget takes a number of episodes, got {value!r}") from None
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"--budget must be at least one episode, got {n}")
-    return n
+def _whole_number(minimum: int, unit: str):
+    """An argparse type: a whole number of ``unit`` s, ``minimum`` or more (argparse names the option)."""
+
+    def parse(value: str) -> int:
+        try:
+            n = int(value)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"takes a whole number of {unit}s, got {value!r}") from None
+        if n < minimum:
+            raise argparse.ArgumentTypeError(f"must be {minimum} or more {unit}s, got {n}")
+        return n
+
+    return parse
+
+
+#: ``--budget``: episodes per object, at least one
+_budget = _whole_number(1, "episode")
+#: ``--action-predictor-shift`` and ``train action-predictor --shift``: voxels, 0 or more
+_shift = _whole_number(0, "voxel")
 
 
 def _evaluation_result(path: str, split: str) -> dict:
@@ -495,6 +505,9 @@ def build_parser() -> argparse.ArgumentParser:
     ta.add_argument("--paper", action="store_true", help="the paper's size (220 px views, 8 joint layers)")
     ta.add_argument("--workspace", type=float, nargs=4, metavar=("CX", "CY", "CZ", "HALF"),
                     help="centre and half-size of the views' workspace cube")
+    ta.add_argument("--shift", type=_shift, default=0, metavar="VOXELS",
+                    help="train on samples moved, views and key pose together, by up to this many voxels along "
+                         "each axis (RandomViewShift; default 0: as they are)")
     ta.add_argument("--seed", type=int, default=0)
     ta.add_argument("--log-dir", default=None)
     ta.set_defaults(func=cmd_train_action_predictor)
@@ -554,6 +567,9 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--workers", type=int, default=None)
     pl.add_argument("--mode-selector-steps", type=int, default=None, help="training steps of each mode selector")
     pl.add_argument("--action-predictor-steps", type=int, default=None, help="training steps of each action predictor")
+    pl.add_argument("--action-predictor-shift", type=_shift, default=None, metavar="VOXELS",
+                    help="both action predictors train on samples moved, views and key pose together, by up to "
+                         "this many voxels along each axis (RandomViewShift; default 0: as collected)")
     pl.add_argument("--clusters", type=int, default=None)
     pl.add_argument("--samples", type=int, default=None)
     pl.add_argument("--camera-size", type=int, default=None)

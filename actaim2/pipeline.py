@@ -50,6 +50,10 @@ class PipelineConfig:
     action_predictor_steps: int = 1500  # 500 underfits the demo's data: the conditioned policies lose half their ssr
     action_predictor_batch: int = 8
     action_predictor_dim: int = 96
+    # both action predictors train on samples moved, views and key pose together, by up to this many voxels
+    # along each axis (train_action_predictor's shift, RandomViewShift; 0: as collected). On one two-instance
+    # run, 4 lifted ActAIM2's held-out ssr from 0.33 to 0.54 and lowered its training objects' from 0.64 to 0.56
+    action_predictor_shift: int = 0
     # the models draw each way the filter saw an object's parts move as often as every other (visual_mode_weights):
     # unbalanced, a mode the samplers found twice, against ten times for the other, was never generated (a way
     # seen once counts half: two of one demo's three such ways had failed by ground truth)
@@ -225,12 +229,14 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
     ap_path, ap0_path = out / "action_predictor.pt", out / "action_predictor_no_mode.pt"
     if not ap_path.exists():
         _log(f"training the action predictor on {ap_data.shape[0]} key-pose samples")
-        train_action_predictor(ap_data, config=ap_cfg, train=train_ap, checkpoint=ap_path)
+        train_action_predictor(ap_data, config=ap_cfg, train=train_ap, checkpoint=ap_path,
+                               shift=cfg.action_predictor_shift)
     if not ap0_path.exists():
         _log("training the action predictor without mode conditioning (baseline)")
         blind = ap_data.clone()
         blind.set(keys.TASK_EMBEDDING, torch.zeros_like(blind.get(keys.TASK_EMBEDDING)))
-        train_action_predictor(blind, config=ap_cfg, train=train_ap, checkpoint=ap0_path)
+        train_action_predictor(blind, config=ap_cfg, train=train_ap, checkpoint=ap0_path,
+                               shift=cfg.action_predictor_shift)
     ap = load_action_predictor(ap_path)
     with torch.no_grad():  # one observation, one generated embedding per cluster (the paper's figure 11)
         per_cluster = mode_selector.generate_all(ap_data[:1].get(keys.OBS_FEATURES), sample=False)[0]

@@ -89,7 +89,7 @@ class _AsDict(torch.nn.Module):
 
 def fit(model: torch.nn.Module, loss_module: torch.nn.Module, data: TensorDictBase, *, config: TrainConfig,
         checkpoint: str | os.PathLike | None = None, logger=None, on_step: Callable[[int], None] | None = None,
-        model_config: dict | None = None) -> list[dict]:
+        model_config: dict | None = None, transform: Callable | None = None) -> list[dict]:
     """Minimise the sum of the ``loss_*`` entries of ``loss_module(batch)`` over minibatches of ``data``.
 
     Args:
@@ -103,6 +103,8 @@ def fit(model: torch.nn.Module, loss_module: torch.nn.Module, data: TensorDictBa
         logger: a torchrl logger (``log_scalar``), or None.
         on_step: called with the step number before each step (schedules).
         model_config: stored in the checkpoint so that the model can be rebuilt.
+        transform: applied to each minibatch before the loss (an augmentation such as
+            :class:`~actaim2.envs.transforms.RandomViewShift`; it keeps its own generator).
 
     Returns:
         The logged history: one dict of floats every ``log_every`` steps.
@@ -153,6 +155,8 @@ def fit(model: torch.nn.Module, loss_module: torch.nn.Module, data: TensorDictBa
         else:
             idx = torch.multinomial(weights, min(config.batch_size, n), replacement=True, generator=gen)
         batch = data[idx].to(device)
+        if transform is not None:
+            batch = transform(batch)
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=config.amp and device.type == "cuda"):
             losses = train_module(batch)
         total = sum(v for k, v in losses.items() if k.startswith("loss_"))

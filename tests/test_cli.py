@@ -225,6 +225,20 @@ def test_cli_move_gain_defaults_to_the_predictors_poses_and_refuses_a_non_positi
     assert "--move-gain" in capsys.readouterr().err
 
 
+def test_cli_action_predictor_shift_defaults_to_the_collected_samples_and_refuses_a_negative_one(capsys):
+    from actaim2.cli import _pipeline_config, build_parser
+    from actaim2.pipeline import PipelineConfig
+
+    parser = build_parser()
+    assert PipelineConfig().action_predictor_shift == PipelineConfig.categories(2).action_predictor_shift == 0
+    args = ["pipeline", "--out", "x", "--categories", "2", "--action-predictor-shift", "4"]
+    assert _pipeline_config(parser.parse_args(args)).action_predictor_shift == 4
+    for bad in ("-1", "1.5", "far"):
+        with pytest.raises(SystemExit):
+            parser.parse_args(["pipeline", "--out", "x", "--action-predictor-shift", bad])
+    assert "--action-predictor-shift" in capsys.readouterr().err
+
+
 def test_pipeline_refuses_a_min_share_out_of_range_before_collecting(tmp_path):
     from actaim2.pipeline import PipelineConfig, run_pipeline
 

@@ -42,3 +42,19 @@ def test_fit_draws_minibatches_by_sample_weight():
         m = _Seen()
         with pytest.raises(ValueError, match="sample_weight"):
             fit(m, m, _data(bad), config=cfg)
+
+
+def test_fit_applies_the_transform_to_every_minibatch_before_the_loss():
+    class _Double:
+        def __init__(self):
+            self.calls = 0
+
+        def __call__(self, batch):
+            self.calls += 1
+            batch.set("i", batch.get("i") + 10)
+            return batch
+
+    cfg = TrainConfig(steps=7, batch_size=4, seed=0, progress=False, device="cpu")
+    m, t = _Seen(), _Double()
+    fit(m, m, _data(), config=cfg, transform=t)
+    assert t.calls == 7 and len(m.seen) == 28 and set(m.seen) <= {10, 11, 12, 13}

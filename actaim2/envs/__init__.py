@@ -36,9 +36,10 @@ from .maniskill_env import ManiSkillEnv, stack_cameras  # noqa: E402
 __all__ += ["ManiSkillEnv", "stack_cameras"]
 
 from .geometry import OrthoViews, backproject_depth, fuse_point_cloud  # noqa: E402
-from .transforms import FusedPointCloud, ObservationViews, OrthographicViews  # noqa: E402
+from .transforms import FusedPointCloud, ObservationViews, OrthographicViews, RandomViewShift  # noqa: E402
 
-__all__ += ["FusedPointCloud", "ObservationViews", "OrthoViews", "OrthographicViews", "backproject_depth", "fuse_point_cloud"]
+__all__ += ["FusedPointCloud", "ObservationViews", "OrthoViews", "OrthographicViews", "RandomViewShift", "backproject_depth",
+            "fuse_point_cloud"]
 
 from .keypose import STAGES, InvalidKeyPoseError, KeyPoses  # noqa: E402
 from .keypose_env import KeyPoseEnv  # noqa: E402

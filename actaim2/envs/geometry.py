@@ -314,6 +314,40 @@ class OrthoViews:
         out[:, :, 9] = occf
         return out.reshape(B, V, len(VIEW_CHANNELS), S, S)
 
+    def shift_views(self, views: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
+        """Rendered views ``[B, V, 10, S, S]`` of a cloud, as they would be of the same cloud moved by
+        ``shift`` ``[B, 3]`` whole voxels (:attr:`pixel_size`) along the world axes.
+
+        The views look along the world's axes, so a whole-voxel move shifts each view's pixels by whole
+        pixels and its depth and coordinate channels by constants: the result is what :meth:`render`
+        gives for the moved points wherever the cloud stays inside the cube. Near its faces it differs:
+        nothing comes in from outside (those points were never rendered), and a pixel whose nearest point
+        leaves the cube is left empty where :meth:`render` would show the point behind it. RVT augments its
+        training samples with moves like these.
+        """
+        B, V, C, S, _ = views.shape
+        if C != len(VIEW_CHANNELS) or V != len(self.views):
+            raise ValueError(f"shift_views: views {tuple(views.shape)} are not [B, {len(self.views)}, "
+                             f"{len(VIEW_CHANNELS)}, S, S] views of these {len(self.views)} orthographic views")
+        if shift.shape != (B, 3):
+            raise ValueError(f"shift_views: shift must be [B, 3] = [{B}, 3] voxels, got {tuple(shift.shape)}")
+        t = shift.to(views).round()
+        local = torch.einsum("vij,bj->bvi", self.frames.to(views), t)  # [B, V, 3]: columns, rows, depth voxels
+        grid = torch.arange(S, device=views.device)
+        src_row = grid.view(1, 1, S, 1) - local[..., 1, None, None].long()  # [B, V, S, 1]
+        src_col = grid.view(1, 1, 1, S) - local[..., 0, None, None].long()  # [B, V, 1, S]
+        inside = (src_row >= 0) & (src_row < S) & (src_col >= 0) & (src_col < S)  # [B, V, S, S]
+        flat = (src_row.clamp(0, S - 1) * S + src_col.clamp(0, S - 1)).reshape(B, V, 1, S * S)
+        out = views.reshape(B, V, C, S * S).gather(-1, flat.expand(B, V, C, S * S)).reshape(B, V, C, S, S)
+        occ = (out[:, :, 9] > 0.5) & inside
+        depth = out[:, :, 3] + (local[..., 2] / S)[..., None, None]
+        occ &= (depth >= 0) & (depth <= 1)
+        coords = out[:, :, 4:7] + (2 * t / S)[:, None, :, None, None]  # (p - c) / half_size moves by 2 t / S
+        occf = occ.float()
+        out = torch.cat([out[:, :, 0:3] * occf[:, :, None], (depth * occf)[:, :, None], coords * occf[:, :, None],
+                         views[:, :, 7:9], occf[:, :, None]], 2)
+        return out
+
     def grid_points(self, resolution: int) -> torch.Tensor:
         """``[R^3, 3]`` centres of a regular grid over the workspace cube."""
         lin = (torch.arange(resolution, dtype=torch.float32) + 0.5) / resolution * 2 - 1

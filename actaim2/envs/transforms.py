@@ -198,3 +198,54 @@ class ObservationViews(TensorDictModuleBase):
         v = self.views.render(pts, col, mask)
         tensordict.set(keys.ORTHO_VIEWS, v.reshape(*bs, *v.shape[1:]))
         return tensordict
+
+
+class RandomViewShift(TensorDictModuleBase):
+    """Training-time augmentation of key-pose samples: the scene and its key pose moved together.
+
+    Each sample's orthographic views are shifted as if its point cloud had moved by a random whole
+    number of voxels along each world axis, at most ``max_shift`` each way
+    (:meth:`~actaim2.envs.geometry.OrthoViews.shift_views`), and its key pose's position by the same
+    move; the rotation and the gripper are left as they are. A sample whose moved position would leave
+    the workspace cube (less one voxel) is left unmoved. RVT trains on moves like these so that its
+    heatmaps follow what the views show rather than where in the cube it usually is.
+
+    Args:
+        views: the action predictor's :class:`~actaim2.envs.geometry.OrthoViews`.
+        max_shift: voxels each way along each axis (0: samples pass unchanged).
+        seed: of the module's own generator (the draws do not touch torch's global one).
+
+    Keys: reads and writes :data:`~actaim2.keys.ORTHO_VIEWS` ``[B, V, 10, S, S]`` and
+    :data:`~actaim2.keys.ACTION` ``[B, 8]``.
+    """
+
+    def __init__(self, views: OrthoViews, *, max_shift: int = 4, seed: int = 0):
+        super().__init__()
+        if int(max_shift) != max_shift or max_shift < 0:
+            raise ValueError(f"RandomViewShift: max_shift must be a whole number of voxels >= 0, got {max_shift}")
+        self.views = views
+        self.max_shift = int(max_shift)
+        self.generator = torch.Generator().manual_seed(seed)
+        self.in_keys = [keys.ORTHO_VIEWS, keys.ACTION]
+        self.out_keys = [keys.ORTHO_VIEWS, keys.ACTION]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        _require(tensordict, self.in_keys, type(self).__name__)
+        if self.max_shift == 0:
+            return tensordict
+        views, action = tensordict.get(keys.ORTHO_VIEWS), tensordict.get(keys.ACTION)
+        if views.dim() != 5 or action.dim() != 2:
+            raise ValueError(f"RandomViewShift needs one batch dimension: views {tuple(views.shape)}, "
+                             f"action {tuple(action.shape)}")
+        B = views.shape[0]
+        shift = torch.randint(-self.max_shift, self.max_shift + 1, (B, 3), generator=self.generator).float()
+        ov = self.views
+        moved = action[:, :3] + shift.to(action) * ov.pixel_size
+        limit = ov.half_size - ov.pixel_size
+        keep = ((moved - ov.center.to(action)).abs() <= limit).all(-1)
+        shift = shift * keep[:, None].to(shift)
+        action = action.clone()
+        action[:, :3] = action[:, :3] + shift.to(action) * ov.pixel_size
+        tensordict.set(keys.ORTHO_VIEWS, ov.shift_views(views, shift.to(views.device)))
+        tensordict.set(keys.ACTION, action)
+        return tensordict

@@ -332,8 +332,12 @@ def synthetic_keypose_data(n: int, *, config: ActionPredictorConfig, scenes: int
 
 
 def train_action_predictor(data: TensorDictBase, *, config: ActionPredictorConfig, train=None, checkpoint=None,
-                           log_dir=None, sigma: float = 1.5):
+                           log_dir=None, sigma: float = 1.5, shift: int = 0):
     """Fit an :class:`ActionPredictor` on ``data`` (``ortho_views``, ``task_embedding``, ``stage``, ``action``).
+
+    ``shift``: each minibatch's samples move, views and key pose together, by up to this many voxels
+    along each axis (:class:`~actaim2.envs.transforms.RandomViewShift`, seeded from ``train.seed``;
+    0, the default: as they are).
 
     Returns ``(model, history)``.
     """
@@ -348,8 +352,14 @@ def train_action_predictor(data: TensorDictBase, *, config: ActionPredictorConfi
     model.set_rotation_vocabulary(data)
     loss = ActionPredictorLoss(model, sigma=sigma)
     sel = data.select(keys.ORTHO_VIEWS, keys.TASK_EMBEDDING, keys.STAGE, keys.ACTION, keys.SAMPLE_WEIGHT, strict=False)
-    history = fit(model, loss, sel, config=train or TrainConfig(), checkpoint=checkpoint,
-                  logger=make_logger(log_dir, "action_predictor"), model_config=config.to_dict())
+    train = train or TrainConfig()
+    augment = None
+    if shift:
+        from ..envs.transforms import RandomViewShift
+
+        augment = RandomViewShift(model.views, max_shift=shift, seed=train.seed)
+    history = fit(model, loss, sel, config=train, checkpoint=checkpoint,
+                  logger=make_logger(log_dir, "action_predictor"), model_config=config.to_dict(), transform=augment)
     return model, history
 
 

@@ -201,3 +201,64 @@ def test_missing_key_is_named():
         FusedPointCloud(num_points=16)(td)
     with pytest.raises(ValueError, match="needs either views= or bounds="):
         OrthographicViews()
+
+
+def _cloud(batch=2, n=3000, seed=0, spread=0.5):
+    ov = OrthoViews(torch.tensor([0.7, 0.0, 0.6]), 0.5, 32)
+    g = torch.Generator().manual_seed(seed)
+    pts = (torch.rand(batch, n, 3, generator=g) - 0.5) * spread + ov.center
+    return ov, pts, torch.rand(batch, n, 3, generator=g)
+
+
+def test_shift_views_matches_rendering_the_moved_cloud():
+    ov, pts, col = _cloud()
+    shift = torch.tensor([[2.0, -3.0, 1.0], [0.0, 4.0, -2.0]])
+    moved = ov.render(pts + shift[:, None] * ov.pixel_size, col)
+    assert torch.allclose(ov.shift_views(ov.render(pts, col), shift), moved, atol=1e-5)
+    assert torch.equal(ov.shift_views(ov.render(pts, col), torch.zeros(2, 3)), ov.render(pts, col))
+    # a cloud filling the cube: what moves out leaves its pixels empty, nothing comes in
+    ov, pts, col = _cloud(batch=1, spread=0.999)
+    up = torch.tensor([[0.0, 0.0, 5.0]])
+    out, truth = ov.shift_views(ov.render(pts, col), up), ov.render(pts + up * ov.pixel_size, col)
+    front = ov.views.index("front")  # rows run down -z: nothing comes up into the bottom 5 rows
+    assert out[0, front, 9, -5:].sum() == 0 and out[0, front, 9, :-5].mean() > 0.5
+    top = ov.views.index("top")  # looks down -z: the top 5 layers leave through its near face, their pixels empty
+    occupied = out[0, top, 9] > 0
+    assert (out[0, top, 3][occupied] >= 0).all() and occupied.float().mean() < truth[0, top, 9].mean() - 0.1
+    assert torch.allclose(out[0, top][:, occupied], truth[0, top][:, occupied], atol=1e-5)
+    with pytest.raises(ValueError, match=r"shift must be \[B, 3\]"):
+        ov.shift_views(ov.render(pts, col), torch.zeros(3))
+    with pytest.raises(ValueError, match="are not"):
+        ov.shift_views(torch.zeros(1, 5, 4, 32, 32), torch.zeros(1, 3))
+
+
+def test_random_view_shift_moves_views_and_key_pose_together():
+    from actaim2.envs.transforms import RandomViewShift
+
+    ov, pts, col = _cloud(batch=64, n=500, spread=0.3)
+    target = pts[:, 0].clone()  # each key pose on a point of its own scene
+    action = torch.cat([target, torch.tensor([1.0, 0, 0, 0, 1]).expand(64, 5)], -1)
+    td = TensorDict({keys.ORTHO_VIEWS: ov.render(pts, col), keys.ACTION: action}, [64])
+    out = RandomViewShift(ov, max_shift=3, seed=0)(td.clone())
+    move = (out[keys.ACTION][:, :3] - action[:, :3]) / ov.pixel_size
+    assert torch.allclose(move, move.round(), atol=1e-4) and move.abs().max() <= 3 + 1e-4
+    assert (move.abs().sum(-1) > 0.5).float().mean() > 0.8  # most samples moved
+    assert torch.equal(out[keys.ACTION][:, 3:], action[:, 3:])
+    assert torch.allclose(out[keys.ORTHO_VIEWS], ov.shift_views(td[keys.ORTHO_VIEWS], move.round()), atol=1e-6)
+    # the moved key pose still lands on the occupied pixel of its point in every view
+    pix = ov.point_to_pixel(out[keys.ACTION][:, None, :3])[:, 0].floor().long()  # [B, V, 2]
+    occ = out[keys.ORTHO_VIEWS][:, :, 9]
+    hit = occ[torch.arange(64)[:, None], torch.arange(5)[None], pix[..., 1], pix[..., 0]]
+    assert hit.float().mean() > 0.9  # a nearer point may hide it in a view or two
+    # a key pose one voxel inside the cube's face cannot move out through it; max_shift=0 passes samples as they are
+    edge = action.clone()
+    edge[:, 0] = ov.center[0] + ov.half_size - ov.pixel_size
+    moved = RandomViewShift(ov, max_shift=3, seed=1)(TensorDict({keys.ORTHO_VIEWS: td[keys.ORTHO_VIEWS],
+                                                                  keys.ACTION: edge}, [64]))
+    assert (moved[keys.ACTION][:, 0] <= ov.center[0] + ov.half_size - ov.pixel_size + 1e-5).all()
+    same = RandomViewShift(ov, max_shift=0)(td.clone())
+    assert torch.equal(same[keys.ACTION], action) and torch.equal(same[keys.ORTHO_VIEWS], td[keys.ORTHO_VIEWS])
+    with pytest.raises(ValueError, match="whole number of voxels"):
+        RandomViewShift(ov, max_shift=-1)
+    with pytest.raises(KeyError, match="RandomViewShift needs"):
+        RandomViewShift(ov)(td.exclude(keys.ACTION))

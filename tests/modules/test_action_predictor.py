@@ -168,6 +168,37 @@ def test_cli_train_action_predictor_and_bad_dataset(tmp_path, capsys):
                  "--workspace", "0.6", "0", "0.5", "0.4"]) == 0
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["final"]["step"] == 3
     assert load_action_predictor(ckpt).config.image_size == 48
+    shifted = tmp_path / "ap_shift.pt"
+    assert main(["train", "action-predictor", "--dataset", str(tmp_path / "d"), "--out", str(shifted), "--steps", "2",
+                 "--workspace", "0.6", "0", "0.5", "0.4", "--shift", "2"]) == 0
+    assert shifted.exists()
+    with pytest.raises(SystemExit):
+        main(["train", "action-predictor", "--dataset", str(tmp_path / "d"), "--out", str(shifted), "--shift", "-2"])
+    assert "--shift: must be 0 or more voxels" in capsys.readouterr().err
     synthetic_keypose_data(4, config=cfg, scenes=1).exclude(keys.ACTION).memmap(tmp_path / "bad")
     with pytest.raises(SystemExit, match="has no \\['action'\\]"):
         main(["train", "action-predictor", "--dataset", str(tmp_path / "bad"), "--out", str(ckpt)])
+
+
+def test_training_with_shift_moves_minibatches_not_the_dataset(tmp_path, monkeypatch):
+    cfg = ActionPredictorConfig(**CFG)
+    data = synthetic_keypose_data(16, config=cfg, scenes=2)
+    before = data.clone()
+    seen = []
+    original = ActionPredictorLoss.forward
+
+    def spy(self, td):
+        seen.append(td.get(keys.ACTION)[:, :3].clone())
+        return original(self, td)
+
+    monkeypatch.setattr(ActionPredictorLoss, "forward", spy)
+    _, history = train_action_predictor(data, config=cfg, shift=2, checkpoint=tmp_path / "ap.pt",
+                                        train=TrainConfig(steps=6, batch_size=16, progress=False, log_every=3))
+    assert (data == before).all() and len(history) == 2
+    targets = before.get(keys.ACTION)[:, :3]
+    px = cfg.ortho_views().pixel_size
+    for t in seen:  # every minibatch's key poses sit whole voxels, at most 2 each way, from one of the data's
+        d = (t[:, None] - targets[None]) / px
+        close = ((d - d.round()).abs() < 1e-3).all(-1) & (d.round().abs() <= 2).all(-1)
+        assert close.any(1).all()
+    assert any(not torch.isin(t[:, 0], targets[:, 0]).all() for t in seen)  # and some have moved
