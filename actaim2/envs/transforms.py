@@ -241,11 +241,9 @@ class RandomViewShift(TensorDictModuleBase):
         shift = torch.randint(-self.max_shift, self.max_shift + 1, (B, 3), generator=self.generator).float()
         ov = self.views
         moved = action[:, :3] + shift.to(action) * ov.pixel_size
-        limit = ov.half_size - ov.pixel_size
-        keep = ((moved - ov.center.to(action)).abs() <= limit).all(-1)
-        shift = shift * keep[:, None].to(shift)
-        action = action.clone()
-        action[:, :3] = action[:, :3] + shift.to(action) * ov.pixel_size
+        keep = ((moved - ov.center.to(action)).abs() <= ov.half_size - ov.pixel_size).all(-1, keepdim=True)
+        shift = shift * keep.to(shift)
+        action = torch.cat([torch.where(keep, moved, action[:, :3]), action[:, 3:]], -1)
         tensordict.set(keys.ORTHO_VIEWS, ov.shift_views(views, shift.to(views.device)))
         tensordict.set(keys.ACTION, action)
         return tensordict
