@@ -341,14 +341,15 @@ def cmd_pipeline(args) -> int:
     return 0
 
 
-def _add_comparison(res: dict, budget: int | None = None) -> None:
+def _add_comparison(res: dict, budget: int | None = None, resample_objects: bool = False) -> None:
     """Add ActAIM2's comparison with the other methods of an evaluation result, where it has both
-    (``budget``: the episodes its modes-found-in-a-budget column counts; default the result's clusters)."""
+    (``budget``: the episodes its modes-found-in-a-budget column counts; default the result's clusters;
+    ``resample_objects``: the bootstrap draws the objects too)."""
     from .evaluation.closed_loop import compare_methods
 
     names = list(res["overall"])
     if "actaim2" in names and len(names) > 1:
-        res["comparison"] = compare_methods(res, "actaim2", budget=budget)
+        res["comparison"] = compare_methods(res, "actaim2", budget=budget, resample_objects=resample_objects)
 
 
 def _move_gain(value: str) -> float:
@@ -403,10 +404,10 @@ def cmd_evaluate_merge(args) -> int:
     from .evaluation.closed_loop import markdown_tables, merge_results
 
     try:
-        res = merge_results(*(_evaluation_result(p, args.split) for p in args.results))
+        res = merge_results(*(_evaluation_result(p, args.split) for p in args.results), runs=args.runs)
     except ValueError as e:
         raise SystemExit(f"actaim2 evaluate merge: {e}") from None
-    _add_comparison(res, args.budget)
+    _add_comparison(res, args.budget, args.resample_objects)
     if args.figure:
         from .evaluation.closed_loop import methods_figure
 
@@ -434,7 +435,7 @@ def cmd_evaluate_policy(args) -> int:
                            env_fn=lambda o: make_collection_env(o, camera_size=args.camera_size, stepwise=True),
                            seed=args.seed)
     res.pop("frames", None)
-    _add_comparison(res, args.budget)
+    _add_comparison(res, args.budget, args.resample_objects)
     if args.json:
         print(json.dumps(res))
     else:
@@ -540,6 +541,9 @@ def build_parser() -> argparse.ArgumentParser:
     ep.add_argument("--budget", type=_budget, default=None,
                     help="also compare the modes found in this many episodes per object (default: the number "
                          "of clusters, one episode per cluster; shown where the objects had more)")
+    ep.add_argument("--resample-objects", action="store_true",
+                    help="the bootstrap draws the objects too, with replacement: would the verdicts hold on other "
+                         "objects like these (default: on other episodes of these objects)")
     ep.add_argument("--move-gain", type=_move_gain, default=1.0,
                     help="the policies stretch their last key pose's move from the grasp by this factor "
                          "(default 1: the predictors' poses as they are)")
@@ -550,9 +554,16 @@ def build_parser() -> argparse.ArgumentParser:
     eg.add_argument("results", nargs="+", help="`evaluate policy --json` outputs or pipeline summary.json files")
     eg.add_argument("--split", choices=("train", "heldout"), default="train",
                     help="which evaluation of a pipeline summary.json to take")
+    eg.add_argument("--runs", nargs="+", default=None, metavar="NAME",
+                    help="the run (collection and models) behind each result, one name per result: results "
+                         "of one run pool, those of different runs stay apart (each object once per run, "
+                         "named OBJECT@NAME)")
     eg.add_argument("--budget", type=_budget, default=None,
                     help="also compare the modes found in this many episodes per object (default: the "
                          "results' number of clusters, where they say it: one episode per cluster)")
+    eg.add_argument("--resample-objects", action="store_true",
+                    help="the bootstrap draws the objects too, with replacement: would the verdicts hold on other "
+                         "objects like these (default: on other episodes of these objects)")
     eg.add_argument("--figure", default=None, help="write the methods' bar charts and discovery curves here (PNG)")
     eg.add_argument("--json", action="store_true")
     eg.set_defaults(func=cmd_evaluate_merge)

@@ -126,6 +126,10 @@ CATEGORY_HELDOUT = ("faucet:5", "storage_furniture:5", "table:5", "door:5", "ref
 #: ``PipelineConfig.categories(instances=2)``'s second training instance of each category: its
 #: lowest-numbered instance in neither tuple above (chosen by that rule, not by looking at the held-out ones)
 CATEGORY_OBJECTS_SECOND = ("faucet:0", "storage_furniture:0", "table:0", "door:1", "refrigerator:0", "switch:0")
+#: a second held-out instance of each category, for verdicts on twice the held-out objects (``--heldout`` or
+#: ``evaluate policy --objects``): its lowest-numbered instance in none of the three tuples above (chosen by
+#: that rule, not by results)
+CATEGORY_HELDOUT_SECOND = ("faucet:2", "storage_furniture:1", "table:2", "door:2", "refrigerator:2", "switch:1")
 
 
 def _log(msg: str) -> None:

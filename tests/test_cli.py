@@ -58,6 +58,16 @@ def test_evaluate_merge_pools_results_and_pipeline_summaries(tmp_path, capsys):
         main(["evaluate", "merge", str(tmp_path / "summary.json"), "--split", "heldout"])
     with pytest.raises(SystemExit, match="cannot read"):
         main(["evaluate", "merge", str(tmp_path / "missing.json")])
+    assert main(["evaluate", "merge", str(tmp_path / "a.json"), str(tmp_path / "summary.json"), "--runs", "a", "b",
+                 "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert sorted(res["objects"]) == ["door:0@a", "door:0@b"] and res["objects"]["door:0@b"]["grasp"]["ssr"] == 0.0
+    assert not res["comparison"]["resample_objects"]
+    assert main(["evaluate", "merge", str(tmp_path / "a.json"), str(tmp_path / "summary.json"), "--runs", "a", "b",
+                 "--resample-objects", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["comparison"]["resample_objects"]
+    with pytest.raises(SystemExit, match="1 run names for 2 results"):
+        main(["evaluate", "merge", str(tmp_path / "a.json"), str(tmp_path / "summary.json"), "--runs", "a"])
 
 
 @pytest.mark.slow
@@ -176,7 +186,7 @@ def test_cli_large_preset_sets_the_sizes_and_the_options_override_them():
 def test_cli_categories_preset_trains_on_one_or_two_instances_and_holds_out_another_of_every_category():
     from actaim2.cli import _pipeline_config, build_parser
     from actaim2.envs.objects import CATEGORIES, list_procedural
-    from actaim2.pipeline import CATEGORY_OBJECTS_SECOND, PipelineConfig
+    from actaim2.pipeline import CATEGORY_HELDOUT_SECOND, CATEGORY_OBJECTS_SECOND, PipelineConfig
 
     parser = build_parser()
     cfg = _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--categories"]))
@@ -202,6 +212,10 @@ def test_cli_categories_preset_trains_on_one_or_two_instances_and_holds_out_anot
     for spec in CATEGORY_OBJECTS_SECOND:  # each category's lowest-numbered instance not used above
         cat, idx = spec.split(":")
         used = {int(o.split(":")[1]) for o in (*cfg.objects, *cfg.heldout) if o.split(":")[0] == cat}
+        assert int(idx) == min(i for c, i in list_procedural([cat]) if i not in used)
+    for spec in CATEGORY_HELDOUT_SECOND:  # and the lowest-numbered one left after the second training instance
+        cat, idx = spec.split(":")
+        used = {int(o.split(":")[1]) for o in (*two.objects, *two.heldout) if o.split(":")[0] == cat}
         assert int(idx) == min(i for c, i in list_procedural([cat]) if i not in used)
     assert (two.per_object, two.samples, two.min_share) == (32, 3, 0.8)
     with pytest.raises(ValueError, match="1 or 2 instances"):

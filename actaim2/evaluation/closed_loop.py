@@ -28,7 +28,7 @@ from __future__ import annotations
 import math
 import zlib
 from collections import defaultdict
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import torch
@@ -209,7 +209,8 @@ def _budget(result: dict, budget: int | None, lengths: list[int], caller: str) -
 
 
 def compare_methods(result: dict, method: str = "actaim2", *, objects=None, resamples: int = 2000,
-                    level: float = 0.95, seed: int = 0, budget: int | None = None) -> dict:
+                    level: float = 0.95, seed: int = 0, budget: int | None = None,
+                    resample_objects: bool = False) -> dict:
     """How ``method`` stands against every other method of an :func:`evaluate_methods` result, with intervals.
 
     For every other method and each metric of :data:`COMPARED`: the ``difference``
@@ -233,6 +234,12 @@ def compare_methods(result: dict, method: str = "actaim2", *, objects=None, resa
     A resample repeats some episodes and leaves out others, so it finds fewer
     distinct modes than the episodes did; both sides lose alike, so the
     difference stays fair, but its interval is a cautious one.
+
+    The interval above asks whether another draw of the same objects' episodes would
+    keep the verdict. With ``resample_objects`` each resample also draws the objects,
+    with replacement and the same ones for both methods: whether other objects like
+    these (another instance, another run's models: :func:`merge_results`' ``runs``)
+    would. That interval is wider wherever the methods' gap changes from object to object.
 
     Raises:
         KeyError: ``method`` or an object is not in the result.
@@ -263,19 +270,25 @@ def compare_methods(result: dict, method: str = "actaim2", *, objects=None, resa
     def value(o, name, k):
         return at_budget[o, name] if k == "modes_at_budget" else per_object[o][name][k]
 
+    # each resample's objects: all of them once, or (resample_objects) as many drawn with replacement,
+    # as a count per object [B, O] shared by every method
+    picks = np.ones((resamples, len(objects)))
+    if resample_objects:
+        drawn = rng.integers(0, len(objects), (resamples, len(objects)))
+        picks = np.stack([(drawn == i).sum(1) for i in range(len(objects))], 1).astype(np.float64)
     draws = {}  # {name: {metric: [B]}}, the means over objects of each resample
     for name in names:
         acc = {k: np.zeros(resamples) for k in metrics}
-        for o in objects:
+        for i, o in enumerate(objects):
             d = per_object[o][name]["deltas"]
             r = resampled_metrics(d, rng.integers(0, len(d), (resamples, len(d))), gt_threshold=threshold,
                                   budget=budget)
             for k in metrics:
-                acc[k] += r[k] / len(objects)
+                acc[k] += picks[:, i] * r[k] / len(objects)
         draws[name] = acc
     tail = (1 - level) / 2
     out = {"method": method, "objects": objects, "resamples": resamples, "level": level, "budget": budget,
-           "baselines": {}}
+           "resample_objects": bool(resample_objects), "baselines": {}}
     for name in names:
         if name == method:
             continue
@@ -384,7 +397,7 @@ def _summarised(per_object: dict, gt_threshold: float) -> dict:
     return {"objects": per_object, "categories": categories, "overall": overall, "gt_threshold": gt_threshold}
 
 
-def merge_results(*results: dict) -> dict:
+def merge_results(*results: dict, runs: Sequence[str] | None = None) -> dict:
     """Pool the episodes of several :func:`evaluate_methods` results (JSON-loaded or not) into one.
 
     Each object's metrics are computed again from the pooled episodes (``deltas``) of every
@@ -392,12 +405,26 @@ def merge_results(*results: dict) -> dict:
     apart (``actaim2 evaluate policy --methods ...``). A ``comparison`` in the inputs is
     dropped (run :func:`compare_methods` on the merge).
 
+    ``runs`` names the run (the collection and models) behind each result. Results of one run
+    pool as above; those of different runs stay apart, each object once per run, named
+    ``"<object>@<run>"``, so every run's policies are scored as what they are and the means and
+    :func:`compare_methods` take each run's objects as objects of their own. Pooling different
+    runs' episodes instead would count as one method's modes what several models found between them.
+
     Raises:
         ValueError: no results; thresholds that differ; a method on an object without episodes,
-            or with episodes of another number of joints; objects left with different methods.
+            or with episodes of another number of joints; objects left with different methods;
+            ``runs`` not one non-empty name per result, or a name with an ``@``.
     """
     if not results:
         raise ValueError("merge_results needs at least one result")
+    if runs is not None:
+        runs = [str(r) for r in runs]
+        if len(runs) != len(results):
+            raise ValueError(f"merge_results: {len(runs)} run names for {len(results)} results; give one per result")
+        bad = [r for r in runs if not r or "@" in r]
+        if bad:
+            raise ValueError(f"merge_results: run names must be non-empty and without '@', got {bad}")
     thresholds = {float(r.get("gt_threshold", 0.3)) for r in results}
     if len(thresholds) > 1:
         raise ValueError(f"merge_results: the results were scored at different gt_thresholds {sorted(thresholds)}")
@@ -408,7 +435,8 @@ def merge_results(*results: dict) -> dict:
             for name, m in ms.items():
                 if "deltas" not in m:
                     raise ValueError(f"merge_results: {name!r} on {obj} in result {i} has no episodes ('deltas')")
-                pooled.setdefault(obj, {}).setdefault(name, []).extend(m["deltas"])
+                key = obj if runs is None else f"{obj}@{runs[i]}"
+                pooled.setdefault(key, {}).setdefault(name, []).extend(m["deltas"])
     per_object = {}
     for obj, ms in pooled.items():
         per_object[obj] = {}
@@ -461,8 +489,9 @@ def comparison_table(comparison: dict) -> list[str]:
     c = comparison
     lines = [f"### {c['method']} against each baseline", "",
              f"Difference of the means over objects ({c['method']} minus the baseline), its "
-             f"{round(100 * c['level'])} % bootstrap interval ({c['resamples']} resamples of each object's "
-             "episodes) and the verdict: ahead or behind when the interval excludes 0, tied otherwise.", ""]
+             f"{round(100 * c['level'])} % bootstrap interval ({c['resamples']} resamples of "
+             + ("the objects and of each one's episodes" if c.get("resample_objects") else "each object's episodes")
+             + ") and the verdict: ahead or behind when the interval excludes 0, tied otherwise.", ""]
     at = c.get("budget") is not None and all("modes_at_budget" in r for r in c["baselines"].values())
     cols = COMPARED + (("modes_at_budget",) if at else ())
     if at:

@@ -12,6 +12,7 @@ from tensordict import TensorDict
 from actaim2 import keys
 from actaim2.evaluation.closed_loop import (
     compare_methods,
+    comparison_table,
     discovery_curve,
     evaluate_methods,
     markdown_tables,
@@ -209,6 +210,47 @@ def test_merge_results_pools_the_episodes_of_repetitions_and_of_methods_run_apar
         merge_results(a, {"objects": {"door:1": other["objects"]["door:0"]}, "gt_threshold": 0.3})
     with pytest.raises(ValueError, match="at least one"):
         merge_results()
+
+
+def test_merge_results_keeps_the_objects_of_different_runs_apart():
+    """Two runs that each find one mode find one each, not two between them; one run's repetitions pool."""
+    opens, closes = [[0.5]] * 4, [[-0.5]] * 4
+    run_a = _result({"actaim2": opens, "grasp": [[0.0]] * 4})
+    run_a_again = _result({"actaim2": opens, "grasp": [[0.5]] * 4})
+    run_b = _result({"actaim2": closes, "grasp": [[0.0]] * 4})
+    pooled = merge_results(run_a, run_b)
+    assert pooled["objects"]["door:1"]["actaim2"]["modes_found"] == 2  # what neither run's models did
+    apart = merge_results(run_a, run_a_again, run_b, runs=["a", "a", "b"])
+    assert sorted(apart["objects"]) == ["door:0@a", "door:0@b", "door:1@a", "door:1@b"]
+    a, b = apart["objects"]["door:1@a"], apart["objects"]["door:1@b"]
+    assert a["actaim2"]["n"] == 8 and a["actaim2"]["modes"] == ["0+"] and b["actaim2"]["modes"] == ["0-"]
+    assert a["grasp"]["ssr"] == 0.5 and b["grasp"]["ssr"] == 0.0
+    assert apart["overall"]["actaim2"]["modes_found"] == 1.0 and list(apart["categories"]) == ["door"]
+    assert compare_methods(apart, resamples=50)["objects"] == list(apart["objects"])
+    with pytest.raises(ValueError, match="2 run names for 3 results"):
+        merge_results(run_a, run_a_again, run_b, runs=["a", "b"])
+    with pytest.raises(ValueError, match="without '@'"):
+        merge_results(run_a, run_b, runs=["a", "b@c"])
+    with pytest.raises(ValueError, match="non-empty"):
+        merge_results(run_a, run_b, runs=["a", ""])
+
+
+def test_compare_methods_can_resample_the_objects_too():
+    """A gap that one object of four makes is sure for these objects' episodes, not for other objects."""
+    same = {"actaim2": [[0.5]] * 16, "grasp": [[0.5]] * 16}
+    objects = {f"door:{i}": {n: {**mode_metrics(d), "deltas": d} for n, d in same.items()} for i in range(3)}
+    objects["door:3"] = {"actaim2": {**mode_metrics([[0.5]] * 16), "deltas": [[0.5]] * 16},
+                         "grasp": {**mode_metrics([[0.0]] * 16), "deltas": [[0.0]] * 16}}
+    res = {"objects": objects, "gt_threshold": 0.3}
+    episodes = compare_methods(res, resamples=400)
+    both = compare_methods(res, resamples=400, resample_objects=True)
+    e, b = episodes["baselines"]["grasp"]["ssr"], both["baselines"]["grasp"]["ssr"]
+    assert e["difference"] == b["difference"] == 0.25
+    assert e["interval"] == [0.25, 0.25] and e["verdict"] == "ahead"
+    assert b["interval"][0] == 0.0 and b["interval"][1] >= 0.5 and b["verdict"] == "tied"  # door:3 left out: 0
+    assert not episodes["resample_objects"] and both["resample_objects"]
+    assert "resamples of the objects and of each one's episodes" in "\n".join(comparison_table(both))
+    assert "resamples of each object's episodes" in "\n".join(comparison_table(episodes))
 
 
 def test_compare_methods_says_what_is_missing():
