@@ -614,7 +614,8 @@ def build_parser() -> argparse.ArgumentParser:
     size.add_argument("--categories", type=int, nargs="?", const=1, default=None, choices=(1, 2), metavar="N",
                       help="all six categories, N training instances (1, the default, or 2) and one held-out "
                            "instance of each (PipelineConfig.categories: 32 successes per object, 2000 "
-                           "action-predictor steps, 3 episodes per cluster, --min-share 0.8; on 2 cores about 50 "
+                           "action-predictor steps, 3 episodes per cluster, --min-share 0.8, "
+                           "--action-predictor-shift 2; on 2 cores about 50 "
                            "minutes with one instance, 71 with two)")
     pl.add_argument("--json", action="store_true")
     pl.set_defaults(func=cmd_pipeline)

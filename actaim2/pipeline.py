@@ -105,7 +105,9 @@ class PipelineConfig:
         The training instances are :data:`CATEGORY_OBJECTS` (with ``instances=2``, also
         :data:`CATEGORY_OBJECTS_SECOND`), the held-out ones :data:`CATEGORY_HELDOUT`. 32 successes
         per object (up to 72 attempts), 2000 action-predictor steps, 3 episodes per cluster (24 per
-        object and method), models trained on ``min_share`` 0.8. One such run with one instance took
+        object and method), models trained on ``min_share`` 0.8, action predictors trained on samples
+        moved by up to 2 voxels (``action_predictor_shift``; the README's "Moving the action predictors'
+        samples" gives what that did on one run with two instances). One such run with one instance took
         47 minutes: collection 6, mode selectors 2, action predictors 9, evaluation 30 (1440
         closed-loop episodes); one with two, 71 minutes (collection 14, evaluation 45: 2160 episodes).
         ``overrides`` set any other field.
@@ -114,7 +116,8 @@ class PipelineConfig:
             raise ValueError(f"PipelineConfig.categories trains on 1 or 2 instances of each category, got {instances}")
         objects = list(CATEGORY_OBJECTS) + (list(CATEGORY_OBJECTS_SECOND) if instances == 2 else [])
         sizes = {"objects": objects, "heldout": list(CATEGORY_HELDOUT), "per_object": 32,
-                 "max_rounds": 6, "action_predictor_steps": 2000, "samples": 3, "min_share": 0.8}
+                 "max_rounds": 6, "action_predictor_steps": 2000, "samples": 3, "min_share": 0.8,
+                 "action_predictor_shift": 2}
         return cls(**{**sizes, **overrides})
 
 

@@ -196,7 +196,7 @@ def test_cli_categories_preset_trains_on_one_or_two_instances_and_holds_out_anot
         assert sorted(o.split(":")[0] for o in split) == sorted(CATEGORIES)  # each category once
         assert set(split) <= instances
     assert not set(cfg.objects) & set(cfg.heldout)
-    assert (cfg.per_object, cfg.samples, cfg.min_share) == (32, 3, 0.8)
+    assert (cfg.per_object, cfg.samples, cfg.min_share, cfg.action_predictor_shift) == (32, 3, 0.8, 2)
     # the demo's own objects and sizes are left alone; the other options still override the preset's
     assert PipelineConfig().objects == ["storage_furniture:2", "storage_furniture:3", "faucet:1"]
     tuned = _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--categories", "--samples", "1"]))
@@ -217,7 +217,10 @@ def test_cli_categories_preset_trains_on_one_or_two_instances_and_holds_out_anot
         cat, idx = spec.split(":")
         used = {int(o.split(":")[1]) for o in (*two.objects, *two.heldout) if o.split(":")[0] == cat}
         assert int(idx) == min(i for c, i in list_procedural([cat]) if i not in used)
-    assert (two.per_object, two.samples, two.min_share) == (32, 3, 0.8)
+    assert (two.per_object, two.samples, two.min_share, two.action_predictor_shift) == (32, 3, 0.8, 2)
+    unmoved = _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--categories", "2",
+                                                  "--action-predictor-shift", "0"]))
+    assert unmoved.action_predictor_shift == 0
     with pytest.raises(ValueError, match="1 or 2 instances"):
         PipelineConfig.categories(3)
     with pytest.raises(SystemExit):
@@ -239,12 +242,13 @@ def test_cli_move_gain_defaults_to_the_predictors_poses_and_refuses_a_non_positi
     assert "--move-gain" in capsys.readouterr().err
 
 
-def test_cli_action_predictor_shift_defaults_to_the_collected_samples_and_refuses_a_negative_one(capsys):
+def test_cli_action_predictor_shift_defaults_to_the_presets_and_refuses_a_negative_one(capsys):
     from actaim2.cli import _pipeline_config, build_parser
     from actaim2.pipeline import PipelineConfig
 
     parser = build_parser()
-    assert PipelineConfig().action_predictor_shift == PipelineConfig.categories(2).action_predictor_shift == 0
+    assert PipelineConfig().action_predictor_shift == PipelineConfig.large().action_predictor_shift == 0
+    assert PipelineConfig.categories(2).action_predictor_shift == 2
     args = ["pipeline", "--out", "x", "--categories", "2", "--action-predictor-shift", "4"]
     assert _pipeline_config(parser.parse_args(args)).action_predictor_shift == 4
     for bad in ("-1", "1.5", "far"):
