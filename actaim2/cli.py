@@ -378,6 +378,9 @@ def _whole_number(minimum: int, unit: str):
     return parse
 
 
+#: ``evaluate policy`` and ``evaluate merge``'s ``--resample-objects``
+_RESAMPLE_OBJECTS_HELP = ("the bootstrap draws the objects too, with replacement: would the verdicts hold on other "
+                          "objects like these (default: on other episodes of these objects)")
 #: ``--budget``: episodes per object, at least one
 _budget = _whole_number(1, "episode")
 #: ``--action-predictor-shift`` and ``train action-predictor --shift``: voxels, 0 or more
@@ -542,8 +545,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="also compare the modes found in this many episodes per object (default: the number "
                          "of clusters, one episode per cluster; shown where the objects had more)")
     ep.add_argument("--resample-objects", action="store_true",
-                    help="the bootstrap draws the objects too, with replacement: would the verdicts hold on other "
-                         "objects like these (default: on other episodes of these objects)")
+                    help=_RESAMPLE_OBJECTS_HELP)
     ep.add_argument("--move-gain", type=_move_gain, default=1.0,
                     help="the policies stretch their last key pose's move from the grasp by this factor "
                          "(default 1: the predictors' poses as they are)")
@@ -562,8 +564,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="also compare the modes found in this many episodes per object (default: the "
                          "results' number of clusters, where they say it: one episode per cluster)")
     eg.add_argument("--resample-objects", action="store_true",
-                    help="the bootstrap draws the objects too, with replacement: would the verdicts hold on other "
-                         "objects like these (default: on other episodes of these objects)")
+                    help=_RESAMPLE_OBJECTS_HELP)
     eg.add_argument("--figure", default=None, help="write the methods' bar charts and discovery curves here (PNG)")
     eg.add_argument("--json", action="store_true")
     eg.set_defaults(func=cmd_evaluate_merge)

@@ -52,7 +52,8 @@ class PipelineConfig:
     action_predictor_dim: int = 96
     # both action predictors train on samples moved, views and key pose together, by up to this many voxels
     # along each axis (train_action_predictor's shift, RandomViewShift; 0: as collected). On one two-instance
-    # run, 4 lifted ActAIM2's held-out ssr from 0.33 to 0.54 and lowered its training objects' from 0.64 to 0.56
+    # run, 4 lifted ActAIM2's held-out ssr from 0.33 to 0.54 and lowered its training objects' from 0.64 to 0.56;
+    # 2, which categories() uses, lifted it to 0.47 and left the training objects at 0.63
     action_predictor_shift: int = 0
     # the models draw each way the filter saw an object's parts move as often as every other (visual_mode_weights):
     # unbalanced, a mode the samplers found twice, against ten times for the other, was never generated (a way
