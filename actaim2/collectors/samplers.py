@@ -221,21 +221,88 @@ class HandleSegment(NamedTuple):
     lever: float
 
 
+def _fit_plane(points: np.ndarray) -> tuple[np.ndarray, float]:
+    """The least-squares plane ``n @ x + d = 0`` through ``points`` ``[N, 3]`` (``n`` a unit vector)."""
+    centroid = points.mean(0)
+    n = np.linalg.svd(points - centroid, full_matrices=False)[2][-1]
+    return n, -float(n @ centroid)
+
+
+def _face(pts, members, n, d, view, min_extent: float, cell: float, min_fill: float):
+    """The plane ``(n, d)`` through ``pts[members]`` as a face ``(n, d, u, v, (u0, u1, v0, v1))``, or None.
+
+    ``n`` is turned up for a near-horizontal plane and towards ``view`` otherwise;
+    ``u`` is horizontal in the face. None when the members are not a face: narrower
+    than ``min_extent`` (a bar, a post), or filling less than ``min_fill`` of their
+    bounding box in ``cell`` cells (coplanar pieces spread apart).
+    """
+    n = np.asarray(n, dtype=np.float64)
+    scale = np.linalg.norm(n)
+    n, d = n / scale, float(d) / scale
+    on = pts[members]
+    flip = n[2] < 0 if abs(n[2]) > 0.7 else n @ (view - on.mean(0)) < 0
+    if flip:
+        n, d = -n, -d
+    u = np.cross(n, [0.0, 0.0, 1.0] if abs(n[2]) < 0.9 else [1.0, 0.0, 0.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(n, u)
+    fu, fv = on @ u, on @ v
+    if min(np.ptp(fu), np.ptp(fv)) < min_extent:
+        return None
+    cells = np.unique(np.c_[(fu - fu.min()) // cell, (fv - fv.min()) // cell], axis=0)
+    box = (np.ptp(fu) // cell + 1) * (np.ptp(fv) // cell + 1)
+    if len(cells) < min_fill * box:
+        return None
+    return n, d, u, v, (fu.min(), fu.max(), fv.min(), fv.max())
+
+
+def _refit_piece(pts, rest, members, *, plane_distance: float, eps: float, min_points: int, cell: float):
+    """The largest connected piece of a plane's ``members``, refitted: the points of ``rest`` within
+    ``plane_distance`` of the piece's own plane and over its extent (plus ``cell``); None if the
+    piece is too small to be a face."""
+    import open3d as o3d
+
+    labels = np.asarray(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts[members])).cluster_dbscan(
+        eps=eps, min_points=min_points))
+    if (labels >= 0).sum() < 3 * min_points:
+        return None
+    piece = members[labels == np.bincount(labels[labels >= 0]).argmax()]
+    if len(piece) < 3 * min_points:
+        return None
+    n, d = _fit_plane(pts[piece])
+    lo, hi = pts[piece].min(0) - cell, pts[piece].max(0) + cell
+    near = (np.abs(pts[rest] @ n + d) <= plane_distance) & ((pts[rest] >= lo) & (pts[rest] <= hi)).all(1)
+    return rest[near] if near.sum() >= len(piece) else piece
+
+
+def _covered(point: np.ndarray, planes: list) -> bool:
+    """Whether a horizontal face of ``planes`` lies above ``point`` and over it."""
+    for n, d, u, v, (u0, u1, v0, v1) in planes:
+        if n[2] > 0.7 and point @ n + d < 0 and u0 <= point @ u <= u1 and v0 <= point @ v <= v1:
+            return True
+    return False
+
+
 def handle_segments(points, *, plane_distance: float = 0.01, eps: float = 0.02, min_points: int = 10,
                     max_extent: float = 0.3, max_offset: float = 0.2, max_planes: int = 4,
                     viewpoint=(0.0, 0.0, 0.6), top_depth: float = 0.04,
                     min_plane_extent: float = 0.08, off_centre: float = 0.25,
                     flat_patch: float = 0.015, face_cell: float = 0.02,
-                    min_face_fill: float = 0.4, seed: int | None = None) -> list[HandleSegment]:
+                    min_face_fill: float = 0.4, ransac_iterations: int = 200,
+                    seed: int | None = None) -> list[HandleSegment]:
     """Segments of a cloud that look like handles, knobs, levers or buttons, each with its supporting face.
 
     Up to ``max_planes`` planes are fitted with RANSAC and removed (a cabinet's
     front, top and sides, a wall, a door, a base). A near-horizontal plane's
     normal is taken upwards (a top); any other's is turned towards ``viewpoint``
-    (where the robot works from). The search ends at a plane that is not a face:
-    one narrower than ``min_plane_extent`` (a bar, a post), or one whose points
-    fill less than ``min_face_fill`` of its bounding box in ``face_cell`` cells
-    (coplanar pieces, such as a row of drawer handles).
+    (where the robot works from). A plane is a face unless it is narrower than
+    ``min_plane_extent`` (a bar, a post) or its points fill less than
+    ``min_face_fill`` of its bounding box in ``face_cell`` cells (coplanar pieces
+    apart, such as a row of drawer handles, or a table's small drawer front and
+    the legs beside it). A plane that is not a face is tried once more as its
+    largest connected piece (DBSCAN), refitted; if that is no face either, its
+    points stay for the segments and the next plane is fitted without them. At
+    most ``2 * max_planes`` planes are tried, each with ``ransac_iterations``.
 
     DBSCAN splits the points off the planes into segments. A segment is kept when
     it is small (largest extent below ``max_extent``), is not a flat patch (spread
@@ -243,7 +310,9 @@ def handle_segments(points, *, plane_distance: float = 0.01, eps: float = 0.02, 
     and under a third of that in the third: a piece of a face seen past an
     occluder), and stands on the visible side of a plane (its median offset at
     most ``max_offset``) over that plane's extent; it is paired with the nearest
-    such plane. A segment on a top is cut to its upper ``top_depth`` (what a
+    such plane. A segment on a top that another top covers (a table's leg standing
+    on its lower shelf, under the table top) is dropped: no gripper reaches it from
+    above. A segment on a top is cut to its upper ``top_depth`` (what a
     gripper coming from above can grasp: a lever, a knob). A segment on a front
     whose centre is off the face's centre by at least ``off_centre`` of the
     face's width gets the face's far edge as its likely hinge
@@ -264,33 +333,35 @@ def handle_segments(points, *, plane_distance: float = 0.01, eps: float = 0.02, 
     view = np.asarray(viewpoint, dtype=np.float64)
     rest = np.flatnonzero(np.isfinite(pts).all(1))  # indices into ``points``; non-finite points never join
     planes = []
-    for _ in range(max_planes):
-        if len(rest) < 3 * min_points:
+    pool = rest  # the points planes are fitted to: ``rest`` less the planes that were not faces
+    for _ in range(2 * max_planes):
+        if len(planes) == max_planes or len(pool) < 3 * min_points:
             break
-        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts[rest]))
-        plane, inl = pcd.segment_plane(plane_distance, 3, 200)
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts[pool]))
+        plane, inl = pcd.segment_plane(plane_distance, 3, ransac_iterations)
         inl = np.asarray(inl)
         if len(inl) < max(3 * min_points, 0.03 * len(pts)):
             break
-        n = np.asarray(plane[:3]) / np.linalg.norm(plane[:3])
-        d = plane[3] / np.linalg.norm(plane[:3])
-        members = rest[inl]
-        centroid = pts[members].mean(0)
-        flip = n[2] < 0 if abs(n[2]) > 0.7 else n @ (view - centroid) < 0
-        if flip:
-            n, d = -n, -d
-        u = np.cross(n, [0.0, 0.0, 1.0] if abs(n[2]) < 0.9 else [1.0, 0.0, 0.0])
-        u /= np.linalg.norm(u)
-        v = np.cross(n, u)
-        fu, fv = pts[members] @ u, pts[members] @ v
-        if min(np.ptp(fu), np.ptp(fv)) < min_plane_extent:  # a bar or a post, not a face
-            break
-        cells = np.unique(np.c_[(fu - fu.min()) // face_cell, (fv - fv.min()) // face_cell], axis=0)
-        box = (np.ptp(fu) // face_cell + 1) * (np.ptp(fv) // face_cell + 1)
-        if len(cells) < min_face_fill * box:
-            break  # coplanar bits spread apart (a row of handles, a handle and a part): not a face
-        planes.append((n, d, u, v, (fu.min(), fu.max(), fv.min(), fv.max())))
+        members = pool[inl]
+        face = _face(pts, members, np.asarray(plane[:3]), plane[3], view, min_plane_extent, face_cell, min_face_fill)
+        if face is None:
+            # the plane may run through several faces apart from each other (a small drawer front
+            # and the legs beside it, each cut by a slightly tilted plane): its largest connected
+            # piece, refitted, may still be a face
+            piece = _refit_piece(pts, pool, members, plane_distance=plane_distance, eps=eps,
+                                 min_points=min_points, cell=face_cell)
+            if piece is not None:
+                face = _face(pts, piece, *_fit_plane(pts[piece]), view, min_plane_extent, face_cell,
+                             min_face_fill)
+            if face is None:
+                # not a face (a row of handles, the tops of a row of drawers): its points stay for
+                # the segments, and the next plane is fitted without them
+                pool = np.setdiff1d(pool, members)
+                continue
+            members = piece
+        planes.append(face)
         rest = np.setdiff1d(rest, members)
+        pool = np.setdiff1d(pool, members)
     if not planes or len(rest) < min_points:
         return []
     labels = np.asarray(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts[rest])).cluster_dbscan(
@@ -318,6 +389,8 @@ def handle_segments(points, *, plane_distance: float = 0.01, eps: float = 0.02, 
             med = float(np.median(offset))
             if over and med >= 0.003 and med <= max_offset and (best is None or med < best[0]):
                 best = (med, n, offset, u, u0, u1, float(c @ u))
+        if best is not None and best[1][2] > 0.7 and _covered(seg.mean(0), planes):
+            continue  # on a top but under another one (a table's leg under its top): out of a gripper's way
         if best is not None:
             _, n, offset, u, u0, u1, cu = best
             hinge, lever = np.zeros(3), 0.0

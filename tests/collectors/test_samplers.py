@@ -480,3 +480,49 @@ def test_the_proposer_grasps_a_bar_handle_on_a_wall():
     kp = KeyPoses.from_action(out[keys.ACTION])
     assert (kp.position[0, 1, [0, 2]] - torch.tensor([0.66, 0.6])).norm() < 0.01
     assert kp.rotation_matrix()[0, 0, 0, 2] > 0.9
+
+
+def table_with_drawer(seed=0):
+    """A table's top (z = 0.75) and, 45 cm in front of its legs' plane, nothing; the plane x = 0.6 holds a
+    drawer front (30 x 12 cm) and four leg strips well apart from it, and a bar handle stands 4 cm in
+    front of the drawer front. Returns (points, index of the first handle point)."""
+    import numpy as np
+
+    g = np.random.default_rng(seed)
+    top = np.c_[g.uniform(0.6, 1.1, 5000), g.uniform(-0.5, 0.5, 5000), np.full(5000, 0.75)]
+    front = np.c_[np.full(1200, 0.6), g.uniform(-0.15, 0.15, 1200), g.uniform(0.58, 0.70, 1200)]
+    legs = [np.c_[np.full(250, 0.6), g.uniform(y, y + 0.04, 250), g.uniform(0.05, 0.45, 250)]
+            for y in (-0.5, -0.3, 0.26, 0.46)]
+    t, ang = g.uniform(-0.08, 0.08, 500), g.uniform(0, 2 * np.pi, 500)
+    bar = np.c_[0.56 + 0.007 * np.cos(ang), t, 0.64 + 0.007 * np.sin(ang)]
+    pts = np.concatenate([top, front, *legs, bar])
+    return pts, len(pts) - len(bar)
+
+
+def test_a_plane_through_faces_apart_keeps_its_largest_piece_as_a_face():
+    from actaim2.collectors import handle_segments
+
+    pts, first_bar = table_with_drawer()
+    found = handle_segments(pts, seed=0)
+    # the plane x = 0.6 runs through the drawer front and the legs, so it fills too little of its box to
+    # be a face; its largest connected piece, the drawer front, is one, and the bar stands on it
+    assert len(found) == 1
+    seg = found[0]
+    assert (seg.indices >= first_bar).mean() > 0.95 and seg.normal[0] < -0.99
+
+
+def test_a_part_under_another_top_is_not_a_handle():
+    import numpy as np
+
+    from actaim2.collectors import handle_segments
+
+    g = np.random.default_rng(0)
+    top = np.c_[g.uniform(0.5, 0.9, 4000), g.uniform(-0.2, 0.2, 4000), np.full(4000, 0.75)]
+    shelf = np.c_[g.uniform(0.5, 0.9, 4000), g.uniform(-0.2, 0.2, 4000), np.full(4000, 0.1)]
+    ang, h = g.uniform(0, 2 * np.pi, 600), g.uniform(0.0, 0.08, 600)
+    knob = np.c_[0.7 + 0.01 * np.cos(ang), 0.01 * np.sin(ang), 0.75 + h]  # on the top
+    stub = np.c_[0.7 + 0.01 * np.cos(ang), 0.1 + 0.01 * np.sin(ang), 0.1 + h]  # on the shelf, under the top
+    pts = np.concatenate([top, shelf, knob, stub])
+    found = handle_segments(pts, seed=0)
+    assert len(found) == 1
+    assert (pts[found[0].indices][:, 2] > 0.75).all()  # the knob; the stub under the top is out of reach
