@@ -256,23 +256,24 @@ def _face(pts, members, n, d, view, min_extent: float, cell: float, min_fill: fl
     return n, d, u, v, (fu.min(), fu.max(), fv.min(), fv.max())
 
 
-def _refit_piece(pts, rest, members, *, plane_distance: float, eps: float, min_points: int, cell: float):
-    """The largest connected piece of a plane's ``members``, refitted: the points of ``rest`` within
+def _refit_piece(pts, candidates, members, *, plane_distance: float, eps: float, min_points: int, cell: float):
+    """The largest connected piece of a plane's ``members``, refitted: the points of ``candidates`` within
     ``plane_distance`` of the piece's own plane and over its extent (plus ``cell``); None if the
     piece is too small to be a face."""
     import open3d as o3d
 
     labels = np.asarray(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts[members])).cluster_dbscan(
         eps=eps, min_points=min_points))
-    if (labels >= 0).sum() < 3 * min_points:
+    if not (labels >= 0).any():
         return None
     piece = members[labels == np.bincount(labels[labels >= 0]).argmax()]
     if len(piece) < 3 * min_points:
         return None
     n, d = _fit_plane(pts[piece])
     lo, hi = pts[piece].min(0) - cell, pts[piece].max(0) + cell
-    near = (np.abs(pts[rest] @ n + d) <= plane_distance) & ((pts[rest] >= lo) & (pts[rest] <= hi)).all(1)
-    return rest[near] if near.sum() >= len(piece) else piece
+    on = pts[candidates]
+    near = (np.abs(on @ n + d) <= plane_distance) & ((on >= lo) & (on <= hi)).all(1)
+    return candidates[near] if near.sum() >= len(piece) else piece
 
 
 def _covered(point: np.ndarray, planes: list) -> bool:
@@ -382,19 +383,19 @@ def handle_segments(points, *, plane_distance: float = 0.01, eps: float = 0.02, 
         if sd[1] > flat_patch and sd[0] < 0.35 * sd[1]:
             continue  # a flat patch (a piece of a face seen past an occluder), not a part standing out of one
         best = None
+        c = seg.mean(0)
         for n, d, u, v, (u0, u1, v0, v1) in planes:
             offset = seg @ n + d
-            c = seg.mean(0)
             over = u0 - 0.02 <= c @ u <= u1 + 0.02 and v0 - 0.02 <= c @ v <= v1 + 0.02
             med = float(np.median(offset))
             if over and med >= 0.003 and med <= max_offset and (best is None or med < best[0]):
                 best = (med, n, offset, u, u0, u1, float(c @ u))
-        if best is not None and best[1][2] > 0.7 and _covered(seg.mean(0), planes):
-            continue  # on a top but under another one (a table's leg under its top): out of a gripper's way
         if best is not None:
             _, n, offset, u, u0, u1, cu = best
             hinge, lever = np.zeros(3), 0.0
             if n[2] > 0.7:  # on a top, a gripper coming from above grasps the part's upper end
+                if _covered(c, planes):
+                    continue  # under another top (a table's leg under its top): out of a gripper's way
                 idx = idx[offset >= offset.max() - top_depth]
             elif abs(cu - (u0 + u1) / 2) >= off_centre * (u1 - u0):
                 far = u0 if cu > (u0 + u1) / 2 else u1
