@@ -3,7 +3,10 @@
 Data parallelism: launched by ``torchrun --nproc_per_node N``, each rank draws
 its own minibatches (a rank-seeded generator) and DDP averages the gradients;
 only rank 0 writes checkpoints and logs. Checkpoints are written atomically
-(temporary file + rename) and a run resumes from its last checkpoint.
+(temporary file + rename) and a run resumes from its last checkpoint. In one
+process a resumed run goes on exactly as an uninterrupted one would: the
+checkpoint holds the minibatch generator's state and the transform's (under DDP
+each rank reseeds its draws from the step).
 Metrics go to a torchrl logger (CSV by default).
 """
 
@@ -104,7 +107,9 @@ def fit(model: torch.nn.Module, loss_module: torch.nn.Module, data: TensorDictBa
         on_step: called with the step number before each step (schedules).
         model_config: stored in the checkpoint so that the model can be rebuilt.
         transform: applied to each minibatch before the loss (an augmentation such as
-            :class:`~actaim2.envs.transforms.RandomViewShift`; it keeps its own generator).
+            :class:`~actaim2.envs.transforms.RandomViewShift`; it keeps its own generator). A transform
+            that is a ``torch.nn.Module`` has its ``state_dict`` (RandomViewShift's: its generator's
+            state) saved with the checkpoint and restored on resume.
 
     Returns:
         The logged history: one dict of floats every ``log_every`` steps.
@@ -117,12 +122,15 @@ def fit(model: torch.nn.Module, loss_module: torch.nn.Module, data: TensorDictBa
     optim = torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
     step = 0
     history: list[dict] = []
+    state = None
     if checkpoint is not None and Path(checkpoint).exists():
         state = torch.load(checkpoint, map_location=device, weights_only=False)
         model.load_state_dict(state["model"])
         optim.load_state_dict(state["optim"])
         step = int(state["step"])
         history = list(state.get("history", []))
+        if isinstance(transform, torch.nn.Module) and "transform" in state:
+            transform.load_state_dict(state["transform"])
     train_module = _AsDict(loss_module)
     if world > 1:
         from torch.nn.parallel import DistributedDataParallel as DDP
@@ -131,6 +139,8 @@ def fit(model: torch.nn.Module, loss_module: torch.nn.Module, data: TensorDictBa
         train_module = DDP(train_module, device_ids=[device.index] if device.type == "cuda" else None,
                            find_unused_parameters=True)
     gen = torch.Generator().manual_seed(config.seed * 1000 + rank * 7919 + step)
+    if world == 1 and state is not None and "generator" in state:  # one process: resume its draws exactly
+        gen.set_state(state["generator"])
     n = data.shape[0]
     if n == 0:
         raise ValueError("fit: the training data is empty")
@@ -145,7 +155,10 @@ def fit(model: torch.nn.Module, loss_module: torch.nn.Module, data: TensorDictBa
     def _save():
         if checkpoint is not None and rank == 0:
             save_checkpoint(checkpoint, {"model": model.state_dict(), "optim": optim.state_dict(), "step": step,
-                                         "history": history, "config": model_config or {}})
+                                         "history": history, "config": model_config or {},
+                                         "generator": gen.get_state(),
+                                         **({"transform": transform.state_dict()}
+                                            if isinstance(transform, torch.nn.Module) else {})})
 
     while step < config.steps:
         if on_step is not None:

@@ -213,7 +213,9 @@ class RandomViewShift(TensorDictModuleBase):
     Args:
         views: the action predictor's :class:`~actaim2.envs.geometry.OrthoViews`.
         max_shift: voxels each way along each axis (0: samples pass unchanged).
-        seed: of the module's own generator (the draws do not touch torch's global one).
+        seed: of the module's own generator (the draws do not touch torch's global one). The
+            generator's state is part of the module's ``state_dict``, so a training run resumed from
+            a checkpoint (:func:`~actaim2.training.fit`) goes on with the draws it would have made.
 
     Keys: reads and writes :data:`~actaim2.keys.ORTHO_VIEWS` ``[B, V, 10, S, S]`` and
     :data:`~actaim2.keys.ACTION` ``[B, 8]``.
@@ -228,6 +230,12 @@ class RandomViewShift(TensorDictModuleBase):
         self.generator = torch.Generator().manual_seed(seed)
         self.in_keys = [keys.ORTHO_VIEWS, keys.ACTION]
         self.out_keys = [keys.ORTHO_VIEWS, keys.ACTION]
+
+    def get_extra_state(self) -> dict:
+        return {"generator": self.generator.get_state()}
+
+    def set_extra_state(self, state: dict) -> None:
+        self.generator.set_state(state["generator"])
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         _require(tensordict, self.in_keys, type(self).__name__)

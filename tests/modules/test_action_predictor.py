@@ -202,3 +202,25 @@ def test_training_with_shift_moves_minibatches_not_the_dataset(tmp_path, monkeyp
         close = ((d - d.round()).abs() < 1e-3).all(-1) & (d.round().abs() <= 2).all(-1)
         assert close.any(1).all()
     assert any(not torch.isin(t[:, 0], targets[:, 0]).all() for t in seen)  # and some have moved
+
+
+def test_a_resumed_shifted_training_ends_where_an_uninterrupted_one_does(tmp_path):
+    """The checkpoint holds the minibatch draws' and RandomViewShift's generators: three steps, a
+    stop and three more give the same model as six steps at once."""
+    torch.manual_seed(0)
+    cfg = ActionPredictorConfig(**CFG)
+    data = synthetic_keypose_data(16, config=cfg, scenes=2)
+
+    def train(steps, path):
+        torch.manual_seed(1)  # the same initial weights
+        return train_action_predictor(data, config=cfg, shift=2, checkpoint=path,
+                                      train=TrainConfig(steps=steps, batch_size=4, progress=False,
+                                                        checkpoint_every=100))[0]
+
+    whole = train(6, tmp_path / "whole.pt")
+    train(3, tmp_path / "parts.pt")
+    resumed = train(6, tmp_path / "parts.pt")
+    a, b = whole.state_dict(), resumed.state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    saved = torch.load(tmp_path / "parts.pt", weights_only=False)
+    assert saved["step"] == 6 and {"generator", "transform"} <= saved.keys()
