@@ -95,6 +95,21 @@ def test_middle_configuration_moves_parts_towards_the_robot(all_assets):
     assert door.bounds(door.middle_qpos())[0, 0] < door.bounds()[0, 0] - 0.1
 
 
+def test_every_refrigerator_handle_is_where_the_arm_reaches(all_assets):
+    """Placed, every refrigerator's handles are within the heights a horizontal approach reaches (about 0.5
+    to 0.9 m); a two-door one's handles sit near the split between its doors. With each handle near its
+    door's middle, refrigerator:1's were at 0.35 and 0.95 m, and no scripted interaction moved either door."""
+    from actaim2.envs.scripted import scripted_keyposes
+    from actaim2.envs.task import place_object
+
+    for i in range(8):
+        asset = all_assets[("refrigerator", i)]
+        placement = place_object(asset)
+        for j in asset.joints:
+            z = float(scripted_keyposes(asset, placement, j.name, 1, mode="grasp").to_action()[1, 2])
+            assert 0.45 <= z <= 0.8, (i, j.name, z)
+
+
 def test_resolve_object_specs(tmp_cache):
     a = resolve_object("switch:2", cache_dir=tmp_cache)
     b = resolve_object("switch_2", cache_dir=tmp_cache)

@@ -33,7 +33,7 @@ import numpy as np
 from .urdf import URDF, Link
 
 #: Bump when the generators change, so cached instances are rebuilt.
-GENERATOR_VERSION = 2
+GENERATOR_VERSION = 3
 
 #: The six categories, with the PartNet-Mobility ``model_cat`` name of each.
 CATEGORIES: dict[str, str] = {
@@ -153,15 +153,23 @@ def _add_drawer(doc: URDF, design: Design, rng, *, parent: str, idx: int, front_
 def _add_hinged_door(doc: URDF, design: Design, rng, *, parent: str, idx: int, front_x: float,
                      y_hinge: float, side: int, zc: float, width: float, height: float, t: float,
                      max_angle: float, rgba, handle_rgba, handle_kind: str,
-                     semantic: str = "door", opens_toward_robot: bool = True) -> None:
-    """A panel hinged on a vertical axis at ``y_hinge``; ``side=+1`` if the panel extends to +y."""
+                     semantic: str = "door", opens_toward_robot: bool = True,
+                     handle_height: float | None = None) -> None:
+    """A panel hinged on a vertical axis at ``y_hinge``; ``side=+1`` if the panel extends to +y.
+
+    ``handle_height``: the handle's height on the panel, a share of the panel's height from its
+    centre (0.35: near its top edge); None draws it within 0.1 of the centre.
+    """
     name = f"door_{idx}"
     link = doc.link(name)
     c = 0.004
     pw, ph = width - 2 * c, height - 2 * c
     link.box((t, pw, ph), (t / 2, side * (c + pw / 2), 0), rgba, name="door_panel")
     length = min(_u(rng, 0.12, 0.35), 0.6 * ph)
-    grasp = _add_handle(link, rng, handle_kind, (0.0, side * (c + pw - 0.05), _u(rng, -0.1, 0.1) * ph),
+    drawn = _u(rng, -0.1, 0.1)  # drawn either way, so that every later draw of the design stays the same
+    hz = (drawn if handle_height is None else handle_height) * ph
+    length = min(length, 2 * (0.5 * ph - abs(hz)) - 0.02) if handle_height is not None else length
+    grasp = _add_handle(link, rng, handle_kind, (0.0, side * (c + pw - 0.05), hz),
                         length=length, vertical=True, rgba=handle_rgba)
     # side=+1 (hinge on -y, panel to +y): +z rotation swings the free edge to -x (towards the robot).
     axis_z = float(side) if opens_toward_robot else -float(side)
@@ -283,10 +291,15 @@ def _refrigerator(index: int) -> Design:
         base.box((d - t, w - 2 * t, t), (0, 0, h * split), body, name="body_divider")
     else:
         zs = [(0.0, h)]
+    # two doors: each handle near the split between them (the lower door's near its top, the upper's near its
+    # bottom), as on a fridge-freezer. With each handle within 0.1 of its door's middle, a tall one put them
+    # 0.6 m apart, and the placement's lift, which brings the doors' mean height to where the arm reaches
+    # with a horizontal approach (0.5 to 0.9 m), left both outside that band
+    at = [0.35, -0.35] if two_doors else [None]
     for k, (z0, z1) in enumerate(zs):
         _add_hinged_door(doc, design, rng, parent="base", idx=k, front_x=-d / 2, y_hinge=-side * w / 2,
                          side=side, zc=(z0 + z1) / 2, width=w, height=z1 - z0, t=0.04,
-                         max_angle=max_angle, rgba=body, handle_rgba=metal, handle_kind=hk)
+                         max_angle=max_angle, rgba=body, handle_rgba=metal, handle_kind=hk, handle_height=at[k])
     design.params = {"width": w, "depth": d, "height": h, "doors": len(zs)}
     return design
 
