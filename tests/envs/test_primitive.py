@@ -56,6 +56,16 @@ def test_push_closes_a_drawer_by_30_percent(cabinet):
     assert delta <= -0.3, delta
 
 
+def test_grasp_and_pull_opens_a_refrigerator_door():
+    # solid at SAPIEN's default density the door weighed about 20 kg: grasped, it stayed where it was
+    env = make_task("refrigerator:1")
+    try:
+        out, delta = run(env, "joint_door_1", +1, "grasp")
+    finally:
+        env.close()
+    assert out[keys.PRIMITIVE, "grasped"].all() and delta >= 0.3, delta
+
+
 @pytest.mark.parametrize("obj,joint", [("faucet:0", "joint_lever_0"), ("door:0", "joint_door_0")],
                          ids=["faucet lever turns", "door swings"])
 def test_pushing_turns_a_revolute_part(obj, joint):
