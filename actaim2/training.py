@@ -122,7 +122,7 @@ def fit(model: torch.nn.Module, loss_module: torch.nn.Module, data: TensorDictBa
     optim = torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
     step = 0
     history: list[dict] = []
-    state = None
+    saved_draws = None  # the checkpoint's minibatch generator state
     if checkpoint is not None and Path(checkpoint).exists():
         state = torch.load(checkpoint, map_location=device, weights_only=False)
         model.load_state_dict(state["model"])
@@ -131,6 +131,8 @@ def fit(model: torch.nn.Module, loss_module: torch.nn.Module, data: TensorDictBa
         history = list(state.get("history", []))
         if isinstance(transform, torch.nn.Module) and "transform" in state:
             transform.load_state_dict(state["transform"])
+        saved_draws = state.get("generator")
+        del state
     train_module = _AsDict(loss_module)
     if world > 1:
         from torch.nn.parallel import DistributedDataParallel as DDP
@@ -139,8 +141,8 @@ def fit(model: torch.nn.Module, loss_module: torch.nn.Module, data: TensorDictBa
         train_module = DDP(train_module, device_ids=[device.index] if device.type == "cuda" else None,
                            find_unused_parameters=True)
     gen = torch.Generator().manual_seed(config.seed * 1000 + rank * 7919 + step)
-    if world == 1 and state is not None and "generator" in state:  # one process: resume its draws exactly
-        gen.set_state(state["generator"])
+    if world == 1 and saved_draws is not None:  # one process: resume its draws exactly
+        gen.set_state(saved_draws)
     n = data.shape[0]
     if n == 0:
         raise ValueError("fit: the training data is empty")

@@ -57,7 +57,7 @@ def test_push_closes_a_drawer_by_30_percent(cabinet):
 
 
 def test_grasp_and_pull_opens_a_refrigerator_door():
-    # solid at SAPIEN's default density the door weighed about 20 kg: grasped, it stayed where it was
+    # solid at SAPIEN's default density (1000 kg/m^3) the door weighed 21.5 kg: grasped, it stayed shut
     env = make_task("refrigerator:1")
     try:
         out, delta = run(env, "joint_door_1", +1, "grasp")
