@@ -27,7 +27,7 @@ def main(argv=None) -> dict:
     p.add_argument("--densities", nargs="+", type=float, default=[1000.0, 300.0])
     p.add_argument("--min-change", type=float, default=0.3)
     p.add_argument("--camera-size", type=int, default=64)
-    p.add_argument("--json", action="store_true", help="only the JSON")
+    p.add_argument("--json", action="store_true", help="only the JSON, on one line")
     args = p.parse_args(argv)
     if any(d <= 0 for d in args.densities):
         p.error(f"--densities must be positive, got {args.densities}")
@@ -62,7 +62,7 @@ def main(argv=None) -> dict:
                                                 "total": sum(per_category.values())}
     finally:
         task.OBJECT_DENSITY = default
-    print(json.dumps(out, indent=1))
+    print(json.dumps(out) if args.json else json.dumps(out, indent=1))
     return out
 
 

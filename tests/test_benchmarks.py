@@ -55,3 +55,17 @@ def test_sampler_success_benchmark_reports_each_sampler_and_the_reach_split():
 def test_sampler_success_benchmark_rejects_options_that_are_not_json():
     out = _run("sampler_success.py", "--grasp-options", "{x", timeout=120)
     assert out.returncode == 2 and "not JSON" in out.stderr
+
+
+@pytest.mark.slow
+def test_scripted_modes_benchmark_finds_the_refrigerator_door_that_opens_only_when_light():
+    res = _json(_run("scripted_modes.py", "--json", "--objects", "refrigerator:1", "--densities", "1000", "300"))
+    heavy, light = (res["densities"][d]["objects"]["refrigerator:1"] for d in ("1000", "300"))
+    assert heavy["possible"] == light["possible"] == 4
+    assert "1+" not in heavy["modes"] and "1+" in light["modes"]  # the upper door's pull opens it only at 300
+    assert res["densities"]["300"]["total"] == len(light["modes"])
+
+
+def test_scripted_modes_benchmark_rejects_a_density_that_is_not_positive():
+    out = _run("scripted_modes.py", "--densities", "0", timeout=120)
+    assert out.returncode == 2 and "positive" in out.stderr
