@@ -166,9 +166,10 @@ def _add_hinged_door(doc: URDF, design: Design, rng, *, parent: str, idx: int, f
     pw, ph = width - 2 * c, height - 2 * c
     link.box((t, pw, ph), (t / 2, side * (c + pw / 2), 0), rgba, name="door_panel")
     length = min(_u(rng, 0.12, 0.35), 0.6 * ph)
-    drawn = _u(rng, -0.1, 0.1)  # drawn either way, so that every later draw of the design stays the same
-    hz = (drawn if handle_height is None else handle_height) * ph
-    length = min(length, 2 * (0.5 * ph - abs(hz)) - 0.02) if handle_height is not None else length
+    hz = _u(rng, -0.1, 0.1) * ph  # drawn either way, so that every later draw of the design stays the same
+    if handle_height is not None:
+        hz = handle_height * ph
+        length = min(length, ph - 2 * abs(hz) - 0.02)  # the handle stays on the panel
     grasp = _add_handle(link, rng, handle_kind, (0.0, side * (c + pw - 0.05), hz),
                         length=length, vertical=True, rgba=handle_rgba)
     # side=+1 (hinge on -y, panel to +y): +z rotation swings the free edge to -x (towards the robot).
