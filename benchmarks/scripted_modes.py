@@ -1,7 +1,7 @@
 """Which modes the privileged scripted interactions move, per object and object density (validation only).
 
-For each ``--densities`` value (kg/m^3, the mass of object links without an ``<inertial>``:
-:data:`~actaim2.envs.task.OBJECT_DENSITY`), in this process, every object's
+For each ``--densities`` value (kg/m^3, the mass of object links without an ``<inertial>``, the env's ``object_density``;
+default :data:`~actaim2.envs.task.OBJECT_DENSITY`), every object's
 :func:`~actaim2.envs.scripted.interaction_catalog` is tried once by
 :func:`~actaim2.collectors.success_eval.workable_interactions` (each part moved to its limit
 from the middle; kept when its joint moves by ``--min-change`` of its range the asked way).
@@ -33,35 +33,30 @@ def main(argv=None) -> dict:
         p.error(f"--densities must be positive, got {args.densities}")
 
     from actaim2.collectors.success_eval import workable_interactions
-    from actaim2.envs import KeyPoseEnv, task
+    from actaim2.envs import KeyPoseEnv
     from actaim2.envs.objects import list_procedural
     from actaim2.envs.scripted import interaction_catalog
 
     objects = [f"{c}:{i}" for c, i in list_procedural()] if args.all else args.objects
     out: dict = {"objects": objects, "min_change": args.min_change, "densities": {}}
-    default = task.OBJECT_DENSITY
-    try:
-        for density in args.densities:
-            task.OBJECT_DENSITY = density  # read when an env loads its scene
-            per_object, per_category = {}, Counter()
-            for obj in objects:
-                env = KeyPoseEnv(obj, camera_width=args.camera_size, camera_height=args.camera_size)
-                try:
-                    base = env.base_env
-                    asset, placement = base.assets[0], base.placements[0]
-                    names = [j.name for j in asset.joints]
-                    ok = workable_interactions(env, interaction_catalog(asset, placement), min_change=args.min_change)
-                finally:
-                    env.close()
-                modes = sorted({f"{names.index(s['joint_name'])}{'+' if s['direction'] > 0 else '-'}" for s in ok})
-                per_object[obj] = {"modes": modes, "possible": 2 * len(names)}
-                per_category[obj.split(":")[0]] += len(modes)
-                if not args.json:
-                    print(f"density {density:g}: {obj} {modes} of {2 * len(names)}", flush=True)
-            out["densities"][f"{density:g}"] = {"objects": per_object, "by_category": dict(per_category),
-                                                "total": sum(per_category.values())}
-    finally:
-        task.OBJECT_DENSITY = default
+    for density in args.densities:
+        per_object, per_category = {}, Counter()
+        for obj in objects:
+            env = KeyPoseEnv(obj, camera_width=args.camera_size, camera_height=args.camera_size, object_density=density)
+            try:
+                base = env.base_env
+                asset, placement = base.assets[0], base.placements[0]
+                names = [j.name for j in asset.joints]
+                ok = workable_interactions(env, interaction_catalog(asset, placement), min_change=args.min_change)
+            finally:
+                env.close()
+            modes = sorted({f"{names.index(s['joint_name'])}{'+' if s['direction'] > 0 else '-'}" for s in ok})
+            per_object[obj] = {"modes": modes, "possible": 2 * len(names)}
+            per_category[obj.split(":")[0]] += len(modes)
+            if not args.json:
+                print(f"density {density:g}: {obj} {modes} of {2 * len(names)}", flush=True)
+        out["densities"][f"{density:g}"] = {"objects": per_object, "by_category": dict(per_category),
+                                            "total": sum(per_category.values())}
     print(json.dumps(out) if args.json else json.dumps(out, indent=1))
     return out
 

@@ -164,6 +164,9 @@ class ActAIM2ArticulatedEnv(BaseEnv):
         camera_fov: vertical field of view (radians).
         standoff: distance from the robot base to the object's closest point (m).
         success_threshold: joint change (fraction of range) that counts as "moved".
+        robot_init_qpos_noise: noise on the Panda's initial joint positions.
+        object_density: kg/m^3 for the object's links that have no ``<inertial>``
+            (default :data:`OBJECT_DENSITY`).
 
     Examples:
         >>> import gymnasium as gym
@@ -180,7 +183,10 @@ class ActAIM2ArticulatedEnv(BaseEnv):
     def __init__(self, *args, object="storage_furniture:0", robot_uids="panda", num_cameras: int = 5,
                  camera_width: int = 128, camera_height: int = 128, camera_fov: float = 1.0,
                  standoff: float = 0.42, success_threshold: float = 0.3,
-                 robot_init_qpos_noise: float = 0.0, reward_mode: str = "none", **kwargs):
+                 robot_init_qpos_noise: float = 0.0, object_density: float = OBJECT_DENSITY,
+                 reward_mode: str = "none", **kwargs):
+        if not object_density > 0:
+            raise ValueError(f"object_density must be positive (kg/m^3), got {object_density}")
         specs = list(object) if isinstance(object, (list, tuple)) else [object]
         if not specs:
             raise ValueError("object: give at least one object")
@@ -191,6 +197,7 @@ class ActAIM2ArticulatedEnv(BaseEnv):
         self.camera_fov = float(camera_fov)
         self.success_threshold = float(success_threshold)
         self.robot_init_qpos_noise = float(robot_init_qpos_noise)
+        self.object_density = float(object_density)
         self._robot_render_bodies = None
         super().__init__(*args, robot_uids=robot_uids, reward_mode=reward_mode, **kwargs)
 
@@ -234,7 +241,7 @@ class ActAIM2ArticulatedEnv(BaseEnv):
             loader = self.scene.create_urdf_loader()
             loader.fix_root_link = True
             loader.scale = asset.scale
-            loader.set_density(OBJECT_DENSITY)
+            loader.set_density(self.object_density)
             parsed = loader.parse(str(asset.urdf_path))
             builders = parsed["articulation_builders"]
             if len(builders) != 1:

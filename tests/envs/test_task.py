@@ -119,3 +119,19 @@ def test_gpu_sim_many_parallel_envs():
             env.step(torch.zeros(16, 8, device="cuda"))
     finally:
         env.close()
+
+
+def test_object_density_sets_the_mass_of_links_without_inertials():
+    masses = {}
+    for density in (300.0, 1000.0):
+        env = make("refrigerator:1", object_density=density)
+        try:
+            env.reset(seed=0)
+            masses[density] = torch.cat([link.mass for link in env.unwrapped.object.links])
+        finally:
+            env.close()
+    moving = masses[300.0] > 0
+    assert moving.any()
+    assert torch.allclose(masses[1000.0][moving] / masses[300.0][moving], torch.tensor(1000.0 / 300.0), rtol=1e-3)
+    with pytest.raises(ValueError, match="object_density"):
+        make("refrigerator:1", object_density=0.0)
