@@ -315,7 +315,8 @@ def _pipeline_config(args):
     cfg = PipelineConfig.large() if getattr(args, "large", False) else \
         PipelineConfig.categories(args.categories) if getattr(args, "categories", None) else PipelineConfig()
     for name in ("objects", "heldout", "per_object", "round_size", "max_rounds", "workers", "clusters", "samples",
-                 "camera_size", "mode_selector_steps", "action_predictor_steps", "action_predictor_shift", "balance", "balance_ways",
+                 "camera_size", "mode_selector_steps", "action_predictor_steps", "action_predictor_shift",
+                 "action_predictor_view_size", "action_predictor_view_points", "balance", "balance_ways",
                  "mode_selector_coverage", "min_share", "min_way_share", "move_gain"):
         v = getattr(args, name, None)
         if v is not None:
@@ -385,6 +386,17 @@ _RESAMPLE_OBJECTS_HELP = ("the bootstrap draws the objects too, with replacement
 _budget = _whole_number(1, "episode")
 #: ``--action-predictor-shift`` and ``train action-predictor --shift``: voxels, 0 or more
 _shift = _whole_number(0, "voxel")
+
+
+def _view_size(value: str) -> int:
+    """``--action-predictor-view-size``: a whole number of pixels, a positive multiple of 8."""
+    from .pipeline import check_view_size
+
+    n = _whole_number(8, "pixel")(value)
+    try:
+        return check_view_size(n)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def _evaluation_result(path: str, split: str) -> dict:
@@ -582,6 +594,12 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--action-predictor-shift", type=_shift, default=None, metavar="VOXELS",
                     help="both action predictors train on samples moved, views and key pose together, by up to "
                          "this many voxels along each axis (RandomViewShift; default 0: as collected)")
+    pl.add_argument("--action-predictor-view-size", type=_view_size, default=None, metavar="PIXELS",
+                    help="the action predictors' orthographic views, pixels a side over the 1 m workspace cube "
+                         "(a multiple of 8; default 64: 1.56 cm pixels)")
+    pl.add_argument("--action-predictor-view-points", type=_whole_number(1, "point"), default=None, metavar="POINTS",
+                    help="points of the fused cloud rendered into those views (default 8192; a 96 px view "
+                         "wants about 16384 to leave few holes)")
     pl.add_argument("--clusters", type=int, default=None)
     pl.add_argument("--samples", type=int, default=None)
     pl.add_argument("--camera-size", type=int, default=None)

@@ -3,7 +3,7 @@
 :func:`run_pipeline` is what ``make demo`` and ``actaim2 pipeline`` run. Each
 stage writes into ``out`` and is skipped when its output is already there, so
 an interrupted run resumes (collection itself resumes trajectory by
-trajectory). The report, ``out/report.md``, holds the closed-loop table per
+trajectory, and a model's training from its last checkpoint). The report, ``out/report.md``, holds the closed-loop table per
 category, the t-SNE of real and generated task embeddings, the action
 predictor's heatmaps and a GIF of each cluster's execution on one object.
 """
@@ -20,6 +20,21 @@ import torch
 
 from . import keys
 from .robot import REACH
+
+
+def check_view_size(size: int) -> int:
+    """``action_predictor_view_size`` as the pipeline takes it (a positive multiple of 8: each view is cut
+    into 8 x 8 patches), else ValueError."""
+    if isinstance(size, bool) or not isinstance(size, int) or size < 8 or size % 8:
+        raise ValueError(f"action_predictor_view_size must be a positive multiple of 8 (pixels), got {size!r}")
+    return size
+
+
+def _trained(path: Path, steps: int) -> bool:
+    """Whether the checkpoint at ``path`` has trained ``steps`` steps; one cut off before resumes from where it is."""
+    if not path.exists():
+        return False
+    return int(torch.load(path, map_location="cpu", weights_only=False).get("step", 0)) >= steps
 
 
 @dataclass
@@ -50,6 +65,10 @@ class PipelineConfig:
     action_predictor_steps: int = 1500  # 500 underfits the demo's data: the conditioned policies lose half their ssr
     action_predictor_batch: int = 8
     action_predictor_dim: int = 96
+    # the action predictors' orthographic views, in pixels a side over the 1 m workspace cube (a multiple of 8:
+    # each view is cut into 8 x 8 patches), and the points of the fused cloud rendered into them
+    action_predictor_view_size: int = 64
+    action_predictor_view_points: int = 8192
     # both action predictors train on samples moved, views and key pose together, by up to this many voxels
     # along each axis (train_action_predictor's shift, RandomViewShift; 0: as collected). On one two-instance
     # run, 4 lifted ActAIM2's held-out ssr from 0.33 to 0.54 and lowered its training objects' from 0.64 to 0.56;
@@ -176,6 +195,7 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
     check_min_share(cfg.min_share)  # before an hour of collection, not after
     check_min_share(cfg.min_way_share, "min_way_share")
     check_ways(cfg.balance_ways, "balance_ways")
+    check_view_size(cfg.action_predictor_view_size)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     timings: dict = {}
@@ -204,13 +224,13 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
     train_ms = TrainConfig(steps=cfg.mode_selector_steps, batch_size=64, lr=1e-3, seed=cfg.seed,
                            progress=cfg.progress, device="cpu")
     ms_path, vq_path = out / "mode_selector.pt", out / "vqvae.pt"
-    if not ms_path.exists():
+    if not _trained(ms_path, train_ms.steps):
         _log(f"training the mode selector on {ms_data.shape[0]} successes, K={cfg.clusters}")
         train_mode_selector(ms_data, config=ModeSelectorConfig(num_views=V, obs_dim=Do, embedding_dim=De,
                                                                num_clusters=cfg.clusters),
                             train=train_ms, checkpoint=ms_path, coverage_weight=cfg.mode_selector_coverage)
     mode_selector = load_mode_selector(ms_path)
-    if not vq_path.exists():
+    if not _trained(vq_path, train_ms.steps):
         _log("training the VQ-VAE mode selector (baseline)")
         from .modules.vqvae import VQVAEConfig
 
@@ -227,19 +247,24 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
 
     # 3. action predictors: conditioned on z, and the unconditioned baseline (z = 0)
     t = time.perf_counter()
+    S = cfg.action_predictor_view_size
     ap_cfg = ActionPredictorConfig(embedding_dim=V * De, embedding_views=V, dim=cfg.action_predictor_dim, view_layers=1,
-                                   joint_layers=3, cond_layers=2)
-    ap_data = action_predictor_data(collector.dataset, ap_cfg.ortho_views(), progress=cfg.progress, balance=cfg.balance,
+                                   joint_layers=3, cond_layers=2, image_size=S, patch_size=S // 8,
+                                   view_points=cfg.action_predictor_view_points)
+    ap_path, ap0_path = out / "action_predictor.pt", out / "action_predictor_no_mode.pt"
+    if ap_path.exists():  # a resumed run renders its samples as the saved predictor was trained on
+        ap_cfg = ActionPredictorConfig.from_dict(torch.load(ap_path, map_location="cpu", weights_only=False)["config"])
+    ap_data = action_predictor_data(collector.dataset, ap_cfg.ortho_views(), num_points=ap_cfg.view_points,
+                                    progress=cfg.progress, balance=cfg.balance,
                                     min_share=cfg.min_share, ways=cfg.balance_ways,
                                     min_way_share=cfg.min_way_share)
     train_ap = TrainConfig(steps=cfg.action_predictor_steps, batch_size=cfg.action_predictor_batch, lr=5e-4,
                            seed=cfg.seed, progress=cfg.progress, device="cpu")
-    ap_path, ap0_path = out / "action_predictor.pt", out / "action_predictor_no_mode.pt"
-    if not ap_path.exists():
+    if not _trained(ap_path, train_ap.steps):
         _log(f"training the action predictor on {ap_data.shape[0]} key-pose samples")
         train_action_predictor(ap_data, config=ap_cfg, train=train_ap, checkpoint=ap_path,
                                shift=cfg.action_predictor_shift)
-    if not ap0_path.exists():
+    if not _trained(ap0_path, train_ap.steps):
         _log("training the action predictor without mode conditioning (baseline)")
         blind = ap_data.clone()
         blind.set(keys.TASK_EMBEDDING, torch.zeros_like(blind.get(keys.TASK_EMBEDDING)))

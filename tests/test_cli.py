@@ -264,7 +264,30 @@ def test_pipeline_refuses_a_min_share_out_of_range_before_collecting(tmp_path):
         run_pipeline(tmp_path / "run", PipelineConfig(min_share=1.5))
     with pytest.raises(ValueError, match="min_way_share is a share"):
         run_pipeline(tmp_path / "run", PipelineConfig(min_way_share=-0.1))
+    with pytest.raises(ValueError, match="action_predictor_view_size must be a positive multiple of 8"):
+        run_pipeline(tmp_path / "run", PipelineConfig(action_predictor_view_size=100))
     assert not (tmp_path / "run").exists()
+
+
+def test_cli_action_predictor_views_reach_the_pipeline_and_bad_sizes_are_refused(capsys):
+    from actaim2.cli import _pipeline_config, build_parser
+    from actaim2.modules.action_predictor import ActionPredictorConfig
+    from actaim2.pipeline import PipelineConfig
+
+    parser = build_parser()
+    default = _pipeline_config(parser.parse_args(["pipeline", "--out", "x"]))
+    assert (default.action_predictor_view_size, default.action_predictor_view_points) == \
+        (PipelineConfig().action_predictor_view_size, PipelineConfig().action_predictor_view_points) == \
+        (ActionPredictorConfig().image_size, ActionPredictorConfig().view_points) == (64, 8192)
+    cfg = _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--categories", "2",
+                                              "--action-predictor-view-size", "96",
+                                              "--action-predictor-view-points", "16384"]))
+    assert (cfg.action_predictor_view_size, cfg.action_predictor_view_points) == (96, 16384)
+    for option, bad in (("--action-predictor-view-size", "100"), ("--action-predictor-view-size", "0"),
+                        ("--action-predictor-view-size", "6.5"), ("--action-predictor-view-points", "0")):
+        with pytest.raises(SystemExit):
+            parser.parse_args(["pipeline", "--out", "x", option, bad])
+        assert option in capsys.readouterr().err
 
 
 def test_cli_min_way_share_reaches_the_pipeline_and_every_way_is_kept_by_default():

@@ -44,6 +44,8 @@ class ActionPredictorConfig:
 
     ``embedding_norm``: the task embedding enters as its direction, each of its ``embedding_views``
     equal parts divided by its root mean square, plus the log of that size (:func:`condition_input`).
+    ``view_points``: the fused cloud behind the views; a larger ``image_size`` needs more to leave no holes
+    (8192 points fill a 64 px view of a switch all but 174 pixels, a 96 px one all but 1632; 16384, 350).
     Raw, a faucet's embeddings differ between its two ways by about a thirtieth of a cabinet's. A demo's
     predictor fed them raw turned its initiation pose for one of the faucet's ways away from eight of
     that way's nine trajectories (to the ninth one's roll and yaw), and conditioned on the way's real
@@ -65,6 +67,7 @@ class ActionPredictorConfig:
     embedding_views: int = 1
     workspace_center: list[float] = field(default_factory=lambda: [0.7, 0.0, 0.6])
     workspace_half_size: float = 0.5
+    view_points: int = 8192  # points of the fused cloud rendered into the views (ObservationViews' num_points)
 
     @classmethod
     def paper(cls, **kw) -> ActionPredictorConfig:

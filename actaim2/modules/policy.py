@@ -46,7 +46,8 @@ class ActAIM2Policy(TensorDictModuleBase):
         mode_selector: generates embeddings (``generate(obs_features, cluster, sample=)``), or None
             for an action predictor trained without mode conditioning (a zero embedding).
         sample: draw the mode selector's latent (several samples per cluster) instead of its mean.
-        num_points: points of the fused cloud behind the views.
+        num_points: points of the fused cloud behind the views (default: the action predictor's
+            ``config.view_points``, which its training views were rendered from).
         move_gain: the last key pose's move from the one before is stretched by this factor
             (1.0: the predictor's poses as they are); the stretched position stays inside the
             predictor's workspace cube.
@@ -57,7 +58,7 @@ class ActAIM2Policy(TensorDictModuleBase):
     """
 
     def __init__(self, action_predictor: ActionPredictor, encoder: MultiViewEncoder, mode_selector=None, *,
-                 sample: bool = True, num_points: int = 8192, move_gain: float = 1.0):
+                 sample: bool = True, num_points: int | None = None, move_gain: float = 1.0):
         super().__init__()
         if not math.isfinite(move_gain) or move_gain <= 0:
             raise ValueError(f"move_gain must be a positive number, got {move_gain}")
@@ -67,6 +68,7 @@ class ActAIM2Policy(TensorDictModuleBase):
         self.mode_selector = mode_selector
         self.sample = sample
         views = action_predictor.config.ortho_views()
+        num_points = action_predictor.config.view_points if num_points is None else int(num_points)
         self.views_now = ObservationViews(views, num_points=num_points)
         self.views_init = ObservationViews(views, prefix=keys.OBS_INIT, num_points=num_points)
         self.in_keys = [*self.views_now.in_keys, *self.views_init.in_keys, keys.STAGE, keys.CLUSTER]

@@ -170,7 +170,9 @@ def train_vqvae_mode_selector(data: TensorDictBase, *, config: VQVAEConfig | Non
     """Fit a :class:`VQVAEModeSelector` on ``obs_features`` / ``task_embedding``; returns ``(model, history)``.
 
     The codebook starts from K-means of the encoder's latents after a short
-    warm-up (10 % of the steps), which keeps every code in use.
+    warm-up (10 % of the steps), which keeps every code in use. With ``checkpoint``, the
+    step count runs on through both phases (a finished run's checkpoint holds ``train.steps``)
+    and a run cut off in either resumes where it was.
     """
     import dataclasses
 
@@ -189,16 +191,29 @@ def train_vqvae_mode_selector(data: TensorDictBase, *, config: VQVAEConfig | Non
     subset = data.select(keys.OBS_FEATURES, keys.TASK_EMBEDDING, keys.SAMPLE_WEIGHT, strict=False)
     logger = make_logger(log_dir, "vqvae")
     warm = max(1, train.steps // 10)
-    history = fit(model, loss, subset, config=dataclasses.replace(train, steps=warm), logger=logger,
-                  model_config=config.to_dict())
-    with torch.no_grad():
-        z = model(subset.clone(False)).get((MS, "z_e")).cpu().numpy()
-    K = min(config.num_clusters, len(z))
-    centres = KMeans(K, n_init=4, random_state=train.seed).fit(z).cluster_centers_
-    with torch.no_grad():
-        model.codebook.weight[:K] = torch.as_tensor(centres, dtype=torch.float32)
-    history += fit(model, loss, subset, config=dataclasses.replace(train, steps=train.steps - warm),
-                   checkpoint=checkpoint, logger=logger, model_config=config.to_dict())
+    resumed_step = 0
+    if checkpoint is not None and os.path.exists(checkpoint):
+        resumed_step = int(torch.load(checkpoint, map_location="cpu", weights_only=False).get("step", 0))
+    history: list[dict] = []
+    if resumed_step < warm:
+        history = fit(model, loss, subset, config=dataclasses.replace(train, steps=warm), checkpoint=checkpoint,
+                      logger=logger, model_config=config.to_dict())
+        with torch.no_grad():
+            z = model(subset.clone(False)).get((MS, "z_e")).cpu().numpy()
+        K = min(config.num_clusters, len(z))
+        centres = KMeans(K, n_init=4, random_state=train.seed).fit(z).cluster_centers_
+        with torch.no_grad():
+            model.codebook.weight[:K] = torch.as_tensor(centres, dtype=torch.float32)
+        if checkpoint is not None:  # the second phase starts from the K-means codebook
+            from ..training import save_checkpoint
+
+            state = torch.load(checkpoint, map_location="cpu", weights_only=False)
+            state["model"] = model.state_dict()
+            save_checkpoint(checkpoint, state)
+    # with a checkpoint the step counter carries on from the warm-up; without, the second phase counts from 0
+    phase = train if checkpoint is not None else dataclasses.replace(train, steps=train.steps - warm)
+    rest = fit(model, loss, subset, config=phase, checkpoint=checkpoint, logger=logger, model_config=config.to_dict())
+    history = rest if checkpoint is not None else history + rest
     return model.eval(), history
 
 

@@ -289,6 +289,40 @@ def test_vqvae_mode_selector_separates_synthetic_modes(scale):
     assert 0.3 < spread < 3  # the codes decode to distinct embeddings on the data's own scale
 
 
+@pytest.mark.parametrize("cut", [1, 9], ids=["in the warm-up", "after the codebook"])
+def test_a_vqvae_training_cut_off_resumes_to_the_uninterrupted_model(tmp_path, monkeypatch, cut):
+    """The checkpoint counts both phases' steps: a run stopped after ``cut`` steps and run again ends with
+    the model, and the step count, of one that was never stopped."""
+    from actaim2.modules import vqvae
+    from actaim2.modules.mode_selector import synthetic_modes
+    from actaim2.training import TrainConfig
+
+    data = synthetic_modes(64, num_modes=2, num_views=2, seed=0)
+    V, Do = data["obs_features"].shape[-2:]
+    cfg = vqvae.VQVAEConfig(num_views=V, obs_dim=Do, embedding_dim=data["task_embedding"].shape[-1], num_clusters=2,
+                            hidden=16)
+    train = TrainConfig(steps=20, batch_size=8, progress=False, checkpoint_every=1)  # a 2-step warm-up
+    whole, _ = vqvae.train_vqvae_mode_selector(data, config=cfg, train=train, checkpoint=tmp_path / "whole.pt")
+
+    calls, forward = [0], vqvae.VQVAELoss.forward
+
+    def crash_after_cut(self, td):
+        calls[0] += 1
+        if calls[0] > cut:
+            raise KeyboardInterrupt
+        return forward(self, td)
+
+    monkeypatch.setattr(vqvae.VQVAELoss, "forward", crash_after_cut)
+    with pytest.raises(KeyboardInterrupt):
+        vqvae.train_vqvae_mode_selector(data, config=cfg, train=train, checkpoint=tmp_path / "parts.pt")
+    assert torch.load(tmp_path / "parts.pt", weights_only=False)["step"] == cut
+    monkeypatch.setattr(vqvae.VQVAELoss, "forward", forward)
+    resumed, hist = vqvae.train_vqvae_mode_selector(data, config=cfg, train=train, checkpoint=tmp_path / "parts.pt")
+    a, b = whole.state_dict(), resumed.state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert torch.load(tmp_path / "parts.pt", weights_only=False)["step"] == 20 and hist[-1]["step"] == 20
+
+
 def _obs(B=2, V=3, S=16):
     cams = {keys.RGB: torch.randint(0, 255, (B, V, S, S, 3), dtype=torch.uint8),
             keys.DEPTH: torch.full((B, V, S, S, 1), 800, dtype=torch.int16),
@@ -363,11 +397,27 @@ def test_move_gain_stretches_only_the_last_move_from_the_key_pose_before():
             ActAIM2Policy(ap, enc, None, move_gain=bad)
 
 
+def test_the_policy_renders_its_views_from_as_many_points_as_its_predictor_was_trained_on():
+    from actaim2.modules.action_predictor import ActionPredictor, ActionPredictorConfig
+    from actaim2.modules.encoders import MultiViewEncoder, PixelEncoder
+    from actaim2.modules.policy import ActAIM2Policy
+
+    enc = MultiViewEncoder(PixelEncoder(size=4))
+    ap = ActionPredictor(ActionPredictorConfig(image_size=16, patch_size=8, embedding_dim=3 * 64, dim=16,
+                                               view_layers=1, joint_layers=1, cond_layers=1, view_points=300))
+    policy = ActAIM2Policy(ap, enc, None)
+    assert policy.views_now.num_points == policy.views_init.num_points == 300
+    assert ActAIM2Policy(ap, enc, None, num_points=256).views_now.num_points == 256
+    old = ActionPredictorConfig.from_dict({k: v for k, v in ap.config.to_dict().items() if k != "view_points"})
+    assert old.view_points == 8192  # a checkpoint from before view_points: the points it was rendered from
+
+
 @pytest.mark.slow
 def test_pipeline_quick_run_writes_the_report(tmp_path):
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "actaim2.cli", "pipeline", "--out", str(out), "--quick", "--objects",
-           "storage_furniture:2", "--heldout", "--move-gain", "1.3", "--json"]
+           "storage_furniture:2", "--heldout", "--move-gain", "1.3", "--action-predictor-view-size", "32",
+           "--action-predictor-view-points", "4096", "--json"]
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
     assert res.returncode == 0, res.stderr[-3000:]
     report = (out / "report.md").read_text()
@@ -383,6 +433,9 @@ def test_pipeline_quick_run_writes_the_report(tmp_path):
         assert 0.0 <= r["ssr"] <= 1.0 and 0 <= r["modes_found"] <= r["modes_total"]
         assert r["ssr_ci"][0] <= r["ssr"] <= r["ssr_ci"][1] and r["n"] == 2  # --quick: K = 2, 1 sample
     assert "K = 2 clusters" in report and "(2) in all" in report
+    for name in ("action_predictor.pt", "action_predictor_no_mode.pt"):  # both trained on the views asked for
+        saved = torch.load(out / name, weights_only=False)["config"]
+        assert (saved["image_size"], saved["patch_size"], saved["view_points"]) == (32, 4, 4096)
     # evaluate policy reuses the run's checkpoints, here for two of the methods
     ev = subprocess.run([sys.executable, "-m", "actaim2.cli", "evaluate", "policy", "--run", str(out), "--samples", "1",
                          "--camera-size", "64", "--methods", "actaim2", "grasp", "--json"],
