@@ -437,6 +437,13 @@ def cmd_evaluate_policy(args) -> int:
     from .evaluation.closed_loop import evaluate_methods, markdown_tables
     from .pipeline import build_methods
 
+    objects = args.objects
+    if not objects:  # the run's training objects, from its summary
+        summary = Path(args.run) / "summary.json"
+        if not summary.exists():
+            raise SystemExit(f"actaim2 evaluate policy: {summary} not found (a run not finished?): the run's "
+                             "objects are read from it, so name them with --objects")
+        objects = json.loads(summary.read_text())["objects"]
     try:
         methods = build_methods(args.run, seed=args.seed, reach=args.reach or None,
                                 grasp_proposer=args.grasp_proposer, move_gain=args.move_gain)
@@ -445,7 +452,6 @@ def cmd_evaluate_policy(args) -> int:
     K = methods["actaim2"]["policy"].mode_selector.config.num_clusters
     if args.methods:
         methods = {name: methods[name] for name in args.methods}
-    objects = args.objects or json.loads((Path(args.run) / "summary.json").read_text())["objects"]
     res = evaluate_methods(objects, methods, num_clusters=K, samples=args.samples, gt_threshold=args.gt_threshold,
                            env_fn=lambda o: make_collection_env(o, camera_size=args.camera_size, stepwise=True),
                            seed=args.seed)

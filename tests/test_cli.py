@@ -110,6 +110,11 @@ def test_cli_reach_matches_the_library_and_zero_turns_it_off():
     assert _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--reach", "0.7"])).reach == 0.7
 
 
+def test_evaluate_policy_on_a_run_without_a_summary_asks_for_the_objects(tmp_path):
+    with pytest.raises(SystemExit, match="summary.json not found.*--objects"):
+        main(["evaluate", "policy", "--run", str(tmp_path)])
+
+
 def test_cli_evaluate_policy_methods_match_the_library():
     from actaim2.cli import METHODS as CLI_METHODS
     from actaim2.cli import build_parser
