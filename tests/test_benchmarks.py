@@ -69,3 +69,8 @@ def test_scripted_modes_benchmark_finds_the_refrigerator_door_that_opens_only_wh
 def test_scripted_modes_benchmark_rejects_a_density_that_is_not_positive():
     out = _run("scripted_modes.py", "--densities", "0", timeout=120)
     assert out.returncode == 2 and "positive" in out.stderr
+
+
+def test_keypose_error_benchmark_names_what_a_folder_that_is_not_a_run_lacks(tmp_path):
+    out = _run("keypose_error.py", "--run", str(tmp_path), timeout=120)
+    assert out.returncode == 2 and "not a pipeline run" in out.stderr and "action_predictor.pt" in out.stderr
