@@ -3,9 +3,10 @@
 :func:`run_pipeline` is what ``make demo`` and ``actaim2 pipeline`` run. Each
 stage writes into ``out`` and is skipped when its output is already there, so
 an interrupted run resumes (collection itself resumes trajectory by
-trajectory, and a model's training from its last checkpoint). The report, ``out/report.md``, holds the closed-loop table per
-category, the t-SNE of real and generated task embeddings, the action
-predictor's heatmaps and a GIF of each cluster's execution on one object.
+trajectory, and a model's training from its last checkpoint). The report,
+``out/report.md``, holds the closed-loop table per category, the t-SNE of real
+and generated task embeddings, the action predictor's heatmaps and a GIF of
+each cluster's execution on one object.
 """
 
 from __future__ import annotations
@@ -32,9 +33,9 @@ def check_view_size(size: int) -> int:
 
 def _trained(path: Path, steps: int) -> bool:
     """Whether the checkpoint at ``path`` has trained ``steps`` steps; one cut off before resumes from where it is."""
-    if not path.exists():
-        return False
-    return int(torch.load(path, map_location="cpu", weights_only=False).get("step", 0)) >= steps
+    from .training import checkpoint_step
+
+    return checkpoint_step(path) >= steps
 
 
 @dataclass

@@ -70,6 +70,21 @@ def save_checkpoint(path: str | os.PathLike, state: dict) -> None:
     os.replace(tmp, path)
 
 
+def checkpoint_step(path: str | os.PathLike | None) -> int:
+    """The step a :func:`fit` checkpoint at ``path`` was written at (0 when there is none)."""
+    if path is None or not Path(path).exists():
+        return 0
+    return int(torch.load(path, map_location="cpu", weights_only=False).get("step", 0))
+
+
+def replace_checkpoint_model(path: str | os.PathLike, model: torch.nn.Module) -> None:
+    """Put ``model``'s weights into the checkpoint at ``path`` (a model changed between two :func:`fit` phases),
+    keeping its step, optimiser and generator state."""
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    state["model"] = model.state_dict()
+    save_checkpoint(path, state)
+
+
 def make_logger(log_dir: str | os.PathLike | None, name: str):
     """A torchrl CSV logger under ``log_dir`` (None: no logging)."""
     if log_dir is None:

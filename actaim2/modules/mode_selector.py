@@ -547,11 +547,9 @@ def train_mode_selector(data: TensorDictBase, *, config: ModeSelectorConfig | No
         loss.warmup = False
         init_clusters(model, subset, seed=train.seed)
         if checkpoint is not None:  # the full phase starts from the initialised mixture
-            from ..training import save_checkpoint
+            from ..training import replace_checkpoint_model
 
-            state = torch.load(checkpoint, map_location="cpu", weights_only=False)
-            state["model"] = model.state_dict()
-            save_checkpoint(checkpoint, state)
+            replace_checkpoint_model(checkpoint, model)
     # with a checkpoint the step counter carries on from the warm-up; without, it restarts at 0
     offset = warm if checkpoint is not None else 0
     if train.steps > warm:

@@ -178,7 +178,7 @@ def train_vqvae_mode_selector(data: TensorDictBase, *, config: VQVAEConfig | Non
 
     from sklearn.cluster import KMeans
 
-    from ..training import TrainConfig, fit, make_logger
+    from ..training import TrainConfig, checkpoint_step, fit, make_logger, replace_checkpoint_model
 
     train = train or TrainConfig()
     V, Do = data.get(keys.OBS_FEATURES).shape[-2:]
@@ -191,11 +191,8 @@ def train_vqvae_mode_selector(data: TensorDictBase, *, config: VQVAEConfig | Non
     subset = data.select(keys.OBS_FEATURES, keys.TASK_EMBEDDING, keys.SAMPLE_WEIGHT, strict=False)
     logger = make_logger(log_dir, "vqvae")
     warm = max(1, train.steps // 10)
-    resumed_step = 0
-    if checkpoint is not None and os.path.exists(checkpoint):
-        resumed_step = int(torch.load(checkpoint, map_location="cpu", weights_only=False).get("step", 0))
     history: list[dict] = []
-    if resumed_step < warm:
+    if checkpoint_step(checkpoint) < warm:
         history = fit(model, loss, subset, config=dataclasses.replace(train, steps=warm), checkpoint=checkpoint,
                       logger=logger, model_config=config.to_dict())
         with torch.no_grad():
@@ -205,11 +202,7 @@ def train_vqvae_mode_selector(data: TensorDictBase, *, config: VQVAEConfig | Non
         with torch.no_grad():
             model.codebook.weight[:K] = torch.as_tensor(centres, dtype=torch.float32)
         if checkpoint is not None:  # the second phase starts from the K-means codebook
-            from ..training import save_checkpoint
-
-            state = torch.load(checkpoint, map_location="cpu", weights_only=False)
-            state["model"] = model.state_dict()
-            save_checkpoint(checkpoint, state)
+            replace_checkpoint_model(checkpoint, model)
     # with a checkpoint the step counter carries on from the warm-up; without, the second phase counts from 0
     phase = train if checkpoint is not None else dataclasses.replace(train, steps=train.steps - warm)
     rest = fit(model, loss, subset, config=phase, checkpoint=checkpoint, logger=logger, model_config=config.to_dict())
