@@ -30,6 +30,7 @@ from .robot import REACH
 PART_MEASURE_CHOICES = ("blend", "displacement", "motion", "score")  # actaim2.collectors.success.PART_MEASURES
 GRASP_PROPOSERS = ("antipodal", "contact_graspnet")  # actaim2.collectors.iterative.GRASP_PROPOSERS, without torch
 BALANCE_WAYS = ("visual", "embedding")  # actaim2.collectors.training_data.BALANCE_WAYS, without torch
+COVERAGE_ANCHORS = ("scene", "global", "both")  # actaim2.objectives.gmvae.COVERAGE_ANCHORS, without torch
 METHODS = ("actaim2", "vqvae", "ap_no_mode", "random", "grasp")  # actaim2.pipeline.METHODS, without torch
 PART_MEASURE_HELP = ("what the part rule compares: a blend (default) of the task embedding's size (score) and how "
                      "far the surface seen before moved in 3D (displacement), either alone, or how far the scene "
@@ -146,7 +147,8 @@ def cmd_train_mode_selector(args) -> int:
     _, history = train_mode_selector(data, config=cfg, checkpoint=args.out, log_dir=args.log_dir,
                                      train=TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                                                        device=args.device, seed=args.seed),
-                                     coverage_weight=args.coverage_weight, coverage=args.coverage)
+                                     coverage_weight=args.coverage_weight, coverage=args.coverage,
+                                     coverage_anchor=args.coverage_anchor, obs_noise=args.obs_noise)
     print(json.dumps({"checkpoint": args.out, "final": history[-1] if history else None}))
     return 0
 
@@ -317,7 +319,8 @@ def _pipeline_config(args):
     for name in ("objects", "heldout", "per_object", "round_size", "max_rounds", "workers", "clusters", "samples",
                  "camera_size", "mode_selector_steps", "action_predictor_steps", "action_predictor_shift",
                  "action_predictor_view_size", "action_predictor_view_points", "balance", "balance_ways",
-                 "mode_selector_coverage", "min_share", "min_way_share", "move_gain"):
+                 "mode_selector_coverage", "mode_selector_coverage_anchor", "mode_selector_obs_noise", "min_share",
+                 "min_way_share", "move_gain"):
         v = getattr(args, name, None)
         if v is not None:
             setattr(cfg, name, v)
@@ -386,6 +389,17 @@ _RESAMPLE_OBJECTS_HELP = ("the bootstrap draws the objects too, with replacement
 _budget = _whole_number(1, "episode")
 #: ``--action-predictor-shift`` and ``train action-predictor --shift``: voxels, 0 or more
 _shift = _whole_number(0, "voxel")
+
+
+def _non_negative(value: str) -> float:
+    """A finite number >= 0 (the mode selector's ``--obs-noise``)."""
+    try:
+        v = float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"takes a number, got {value!r}") from None
+    if not 0 <= v < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {value}")
+    return v
 
 
 def _view_size(value: str) -> int:
@@ -513,6 +527,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="weight of the term that makes every cluster generate one of each scene's modes (0: none)")
     tm.add_argument("--coverage", choices=["balanced", "nearest"], default="balanced",
                     help="share the modes out evenly over the clusters, or pull each to its nearest")
+    tm.add_argument("--coverage-anchor", choices=COVERAGE_ANCHORS, default="scene",
+                    help="whose cost matches a scene's embeddings to the clusters: the scene's own prior, the "
+                         "clusters' observation-free anchors, shared by every object (global), or both")
+    tm.add_argument("--obs-noise", type=_non_negative, default=0.0,
+                    help="noise on the observation features while training, in their std (default 0: none)")
     tm.set_defaults(func=cmd_train_mode_selector)
 
     ta = trs.add_parser("action-predictor", help="the RVT-style action predictor")
@@ -621,6 +640,12 @@ def build_parser() -> argparse.ArgumentParser:
                          "(default), or groups of the task embeddings, as many as the filter saw ways")
     pl.add_argument("--mode-selector-coverage", type=float, default=None,
                     help="weight of the mode selector's coverage term (default 1; 0: the plain ELBO)")
+    pl.add_argument("--mode-selector-coverage-anchor", choices=COVERAGE_ANCHORS, default=None,
+                    help="whose cost matches each object's embeddings to the clusters in that term: the object's "
+                         "own prior (default scene), the clusters' observation-free anchors (global), or both")
+    pl.add_argument("--mode-selector-obs-noise", type=_non_negative, default=None,
+                    help="noise on the observation features while the mode selector trains, in their std "
+                         "(default 0)")
     pl.add_argument("--move-gain", type=_move_gain, default=None,
                     help="the evaluated policies stretch their last key pose's move by this factor (default 1)")
     pl.add_argument("--min-share", type=float, default=None,

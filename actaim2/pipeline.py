@@ -87,6 +87,13 @@ class PipelineConfig:
     # every cluster generates one of each training object's modes (ModeSelectorLoss's coverage term): with
     # the plain ELBO (0) the clusters with no trajectory of an object generated off its modes, and failed
     mode_selector_coverage: float = 1.0
+    # whose cost matches each object's embeddings to the clusters in that term (ModeSelectorLoss's
+    # coverage_anchor): "scene", the object's own prior, "global", the clusters' observation-free anchors, so
+    # that a cluster means the same change on every object, or "both" (the README: "One meaning per cluster")
+    mode_selector_coverage_anchor: str = "scene"
+    # noise on the observation features while the mode selector trains, in their std (ModeSelectorLoss's
+    # obs_noise; 0: none)
+    mode_selector_obs_noise: float = 0.0
     # the models train on each visual way's largest changes only (successful_records' min_share; None: every
     # success the filter passed, whose part rule lets 0.7 of a way's largest through)
     min_share: float | None = None
@@ -190,6 +197,7 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
         train_mode_selector,
     )
     from .modules.vqvae import load_vqvae_mode_selector, train_vqvae_mode_selector
+    from .objectives.gmvae import check_coverage_anchor
     from .training import TrainConfig
 
     cfg = config or PipelineConfig()
@@ -197,6 +205,9 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
     check_min_share(cfg.min_way_share, "min_way_share")
     check_ways(cfg.balance_ways, "balance_ways")
     check_view_size(cfg.action_predictor_view_size)
+    check_coverage_anchor(cfg.mode_selector_coverage_anchor)
+    if not (cfg.mode_selector_obs_noise >= 0):
+        raise ValueError(f"mode_selector_obs_noise must be a number >= 0, got {cfg.mode_selector_obs_noise}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     timings: dict = {}
@@ -229,7 +240,8 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
         _log(f"training the mode selector on {ms_data.shape[0]} successes, K={cfg.clusters}")
         train_mode_selector(ms_data, config=ModeSelectorConfig(num_views=V, obs_dim=Do, embedding_dim=De,
                                                                num_clusters=cfg.clusters),
-                            train=train_ms, checkpoint=ms_path, coverage_weight=cfg.mode_selector_coverage)
+                            train=train_ms, checkpoint=ms_path, coverage_weight=cfg.mode_selector_coverage,
+                            coverage_anchor=cfg.mode_selector_coverage_anchor, obs_noise=cfg.mode_selector_obs_noise)
     mode_selector = load_mode_selector(ms_path)
     if not _trained(vq_path, train_ms.steps):
         _log("training the VQ-VAE mode selector (baseline)")
@@ -315,10 +327,16 @@ def _vq_eval(model, data) -> dict:
     """The VQ-VAE's clusters against the ground-truth modes (validation only), as the CGMVAE's."""
     from sklearn.metrics import adjusted_rand_score, normalized_mutual_info_score
 
+    from .modules.mode_selector import cluster_direction_agreement
+
     c = model.assign(data).numpy()
     m = data.get((keys.VALIDATION, "mode")).numpy()
-    return {"n": int(len(c)), "clusters_used": int(len(set(c.tolist()))),
-            "nmi": float(normalized_mutual_info_score(m, c)), "ari": float(adjusted_rand_score(m, c))}
+    res = {"n": int(len(c)), "clusters_used": int(len(set(c.tolist()))),
+           "nmi": float(normalized_mutual_info_score(m, c)), "ari": float(adjusted_rand_score(m, c))}
+    agreement = cluster_direction_agreement(model, data)
+    if agreement is not None:
+        res["direction_agreement"] = agreement
+    return res
 
 
 #: The methods :func:`build_methods` makes: ActAIM2, then its baselines.
@@ -408,8 +426,15 @@ def write_report(path: Path, summary: dict) -> None:
         lines += [f"The models left out the visual ways whose largest change was under {cfg['min_way_share']} of "
                   "their object's largest (min_way_share): ways that only nudged the object.", ""]
     if cfg.get("mode_selector_coverage"):
+        how = {"global": " by the clusters' observation-free anchors, shared by every object",
+               "both": " by each object's own prior and the clusters' observation-free anchors together"
+               }.get(cfg.get("mode_selector_coverage_anchor"), "")
         lines += ["While the mode selector trained, its clusters were matched to each training object's "
-                  "embeddings (its coverage term), so that every cluster generates one of the object's modes.", ""]
+                  f"embeddings (its coverage term){how}, so that every cluster generates one of the object's modes.",
+                  ""]
+    if cfg.get("mode_selector_obs_noise"):
+        lines += [f"The mode selector trained on observation features with noise of {cfg['mode_selector_obs_noise']} "
+                  "of their std added (obs_noise).", ""]
     for split, res in summary["evaluation"].items():
         lines += [f"### {split} instances", "", markdown_tables(res)]
     lines += [f"![methods]({Path(summary['figures']['methods']).name})", "",

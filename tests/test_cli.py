@@ -166,6 +166,22 @@ def test_cli_mode_selector_coverage_reaches_the_library():
     assert _pipeline_config(parser.parse_args(["pipeline", "--out", "x"])).mode_selector_coverage == 1.0
     assert _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--mode-selector-coverage", "0"])
                             ).mode_selector_coverage == 0.0
+    # the coverage term's anchor and the observation noise, with the library's defaults and names
+    from actaim2.cli import COVERAGE_ANCHORS as CLI_ANCHORS
+    from actaim2.objectives.gmvae import COVERAGE_ANCHORS
+
+    assert CLI_ANCHORS == COVERAGE_ANCHORS
+    assert args.coverage_anchor == defaults["coverage_anchor"].default == loss_defaults["coverage_anchor"].default \
+        == PipelineConfig().mode_selector_coverage_anchor == "scene"
+    assert args.obs_noise == defaults["obs_noise"].default == loss_defaults["obs_noise"].default \
+        == PipelineConfig().mode_selector_obs_noise == 0.0
+    cfg = _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--mode-selector-coverage-anchor", "global",
+                                              "--mode-selector-obs-noise", "0.5"]))
+    assert (cfg.mode_selector_coverage_anchor, cfg.mode_selector_obs_noise) == ("global", 0.5)
+    for bad in (["--mode-selector-coverage-anchor", "everyone"], ["--mode-selector-obs-noise", "-1"],
+                ["--mode-selector-obs-noise", "nan"]):
+        with pytest.raises(SystemExit):
+            parser.parse_args(["pipeline", "--out", "x", *bad])
 
 
 def test_cli_large_preset_sets_the_sizes_and_the_options_override_them():
@@ -271,6 +287,10 @@ def test_pipeline_refuses_a_min_share_out_of_range_before_collecting(tmp_path):
         run_pipeline(tmp_path / "run", PipelineConfig(min_way_share=-0.1))
     with pytest.raises(ValueError, match="action_predictor_view_size must be a positive multiple of 8"):
         run_pipeline(tmp_path / "run", PipelineConfig(action_predictor_view_size=100))
+    with pytest.raises(ValueError, match="coverage_anchor is one of"):
+        run_pipeline(tmp_path / "run", PipelineConfig(mode_selector_coverage_anchor="everyone"))
+    with pytest.raises(ValueError, match="mode_selector_obs_noise must be"):
+        run_pipeline(tmp_path / "run", PipelineConfig(mode_selector_obs_noise=-1.0))
     assert not (tmp_path / "run").exists()
 
 

@@ -171,6 +171,13 @@ class ClusterPrior(nn.Module):
         frac = ((stds - self.min_scale) / (self.max_scale - self.min_scale)).clamp(0.02, 0.98)
         self.scale_bias = nn.Parameter(torch.logit(frac))
 
+    def anchors(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Every cluster's prior with the networks' dependence on y and O left out: ``loc`` (the
+        cluster's offset) and ``scale`` (its bias through the bound), each ``[K, V, D_x]``. These are
+        shared by every observation, so a cluster means the same region of x for every object."""
+        scale = self.min_scale + (self.max_scale - self.min_scale) * torch.sigmoid(self.scale_bias)
+        return self.cluster_offset, scale
+
     def forward(self, y: torch.Tensor, obs: torch.Tensor):
         K, D = self.cfg.num_clusters, self.cfg.x_dim
         h = torch.cat([y.unsqueeze(-2).expand(*obs.shape[:-1], y.shape[-1]), obs], -1) + self.view_embed
@@ -384,6 +391,20 @@ class ModeSelector(nn.Module):
         self.obs_norm.module.set_statistics(data.get(keys.OBS_FEATURES).float())
         self.embedding_norm.module.set_statistics(data.get(keys.TASK_EMBEDDING).float())
 
+    def cluster_anchors(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The observation-independent part of every cluster's prior, ``loc`` and ``scale``
+        ``[K, V, D_x]`` (:meth:`ClusterPrior.anchors`)."""
+        return self.prior.module.anchors()
+
+    @property
+    def observation_std(self) -> torch.Tensor:
+        """The scale that standardises observation features (one number, :meth:`set_statistics`)."""
+        return self.obs_norm.module.scale
+
+    def standardise_observation(self, obs_features: torch.Tensor) -> torch.Tensor:
+        """Observation features ``[..., V, D_o]`` as the networks see them."""
+        return self.obs_norm.module(obs_features)
+
     @property
     def embedding_std(self) -> torch.Tensor:
         """The scale that standardises task embeddings (with ``embedding_direction``: their directions)."""
@@ -490,7 +511,7 @@ def init_clusters(model: ModeSelector, data: TensorDictBase, *, seed: int = 0, m
 def train_mode_selector(data: TensorDictBase, *, config: ModeSelectorConfig | None = None, train=None,
                         checkpoint=None, log_dir=None, warmup_fraction: float = 0.3,
                         temperature: tuple[float, float, float] = (1.0, 0.5, 2e-3), coverage_weight: float = 1.0,
-                        coverage: str = "balanced"):
+                        coverage: str = "balanced", coverage_anchor: str = "scene", obs_noise: float = 0.0):
     """Fit a :class:`ModeSelector` on ``data`` (``obs_features``, ``task_embedding``).
 
     Training has two phases, as VaDE: a warm-up (``warmup_fraction`` of the
@@ -510,8 +531,10 @@ def train_mode_selector(data: TensorDictBase, *, config: ModeSelectorConfig | No
         log_dir: where the CSV logger writes (None: no logging).
         warmup_fraction: share of the steps spent warming up.
         temperature: Gumbel-softmax ``(initial, minimum, anneal rate per step)``.
-        coverage_weight, coverage: the loss's term that makes every cluster generate one of each
-            scene's modes (:class:`~actaim2.objectives.ModeSelectorLoss`; 0 leaves the plain ELBO).
+        coverage_weight, coverage, coverage_anchor: the loss's term that makes every cluster generate one
+            of each scene's modes, and whose cost matches them (:class:`~actaim2.objectives.ModeSelectorLoss`;
+            weight 0 leaves the plain ELBO).
+        obs_noise: noise on the observation features while training, in their std (the loss's ``obs_noise``).
 
     Returns:
         ``(model, history)``.
@@ -535,7 +558,7 @@ def train_mode_selector(data: TensorDictBase, *, config: ModeSelectorConfig | No
     model = ModeSelector(config)
     model.set_statistics(data)
     loss = ModeSelectorLoss(model, temperature=temperature[0], min_temperature=temperature[1], anneal_rate=temperature[2],
-                            coverage_weight=coverage_weight, coverage=coverage)
+                            coverage_weight=coverage_weight, coverage=coverage, coverage_anchor=coverage_anchor, obs_noise=obs_noise)
     logger = make_logger(log_dir, "mode_selector")
     subset = data.select(keys.OBS_FEATURES, keys.TASK_EMBEDDING, keys.SAMPLE_WEIGHT, strict=False)
     warm = int(round(warmup_fraction * train.steps))
@@ -620,4 +643,47 @@ def evaluate_mode_selector(model: ModeSelector, data: TensorDictBase, *, mode_ke
         modes = data.get(mode_key).reshape(-1).cpu().numpy()
         res["nmi"] = float(normalized_mutual_info_score(modes, clusters.cpu().numpy()))
         res["ari"] = float(adjusted_rand_score(modes, clusters.cpu().numpy()))
+        agreement = cluster_direction_agreement(model, data, mode_key=mode_key, scene_tolerance=scene_tolerance)
+        if agreement is not None:
+            res["direction_agreement"] = agreement
     return res
+
+
+@torch.no_grad()
+def cluster_direction_agreement(model, data: TensorDictBase, *, mode_key=(keys.VALIDATION, "mode"),
+                                scene_tolerance: float = 0.01) -> float | None:
+    """Validation only: does a cluster generate the same direction of motion on every object?
+
+    For every scene (:func:`scene_labels` of the standardised observations) whose data hold successes
+    in both directions (ground-truth labels ``2 j`` for +, ``2 j + 1`` for -), each cluster's generated
+    embedding (``model.generate_all``, at its mean) takes the direction of the nearest real embedding of
+    that scene. A cluster's agreement is the share of those scenes on which it takes its most common
+    direction; the result is the mean over clusters: 1 when every cluster means one direction everywhere,
+    about 0.5 when each object orders its clusters its own way. Works with any model with
+    ``generate_all`` (the VQ-VAE too). None when fewer than two scenes hold both directions.
+
+    On the six4 run's data (ten objects with both directions, where clusters taking theirs at random
+    would agree 0.62 on average) the CGMVAE trained with each object's own prior in its coverage term
+    agreed 0.75 and 0.82 (two seeds), with the clusters' global anchors 0.78 and 0.78, and the VQ-VAE
+    0.84. It did not rank the CGMVAEs as the held-out objects did in closed loop (see the README).
+    """
+    modes = data.get(mode_key).reshape(-1)
+    obs = data.get(keys.OBS_FEATURES).float()
+    mean, scale = standardisation(obs)
+    label = scene_labels((obs - mean) / scale, tolerance=scene_tolerance)
+    eps = data.get(keys.TASK_EMBEDDING).float().flatten(1)
+    votes = []
+    for i in torch.unique(label):
+        m = modes[label == i]
+        if not (((m >= 0) & (m % 2 == 0)).any() and ((m >= 0) & (m % 2 == 1)).any()):
+            continue
+        gen = model.generate_all(obs[i : i + 1], sample=False)[0].flatten(1).float()
+        near = m[torch.cdist(gen, eps[label == i]).argmin(1)]
+        votes.append(torch.where(near < 0, 0, torch.where(near % 2 == 0, 1, -1)))
+    if len(votes) < 2:
+        return None
+    v = torch.stack(votes)  # [S, K]: +1, -1, or 0 (nearest to a failure)
+    plus, minus = (v > 0).sum(0), (v < 0).sum(0)
+    n = plus + minus
+    keep = n > 0
+    return float((torch.maximum(plus, minus)[keep] / n[keep]).mean()) if bool(keep.any()) else None

@@ -286,3 +286,116 @@ def test_direction_mode_selector_tells_apart_the_modes_of_a_scene_whose_changes_
     real = data.get(keys.TASK_EMBEDDING)[small].flatten(1)
     nearest = mode[small][torch.cdist(gen, real).argmin(1)]
     assert set(nearest.tolist()) == {0, 1}, nearest
+
+
+def _shared_modes(scenes: int = 5, n_per_mode: int = 12, *, seed: int = 0) -> TensorDict:
+    """Scenes whose two modes are the same two changes, give or take a scene's own part: mode 0 moves
+    along +u, mode 1 along -u (as opening and closing look alike on two drawers)."""
+    g = torch.Generator().manual_seed(seed)
+    obs_all = 40.0 * torch.randn(scenes, 3, 8, generator=g)
+    u = torch.randn(3, 8, generator=g)
+    u = u / u.norm()
+    own = torch.randn(scenes, 3, 8, generator=g)
+    own = 0.4 * own / own.flatten(1).norm(dim=-1)[:, None, None]
+    obs, eps, scene, mode = [], [], [], []
+    for s in range(scenes):
+        for m, sign in enumerate((1.0, -1.0)):
+            obs.append(obs_all[s].expand(n_per_mode, 3, 8))
+            eps.append(sign * u + own[s] + 0.05 * torch.randn(n_per_mode, 3, 8, generator=g))
+            scene += [s] * n_per_mode
+            mode += [m] * n_per_mode
+    td = TensorDict({keys.OBS_FEATURES: torch.cat(obs), keys.TASK_EMBEDDING: torch.cat(eps),
+                     (keys.VALIDATION, "object"): torch.tensor(scene), (keys.VALIDATION, "mode"): torch.tensor(mode)},
+                    [2 * scenes * n_per_mode])
+    return td, u
+
+
+def test_coverage_anchor_and_obs_noise_are_checked_and_change_only_their_terms():
+    data = _two_scenes()
+    model = ModeSelector(ModeSelectorConfig(**SMALL))
+    model.set_statistics(data)
+    with pytest.raises(ValueError, match="coverage_anchor"):
+        ModeSelectorLoss(model, coverage_anchor="everyone")
+    with pytest.raises(ValueError, match="balanced"):
+        ModeSelectorLoss(model, coverage="nearest", coverage_anchor="global")
+    with pytest.raises(ValueError, match="obs_noise"):
+        ModeSelectorLoss(model, obs_noise=-1.0)
+    # the anchors are the prior without its networks: with their last layers zeroed, the prior itself
+    torch.nn.init.zeros_(model.prior.module.mean.out[-1].weight)
+    torch.nn.init.zeros_(model.prior.module.mean.out[-1].bias)
+    torch.nn.init.zeros_(model.prior.module.scale.out[-1].weight)
+    torch.nn.init.zeros_(model.prior.module.scale.out[-1].bias)
+    loc, scale = model.cluster_anchors()
+    assert loc.shape == scale.shape == (8, 3, SMALL["x_dim"])
+    out = {}
+    for anchor in ("scene", "global"):
+        torch.manual_seed(0)
+        out[anchor] = ModeSelectorLoss(model, coverage_anchor=anchor)(data)
+    # the same prior: the same match, the same loss
+    assert torch.allclose(out["scene"]["loss_coverage"], out["global"]["loss_coverage"])
+    # once the prior depends on O, the anchors decide the match and the scene's own prior does not
+    torch.nn.init.normal_(model.prior.module.mean.out[-1].weight, std=1.0)
+    for anchor in ("scene", "global"):
+        torch.manual_seed(0)
+        out[anchor] = ModeSelectorLoss(model, coverage_anchor=anchor)(data)
+    torch.manual_seed(0)
+    out["both"] = ModeSelectorLoss(model, coverage_anchor="both")(data)
+    assert not torch.allclose(out["scene"]["loss_coverage"], out["global"]["loss_coverage"])
+    for k in ("loss_reconstruction", "loss_kl_x", "loss_kl_y"):
+        assert torch.allclose(out["scene"][k], out["global"][k]), k
+        assert torch.allclose(out["scene"][k], out["both"][k]), k
+    # the noise leaves the scenes as they were: the coverage term still sees both of them
+    torch.manual_seed(0)
+    noisy = ModeSelectorLoss(model, obs_noise=1.0)(data)
+    assert float(noisy["loss_coverage"]) > 0.0
+    assert not torch.allclose(noisy["loss_reconstruction"], out["scene"]["loss_reconstruction"])
+
+
+@pytest.mark.slow
+def test_global_anchor_gives_a_cluster_one_meaning_on_every_scene_and_a_new_one():
+    # (on data this clean the scene's own prior keeps one order too: this checks that the global anchors
+    # keep it, up to a scene never seen; the fast test above checks that they decide the match)
+    data, u = _shared_modes(scenes=5)
+    scene = data.get((keys.VALIDATION, "object"))
+    train, new = data[scene < 4], data[scene == 4]
+    torch.manual_seed(0)
+    model, _ = train_mode_selector(train, config=ModeSelectorConfig(**SMALL, num_clusters=4),
+                                   train=TrainConfig(steps=800, batch_size=32, lr=1e-3, progress=False),
+                                   coverage_anchor="global")
+    signs = []
+    for part in (train[train.get((keys.VALIDATION, "object")) == s] for s in range(4)):
+        with torch.no_grad():
+            gen = model.generate_all(part.get(keys.OBS_FEATURES)[:1], sample=False)[0]
+        signs.append(torch.sign((gen * u).flatten(1).sum(-1)))
+    # each cluster generates the same mode on every training scene, and both modes have clusters
+    assert all(torch.equal(s, signs[0]) for s in signs), signs
+    assert set(signs[0].tolist()) == {-1.0, 1.0}, signs
+    # on the scene it never saw, each cluster generates its mode too
+    with torch.no_grad():
+        gen = model.generate_all(new.get(keys.OBS_FEATURES)[:1], sample=False)[0]
+    assert torch.equal(torch.sign((gen * u).flatten(1).sum(-1)), signs[0]), (gen * u).flatten(1).sum(-1)
+
+
+def test_cluster_direction_agreement_tells_one_meaning_everywhere_from_an_order_per_scene():
+    from actaim2.modules.mode_selector import cluster_direction_agreement
+
+    data, _ = _shared_modes(scenes=3)
+    scene, mode = data.get((keys.VALIDATION, "object")), data.get((keys.VALIDATION, "mode"))
+    obs, eps = data.get(keys.OBS_FEATURES), data.get(keys.TASK_EMBEDDING)
+
+    class Fixed:
+        """Cluster k generates the mean embedding of mode order[s][k] on scene s."""
+
+        def __init__(self, order):
+            self.order = order
+
+        def generate_all(self, o, sample=False):
+            s = int(scene[(obs == o[0]).flatten(1).all(1)][0])
+            return torch.stack([eps[(scene == s) & (mode == m)].mean(0) for m in self.order[s]])[None]
+
+    assert cluster_direction_agreement(Fixed([[0, 1, 0, 1]] * 3), data) == 1.0
+    # scene 2 orders its clusters the other way round: each cluster agrees on two scenes of three
+    assert cluster_direction_agreement(Fixed([[0, 1, 0, 1], [0, 1, 0, 1], [1, 0, 1, 0]]), data) == pytest.approx(2 / 3)
+    # a scene with one direction only casts no vote; with fewer than two voting scenes there is no answer
+    one_way = data[~((scene == 1) & (mode == 1)) & ~((scene == 2) & (mode == 1))]
+    assert cluster_direction_agreement(Fixed([[0, 1, 0, 1]] * 3), one_way) is None
