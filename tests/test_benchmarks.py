@@ -74,3 +74,9 @@ def test_scripted_modes_benchmark_rejects_a_density_that_is_not_positive():
 def test_keypose_error_benchmark_names_what_a_folder_that_is_not_a_run_lacks(tmp_path):
     out = _run("keypose_error.py", "--run", str(tmp_path), timeout=120)
     assert out.returncode == 2 and "not a pipeline run" in out.stderr and "action_predictor.pt" in out.stderr
+
+
+def test_retrain_mode_selector_benchmark_names_what_a_folder_that_is_not_a_run_lacks(tmp_path):
+    out = _run("retrain_mode_selector.py", "--run", str(tmp_path), "--out", str(tmp_path / "new"), timeout=120)
+    assert out.returncode == 2 and "not a finished pipeline run" in out.stderr and "summary.json" in out.stderr
+    assert not (tmp_path / "new").exists()

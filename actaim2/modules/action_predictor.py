@@ -351,11 +351,12 @@ def train_action_predictor(data: TensorDictBase, *, config: ActionPredictorConfi
         saved = torch.load(checkpoint, map_location="cpu", weights_only=False).get("config")
         if saved:
             config = ActionPredictorConfig.from_dict(saved)
+    train = train or TrainConfig()
+    torch.manual_seed(train.seed)  # the initialisation, as the minibatches, follows train.seed
     model = ActionPredictor(config)
     model.set_rotation_vocabulary(data)
     loss = ActionPredictorLoss(model, sigma=sigma)
     sel = data.select(keys.ORTHO_VIEWS, keys.TASK_EMBEDDING, keys.STAGE, keys.ACTION, keys.SAMPLE_WEIGHT, strict=False)
-    train = train or TrainConfig()
     augment = None
     if shift:
         from ..envs.transforms import RandomViewShift

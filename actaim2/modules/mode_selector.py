@@ -555,6 +555,10 @@ def train_mode_selector(data: TensorDictBase, *, config: ModeSelectorConfig | No
         saved = torch.load(checkpoint, map_location="cpu", weights_only=False)
         config = ModeSelectorConfig.from_dict(saved["config"]) if saved.get("config") else config
         resumed_step = int(saved.get("step", 0))
+    # the initialisation and the model's own draws (latents, Gumbel-softmax, obs_noise) follow train.seed, as
+    # the minibatches do: unseeded, two trainings of six4's mode selector under one seed differed (its
+    # direction_agreement 0.74 and 0.69)
+    torch.manual_seed(train.seed)
     model = ModeSelector(config)
     model.set_statistics(data)
     loss = ModeSelectorLoss(model, temperature=temperature[0], min_temperature=temperature[1], anneal_rate=temperature[2],

@@ -224,3 +224,17 @@ def test_a_resumed_shifted_training_ends_where_an_uninterrupted_one_does(tmp_pat
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     saved = torch.load(tmp_path / "parts.pt", weights_only=False)
     assert saved["step"] == 6 and {"generator", "transform"} <= saved.keys()
+
+
+def test_training_follows_its_seed_whatever_the_global_generator_holds():
+    cfg = ActionPredictorConfig(**CFG)
+    data = synthetic_keypose_data(8, config=cfg, scenes=1)
+
+    def trained(seed, global_seed):
+        torch.manual_seed(global_seed)  # what ran before in the process
+        model, _ = train_action_predictor(data, config=cfg, train=TrainConfig(steps=3, batch_size=4, seed=seed,
+                                                                               progress=False))
+        return torch.cat([p.detach().flatten() for p in model.parameters()])
+
+    assert torch.equal(trained(0, 1), trained(0, 2))
+    assert not torch.equal(trained(0, 1), trained(1, 1))

@@ -399,3 +399,17 @@ def test_cluster_direction_agreement_tells_one_meaning_everywhere_from_an_order_
     # a scene with one direction only casts no vote; with fewer than two voting scenes there is no answer
     one_way = data[~((scene == 1) & (mode == 1)) & ~((scene == 2) & (mode == 1))]
     assert cluster_direction_agreement(Fixed([[0, 1, 0, 1]] * 3), one_way) is None
+
+
+def test_training_follows_its_seed_whatever_the_global_generator_holds():
+    data = _two_scenes(n_per_mode=4)
+
+    def trained(seed, global_seed):
+        torch.manual_seed(global_seed)  # what ran before in the process
+        model, _ = train_mode_selector(data, config=ModeSelectorConfig(**SMALL, num_clusters=2),
+                                       train=TrainConfig(steps=10, batch_size=8, seed=seed, progress=False),
+                                       obs_noise=0.5)
+        return torch.cat([p.detach().flatten() for p in model.parameters()])
+
+    assert torch.equal(trained(0, 1), trained(0, 2))
+    assert not torch.equal(trained(0, 1), trained(1, 1))
