@@ -197,7 +197,7 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
         train_mode_selector,
     )
     from .modules.vqvae import load_vqvae_mode_selector, train_vqvae_mode_selector
-    from .objectives.gmvae import check_coverage_anchor
+    from .objectives.gmvae import check_coverage_anchor, check_obs_noise
     from .training import TrainConfig
 
     cfg = config or PipelineConfig()
@@ -206,8 +206,7 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
     check_ways(cfg.balance_ways, "balance_ways")
     check_view_size(cfg.action_predictor_view_size)
     check_coverage_anchor(cfg.mode_selector_coverage_anchor)
-    if not (cfg.mode_selector_obs_noise >= 0):
-        raise ValueError(f"mode_selector_obs_noise must be a number >= 0, got {cfg.mode_selector_obs_noise}")
+    check_obs_noise(cfg.mode_selector_obs_noise, "mode_selector_obs_noise")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     timings: dict = {}

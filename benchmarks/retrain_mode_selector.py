@@ -22,7 +22,7 @@ NEED = ("data", "summary.json", "vqvae.pt", "action_predictor.pt", "action_predi
 
 
 def main(argv=None) -> dict:
-    from actaim2.objectives.gmvae import COVERAGE_ANCHORS
+    from actaim2.objectives.gmvae import COVERAGE_ANCHORS, check_obs_noise
 
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--run", required=True, help="a finished pipeline output folder")
@@ -38,8 +38,10 @@ def main(argv=None) -> dict:
         p.error(f"--run {run}: not a finished pipeline run, missing {missing}")
     if out.resolve() == run.resolve():
         p.error("--out must be another folder than --run (its mode selector would be overwritten)")
-    if not args.obs_noise >= 0:
-        p.error(f"--obs-noise must be a number >= 0, got {args.obs_noise}")
+    try:
+        check_obs_noise(args.obs_noise, "--obs-noise")
+    except ValueError as e:
+        p.error(str(e))
 
     from actaim2 import keys
     from actaim2.collectors.dataset import TrajectoryDataset

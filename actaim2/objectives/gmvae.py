@@ -50,6 +50,13 @@ def check_coverage_anchor(anchor: str) -> str:
     return anchor
 
 
+def check_obs_noise(value: float, name: str = "obs_noise") -> float:
+    """``value`` (the mode selector's ``obs_noise``, or ``name``) if it is a finite number >= 0, else ValueError."""
+    if not (math.isfinite(value) and value >= 0):
+        raise ValueError(f"{name} must be a number >= 0, got {value}")
+    return float(value)
+
+
 def gaussian_kl(loc_q, scale_q, loc_p, scale_p) -> torch.Tensor:
     """KL(N(loc_q, scale_q^2) || N(loc_p, scale_p^2)), elementwise."""
     return (torch.log(scale_p / scale_q) + (scale_q**2 + (loc_q - loc_p) ** 2) / (2 * scale_p**2) - 0.5)
@@ -121,9 +128,7 @@ class ModeSelectorLoss(LossModule):
                  coverage_weight: float = 1.0, scene_tolerance: float = 0.01, coverage: str = "balanced",
                  coverage_anchor: str = "scene", obs_noise: float = 0.0):
         super().__init__()
-        if not math.isfinite(obs_noise) or obs_noise < 0:
-            raise ValueError(f"obs_noise must be a number >= 0, got {obs_noise}")
-        self.obs_noise = float(obs_noise)
+        self.obs_noise = check_obs_noise(obs_noise)
         if coverage not in ("balanced", "nearest"):
             raise ValueError(f"coverage is 'balanced' or 'nearest', got {coverage!r}")
         check_coverage_anchor(coverage_anchor)

@@ -288,9 +288,9 @@ def test_direction_mode_selector_tells_apart_the_modes_of_a_scene_whose_changes_
     assert set(nearest.tolist()) == {0, 1}, nearest
 
 
-def _shared_modes(scenes: int = 5, n_per_mode: int = 12, *, seed: int = 0) -> TensorDict:
+def _shared_modes(scenes: int = 5, n_per_mode: int = 12, *, seed: int = 0) -> tuple[TensorDict, torch.Tensor]:
     """Scenes whose two modes are the same two changes, give or take a scene's own part: mode 0 moves
-    along +u, mode 1 along -u (as opening and closing look alike on two drawers)."""
+    along +u, mode 1 along -u (as opening and closing look alike on two drawers). Returns the data and u."""
     g = torch.Generator().manual_seed(seed)
     obs_all = 40.0 * torch.randn(scenes, 3, 8, generator=g)
     u = torch.randn(3, 8, generator=g)
