@@ -31,6 +31,7 @@ PART_MEASURE_CHOICES = ("blend", "displacement", "motion", "score")  # actaim2.c
 GRASP_PROPOSERS = ("antipodal", "contact_graspnet")  # actaim2.collectors.iterative.GRASP_PROPOSERS, without torch
 BALANCE_WAYS = ("visual", "embedding")  # actaim2.collectors.training_data.BALANCE_WAYS, without torch
 COVERAGE_ANCHORS = ("scene", "global", "both")  # actaim2.objectives.gmvae.COVERAGE_ANCHORS, without torch
+DECODERS = ("transformer", "spatial")  # actaim2.modules.mode_selector.DECODERS, without torch
 METHODS = ("actaim2", "vqvae", "ap_no_mode", "random", "grasp")  # actaim2.pipeline.METHODS, without torch
 PART_MEASURE_HELP = ("what the part rule compares: a blend (default) of the task embedding's size (score) and how "
                      "far the surface seen before moved in 3D (displacement), either alone, or how far the scene "
@@ -142,8 +143,16 @@ def cmd_train_mode_selector(args) -> int:
 
     data = _load_dataset(args.dataset)
     V, Do = data.get("obs_features").shape[-2:]
+    grid = None
+    if args.decoder == "spatial":
+        from .modules.encoders import pixel_grid
+
+        try:
+            grid = pixel_grid(Do)
+        except ValueError as e:
+            raise SystemExit(f"actaim2: --decoder spatial: {e}") from None
     cfg = ModeSelectorConfig(num_views=V, obs_dim=Do, embedding_dim=data.get("task_embedding").shape[-1],
-                             num_clusters=args.clusters)
+                             num_clusters=args.clusters, decoder=args.decoder, spatial_grid=grid)
     _, history = train_mode_selector(data, config=cfg, checkpoint=args.out, log_dir=args.log_dir,
                                      train=TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                                                        device=args.device, seed=args.seed),
@@ -319,7 +328,8 @@ def _pipeline_config(args):
     for name in ("objects", "heldout", "per_object", "round_size", "max_rounds", "workers", "clusters", "samples",
                  "camera_size", "mode_selector_steps", "action_predictor_steps", "action_predictor_shift",
                  "action_predictor_view_size", "action_predictor_view_points", "balance", "balance_ways",
-                 "mode_selector_coverage", "mode_selector_coverage_anchor", "mode_selector_obs_noise", "min_share",
+                 "mode_selector_coverage", "mode_selector_coverage_anchor", "mode_selector_obs_noise",
+                 "mode_selector_decoder", "min_share",
                  "min_way_share", "move_gain"):
         v = getattr(args, name, None)
         if v is not None:
@@ -532,6 +542,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "clusters' observation-free anchors, shared by every object (global), or both")
     tm.add_argument("--obs-noise", type=_non_negative, default=0.0,
                     help="noise on the observation features while training, in their std (default 0: none)")
+    tm.add_argument("--decoder", choices=DECODERS, default="transformer",
+                    help="a transformer over the flattened features, or convolutions over the pixel features' "
+                         "image grid (spatial: the features must be a PixelEncoder's)")
     tm.set_defaults(func=cmd_train_mode_selector)
 
     ta = trs.add_parser("action-predictor", help="the RVT-style action predictor")
@@ -646,6 +659,10 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--mode-selector-obs-noise", type=_non_negative, default=None,
                     help="noise on the observation features while the mode selector trains, in their std "
                          "(default 0)")
+    pl.add_argument("--mode-selector-decoder", choices=DECODERS, default=None,
+                    help="both mode selectors' decoders: each its own over the flattened features (transformer, "
+                         "the default) or convolutions over the pixel features' image grid (spatial, the "
+                         "--categories default)")
     pl.add_argument("--move-gain", type=_move_gain, default=None,
                     help="the evaluated policies stretch their last key pose's move by this factor (default 1)")
     pl.add_argument("--min-share", type=float, default=None,

@@ -31,6 +31,29 @@ def check_view_size(size: int) -> int:
     return size
 
 
+def mode_selector_configs(cfg: PipelineConfig, views: int, obs_dim: int, embedding_dim: int, *,
+                          grid: tuple[int, int, int] | None = None):
+    """The CGMVAE's and the VQ-VAE's configs for a run: ``(ModeSelectorConfig, VQVAEConfig)``.
+
+    ``cfg.mode_selector_decoder`` decides both decoders, so that the VQ-VAE stays the CGMVAE's comparison
+    with all else alike: ``"transformer"`` gives each its decoder over the flattened features (the CGMVAE's
+    transformer, the VQ-VAE's MLP), ``"spatial"`` both the convolutions over ``grid``, a view's features
+    as an image (:attr:`~actaim2.modules.encoders.PixelEncoder.grid`; a ValueError without one).
+    """
+    from .modules.mode_selector import DECODERS, ModeSelectorConfig
+    from .modules.vqvae import VQVAEConfig
+
+    if cfg.mode_selector_decoder not in DECODERS:
+        raise ValueError(f"mode_selector_decoder {cfg.mode_selector_decoder!r}: choose one of {DECODERS}")
+    spatial = cfg.mode_selector_decoder == "spatial"
+    if spatial and grid is None:
+        raise ValueError("mode_selector_decoder='spatial' needs features that are an image grid (the pixel encoder's)")
+    sizes = dict(num_views=views, obs_dim=obs_dim, embedding_dim=embedding_dim, num_clusters=cfg.clusters,
+                 spatial_grid=grid if spatial else None)
+    return (ModeSelectorConfig(**sizes, decoder="spatial" if spatial else "transformer"),
+            VQVAEConfig(**sizes, decoder="spatial" if spatial else "mlp"))
+
+
 def _trained(path: Path, steps: int) -> bool:
     """Whether the checkpoint at ``path`` has trained ``steps`` steps; one cut off before resumes from where it is."""
     from .training import checkpoint_step
@@ -94,6 +117,12 @@ class PipelineConfig:
     # noise on the observation features while the mode selector trains, in their std (ModeSelectorLoss's
     # obs_noise; 0: none)
     mode_selector_obs_noise: float = 0.0
+    # both mode selectors' decoders (mode_selector_configs): "transformer", each its own over the flattened
+    # per-view features (the CGMVAE's transformer, the VQ-VAE's MLP), or "spatial", convolutions over the pixel
+    # encoder's image grid. On six4's data (only the mode selectors retrained) spatial raised ActAIM2's held-out
+    # ssr 0.40 -> 0.57 and entropy 0.02 -> 0.24 (means of two seeds), and the VQ-VAE's training modes 2.17 -> 2.50;
+    # it doubles the CGMVAE's training time there (100 s -> 220 s): categories() uses it, the demo keeps "transformer"
+    mode_selector_decoder: str = "transformer"
     # the models train on each visual way's largest changes only (successful_records' min_share; None: every
     # success the filter passed, whose part rule lets 0.7 of a way's largest through)
     min_share: float | None = None
@@ -135,7 +164,9 @@ class PipelineConfig:
         per object (up to 72 attempts), 2000 action-predictor steps, 3 episodes per cluster (24 per
         object and method), models trained on ``min_share`` 0.8, action predictors trained on samples
         moved by up to 2 voxels (``action_predictor_shift``; the README's "Moving the action predictors'
-        samples" gives what that did on one run with two instances). One such run with one instance took
+        samples" gives what that did on one run with two instances), both mode selectors decoding with
+        convolutions over the pixel grid (``mode_selector_decoder="spatial"``; the README's "Decoding
+        where the part is"). One such run with one instance took
         47 minutes: collection 6, mode selectors 2, action predictors 9, evaluation 30 (1440
         closed-loop episodes); one with two, 71 minutes (collection 14, evaluation 45: 2160 episodes).
         ``overrides`` set any other field.
@@ -145,7 +176,7 @@ class PipelineConfig:
         objects = list(CATEGORY_OBJECTS) + (list(CATEGORY_OBJECTS_SECOND) if instances == 2 else [])
         sizes = {"objects": objects, "heldout": list(CATEGORY_HELDOUT), "per_object": 32,
                  "max_rounds": 6, "action_predictor_steps": 2000, "samples": 3, "min_share": 0.8,
-                 "action_predictor_shift": 2}
+                 "action_predictor_shift": 2, "mode_selector_decoder": "spatial"}
         return cls(**{**sizes, **overrides})
 
 
@@ -191,7 +222,7 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
     )
     from .modules.encoders import MultiViewEncoder, make_image_encoder
     from .modules.mode_selector import (
-        ModeSelectorConfig,
+        DECODERS,
         evaluate_mode_selector,
         load_mode_selector,
         train_mode_selector,
@@ -207,6 +238,8 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
     check_view_size(cfg.action_predictor_view_size)
     check_coverage_anchor(cfg.mode_selector_coverage_anchor)
     check_obs_noise(cfg.mode_selector_obs_noise, "mode_selector_obs_noise")
+    if cfg.mode_selector_decoder not in DECODERS:  # before an hour of collection, as mode_selector_configs would
+        raise ValueError(f"mode_selector_decoder {cfg.mode_selector_decoder!r}: choose one of {DECODERS}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     timings: dict = {}
@@ -235,20 +268,16 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
     train_ms = TrainConfig(steps=cfg.mode_selector_steps, batch_size=64, lr=1e-3, seed=cfg.seed,
                            progress=cfg.progress, device="cpu")
     ms_path, vq_path = out / "mode_selector.pt", out / "vqvae.pt"
+    ms_config, vq_config = mode_selector_configs(cfg, V, Do, De, grid=getattr(encoder.image_encoder, "grid", None))
     if not _trained(ms_path, train_ms.steps):
         _log(f"training the mode selector on {ms_data.shape[0]} successes, K={cfg.clusters}")
-        train_mode_selector(ms_data, config=ModeSelectorConfig(num_views=V, obs_dim=Do, embedding_dim=De,
-                                                               num_clusters=cfg.clusters),
+        train_mode_selector(ms_data, config=ms_config,
                             train=train_ms, checkpoint=ms_path, coverage_weight=cfg.mode_selector_coverage,
                             coverage_anchor=cfg.mode_selector_coverage_anchor, obs_noise=cfg.mode_selector_obs_noise)
     mode_selector = load_mode_selector(ms_path)
     if not _trained(vq_path, train_ms.steps):
         _log("training the VQ-VAE mode selector (baseline)")
-        from .modules.vqvae import VQVAEConfig
-
-        train_vqvae_mode_selector(ms_data, config=VQVAEConfig(num_views=V, obs_dim=Do, embedding_dim=De,
-                                                              num_clusters=cfg.clusters),
-                                  train=train_ms, checkpoint=vq_path)
+        train_vqvae_mode_selector(ms_data, config=vq_config, train=train_ms, checkpoint=vq_path)
     vqvae = load_vqvae_mode_selector(vq_path)
     ms_eval = {"cgmvae": evaluate_mode_selector(mode_selector, ms_data), "vqvae": _vq_eval(vqvae, ms_data)}
     gen = mode_selector.generate_all(ms_data.get(keys.OBS_FEATURES)[: max(1, 64 // cfg.clusters)]).detach()
@@ -431,6 +460,9 @@ def write_report(path: Path, summary: dict) -> None:
         lines += ["While the mode selector trained, its clusters were matched to each training object's "
                   f"embeddings (its coverage term){how}, so that every cluster generates one of the object's modes.",
                   ""]
+    if cfg.get("mode_selector_decoder") == "spatial":
+        lines += ["Both mode selectors decoded their embeddings with convolutions over each view's pixel grid "
+                  "(mode_selector_decoder='spatial').", ""]
     if cfg.get("mode_selector_obs_noise"):
         lines += [f"The mode selector trained on observation features with noise of {cfg['mode_selector_obs_noise']} "
                   "of their std added (obs_noise).", ""]

@@ -105,6 +105,11 @@ class _AsDict(torch.nn.Module):
         return dict(self.loss_module(batch).items())
 
 
+def _plain(config: dict) -> dict:
+    """A model config with its tuples as lists (a checkpoint may hold either)."""
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in config.items()}
+
+
 def fit(model: torch.nn.Module, loss_module: torch.nn.Module, data: TensorDictBase, *, config: TrainConfig,
         checkpoint: str | os.PathLike | None = None, logger=None, on_step: Callable[[int], None] | None = None,
         model_config: dict | None = None, transform: Callable | None = None) -> list[dict]:
@@ -140,6 +145,12 @@ def fit(model: torch.nn.Module, loss_module: torch.nn.Module, data: TensorDictBa
     saved_draws = None  # the checkpoint's minibatch generator state
     if checkpoint is not None and Path(checkpoint).exists():
         state = torch.load(checkpoint, map_location=device, weights_only=False)
+        saved, given = _plain(state.get("config") or {}), _plain(model_config or {})
+        differ = sorted(k for k in set(saved) & set(given) if saved[k] != given[k])
+        if differ:
+            raise ValueError(f"{checkpoint}: the checkpoint was trained with another model config "
+                             f"({', '.join(f'{k}={saved[k]!r}, not {given[k]!r}' for k in differ)}); "
+                             "resume it with its own config, or delete it to train anew")
         model.load_state_dict(state["model"])
         optim.load_state_dict(state["optim"])
         step = int(state["step"])

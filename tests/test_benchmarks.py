@@ -80,3 +80,9 @@ def test_retrain_mode_selector_benchmark_names_what_a_folder_that_is_not_a_run_l
     out = _run("retrain_mode_selector.py", "--run", str(tmp_path), "--out", str(tmp_path / "new"), timeout=120)
     assert out.returncode == 2 and "not a finished pipeline run" in out.stderr and "summary.json" in out.stderr
     assert not (tmp_path / "new").exists()
+
+
+def test_retrain_mode_selector_benchmark_refuses_the_cgmvae_options_for_the_vqvae(tmp_path):
+    out = _run("retrain_mode_selector.py", "--run", str(tmp_path), "--out", str(tmp_path / "new"), "--model", "vqvae",
+               "--coverage-anchor", "global", timeout=120)
+    assert out.returncode == 2 and "['--coverage-anchor'] are the CGMVAE's options" in out.stderr

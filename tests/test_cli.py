@@ -179,9 +179,17 @@ def test_cli_mode_selector_coverage_reaches_the_library():
                                               "--mode-selector-obs-noise", "0.5"]))
     assert (cfg.mode_selector_coverage_anchor, cfg.mode_selector_obs_noise) == ("global", 0.5)
     for bad in (["--mode-selector-coverage-anchor", "everyone"], ["--mode-selector-obs-noise", "-1"],
-                ["--mode-selector-obs-noise", "nan"]):
+                ["--mode-selector-obs-noise", "nan"], ["--mode-selector-decoder", "lstm"]):
         with pytest.raises(SystemExit):
             parser.parse_args(["pipeline", "--out", "x", *bad])
+    # the decoder, named as the library names them
+    from actaim2.cli import DECODERS as CLI_DECODERS
+    from actaim2.modules.mode_selector import DECODERS, ModeSelectorConfig
+
+    assert CLI_DECODERS == DECODERS
+    assert args.decoder == ModeSelectorConfig().decoder == PipelineConfig().mode_selector_decoder
+    assert _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--mode-selector-decoder", "spatial"])
+                            ).mode_selector_decoder == "spatial"
 
 
 def test_cli_large_preset_sets_the_sizes_and_the_options_override_them():
@@ -291,6 +299,8 @@ def test_pipeline_refuses_a_min_share_out_of_range_before_collecting(tmp_path):
         run_pipeline(tmp_path / "run", PipelineConfig(mode_selector_coverage_anchor="everyone"))
     with pytest.raises(ValueError, match="mode_selector_obs_noise must be"):
         run_pipeline(tmp_path / "run", PipelineConfig(mode_selector_obs_noise=-1.0))
+    with pytest.raises(ValueError, match="mode_selector_decoder 'lstm': choose one of"):
+        run_pipeline(tmp_path / "run", PipelineConfig(mode_selector_decoder="lstm"))
     assert not (tmp_path / "run").exists()
 
 
@@ -351,3 +361,14 @@ def test_cli_balance_ways_reach_the_pipeline_and_a_wrong_one_is_refused_before_c
     with pytest.raises(ValueError, match="balance_ways is one of"):
         run_pipeline(tmp_path / "run", PipelineConfig(balance_ways="parts"))
     assert not (tmp_path / "run").exists()
+
+
+def test_cli_spatial_mode_selector_needs_pixel_features(tmp_path):
+    import torch
+    from tensordict import TensorDict
+
+    TensorDict({"obs_features": torch.randn(4, 3, 8), "task_embedding": torch.randn(4, 3, 8)}, [4]).memmap(tmp_path / "d")
+    with pytest.raises(SystemExit, match=r"--decoder spatial: 8 features are not a PixelEncoder's grid"):
+        main(["train", "mode-selector", "--dataset", str(tmp_path / "d"), "--out", str(tmp_path / "ms.pt"),
+              "--decoder", "spatial", "--steps", "2"])
+    assert not (tmp_path / "ms.pt").exists()

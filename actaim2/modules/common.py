@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import nn
 from torch.nn import functional as F
@@ -49,3 +51,84 @@ class ResidualMLP(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.out(self.blocks(self.inp(x)))
+
+
+def check_spatial_grid(grid, obs_dim: int, embedding_dim: int, *, needed: bool) -> tuple[int, int, int] | None:
+    """A config's ``spatial_grid`` as a tuple (None stays None): ``(channels, height, width)`` whose product is
+    both ``obs_dim`` and ``embedding_dim``; ``needed`` (a spatial decoder) and None is a ValueError too."""
+    if grid is None:
+        if needed:
+            raise ValueError("decoder='spatial' needs spatial_grid, the (channels, height, width) of a view's features")
+        return None
+    grid = tuple(int(v) for v in grid)
+    if len(grid) != 3 or not math.prod(grid) == obs_dim == embedding_dim:
+        raise ValueError(f"spatial_grid {grid} must be (channels, height, width) whose product is "
+                         f"both obs_dim ({obs_dim}) and embedding_dim ({embedding_dim})")
+    return grid
+
+
+class SpatialDecoder(nn.Module):
+    """A decoder of per-view changes on each view's image grid: convolutions over the observation,
+    modulated by a latent.
+
+    For features that are an image grid (:class:`~actaim2.modules.encoders.PixelEncoder`: a view's
+    downsampled RGB and depth), a task embedding is the change of that grid, and a mode's change happens
+    where the moving part is: a drawer pulled out comes nearer the camera over the drawer's front. A
+    decoder over the flattened features meets an object it has not seen as a point in that space it
+    cannot place; here a trunk of 3 x 3 convolutions reads the view's raw features and each pixel's
+    coordinates, the latent scales and shifts the trunk's channels (FiLM), and two more convolutions write
+    the change at every pixel. A learned per-view, per-pixel offset holds what is the same for every
+    sample (a standardisation's mean); ``extra`` more outputs per view (a log size) come from the latent
+    and the trunk's pooled features.
+
+    Args:
+        grid: ``(channels, height, width)`` of a view's features, channels first.
+        num_views: views V.
+        latent_dim: size of the latent of each view.
+        hidden: width of the latent's networks.
+        channels: width of the convolutions.
+        extra: outputs per view after the grid's.
+
+    Reads a latent ``[..., V, latent_dim]`` and the raw features ``[..., V, C * H * W]``; returns
+    ``[..., V, C * H * W + extra]``.
+
+    Examples:
+        >>> dec = SpatialDecoder((4, 8, 8), num_views=2, latent_dim=3, extra=1)
+        >>> dec(torch.randn(5, 2, 3), torch.rand(5, 2, 256)).shape
+        torch.Size([5, 2, 257])
+    """
+
+    def __init__(self, grid: tuple[int, int, int], *, num_views: int, latent_dim: int, hidden: int = 128,
+                 channels: int = 32, extra: int = 0):
+        super().__init__()
+        self.grid = C, H, W = tuple(int(v) for v in grid)
+        ch = channels
+        self.trunk = nn.Sequential(nn.Conv2d(C + 2, ch, 3, padding=1), nn.GroupNorm(1, ch), nn.GELU(),
+                                   nn.Conv2d(ch, ch, 3, padding=1), nn.GELU(),
+                                   nn.Conv2d(ch, ch, 3, padding=2, dilation=2), nn.GELU())
+        self.view_embed = nn.Parameter(torch.zeros(num_views, latent_dim))
+        self.film = nn.Sequential(nn.Linear(latent_dim, hidden), nn.GELU(), nn.Linear(hidden, 2 * ch))
+        self.head = nn.Sequential(nn.Conv2d(ch, ch, 3, padding=1), nn.GELU(), nn.Conv2d(ch, C, 3, padding=1))
+        self.offset = nn.Parameter(torch.zeros(num_views, C * H * W))
+        # (named for the log size it gives the mode selector)
+        self.size = nn.Sequential(nn.Linear(latent_dim + ch, hidden), nn.GELU(), nn.Linear(hidden, extra)) \
+            if extra else None
+        ys, xs = torch.meshgrid(torch.linspace(-1, 1, H), torch.linspace(-1, 1, W), indexing="ij")
+        self.register_buffer("coords", torch.stack([ys, xs]), persistent=False)
+
+    def forward(self, latent: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+        C, H, W = self.grid
+        lead, V = latent.shape[:-2], latent.shape[-2]
+        latent = latent + self.view_embed
+        grid = obs.expand(*lead, *obs.shape[-2:]).reshape(-1, C, H, W)
+        n = grid.shape[0]
+        # the trunk reads the observation only: run it once per distinct view (a batch holds few scenes)
+        views, index = torch.unique(grid.reshape(n, -1), dim=0, return_inverse=True)
+        views = views.reshape(-1, C, H, W)
+        h = self.trunk(torch.cat([views, self.coords.expand(len(views), 2, H, W)], 1))[index]
+        gamma, beta = self.film(latent.reshape(n, -1)).chunk(2, -1)
+        out = self.head(h * (1 + gamma[..., None, None]) + beta[..., None, None]).reshape(*lead, V, -1) + self.offset
+        if self.size is not None:
+            more = self.size(torch.cat([latent.reshape(n, -1), h.mean((-1, -2))], -1)).reshape(*lead, V, -1)
+            out = torch.cat([out, more], -1)
+        return out

@@ -16,6 +16,8 @@ optionally depth ``[N, 1, H, W]``) to ``[N, D]`` features can be plugged into
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import nn
 from torch.nn import functional as F
@@ -99,6 +101,11 @@ class PixelEncoder(nn.Module):
     def out_dim(self) -> int:
         return 4 * self.size * self.size
 
+    @property
+    def grid(self) -> tuple[int, int, int]:
+        """A view's features as an image: ``(channels, height, width)``, channels first (RGB, then depth)."""
+        return 4, self.size, self.size
+
     def forward(self, rgb: torch.Tensor, depth: torch.Tensor | None = None) -> torch.Tensor:
         parts = [F.adaptive_avg_pool2d(rgb, self.size)]
         if depth is not None:
@@ -106,6 +113,15 @@ class PixelEncoder(nn.Module):
         else:
             parts.append(torch.zeros_like(parts[0][:, :1]))
         return torch.cat(parts, 1).flatten(1)
+
+
+def pixel_grid(feature_dim: int) -> tuple[int, int, int]:
+    """The ``(channels, height, width)`` of :class:`PixelEncoder` features of size ``feature_dim``
+    (``4 * size * size``); a size no pixel encoder gives is a ValueError."""
+    side = math.isqrt(feature_dim // 4) if feature_dim > 0 else 0
+    if feature_dim <= 0 or 4 * side * side != feature_dim:
+        raise ValueError(f"{feature_dim} features are not a PixelEncoder's grid (4 x size x size)")
+    return 4, side, side
 
 
 def make_image_encoder(name: str = "pixels", **kwargs) -> nn.Module:

@@ -54,7 +54,14 @@ from torch import nn
 from torch.distributions import Independent, Normal
 
 from .. import keys
-from .common import ResidualMLP, direction_and_log_size, positive_scale, standardisation
+from .common import (
+    ResidualMLP,
+    SpatialDecoder,
+    check_spatial_grid,
+    direction_and_log_size,
+    positive_scale,
+    standardisation,
+)
 
 
 @dataclass
@@ -76,6 +83,16 @@ class ModeSelectorConfig:
         embedding_direction: the networks see and generate each view's task embedding as its direction
             (the view's embedding over its root mean square) plus the log of that size, both
             standardised (:class:`DirectionStandardise`), instead of the embedding itself standardised.
+        decoder: ``"transformer"`` (:class:`MultiViewDecoder`) or ``"spatial"``
+            (:class:`~actaim2.modules.common.SpatialDecoder`:
+            convolutions over each view's image grid, for features that are one, such as
+            :class:`~actaim2.modules.encoders.PixelEncoder`'s).
+        spatial_grid: ``(channels, height, width)`` of a view's features and embedding, channels first
+            (``"spatial"`` only; their product must be ``obs_dim`` and ``embedding_dim``).
+        spatial_channels: width of the spatial decoder's convolutions.
+        prior_observation: the cluster prior p(x | y, c, O) reads the observation (True, the paper's), or
+            p(x | y, c) does not (False): then a cluster is one region of x for every object, and the decoder
+            alone says what it does to the object in view.
     """
 
     num_views: int = 5
@@ -91,6 +108,16 @@ class ModeSelectorConfig:
     embedding_scale: float = 0.1
     max_prior_scale: float = 0.5
     embedding_direction: bool = True
+    decoder: str = "transformer"
+    spatial_grid: tuple[int, int, int] | None = None
+    spatial_channels: int = 32
+    prior_observation: bool = True
+
+    def __post_init__(self):
+        if self.decoder not in DECODERS:
+            raise ValueError(f"unknown decoder {self.decoder!r}; choose one of {DECODERS}")
+        self.spatial_grid = check_spatial_grid(self.spatial_grid, self.obs_dim, self.embedding_dim,
+                                               needed=self.decoder == "spatial")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -106,6 +133,10 @@ class ModeSelectorConfig:
         """Per-view size of the embedding the networks see: ``embedding_dim`` (+1, the log size, with
         ``embedding_direction``)."""
         return self.embedding_dim + int(self.embedding_direction)
+
+
+#: the decoders p(eps | x, O) a :class:`ModeSelectorConfig` can name
+DECODERS = ("transformer", "spatial")
 
 
 # --- networks ----------------------------------------------------------------------------------
@@ -147,7 +178,7 @@ class ClusterPrior(nn.Module):
     def __init__(self, cfg: ModeSelectorConfig):
         super().__init__()
         self.cfg = cfg
-        in_dim = cfg.y_dim + cfg.obs_dim
+        in_dim = cfg.y_dim + (cfg.obs_dim if cfg.prior_observation else 0)
         self.view_embed = nn.Parameter(torch.zeros(cfg.num_views, in_dim))
         self.mean = ResidualMLP(in_dim, cfg.num_clusters * cfg.x_dim, cfg.hidden, cfg.mlp_depth)
         self.scale = ResidualMLP(in_dim, cfg.num_clusters * cfg.x_dim, cfg.hidden, cfg.mlp_depth)
@@ -180,7 +211,8 @@ class ClusterPrior(nn.Module):
 
     def forward(self, y: torch.Tensor, obs: torch.Tensor):
         K, D = self.cfg.num_clusters, self.cfg.x_dim
-        h = torch.cat([y.unsqueeze(-2).expand(*obs.shape[:-1], y.shape[-1]), obs], -1) + self.view_embed
+        h = y.unsqueeze(-2).expand(*obs.shape[:-1], y.shape[-1])
+        h = (torch.cat([h, obs], -1) if self.cfg.prior_observation else h) + self.view_embed
         loc = self.mean(h).unflatten(-1, (K, D)).movedim(-2, -3) + self.cluster_offset  # [..., K, V, D]
         # bounded scales: a cluster cannot widen to cover every mode (the usual GMVAE collapse)
         scale = self.min_scale + (self.max_scale - self.min_scale) * torch.sigmoid(
@@ -360,8 +392,14 @@ class ModeSelector(nn.Module):
                                       out_keys=[(MS, "prior_loc"), (MS, "prior_scale")])
         self.q_c = TensorDictModule(ClusterPosterior(cfg), in_keys=[(MS, "x"), (MS, "prior_loc"), (MS, "prior_scale")],
                                     out_keys=[(MS, "cluster_logits")])
-        self.decoder = TensorDictModule(MultiViewDecoder(cfg), in_keys=[(MS, "x"), obs],
-                                        out_keys=[(MS, "generated_standardised")])
+        if cfg.decoder == "spatial":  # reads the raw grid: its convolutions look for local patterns
+            grid = SpatialDecoder(cfg.spatial_grid, num_views=cfg.num_views, latent_dim=cfg.x_dim, hidden=cfg.hidden,
+                                  channels=cfg.spatial_channels, extra=cfg.token_dim - cfg.embedding_dim)
+            self.decoder = TensorDictModule(grid, in_keys=[(MS, "x"), keys.OBS_FEATURES],
+                                            out_keys=[(MS, "generated_standardised")])
+        else:
+            self.decoder = TensorDictModule(MultiViewDecoder(cfg), in_keys=[(MS, "x"), obs],
+                                            out_keys=[(MS, "generated_standardised")])
         self.embedding_denorm = TensorDictModule(Unstandardise(norm),
                                                  in_keys=[(MS, "generated_standardised")],
                                                  out_keys=[keys.GENERATED_EMBEDDING])

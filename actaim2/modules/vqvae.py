@@ -23,10 +23,12 @@ from tensordict import TensorDict, TensorDictBase
 from torch import nn
 
 from .. import keys
-from .common import ResidualMLP, standardisation
+from .common import ResidualMLP, SpatialDecoder, check_spatial_grid, standardisation
 from .mode_selector import DirectionStandardise
 
 MS = keys.MODE_SELECTOR
+#: the VQ-VAE's decoders
+VQ_DECODERS = ("mlp", "spatial")
 
 
 @dataclass
@@ -40,6 +42,18 @@ class VQVAEConfig:
     commitment: float = 0.25
     #: see ModeSelectorConfig.embedding_direction
     embedding_direction: bool = True
+    #: "mlp" (the decoder maps the code and the projected observation, all views at once) or "spatial"
+    #: (:class:`~actaim2.modules.common.SpatialDecoder` on each view's grid, the code in every view)
+    decoder: str = "mlp"
+    #: see ModeSelectorConfig.spatial_grid and spatial_channels
+    spatial_grid: tuple[int, int, int] | None = None
+    spatial_channels: int = 32
+
+    def __post_init__(self):
+        if self.decoder not in VQ_DECODERS:
+            raise ValueError(f"unknown decoder {self.decoder!r}; choose one of {VQ_DECODERS}")
+        self.spatial_grid = check_spatial_grid(self.spatial_grid, self.obs_dim, self.embedding_dim,
+                                               needed=self.decoder == "spatial")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -79,7 +93,11 @@ class VQVAEModeSelector(nn.Module):
         self.encoder = ResidualMLP(emb + c.hidden, c.code_dim, hidden=c.hidden)
         self.codebook = nn.Embedding(c.num_clusters, c.code_dim)
         nn.init.normal_(self.codebook.weight, std=1.0)
-        self.decoder = ResidualMLP(c.code_dim + c.hidden, emb, hidden=c.hidden)
+        if c.decoder == "spatial":
+            self.decoder = SpatialDecoder(c.spatial_grid, num_views=c.num_views, latent_dim=c.code_dim, hidden=c.hidden,
+                                          channels=c.spatial_channels, extra=c.token_dim - c.embedding_dim)
+        else:
+            self.decoder = ResidualMLP(c.code_dim + c.hidden, emb, hidden=c.hidden)
         self.register_buffer("embedding_mean", torch.zeros(c.num_views, c.embedding_dim))
         self.register_buffer("embedding_scale", torch.ones(()))
         self.direction = DirectionStandardise((c.num_views, c.embedding_dim)) if c.embedding_direction else None
@@ -106,21 +124,25 @@ class VQVAEModeSelector(nn.Module):
     def _obs(self, obs_features: torch.Tensor) -> torch.Tensor:
         return self.obs_proj(obs_features.flatten(1))
 
-    def _decode(self, code: torch.Tensor, o: torch.Tensor) -> torch.Tensor:
-        """A standardised embedding ``[B, V, D_e]`` (``[B, V, D_e + 1]`` with ``embedding_direction``)."""
+    def _decode(self, code: torch.Tensor, o: torch.Tensor, obs_features: torch.Tensor) -> torch.Tensor:
+        """A standardised embedding ``[B, V, D_e]`` (``[B, V, D_e + 1]`` with ``embedding_direction``) from
+        the code ``[B, code_dim]``, the projected observation ``o`` and (spatial) the raw features."""
         c = self.config
+        if c.decoder == "spatial":
+            return self.decoder(code[:, None].expand(-1, c.num_views, -1), obs_features)
         return self.decoder(torch.cat([code, o], -1)).reshape(-1, c.num_views, c.token_dim)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         missing = [k for k in self.in_keys if tensordict.get(k, None) is None]
         if missing:
             raise KeyError(f"VQVAEModeSelector needs {missing}")
-        o = self._obs(tensordict.get(keys.OBS_FEATURES))
+        obs_features = tensordict.get(keys.OBS_FEATURES)
+        o = self._obs(obs_features)
         z_e = self.encoder(torch.cat([self.standardise(tensordict.get(keys.TASK_EMBEDDING)).flatten(1), o], -1))
         idx = torch.cdist(z_e, self.codebook.weight).argmin(-1)
         z_q = self.codebook(idx)
         z_st = z_e + (z_q - z_e).detach()  # straight-through
-        rec = self._decode(z_st, o)
+        rec = self._decode(z_st, o, obs_features)
         tensordict.set(keys.GENERATED_EMBEDDING, self.unstandardise(rec))
         tensordict.set((MS, "standardised_reconstruction"), rec)
         tensordict.set(keys.CLUSTER, idx)
@@ -139,7 +161,7 @@ class VQVAEModeSelector(nn.Module):
         code = self.codebook(cluster)
         if sample:
             code = code + noise * torch.randn_like(code) * self.codebook.weight.std()
-        return self.unstandardise(self._decode(code, self._obs(obs_features)))
+        return self.unstandardise(self._decode(code, self._obs(obs_features), obs_features))
 
     def generate_all(self, obs_features: torch.Tensor, *, sample: bool = True) -> torch.Tensor:
         B, K = obs_features.shape[0], self.config.num_clusters

@@ -1,5 +1,7 @@
 """The conditional GMVAE mode selector on a synthetic conditional mixture."""
 
+import dataclasses
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -413,3 +415,146 @@ def test_training_follows_its_seed_whatever_the_global_generator_holds():
 
     assert torch.equal(trained(0, 1), trained(0, 2))
     assert not torch.equal(trained(0, 1), trained(1, 1))
+
+
+# --- the spatial decoder and the observation-free prior ---------------------------------------------
+
+GRID = dict(num_views=2, obs_dim=4 * 8 * 8, embedding_dim=4 * 8 * 8, hidden=64, x_dim=8, y_dim=8)
+
+
+def test_spatial_decoder_config_is_checked_and_survives_a_checkpoint(tmp_path):
+    with pytest.raises(ValueError, match="unknown decoder 'lstm'"):
+        ModeSelectorConfig(**GRID, decoder="lstm")
+    with pytest.raises(ValueError, match="needs spatial_grid"):
+        ModeSelectorConfig(**GRID, decoder="spatial")
+    with pytest.raises(ValueError, match=r"spatial_grid \(4, 8, 4\) must be .* obs_dim \(256\)"):
+        ModeSelectorConfig(**GRID, decoder="spatial", spatial_grid=(4, 8, 4))
+    cfg = ModeSelectorConfig(**GRID, decoder="spatial", spatial_grid=[4, 8, 8])  # a list, as JSON gives it back
+    assert cfg.spatial_grid == (4, 8, 8)
+    model = ModeSelector(cfg)
+    obs = torch.rand(3, 2, 256)
+    assert model.generate_all(obs, sample=False).shape == (3, 8, 2, 256)
+    data = TensorDict({keys.OBS_FEATURES: obs, keys.TASK_EMBEDDING: torch.randn(3, 2, 256)}, [3])
+    out = ModeSelectorLoss(model)(data)
+    sum(v for k, v in out.items() if k.startswith("loss_")).backward()
+    assert not [n for n, p in model.named_parameters() if p.grad is None]
+    torch.save({"model": model.state_dict(), "config": cfg.to_dict()}, tmp_path / "ms.pt")
+    loaded = load_mode_selector(tmp_path / "ms.pt")
+    assert loaded.config.decoder == "spatial"
+    y = torch.zeros(3 * 8, cfg.y_dim)
+    rep = obs.repeat_interleave(8, 0)
+    clusters = torch.arange(8).repeat(3)
+    assert torch.allclose(loaded.generate(rep, clusters, y=y, sample=False), model.generate(rep, clusters, y=y, sample=False))
+
+
+def test_prior_without_the_observation_is_the_same_for_every_object():
+    model = ModeSelector(ModeSelectorConfig(**SMALL, prior_observation=False))
+    prior = model.prior.module
+    for net in (prior.mean, prior.scale):  # away from the zero start, so that a dependence would show
+        torch.nn.init.normal_(net.out[-1].weight)
+    y = torch.randn(4, SMALL["y_dim"])
+    a, b = prior(y, torch.randn(4, 3, 8)), prior(y, torch.randn(4, 3, 8))
+    assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
+    seeing = ModeSelector(ModeSelectorConfig(**SMALL)).prior.module
+    torch.nn.init.normal_(seeing.mean.out[-1].weight)
+    assert not torch.allclose(seeing(y, torch.randn(4, 3, 8))[0], seeing(y, torch.randn(4, 3, 8))[0])
+
+
+def _part_scenes(n_scenes: int, per_mode: int, *, seed: int) -> TensorDict:
+    """Scenes of one 8 x 8 view (RGB + depth) with a 2 x 2 part at a random place; its two modes move the
+    part nearer the camera (depth - 0.3, colour + 0.2) or away (depth + 0.3, colour - 0.2)."""
+    g = torch.Generator().manual_seed(seed)
+    obs, emb, mode = [], [], []
+    for _ in range(n_scenes):
+        img = torch.zeros(4, 8, 8)
+        img[3] = 1.0
+        r, c = torch.randint(0, 7, (2,), generator=g).tolist()
+        img[:3, r:r + 2, c:c + 2] = 0.5
+        img[3, r:r + 2, c:c + 2] = 0.7
+        for m, sign in enumerate((1.0, -1.0)):
+            change = torch.zeros(4, 8, 8)
+            change[:3, r:r + 2, c:c + 2] = 0.2 * sign
+            change[3, r:r + 2, c:c + 2] = -0.3 * sign
+            for _ in range(per_mode):
+                obs.append(img.flatten())
+                emb.append((change * (1 + 0.05 * torch.randn(4, 8, 8, generator=g))).flatten())
+                mode.append(m)
+    td = TensorDict({keys.OBS_FEATURES: torch.stack(obs)[:, None], keys.TASK_EMBEDDING: torch.stack(emb)[:, None]},
+                    [len(obs)])
+    td.set((keys.VALIDATION, "mode"), torch.tensor(mode))
+    return td
+
+
+@pytest.mark.slow
+def test_spatial_decoder_generates_both_modes_of_an_unseen_scene():
+    """The part of an unseen scene sits where no training scene had it: the convolutions place both of its
+    modes there (each mode's true change is the best match of some cluster's generation, cosine > 0.95 on
+    all four unseen scenes), where the transformer over the flattened features, trained alike, misses
+    them (under 0.8 on three of the four when this was written)."""
+    train = _part_scenes(12, 16, seed=0)
+    test = _part_scenes(4, 1, seed=1)
+    best = {}
+    for decoder in ("spatial", "transformer"):
+        cfg = ModeSelectorConfig(num_views=1, obs_dim=256, embedding_dim=256, hidden=64, x_dim=4, y_dim=4,
+                                 num_clusters=2, decoder=decoder,
+                                 spatial_grid=(4, 8, 8) if decoder == "spatial" else None)
+        model, _ = train_mode_selector(train, config=cfg, train=TrainConfig(steps=600, batch_size=64, lr=2e-3,
+                                                                            progress=False, seed=0))
+        scores = []
+        with torch.no_grad():
+            for s in range(0, 8, 2):
+                obs = test.get(keys.OBS_FEATURES)[s:s + 1]
+                gen = torch.nn.functional.normalize(model.generate_all(obs, sample=False)[0].flatten(1), dim=1)
+                true = torch.nn.functional.normalize(test.get(keys.TASK_EMBEDDING)[s:s + 2].flatten(1), dim=1)
+                scores.append((true @ gen.T).max(1).values.min().item())
+        best[decoder] = scores
+    assert min(best["spatial"]) > 0.95, best
+    assert sum(v < 0.8 for v in best["transformer"]) >= 2, best
+
+
+def test_vqvae_spatial_decoder_trains_resumes_and_is_checked(tmp_path):
+    from actaim2.modules.vqvae import (
+        VQVAEConfig,
+        load_vqvae_mode_selector,
+        train_vqvae_mode_selector,
+    )
+
+    with pytest.raises(ValueError, match="unknown decoder 'transformer'"):
+        VQVAEConfig(num_views=1, obs_dim=256, embedding_dim=256, decoder="transformer")
+    with pytest.raises(ValueError, match="needs spatial_grid"):
+        VQVAEConfig(num_views=1, obs_dim=256, embedding_dim=256, decoder="spatial")
+    data = _part_scenes(4, 8, seed=0)
+    cfg = VQVAEConfig(num_views=1, obs_dim=256, embedding_dim=256, num_clusters=2, hidden=32, decoder="spatial",
+                      spatial_grid=(4, 8, 8))
+    model, history = train_vqvae_mode_selector(data, config=cfg, checkpoint=tmp_path / "vq.pt",
+                                               train=TrainConfig(steps=20, batch_size=16, progress=False))
+    assert len(history) and all(torch.isfinite(torch.tensor(h["loss"])) for h in history)
+    loaded = load_vqvae_mode_selector(tmp_path / "vq.pt")
+    obs = data.get(keys.OBS_FEATURES)[:3]
+    assert loaded.config.spatial_grid == (4, 8, 8)
+    assert torch.allclose(loaded.generate_all(obs, sample=False), model.generate_all(obs, sample=False))
+
+
+def test_pipeline_gives_both_mode_selectors_one_decoder():
+    from actaim2.pipeline import PipelineConfig, mode_selector_configs
+
+    ms, vq = mode_selector_configs(PipelineConfig(), 5, 1024, 1024, grid=(4, 16, 16))
+    assert (ms.decoder, vq.decoder, ms.spatial_grid, vq.spatial_grid) == ("transformer", "mlp", None, None)
+    ms, vq = mode_selector_configs(PipelineConfig.categories(), 5, 1024, 1024, grid=(4, 16, 16))
+    assert (ms.decoder, vq.decoder, ms.spatial_grid, vq.spatial_grid) == ("spatial", "spatial", (4, 16, 16), (4, 16, 16))
+    assert (ms.num_clusters, vq.num_clusters) == (8, 8)
+    with pytest.raises(ValueError, match="needs features that are an image grid"):
+        mode_selector_configs(PipelineConfig.categories(), 5, 512, 512, grid=None)
+
+
+def test_resuming_a_checkpoint_with_another_decoder_names_the_difference(tmp_path):
+    from actaim2.modules.vqvae import VQVAEConfig, train_vqvae_mode_selector
+
+    data = _part_scenes(2, 4, seed=0)
+    sizes = dict(num_views=1, obs_dim=256, embedding_dim=256, num_clusters=2, hidden=32)
+    quick = TrainConfig(steps=4, batch_size=8, progress=False)
+    train_vqvae_mode_selector(data, config=VQVAEConfig(**sizes), train=quick, checkpoint=tmp_path / "vq.pt")
+    with pytest.raises(ValueError, match=r"vq.pt: the checkpoint was trained with another model config "
+                                         r"\(decoder='mlp', not 'spatial'"):
+        train_vqvae_mode_selector(data, config=VQVAEConfig(**sizes, decoder="spatial", spatial_grid=(4, 8, 8)),
+                                  train=dataclasses.replace(quick, steps=8), checkpoint=tmp_path / "vq.pt")
