@@ -227,7 +227,11 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
         load_mode_selector,
         train_mode_selector,
     )
-    from .modules.vqvae import load_vqvae_mode_selector, train_vqvae_mode_selector
+    from .modules.vqvae import (
+        evaluate_vqvae_mode_selector,
+        load_vqvae_mode_selector,
+        train_vqvae_mode_selector,
+    )
     from .objectives.gmvae import check_coverage_anchor, check_obs_noise
     from .training import TrainConfig
 
@@ -279,7 +283,8 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
         _log("training the VQ-VAE mode selector (baseline)")
         train_vqvae_mode_selector(ms_data, config=vq_config, train=train_ms, checkpoint=vq_path)
     vqvae = load_vqvae_mode_selector(vq_path)
-    ms_eval = {"cgmvae": evaluate_mode_selector(mode_selector, ms_data), "vqvae": _vq_eval(vqvae, ms_data)}
+    ms_eval = {"cgmvae": evaluate_mode_selector(mode_selector, ms_data),
+               "vqvae": evaluate_vqvae_mode_selector(vqvae, ms_data)}
     gen = mode_selector.generate_all(ms_data.get(keys.OBS_FEATURES)[: max(1, 64 // cfg.clusters)]).detach()
     tsne = tsne_figure(ms_data.get(keys.TASK_EMBEDDING), gen.flatten(0, 1),
                        real_modes=ms_data.get((keys.VALIDATION, "mode")), real_clusters=mode_selector.assign(ms_data),
@@ -349,22 +354,6 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     write_report(out / "report.md", summary)
     return summary
-
-
-def _vq_eval(model, data) -> dict:
-    """The VQ-VAE's clusters against the ground-truth modes (validation only), as the CGMVAE's."""
-    from sklearn.metrics import adjusted_rand_score, normalized_mutual_info_score
-
-    from .modules.mode_selector import cluster_direction_agreement
-
-    c = model.assign(data).numpy()
-    m = data.get((keys.VALIDATION, "mode")).numpy()
-    res = {"n": int(len(c)), "clusters_used": int(len(set(c.tolist()))),
-           "nmi": float(normalized_mutual_info_score(m, c)), "ari": float(adjusted_rand_score(m, c))}
-    agreement = cluster_direction_agreement(model, data)
-    if agreement is not None:
-        res["direction_agreement"] = agreement
-    return res
 
 
 #: The methods :func:`build_methods` makes: ActAIM2, then its baselines.

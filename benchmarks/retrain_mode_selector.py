@@ -34,7 +34,7 @@ def main(argv=None) -> dict:
 
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--run", required=True, help="a finished pipeline output folder")
-    p.add_argument("--out", required=True, help="the new run folder (its mode_selector.pt is resumed if there)")
+    p.add_argument("--out", required=True, help="the new run folder (the retrained model's checkpoint is resumed if there)")
     p.add_argument("--model", choices=tuple(CHECKPOINT), default="cgmvae", help="which mode selector to retrain")
     p.add_argument("--coverage-anchor", choices=COVERAGE_ANCHORS, default=None, help="(cgmvae) default scene")
     p.add_argument("--obs-noise", type=float, default=None, help="(cgmvae) default 0")
@@ -43,7 +43,7 @@ def main(argv=None) -> dict:
                    help="flat: the model's own decoder over the flattened features (the CGMVAE's transformer, the "
                         "VQ-VAE's MLP); spatial: convolutions over the pixel features' grid (the pipeline's encoder)")
     p.add_argument("--coverage-weight", type=float, default=None,
-                   help="the coverage term's weight (default: the run's mode_selector_coverage)")
+                   help="(cgmvae) the coverage term's weight (default: the run's mode_selector_coverage)")
     p.add_argument("--no-prior-observation", action="store_true",
                    help="(cgmvae) the cluster prior p(x | y, c) does not read the observation")
     p.add_argument("--json", action="store_true", help="only the JSON, on one line")
@@ -74,8 +74,11 @@ def main(argv=None) -> dict:
         evaluate_mode_selector,
         train_mode_selector,
     )
-    from actaim2.modules.vqvae import VQVAEConfig, train_vqvae_mode_selector
-    from actaim2.pipeline import _vq_eval
+    from actaim2.modules.vqvae import (
+        VQVAEConfig,
+        evaluate_vqvae_mode_selector,
+        train_vqvae_mode_selector,
+    )
     from actaim2.training import TrainConfig
 
     cfg = json.loads((run / "summary.json").read_text())["config"]
@@ -99,7 +102,7 @@ def main(argv=None) -> dict:
     if args.model == "vqvae":
         model, _ = train_vqvae_mode_selector(data, config=VQVAEConfig(**sizes, decoder="spatial" if spatial else "mlp"),
                                              train=train, checkpoint=out / CHECKPOINT["vqvae"])
-        res |= {"train_s": round(time.perf_counter() - t, 1), "vqvae": _vq_eval(model, data)}
+        res |= {"train_s": round(time.perf_counter() - t, 1), "vqvae": evaluate_vqvae_mode_selector(model, data)}
     else:
         coverage_weight = cfg.get("mode_selector_coverage", 1.0) if args.coverage_weight is None else args.coverage_weight
         model, _ = train_mode_selector(

@@ -533,6 +533,12 @@ def test_vqvae_spatial_decoder_trains_resumes_and_is_checked(tmp_path):
     obs = data.get(keys.OBS_FEATURES)[:3]
     assert loaded.config.spatial_grid == (4, 8, 8)
     assert torch.allclose(loaded.generate_all(obs, sample=False), model.generate_all(obs, sample=False))
+    from actaim2.modules.vqvae import evaluate_vqvae_mode_selector
+
+    report = evaluate_vqvae_mode_selector(model, data)
+    assert report["n"] == data.shape[0] and {"clusters_used", "nmi", "ari"} <= set(report)
+    with pytest.raises(KeyError, match="needs the validation labels"):
+        evaluate_vqvae_mode_selector(model, data.exclude(keys.VALIDATION))
 
 
 def test_pipeline_gives_both_mode_selectors_one_decoder():
