@@ -169,6 +169,8 @@ class PipelineConfig:
         where the part is"). One such run with one instance took
         47 minutes: collection 6, mode selectors 2, action predictors 9, evaluation 30 (1440
         closed-loop episodes); one with two, 71 minutes (collection 14, evaluation 45: 2160 episodes).
+        Both were before the spatial decoders, which on the second one's data trained the two mode
+        selectors in about 7 minutes (220 s and 200 s).
         ``overrides`` set any other field.
         """
         if instances not in (1, 2):
