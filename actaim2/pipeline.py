@@ -31,6 +31,16 @@ def check_view_size(size: int) -> int:
     return size
 
 
+def check_mode_selector_decoder(decoder: str) -> str:
+    """``decoder`` if :attr:`PipelineConfig.mode_selector_decoder` may be it (a ModeSelectorConfig decoder),
+    else ValueError."""
+    from .modules.mode_selector import DECODERS
+
+    if decoder not in DECODERS:
+        raise ValueError(f"mode_selector_decoder {decoder!r}: choose one of {DECODERS}")
+    return decoder
+
+
 def mode_selector_configs(cfg: PipelineConfig, views: int, obs_dim: int, embedding_dim: int, *,
                           grid: tuple[int, int, int] | None = None):
     """The CGMVAE's and the VQ-VAE's configs for a run: ``(ModeSelectorConfig, VQVAEConfig)``.
@@ -40,11 +50,10 @@ def mode_selector_configs(cfg: PipelineConfig, views: int, obs_dim: int, embeddi
     transformer, the VQ-VAE's MLP), ``"spatial"`` both the convolutions over ``grid``, a view's features
     as an image (:attr:`~actaim2.modules.encoders.PixelEncoder.grid`; a ValueError without one).
     """
-    from .modules.mode_selector import DECODERS, ModeSelectorConfig
+    from .modules.mode_selector import ModeSelectorConfig
     from .modules.vqvae import VQVAEConfig
 
-    if cfg.mode_selector_decoder not in DECODERS:
-        raise ValueError(f"mode_selector_decoder {cfg.mode_selector_decoder!r}: choose one of {DECODERS}")
+    check_mode_selector_decoder(cfg.mode_selector_decoder)
     spatial = cfg.mode_selector_decoder == "spatial"
     if spatial and grid is None:
         raise ValueError("mode_selector_decoder='spatial' needs features that are an image grid (the pixel encoder's)")
@@ -224,7 +233,6 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
     )
     from .modules.encoders import MultiViewEncoder, make_image_encoder
     from .modules.mode_selector import (
-        DECODERS,
         evaluate_mode_selector,
         load_mode_selector,
         train_mode_selector,
@@ -244,8 +252,7 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
     check_view_size(cfg.action_predictor_view_size)
     check_coverage_anchor(cfg.mode_selector_coverage_anchor)
     check_obs_noise(cfg.mode_selector_obs_noise, "mode_selector_obs_noise")
-    if cfg.mode_selector_decoder not in DECODERS:  # before an hour of collection, as mode_selector_configs would
-        raise ValueError(f"mode_selector_decoder {cfg.mode_selector_decoder!r}: choose one of {DECODERS}")
+    check_mode_selector_decoder(cfg.mode_selector_decoder)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     timings: dict = {}

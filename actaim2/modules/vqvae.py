@@ -124,12 +124,14 @@ class VQVAEModeSelector(nn.Module):
     def _obs(self, obs_features: torch.Tensor) -> torch.Tensor:
         return self.obs_proj(obs_features.flatten(1))
 
-    def _decode(self, code: torch.Tensor, o: torch.Tensor, obs_features: torch.Tensor) -> torch.Tensor:
+    def _decode(self, code: torch.Tensor, obs_features: torch.Tensor, o: torch.Tensor | None = None) -> torch.Tensor:
         """A standardised embedding ``[B, V, D_e]`` (``[B, V, D_e + 1]`` with ``embedding_direction``) from
-        the code ``[B, code_dim]``, the projected observation ``o`` and (spatial) the raw features."""
+        the code ``[B, code_dim]`` and the observation: the raw features (spatial), or their projection
+        ``o`` (computed here when not given)."""
         c = self.config
         if c.decoder == "spatial":
             return self.decoder(code[:, None].expand(-1, c.num_views, -1), obs_features)
+        o = self._obs(obs_features) if o is None else o
         return self.decoder(torch.cat([code, o], -1)).reshape(-1, c.num_views, c.token_dim)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -142,7 +144,7 @@ class VQVAEModeSelector(nn.Module):
         idx = torch.cdist(z_e, self.codebook.weight).argmin(-1)
         z_q = self.codebook(idx)
         z_st = z_e + (z_q - z_e).detach()  # straight-through
-        rec = self._decode(z_st, o, obs_features)
+        rec = self._decode(z_st, obs_features, o)
         tensordict.set(keys.GENERATED_EMBEDDING, self.unstandardise(rec))
         tensordict.set((MS, "standardised_reconstruction"), rec)
         tensordict.set(keys.CLUSTER, idx)
@@ -161,7 +163,7 @@ class VQVAEModeSelector(nn.Module):
         code = self.codebook(cluster)
         if sample:
             code = code + noise * torch.randn_like(code) * self.codebook.weight.std()
-        return self.unstandardise(self._decode(code, self._obs(obs_features), obs_features))
+        return self.unstandardise(self._decode(code, obs_features))
 
     def generate_all(self, obs_features: torch.Tensor, *, sample: bool = True) -> torch.Tensor:
         B, K = obs_features.shape[0], self.config.num_clusters
