@@ -110,9 +110,20 @@ def _plain(config: dict) -> dict:
     return {k: list(v) if isinstance(v, tuple) else v for k, v in config.items()}
 
 
+def _check_resumed(checkpoint, what: str, saved: dict, given: dict) -> None:
+    """ValueError naming each field of ``given`` that the checkpoint's ``saved`` holds with another value."""
+    saved, given = _plain(saved), _plain(given)
+    differ = sorted(k for k in set(saved) & set(given) if saved[k] != given[k])
+    if differ:
+        raise ValueError(f"{checkpoint}: the checkpoint was trained with another {what} "
+                         f"({'; '.join(f'{k}={saved[k]!r}, not {given[k]!r}' for k in differ)}); "
+                         "resume it with its own options, or delete it to train anew")
+
+
 def fit(model: torch.nn.Module, loss_module: torch.nn.Module, data: TensorDictBase, *, config: TrainConfig,
         checkpoint: str | os.PathLike | None = None, logger=None, on_step: Callable[[int], None] | None = None,
-        model_config: dict | None = None, transform: Callable | None = None) -> list[dict]:
+        model_config: dict | None = None, transform: Callable | None = None,
+        loss_config: dict | None = None) -> list[dict]:
     """Minimise the sum of the ``loss_*`` entries of ``loss_module(batch)`` over minibatches of ``data``.
 
     Args:
@@ -126,6 +137,11 @@ def fit(model: torch.nn.Module, loss_module: torch.nn.Module, data: TensorDictBa
         logger: a torchrl logger (``log_scalar``), or None.
         on_step: called with the step number before each step (schedules).
         model_config: stored in the checkpoint so that the model can be rebuilt.
+        loss_config: the loss's options (plain values: numbers, strings, lists), stored in the checkpoint.
+            Resuming a checkpoint whose ``model_config`` or ``loss_config`` holds another value for a
+            field given here is a ValueError naming each such field: a run cut off and resumed under other
+            options would be neither the one run nor the other. A checkpoint written without one is
+            resumed as it is.
         transform: applied to each minibatch before the loss (an augmentation such as
             :class:`~actaim2.envs.transforms.RandomViewShift`; it keeps its own generator). A transform
             that is a ``torch.nn.Module`` has its ``state_dict`` (RandomViewShift's: its generator's
@@ -145,12 +161,8 @@ def fit(model: torch.nn.Module, loss_module: torch.nn.Module, data: TensorDictBa
     saved_draws = None  # the checkpoint's minibatch generator state
     if checkpoint is not None and Path(checkpoint).exists():
         state = torch.load(checkpoint, map_location=device, weights_only=False)
-        saved, given = _plain(state.get("config") or {}), _plain(model_config or {})
-        differ = sorted(k for k in set(saved) & set(given) if saved[k] != given[k])
-        if differ:
-            raise ValueError(f"{checkpoint}: the checkpoint was trained with another model config "
-                             f"({', '.join(f'{k}={saved[k]!r}, not {given[k]!r}' for k in differ)}); "
-                             "resume it with its own config, or delete it to train anew")
+        for what, entry, given in (("model config", "config", model_config), ("loss config", "loss_config", loss_config)):
+            _check_resumed(checkpoint, what, state.get(entry) or {}, given or {})
         model.load_state_dict(state["model"])
         optim.load_state_dict(state["optim"])
         step = int(state["step"])
@@ -184,6 +196,7 @@ def fit(model: torch.nn.Module, loss_module: torch.nn.Module, data: TensorDictBa
         if checkpoint is not None and rank == 0:
             save_checkpoint(checkpoint, {"model": model.state_dict(), "optim": optim.state_dict(), "step": step,
                                          "history": history, "config": model_config or {},
+                                         "loss_config": _plain(loss_config or {}),
                                          "generator": gen.get_state(),
                                          **({"transform": transform.state_dict()}
                                             if isinstance(transform, torch.nn.Module) else {})})

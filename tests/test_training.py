@@ -58,3 +58,18 @@ def test_fit_applies_the_transform_to_every_minibatch_before_the_loss():
     m, t = _Seen(), _Double()
     fit(m, m, _data(), config=cfg, transform=t)
     assert t.calls == 7 and len(m.seen) == 28 and set(m.seen) <= {10, 11, 12, 13}
+
+
+def test_fit_refuses_to_resume_under_other_loss_options_and_names_them(tmp_path):
+    cfg = TrainConfig(steps=3, batch_size=4, seed=0, progress=False, device="cpu")
+    ckpt = tmp_path / "run.pt"
+    m = _Seen()
+    fit(m, m, _data(), config=cfg, checkpoint=ckpt, loss_config={"sigma": 1.5, "shift": 0})
+    assert torch.load(ckpt, weights_only=False)["loss_config"] == {"sigma": 1.5, "shift": 0}
+    longer = TrainConfig(steps=5, batch_size=4, seed=0, progress=False, device="cpu")
+    with pytest.raises(ValueError, match=r"run.pt: the checkpoint was trained with another loss config "
+                                         r"\(shift=0, not 2\)"):
+        fit(_Seen(), _Seen(), _data(), config=longer, checkpoint=ckpt, loss_config={"sigma": 1.5, "shift": 2})
+    resumed = _Seen()  # the same options (a tuple reads as the list it was saved as) go on from step 3
+    fit(resumed, resumed, _data(), config=longer, checkpoint=ckpt, loss_config={"sigma": 1.5, "shift": 0})
+    assert len(resumed.seen) == 8 and torch.load(ckpt, weights_only=False)["step"] == 5

@@ -340,7 +340,8 @@ def train_action_predictor(data: TensorDictBase, *, config: ActionPredictorConfi
 
     ``shift``: each minibatch's samples move, views and key pose together, by up to this many voxels
     along each axis (:class:`~actaim2.envs.transforms.RandomViewShift`, seeded from ``train.seed``;
-    0, the default: as they are).
+    0, the default: as they are). Resuming a ``checkpoint`` written under another ``sigma`` or ``shift``
+    is refused, naming them.
 
     Returns ``(model, history)``.
     """
@@ -363,7 +364,8 @@ def train_action_predictor(data: TensorDictBase, *, config: ActionPredictorConfi
 
         augment = RandomViewShift(model.views, max_shift=shift, seed=train.seed)
     history = fit(model, loss, sel, config=train, checkpoint=checkpoint,
-                  logger=make_logger(log_dir, "action_predictor"), model_config=config.to_dict(), transform=augment)
+                  logger=make_logger(log_dir, "action_predictor"), model_config=config.to_dict(), transform=augment,
+                  loss_config={"sigma": float(sigma), "shift": int(shift)})
     return model, history
 
 

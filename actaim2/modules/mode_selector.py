@@ -565,7 +565,8 @@ def train_mode_selector(data: TensorDictBase, *, config: ModeSelectorConfig | No
         data: TensorDict ``[N]``.
         config: model sizes (default: inferred from ``data``'s shapes).
         train: a :class:`~actaim2.training.TrainConfig` (``steps`` counts both phases).
-        checkpoint: path to write and resume from.
+        checkpoint: path to write and resume from. A resumed run takes the checkpoint's model config;
+            one cut off under other loss options (the ones below) is refused, naming them.
         log_dir: where the CSV logger writes (None: no logging).
         warmup_fraction: share of the steps spent warming up.
         temperature: Gumbel-softmax ``(initial, minimum, anneal rate per step)``.
@@ -604,11 +605,15 @@ def train_mode_selector(data: TensorDictBase, *, config: ModeSelectorConfig | No
     logger = make_logger(log_dir, "mode_selector")
     subset = data.select(keys.OBS_FEATURES, keys.TASK_EMBEDDING, keys.SAMPLE_WEIGHT, strict=False)
     warm = int(round(warmup_fraction * train.steps))
+    # a run cut off and resumed under other loss options is refused (fit names the fields)
+    options = dict(warmup_fraction=float(warmup_fraction), temperature=[float(t) for t in temperature],
+                   coverage_weight=float(coverage_weight), coverage=coverage, coverage_anchor=coverage_anchor,
+                   obs_noise=float(obs_noise))
     history: list[dict] = []
     if warm > 0 and resumed_step < warm:
         loss.warmup = True
         history = fit(model, loss, subset, config=dataclasses.replace(train, steps=warm), checkpoint=checkpoint,
-                      logger=logger, model_config=config.to_dict())
+                      logger=logger, model_config=config.to_dict(), loss_config=options)
         loss.warmup = False
         init_clusters(model, subset, seed=train.seed)
         if checkpoint is not None:  # the full phase starts from the initialised mixture
@@ -620,7 +625,7 @@ def train_mode_selector(data: TensorDictBase, *, config: ModeSelectorConfig | No
     if train.steps > warm:
         phase = train if checkpoint is not None else dataclasses.replace(train, steps=train.steps - warm)
         full = fit(model, loss, subset, config=phase, checkpoint=checkpoint, logger=logger,
-                   on_step=lambda s: loss.set_step(s - offset), model_config=config.to_dict())
+                   on_step=lambda s: loss.set_step(s - offset), model_config=config.to_dict(), loss_config=options)
         history = full if checkpoint is not None else history + full
     return model, history
 

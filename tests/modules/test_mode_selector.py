@@ -564,3 +564,16 @@ def test_resuming_a_checkpoint_with_another_decoder_names_the_difference(tmp_pat
                                          r"\(decoder='mlp', not 'spatial'"):
         train_vqvae_mode_selector(data, config=VQVAEConfig(**sizes, decoder="spatial", spatial_grid=(4, 8, 8)),
                                   train=dataclasses.replace(quick, steps=8), checkpoint=tmp_path / "vq.pt")
+
+
+def test_resuming_a_mode_selector_under_other_coverage_options_is_refused(tmp_path):
+    data = synthetic_modes(64, num_views=3, obs_dim=8, embedding_dim=8, seed=0)
+    cfg = ModeSelectorConfig(**SMALL, num_clusters=2)
+    quick = TrainConfig(steps=4, batch_size=16, progress=False)
+    train_mode_selector(data, config=cfg, train=quick, checkpoint=tmp_path / "ms.pt")
+    with pytest.raises(ValueError, match=r"ms.pt: the checkpoint was trained with another loss config "
+                                         r"\(coverage_anchor='scene', not 'global'; coverage_weight=1.0, not 0.0\)"):
+        train_mode_selector(data, config=cfg, train=dataclasses.replace(quick, steps=8), checkpoint=tmp_path / "ms.pt",
+                            coverage_weight=0.0, coverage_anchor="global")
+    train_mode_selector(data, config=cfg, train=dataclasses.replace(quick, steps=8), checkpoint=tmp_path / "ms.pt")
+    assert torch.load(tmp_path / "ms.pt", weights_only=False)["step"] == 8
