@@ -106,7 +106,7 @@ class _AsDict(torch.nn.Module):
 
 
 def _plain(config: dict) -> dict:
-    """A model config with its tuples as lists (a checkpoint may hold either)."""
+    """A model or loss config with its tuples as lists (a checkpoint may hold either)."""
     return {k: list(v) if isinstance(v, tuple) else v for k, v in config.items()}
 
 
