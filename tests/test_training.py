@@ -70,6 +70,6 @@ def test_fit_refuses_to_resume_under_other_loss_options_and_names_them(tmp_path)
     with pytest.raises(ValueError, match=r"run.pt: the checkpoint was trained with another loss config "
                                          r"\(shift=0, not 2\)"):
         fit(_Seen(), _Seen(), _data(), config=longer, checkpoint=ckpt, loss_config={"sigma": 1.5, "shift": 2})
-    resumed = _Seen()  # the same options (a tuple reads as the list it was saved as) go on from step 3
+    resumed = _Seen()  # under the same options the run goes on from step 3
     fit(resumed, resumed, _data(), config=longer, checkpoint=ckpt, loss_config={"sigma": 1.5, "shift": 0})
     assert len(resumed.seen) == 8 and torch.load(ckpt, weights_only=False)["step"] == 5

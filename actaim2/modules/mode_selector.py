@@ -656,8 +656,6 @@ def evaluate_mode_selector(model: ModeSelector, data: TensorDictBase, *, mode_ke
     0.47-0.59 succeeded in 0-50 % of their closed-loop episodes, and three of its four at 0.07-0.11
     in all of them; trained with it, the same data gave 0.28 (max 0.90).
     """
-    from sklearn.metrics import adjusted_rand_score, normalized_mutual_info_score
-
     model.eval()
     with set_interaction_type(InteractionType.DETERMINISTIC):
         out = model.inference(data.select(keys.OBS_FEATURES, keys.TASK_EMBEDDING).clone(False))
@@ -687,12 +685,23 @@ def evaluate_mode_selector(model: ModeSelector, data: TensorDictBase, *, mode_ke
         res["generation_offset"] = float(r.median())
         res["generation_offset_max"] = float(r.max())
     if data.get(mode_key, None) is not None:
-        modes = data.get(mode_key).reshape(-1).cpu().numpy()
-        res["nmi"] = float(normalized_mutual_info_score(modes, clusters.cpu().numpy()))
-        res["ari"] = float(adjusted_rand_score(modes, clusters.cpu().numpy()))
-        agreement = cluster_direction_agreement(model, data, mode_key=mode_key, scene_tolerance=scene_tolerance)
-        if agreement is not None:
-            res["direction_agreement"] = agreement
+        res.update(cluster_label_scores(model, data, clusters, mode_key=mode_key, scene_tolerance=scene_tolerance))
+    return res
+
+
+def cluster_label_scores(model, data: TensorDictBase, clusters: torch.Tensor, *, mode_key=(keys.VALIDATION, "mode"),
+                         scene_tolerance: float = 0.01) -> dict:
+    """Validation only: ``nmi`` and ``ari`` of a mode selector's ``clusters`` ``[N]`` of ``data`` against its
+    ground-truth modes under ``mode_key``, and ``direction_agreement`` where
+    :func:`cluster_direction_agreement` gives one. The CGMVAE's and the VQ-VAE's evaluations share it."""
+    from sklearn.metrics import adjusted_rand_score, normalized_mutual_info_score
+
+    modes = data.get(mode_key).reshape(-1).cpu().numpy()
+    c = clusters.reshape(-1).cpu().numpy()
+    res = {"nmi": float(normalized_mutual_info_score(modes, c)), "ari": float(adjusted_rand_score(modes, c))}
+    agreement = cluster_direction_agreement(model, data, mode_key=mode_key, scene_tolerance=scene_tolerance)
+    if agreement is not None:
+        res["direction_agreement"] = agreement
     return res
 
 

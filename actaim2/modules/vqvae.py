@@ -249,17 +249,10 @@ def evaluate_vqvae_mode_selector(model: VQVAEModeSelector, data: TensorDictBase,
     """The VQ-VAE's clusters against the ground-truth modes (validation only), as
     :func:`~actaim2.modules.mode_selector.evaluate_mode_selector` scores the CGMVAE's: ``n``,
     ``clusters_used``, ``nmi``, ``ari`` and, where the data allow it, ``direction_agreement``."""
-    from sklearn.metrics import adjusted_rand_score, normalized_mutual_info_score
-
-    from .mode_selector import cluster_direction_agreement
+    from .mode_selector import cluster_label_scores
 
     if data.get(mode_key, None) is None:
         raise KeyError(f"evaluate_vqvae_mode_selector needs the validation labels {mode_key!r}")
-    c = model.assign(data).numpy()
-    m = data.get(mode_key).numpy()
-    res = {"n": int(len(c)), "clusters_used": int(len(set(c.tolist()))),
-           "nmi": float(normalized_mutual_info_score(m, c)), "ari": float(adjusted_rand_score(m, c))}
-    agreement = cluster_direction_agreement(model, data, mode_key=mode_key)
-    if agreement is not None:
-        res["direction_agreement"] = agreement
-    return res
+    c = model.assign(data)
+    return {"n": int(len(c)), "clusters_used": int(c.unique().numel()),
+            **cluster_label_scores(model, data, c, mode_key=mode_key)}
