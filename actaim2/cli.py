@@ -330,7 +330,7 @@ def _pipeline_config(args):
                  "action_predictor_view_size", "action_predictor_view_points", "balance", "balance_ways",
                  "mode_selector_coverage", "mode_selector_coverage_anchor", "mode_selector_obs_noise",
                  "mode_selector_decoder", "min_share",
-                 "min_way_share", "move_gain"):
+                 "min_way_share", "move_gain", "surface_stages"):
         v = getattr(args, name, None)
         if v is not None:
             setattr(cfg, name, v)
@@ -375,6 +375,18 @@ def _move_gain(value: str) -> float:
     if not g > 0 or g == float("inf"):
         raise argparse.ArgumentTypeError(f"--move-gain must be a positive number, got {value}")
     return g
+
+
+def _surface_stages(value: str) -> tuple[int, ...]:
+    """``--surface-stages``: comma-separated stage indices (``1,2``), or ``none``."""
+    from .modules.policy import check_surface_stages
+
+    if value.strip().lower() in ("", "none"):
+        return ()
+    try:
+        return check_surface_stages([int(v) for v in value.split(",")])
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"--surface-stages takes stage indices 0-3 such as 1,2 or none: {e}") from None
 
 
 def _whole_number(minimum: int, unit: str):
@@ -455,6 +467,14 @@ def cmd_evaluate_merge(args) -> int:
     return 0
 
 
+def run_surface_stages(run) -> tuple[int, ...]:
+    """The ``surface_stages`` a pipeline run's policies were evaluated with, from its ``summary.json``
+    (``()`` for a run without one, or from before the option)."""
+    summary = Path(run) / "summary.json"
+    saved = json.loads(summary.read_text()).get("config", {}) if summary.exists() else {}
+    return tuple(int(s) for s in saved.get("surface_stages") or ())
+
+
 def cmd_evaluate_policy(args) -> int:
     _quiet_sapien()
     from .collectors.iterative import make_collection_env
@@ -468,9 +488,11 @@ def cmd_evaluate_policy(args) -> int:
             raise SystemExit(f"actaim2 evaluate policy: {summary} not found (a run not finished?): the run's "
                              "objects are read from it, so name them with --objects")
         objects = json.loads(summary.read_text())["objects"]
+    surface_stages = run_surface_stages(args.run) if args.surface_stages is None else args.surface_stages
     try:
         methods = build_methods(args.run, seed=args.seed, reach=args.reach or None,
-                                grasp_proposer=args.grasp_proposer, move_gain=args.move_gain)
+                                grasp_proposer=args.grasp_proposer, move_gain=args.move_gain,
+                                surface_stages=surface_stages)
     except FileNotFoundError as e:
         raise SystemExit(f"actaim2 evaluate policy: {e}") from None
     K = methods["actaim2"]["policy"].mode_selector.config.num_clusters
@@ -599,6 +621,9 @@ def build_parser() -> argparse.ArgumentParser:
     ep.add_argument("--move-gain", type=_move_gain, default=1.0,
                     help="the policies stretch their last key pose's move from the grasp by this factor "
                          "(default 1: the predictors' poses as they are)")
+    ep.add_argument("--surface-stages", type=_surface_stages, default=None,
+                    help="the stages whose position the policies choose among the points of O_init's cloud "
+                         "(comma-separated 0-3, or none; default: the run's own, from its summary, else none)")
     ep.add_argument("--json", action="store_true")
     ep.set_defaults(func=cmd_evaluate_policy)
 
@@ -665,6 +690,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "--categories default)")
     pl.add_argument("--move-gain", type=_move_gain, default=None,
                     help="the evaluated policies stretch their last key pose's move by this factor (default 1)")
+    pl.add_argument("--surface-stages", type=_surface_stages, default=None,
+                    help="the stages whose position the evaluated policies choose among the points of O_init's "
+                         "cloud (comma-separated 0-3, or none; default: the configuration's)")
     pl.add_argument("--min-share", type=float, default=None,
                     help="train the models only on the successes whose change is at least this share of the "
                          "largest of their visual way (0 to 1; default: every success the filter passed)")

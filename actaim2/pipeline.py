@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -91,6 +92,9 @@ class PipelineConfig:
     # predictors' poses as they are). 1.3 raised ActAIM2's ssr on one demo's models (0.917 -> 0.958) and lowered it
     # on a large run's (0.938 -> 0.826: the stretched faucet turns went less far)
     move_gain: float = 1.0
+    # the stages whose position the evaluated policies choose among the points of O_init's fused cloud, the best
+    # by the action predictor's heatmaps (ActAIM2Policy's surface_stages; (): anywhere in the workspace)
+    surface_stages: tuple = ()
     # both mode selectors' steps: at 600 the faucet's two ways, 30 times smaller changes than a cabinet's, were
     # reconstructed no closer than their spread and three of its clusters generated 1.1-4.3 spreads off its data
     # (0.5-1.9 at 1200); ActAIM2's ssr 0.82 against 0.85 at 1200 (144 episodes on the same data and predictor)
@@ -335,7 +339,7 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
     # 4. closed-loop evaluation against the baselines, on training and held-out instances
     t = time.perf_counter()
     methods = build_methods(out, encoder=encoder, seed=cfg.seed, reach=cfg.reach, grasp_proposer=cfg.grasp_proposer,
-                            move_gain=cfg.move_gain)
+                            move_gain=cfg.move_gain, surface_stages=cfg.surface_stages)
 
     def env_fn(obj):
         return make_collection_env(obj, camera_size=cfg.camera_size, stepwise=True)
@@ -370,7 +374,8 @@ METHODS = ("actaim2", "vqvae", "ap_no_mode", "random", "grasp")
 
 
 def build_methods(run_dir: str | Path, *, encoder=None, seed: int = 0, reach: float | None = REACH,
-                  grasp_proposer: str = "antipodal", move_gain: float = 1.0) -> dict:
+                  grasp_proposer: str = "antipodal", move_gain: float = 1.0,
+                  surface_stages: Sequence[int] = ()) -> dict:
     """ActAIM2 and its baselines (:data:`METHODS`) from a pipeline run's checkpoints, for
     :func:`~actaim2.evaluation.closed_loop.evaluate_methods`.
 
@@ -380,7 +385,8 @@ def build_methods(run_dir: str | Path, *, encoder=None, seed: int = 0, reach: fl
     collection samplers, with the collection's ``reach`` test (None: without it) and the grasp
     sampler's ``grasp_proposer`` (:func:`~actaim2.collectors.iterative.make_grasp_sampler`). The three
     policies stretch their last move by ``move_gain`` (see
-    :class:`~actaim2.modules.policy.ActAIM2Policy`; 1.0: the predictors' poses as they are).
+    :class:`~actaim2.modules.policy.ActAIM2Policy`; 1.0: the predictors' poses as they are) and choose
+    the positions of ``surface_stages`` among the points of O_init's cloud (``()``: anywhere).
     """
     from .collectors.iterative import make_grasp_sampler
     from .collectors.samplers import RandomSampler
@@ -402,12 +408,13 @@ def build_methods(run_dir: str | Path, *, encoder=None, seed: int = 0, reach: fl
     def bounds(env):
         return env.base_env.base_env.workspace_bounds(margin=0.05)
 
+    decoding = {"move_gain": move_gain, "surface_stages": tuple(surface_stages)}
     return {
         "actaim2": {"policy": ActAIM2Policy(ap, encoder, load_mode_selector(run_dir / "mode_selector.pt"),
-                                            move_gain=move_gain), "conditioned": True},
-        "vqvae": {"policy": ActAIM2Policy(ap, encoder, load_vqvae_mode_selector(run_dir / "vqvae.pt"),
-                                          move_gain=move_gain), "conditioned": True},
-        "ap_no_mode": {"policy": ActAIM2Policy(ap0, encoder, None, move_gain=move_gain)},
+                                            **decoding), "conditioned": True},
+        "vqvae": {"policy": ActAIM2Policy(ap, encoder, load_vqvae_mode_selector(run_dir / "vqvae.pt"), **decoding),
+                  "conditioned": True},
+        "ap_no_mode": {"policy": ActAIM2Policy(ap0, encoder, None, **decoding)},
         "random": {"sampler": lambda env: RandomSampler(bounds(env), seed=seed, reach=reach)},
         "grasp": {"sampler": lambda env: make_grasp_sampler(bounds(env), grasp_proposer, seed=seed, reach=reach)},
     }
@@ -443,6 +450,10 @@ def write_report(path: Path, summary: dict) -> None:
     if cfg.get("move_gain", 1.0) != 1.0:  # runs from before the option executed the predictors' poses as they were
         lines += [f"The three policies stretched their last key pose's move from the grasp by {cfg['move_gain']} "
                   "(move_gain).", ""]
+    if cfg.get("surface_stages"):
+        lines += ["The three policies chose the positions of stages "
+                  f"{', '.join(str(s) for s in cfg['surface_stages'])} among the points of O_init's fused cloud, the "
+                  "best by the action predictor's heatmaps (surface_stages).", ""]
     if cfg.get("balance"):
         grouped = ("grouped by their task embeddings, as many groups per object as the filter saw it move ways"
                    if cfg.get("balance_ways") == "embedding" else "as the success filter saw its parts move")

@@ -12,6 +12,7 @@ Metrics go to a torchrl logger (CSV by default).
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -39,6 +40,10 @@ class TrainConfig:
     seed: int = 0
     device: str = "auto"
     amp: bool = False  # bfloat16 autocast on CUDA
+    # "constant", or "cosine": the learning rate falls from ``lr`` to 0 along a half cosine over ``steps``
+    lr_schedule: str = "constant"
+    # > 0: keep an exponential moving average of the weights (this decay per step) and end with it in the model
+    ema: float = 0.0
     progress: bool = True
     extra: dict = field(default_factory=dict)
 
@@ -132,7 +137,13 @@ def fit(model: torch.nn.Module, loss_module: torch.nn.Module, data: TensorDictBa
         data: a TensorDict ``[N]`` of training samples (kept on its device; batches move). With a
             ``sample_weight`` entry ``[N]``, minibatches draw sample i with probability proportional to
             its weight (with replacement); without, uniformly.
-        config: a :class:`TrainConfig`.
+        config: a :class:`TrainConfig`. With ``lr_schedule="cosine"`` the learning rate at step ``t`` is
+            ``lr * (1 + cos(pi * t / steps)) / 2``; with ``ema`` > 0 the model ends with the moving
+            average of its weights (each step ``avg += (1 - ema) * (w - avg)``, from the initial
+            weights), which the checkpoint holds alongside. Both are stored with the checkpoint,
+            and resuming under others is refused as below. Extending a finished run (more
+            ``steps``) goes on from its last weights, the average under ``ema``, along the longer
+            schedule.
         checkpoint: path of the checkpoint; an existing one is resumed from.
         logger: a torchrl logger (``log_scalar``), or None.
         on_step: called with the step number before each step (schedules).
@@ -150,6 +161,10 @@ def fit(model: torch.nn.Module, loss_module: torch.nn.Module, data: TensorDictBa
     Returns:
         The logged history: one dict of floats every ``log_every`` steps.
     """
+    if config.lr_schedule not in ("constant", "cosine"):
+        raise ValueError(f"TrainConfig.lr_schedule must be 'constant' or 'cosine', got {config.lr_schedule!r}")
+    if not 0.0 <= config.ema < 1.0:
+        raise ValueError(f"TrainConfig.ema must be in [0, 1) (a decay per step; 0: off), got {config.ema!r}")
     rank, world = distributed()
     device = resolve_device(config.device)
     model.to(device)
@@ -159,9 +174,12 @@ def fit(model: torch.nn.Module, loss_module: torch.nn.Module, data: TensorDictBa
     step = 0
     history: list[dict] = []
     saved_draws = None  # the checkpoint's minibatch generator state
+    ema = None  # the moving average of the model's floating-point weights, when config.ema > 0
+    train_options = {"lr_schedule": config.lr_schedule, "ema": float(config.ema)}
     if checkpoint is not None and Path(checkpoint).exists():
         state = torch.load(checkpoint, map_location=device, weights_only=False)
-        for what, entry, given in (("model config", "config", model_config), ("loss config", "loss_config", loss_config)):
+        for what, entry, given in (("model config", "config", model_config), ("loss config", "loss_config", loss_config),
+                                   ("training schedule", "train_options", train_options)):
             _check_resumed(checkpoint, what, state.get(entry) or {}, given or {})
         model.load_state_dict(state["model"])
         optim.load_state_dict(state["optim"])
@@ -170,6 +188,7 @@ def fit(model: torch.nn.Module, loss_module: torch.nn.Module, data: TensorDictBa
         if isinstance(transform, torch.nn.Module) and "transform" in state:
             transform.load_state_dict(state["transform"])
         saved_draws = state.get("generator")
+        ema = state.get("ema")
         del state
     train_module = _AsDict(loss_module)
     if world > 1:
@@ -197,13 +216,21 @@ def fit(model: torch.nn.Module, loss_module: torch.nn.Module, data: TensorDictBa
             save_checkpoint(checkpoint, {"model": model.state_dict(), "optim": optim.state_dict(), "step": step,
                                          "history": history, "config": model_config or {},
                                          "loss_config": _plain(loss_config or {}),
+                                         "train_options": train_options, "ema": ema,
                                          "generator": gen.get_state(),
                                          **({"transform": transform.state_dict()}
                                             if isinstance(transform, torch.nn.Module) else {})})
 
+    if config.ema and ema is None:
+        ema = {k: v.detach().clone() for k, v in model.state_dict().items() if v.is_floating_point()}
+    finished = step >= config.steps  # a checkpoint resumed after its last step already holds the average
+
     while step < config.steps:
         if on_step is not None:
             on_step(step)
+        if config.lr_schedule == "cosine":  # a function of the step alone: a resumed run follows it exactly
+            for group in optim.param_groups:
+                group["lr"] = config.lr * 0.5 * (1.0 + math.cos(math.pi * step / config.steps))
         if weights is None:
             idx = torch.randint(0, n, (min(config.batch_size, n),), generator=gen)
         else:
@@ -222,6 +249,11 @@ def fit(model: torch.nn.Module, loss_module: torch.nn.Module, data: TensorDictBa
         if config.grad_clip:
             torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
         optim.step()
+        if ema is not None:
+            with torch.no_grad():
+                weights_now = model.state_dict()
+                for k, v in ema.items():
+                    v.lerp_(weights_now[k].to(v.dtype), 1.0 - config.ema)
         step += 1
         bar.update(1)
         if step % config.log_every == 0 or step == config.steps:
@@ -232,8 +264,10 @@ def fit(model: torch.nn.Module, loss_module: torch.nn.Module, data: TensorDictBa
                 for k, v in row.items():
                     if k != "step":
                         logger.log_scalar(k, v, step=step)
-        if step % config.checkpoint_every == 0:
+        if step % config.checkpoint_every == 0 and step < config.steps:
             _save()
+    if ema is not None and not finished:  # the run ends with the averaged weights in the model
+        model.load_state_dict({**model.state_dict(), **ema})
     _save()
     bar.close()
     return history

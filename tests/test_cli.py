@@ -256,6 +256,36 @@ def test_cli_categories_preset_trains_on_one_or_two_instances_and_holds_out_anot
         parser.parse_args(["pipeline", "--out", "x", "--categories", "3"])
 
 
+def test_cli_surface_stages_parse_to_stage_indices_and_refuse_others(capsys):
+    from actaim2.cli import _pipeline_config, build_parser
+    from actaim2.pipeline import PipelineConfig
+
+    parser = build_parser()
+    assert PipelineConfig().surface_stages == ()
+    assert _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--surface-stages", "2,1"])).surface_stages \
+        == (1, 2)
+    assert _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--surface-stages", "none"])).surface_stages \
+        == ()
+    assert parser.parse_args(["evaluate", "policy", "--run", "x"]).surface_stages is None  # the run's own
+    assert parser.parse_args(["evaluate", "policy", "--run", "x", "--surface-stages", "1"]).surface_stages == (1,)
+    for bad in ("4", "1,x"):
+        with pytest.raises(SystemExit):
+            parser.parse_args(["evaluate", "policy", "--run", "x", "--surface-stages", bad])
+        assert "--surface-stages takes stage indices 0-3" in capsys.readouterr().err
+
+
+def test_evaluate_policy_takes_the_runs_own_surface_stages_from_its_summary(tmp_path):
+    import json
+
+    from actaim2.cli import run_surface_stages
+
+    assert run_surface_stages(tmp_path) == ()  # no summary
+    (tmp_path / "summary.json").write_text(json.dumps({"config": {"move_gain": 1.0}}))
+    assert run_surface_stages(tmp_path) == ()  # a run from before the option
+    (tmp_path / "summary.json").write_text(json.dumps({"config": {"surface_stages": [1, 2]}}))
+    assert run_surface_stages(tmp_path) == (1, 2)
+
+
 def test_cli_move_gain_defaults_to_the_predictors_poses_and_refuses_a_non_positive_one(capsys):
     from actaim2.cli import _pipeline_config, build_parser
     from actaim2.pipeline import PipelineConfig

@@ -355,12 +355,14 @@ class OrthoViews:
         return g * self.half_size + self.center
 
     def heatmaps_to_point(self, heatmaps: torch.Tensor, *, resolution: int | None = None,
-                          eps: float = 1e-12, refine: int = 2) -> torch.Tensor:
+                          eps: float = 1e-12, refine: int = 2, candidates: torch.Tensor | None = None,
+                          candidate_mask: torch.Tensor | None = None) -> torch.Tensor:
         """The 3D point whose projections score best on per-view heatmaps.
 
         Each candidate of a grid over the workspace is scored by the sum over
         views of the log heatmap value at its projection; the best candidate is
-        refined on a finer grid around it.
+        refined on a finer grid around it. Given ``candidates`` (say the points
+        of an observed cloud), a row picks the best of its own instead, as it is.
 
         Args:
             heatmaps: ``[B, V, S, S]`` non-negative (probabilities or softmaxed logits).
@@ -368,6 +370,9 @@ class OrthoViews:
             refine: half-width (pixels) of a local soft-argmax window in each view
                 around the best candidate's projection; the sub-pixel pixels are then
                 triangulated (0 disables it).
+            candidates: ``[B, P, 3]`` world points to choose among, or None (the grid).
+            candidate_mask: ``[B, P]`` bool, which candidates count (default: those inside the
+                workspace cube). A row with none left takes the grid's point.
 
         Returns:
             ``[B, 3]`` world points.
@@ -382,6 +387,19 @@ class OrthoViews:
             lin = pix[..., 1] * S + pix[..., 0]
             return logh.gather(2, lin).sum(1)
 
+        if candidates is not None:
+            if candidates.dim() != 3 or candidates.shape[0] != B or candidates.shape[-1] != 3:
+                raise ValueError(f"heatmaps_to_point: candidates must be [B={B}, P, 3], got {tuple(candidates.shape)}")
+            cands = candidates.to(heatmaps)
+            inside = ((cands - self.center.to(cands)).abs() <= self.half_size).all(-1)
+            ok = inside if candidate_mask is None else inside & candidate_mask.to(inside.device).bool()
+            best = score(cands).masked_fill(~ok, float("-inf")).argmax(1)
+            picked = cands.gather(1, best[:, None, None].expand(-1, 1, 3)).squeeze(1)
+            has = ok.any(1)
+            if bool(has.all()):
+                return picked
+            free = self.heatmaps_to_point(heatmaps, resolution=resolution, eps=eps, refine=refine)
+            return torch.where(has[:, None], picked, free)
         grid = self.grid_points(res).to(heatmaps)
         best = grid[score(grid.expand(B, -1, -1)).argmax(1)]  # [B, 3]
         step = 2 * self.half_size / res

@@ -188,13 +188,19 @@ class ObservationViews(TensorDictModuleBase):
         c, h = views.center, views.half_size
         self.register_buffer("bounds", torch.stack([c - h, c + h]).float())
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+    def cloud(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Size]:
+        """The fused cloud behind the views: ``points [N, P, 3]``, ``colors [N, P, 3]``, ``mask [N, P]``
+        (the tensordict's batch dims flattened into ``N``) and that batch shape."""
         _require(tensordict, self.in_keys, type(self).__name__)
         (rgb, bs), (depth, _), (intr, _), (c2w, _) = (_flat(tensordict, k) for k in self.in_keys)
-        # a fresh generator per call: the same observation always gives the same views
+        # a fresh generator per call: the same observation always gives the same cloud
         g = torch.Generator(device=rgb.device).manual_seed(self.seed)
         pts, col, mask = fuse_point_cloud(rgb, depth, intr, c2w, num_points=self.num_points,
                                           bounds=self.bounds.to(rgb.device), voxel_size=0.005, generator=g)
+        return pts, col, mask, bs
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        pts, col, mask, bs = self.cloud(tensordict)
         v = self.views.render(pts, col, mask)
         tensordict.set(keys.ORTHO_VIEWS, v.reshape(*bs, *v.shape[1:]))
         return tensordict

@@ -252,12 +252,18 @@ class ActionPredictor(nn.Module):
         return matrix_to_quat(euler_xyz_to_matrix(e.double())).to(bins.device).float()
 
     @torch.no_grad()
-    def decode(self, tensordict: TensorDictBase) -> torch.Tensor:
-        """Network outputs in ``tensordict`` -> flat key poses ``[B, 8]``."""
+    def decode(self, tensordict: TensorDictBase, *, candidates: torch.Tensor | None = None,
+               candidate_mask: torch.Tensor | None = None) -> torch.Tensor:
+        """Network outputs in ``tensordict`` -> flat key poses ``[B, 8]``.
+
+        ``candidates`` ``[B, P, 3]`` (with ``candidate_mask`` ``[B, P]``): the positions to choose
+        among, each row the best of its own by the heatmaps (see
+        :meth:`~actaim2.envs.geometry.OrthoViews.heatmaps_to_point`); None: any point of the workspace.
+        """
         heat = tensordict.get((AP, "heatmap_logits"))
         B = heat.shape[0]
         prob = heat.flatten(2).softmax(-1).reshape_as(heat)
-        point = self.views.heatmaps_to_point(prob.float())
+        point = self.views.heatmaps_to_point(prob.float(), candidates=candidates, candidate_mask=candidate_mask)
         q = self.decode_rotation(tensordict.get((AP, "rotation_logits")), tensordict.get(keys.STAGE))
         grip = tensordict.get((AP, "gripper_logits")).argmax(-1).float()
         out = torch.cat([point, q.to(point), grip[:, None]], -1)
@@ -265,9 +271,11 @@ class ActionPredictor(nn.Module):
         return out
 
     @torch.no_grad()
-    def predict_keypose(self, tensordict: TensorDictBase) -> torch.Tensor:
-        """One key pose ``[B, 8]`` for the stage in ``tensordict``."""
-        return self.decode(self(tensordict.select(*self.net.in_keys).clone(False)))
+    def predict_keypose(self, tensordict: TensorDictBase, *, candidates: torch.Tensor | None = None,
+                        candidate_mask: torch.Tensor | None = None) -> torch.Tensor:
+        """One key pose ``[B, 8]`` for the stage in ``tensordict`` (``candidates``: see :meth:`decode`)."""
+        return self.decode(self(tensordict.select(*self.net.in_keys).clone(False)), candidates=candidates,
+                           candidate_mask=candidate_mask)
 
     @torch.no_grad()
     def predict_trajectory(self, views: torch.Tensor, embedding: torch.Tensor) -> torch.Tensor:

@@ -20,11 +20,23 @@ success, and a gain of 1.3 raised its ssr from 0.917 to 0.958; on a large run's
 models, where 3 of its 9 failures had moved a part that far, it lowered it from
 0.938 to 0.826: the faucet succeeded in 29 of 48 episodes instead of 45, its
 19 failures turning it 0.24 to 0.29 of its range.
+
+``surface_stages`` chooses the position of those stages among the points of
+O_init's fused cloud (the same cloud the views are rendered from, robot hidden),
+the one whose projections the predictor's heatmaps score best, instead of
+anywhere in the workspace. In the collected data the reaching and grasping poses
+(stages 1 and 2) lie on that cloud (median 0.007 m from its nearest point, 90 %
+within 0.014 m), but a predictor may put them in the air on an instance it has
+not seen: on a held-out faucet one training's grasps were 0.08 to 0.17 m from
+any point. Each row picks among its own points; a row whose cloud has no point
+in the workspace takes the free estimate.
 """
 
 from __future__ import annotations
 
 import math
+import numbers
+from collections.abc import Sequence
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -51,6 +63,9 @@ class ActAIM2Policy(TensorDictModuleBase):
         move_gain: the last key pose's move from the one before is stretched by this factor
             (1.0: the predictor's poses as they are); the stretched position stays inside the
             predictor's workspace cube.
+        surface_stages: the stages (0-3) whose position is chosen among the points of O_init's
+            fused cloud, the best by the predictor's heatmaps, instead of anywhere in the
+            workspace (``()``, the default: anywhere). See the module docstring.
 
     Keys: reads the camera keys, ``obs_init``, ``stage`` and ``cluster``; writes
     ``action`` ``[B, 8]``, ``obs_features``, ``generated_embedding`` and ``("policy",
@@ -58,11 +73,13 @@ class ActAIM2Policy(TensorDictModuleBase):
     """
 
     def __init__(self, action_predictor: ActionPredictor, encoder: MultiViewEncoder, mode_selector=None, *,
-                 sample: bool = True, num_points: int | None = None, move_gain: float = 1.0):
+                 sample: bool = True, num_points: int | None = None, move_gain: float = 1.0,
+                 surface_stages: Sequence[int] = ()):
         super().__init__()
         if not math.isfinite(move_gain) or move_gain <= 0:
             raise ValueError(f"move_gain must be a positive number, got {move_gain}")
         self.move_gain = float(move_gain)
+        self.surface_stages = check_surface_stages(surface_stages)
         self.action_predictor = action_predictor
         self.encoder = encoder
         self.mode_selector = mode_selector
@@ -113,7 +130,12 @@ class ActAIM2Policy(TensorDictModuleBase):
         views = views[0] if len(views) == 1 else torch.where(first.reshape(-1, 1, 1, 1, 1), *views)
         inp = TensorDict({keys.ORTHO_VIEWS: views, keys.TASK_EMBEDDING: emb.reshape(views.shape[0], -1),
                           keys.STAGE: stage.clamp(0, 3)}, [views.shape[0]])
-        act = self.action_predictor.predict_keypose(inp)
+        cands = mask = None
+        on_surface = torch.isin(stage.cpu(), torch.tensor(self.surface_stages, dtype=torch.long))
+        if bool(on_surface.any()):  # those stages' positions: points of the object as O_init saw it
+            cands, _, mask, _ = self.views_init.cloud(sub.clone(False))
+            mask = mask & on_surface.to(mask.device)[:, None]
+        act = self.action_predictor.predict_keypose(inp, candidates=cands, candidate_mask=mask)
         prev = tensordict.get(keys.PREVIOUS_POSITION, None)
         last = (stage == NUM_STAGES - 1).to(act.device)
         if self.move_gain != 1.0 and prev is not None and bool(last.any()):
@@ -128,3 +150,13 @@ class ActAIM2Policy(TensorDictModuleBase):
         views = self.action_predictor.views
         lo, hi = views.center.to(end) - views.half_size, views.center.to(end) + views.half_size
         return (start + self.move_gain * (end - start)).clamp(lo, hi)
+
+
+def check_surface_stages(stages: Sequence[int]) -> tuple[int, ...]:
+    """``stages`` as a sorted tuple of distinct stage indices; a ValueError names any that is not one of 0-3."""
+    if isinstance(stages, (str, bytes)) or not isinstance(stages, Sequence | set | frozenset):
+        raise ValueError(f"surface_stages must be a sequence of stage indices 0-{NUM_STAGES - 1}, got {stages!r}")
+    bad = [s for s in stages if not isinstance(s, numbers.Integral) or isinstance(s, bool) or not 0 <= s < NUM_STAGES]
+    if bad:
+        raise ValueError(f"surface_stages must be stage indices 0-{NUM_STAGES - 1}, got {bad}")
+    return tuple(sorted({int(s) for s in stages}))

@@ -147,6 +147,38 @@ def test_heatmaps_to_point_recovers_a_known_point():
     assert ((est - target).norm(dim=-1) < ov.pixel_size).all()
 
 
+def test_heatmaps_to_point_picks_the_best_scoring_candidate_of_each_row():
+    """Given candidates (an observed cloud), each row takes the one whose projections score best,
+    exactly; masked candidates and those outside the cube never count, and a row left with none takes
+    the grid's point."""
+    ov = OrthoViews(center=torch.tensor([0.6, 0.0, 0.5]), half_size=0.5, image_size=48)
+    target = torch.tensor([[0.73, -0.12, 0.41], [0.5, 0.2, 0.6]])
+    pix = ov.point_to_pixel(target)
+    S = ov.image_size
+    yy, xx = torch.meshgrid(torch.arange(S) + 0.5, torch.arange(S) + 0.5, indexing="ij")
+    d2 = (xx - pix[..., 0, None, None]) ** 2 + (yy - pix[..., 1, None, None]) ** 2
+    heat = torch.softmax((-d2 / (2 * 1.5**2)).reshape(2, 5, -1), -1).reshape(2, 5, S, S)
+    g = torch.Generator().manual_seed(0)
+    cands = ov.center + (torch.rand(2, 300, 3, generator=g) - 0.5) * 0.9
+    nearest = (cands - target[:, None]).norm(dim=-1).argmin(1)
+    near_point = cands[torch.arange(2), nearest]
+    est = ov.heatmaps_to_point(heat, candidates=cands)
+    assert torch.equal(est, near_point)  # a candidate as it is, the one nearest the heatmaps' peak
+    mask = torch.ones(2, 300, dtype=torch.bool)
+    mask[torch.arange(2), nearest] = False
+    second = ov.heatmaps_to_point(heat, candidates=cands, candidate_mask=mask)
+    assert not torch.equal(second[0], near_point[0]) and any(torch.equal(second[0], c) for c in cands[0])
+    outside = cands.clone()
+    outside[0, nearest[0]] = torch.tensor([5.0, 5.0, 5.0])  # out of the cube: it cannot be taken
+    assert not torch.equal(ov.heatmaps_to_point(heat, candidates=outside)[0], outside[0, nearest[0]])
+    mask[1] = False  # row 1 has none: the grid's estimate
+    mixed = ov.heatmaps_to_point(heat, candidates=cands, candidate_mask=mask)
+    assert torch.equal(mixed[0], second[0])
+    assert torch.equal(mixed[1], ov.heatmaps_to_point(heat)[1])
+    with pytest.raises(ValueError, match=r"candidates must be \[B=2, P, 3\]"):
+        ov.heatmaps_to_point(heat, candidates=cands[0])
+
+
 def test_voxel_downsample_averages_each_voxel():
     pts = torch.tensor([[[0.001, 0.001, 0.001], [0.003, 0.003, 0.003], [0.5, 0.5, 0.5]]])
     col = torch.tensor([[[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]]])

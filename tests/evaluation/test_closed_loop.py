@@ -397,6 +397,44 @@ def test_move_gain_stretches_only_the_last_move_from_the_key_pose_before():
             ActAIM2Policy(ap, enc, None, move_gain=bad)
 
 
+def test_surface_stages_put_those_stages_positions_on_o_inits_cloud_and_leave_the_others():
+    from actaim2.modules.action_predictor import ActionPredictor, ActionPredictorConfig
+    from actaim2.modules.encoders import MultiViewEncoder, PixelEncoder
+    from actaim2.modules.policy import ActAIM2Policy
+
+    torch.manual_seed(0)
+    enc = MultiViewEncoder(PixelEncoder(size=4))
+    ap = ActionPredictor(ActionPredictorConfig(image_size=16, patch_size=8, embedding_dim=3 * 64, dim=16,
+                                               view_layers=1, joint_layers=1, cond_layers=1))
+    plain = ActAIM2Policy(ap, enc, None, num_points=256)
+    surface = ActAIM2Policy(ap, enc, None, num_points=256, surface_stages=[2, 1])
+    assert surface.surface_stages == (1, 2)
+    obs = _obs()
+    init = obs.get(keys.OBS_INIT)  # an O_init whose surface lies in the workspace cube (metres)
+    init.set(keys.DEPTH, 0.6 + 0.2 * torch.rand(2, 3, 16, 16, 1))
+    c2w = torch.eye(4).expand(2, 3, 4, 4).clone()
+    c2w[..., 0, 3] = 0.7
+    init.set(keys.CAM2WORLD, c2w)
+    pts, _, mask, _ = surface.views_init.cloud(obs.clone())
+    assert mask.sum(1).min() > 100
+    for stage in range(4):
+        td_plain, td_surface = obs.clone(), obs.clone()
+        for td in (td_plain, td_surface):
+            td.set(keys.STAGE, torch.full((2,), stage, dtype=torch.long))
+        a, b = plain(td_plain)[keys.ACTION], surface(td_surface)[keys.ACTION]
+        assert torch.equal(a[:, 3:], b[:, 3:])  # rotation and gripper as they were
+        if stage in (1, 2):
+            for row in range(2):  # the position is one of the row's own O_init points
+                on = (pts[row][mask[row]] - b[row, :3]).norm(dim=-1).min()
+                assert on < 1e-6
+            assert not torch.equal(a[:, :3], b[:, :3])
+        else:
+            assert torch.equal(a, b)
+    for bad in ([4], [-1], [1.5], "12", 2, [True]):
+        with pytest.raises(ValueError, match="surface_stages must be"):
+            ActAIM2Policy(ap, enc, None, surface_stages=bad)
+
+
 def test_the_policy_renders_its_views_from_as_many_points_as_its_predictor_was_trained_on():
     from actaim2.modules.action_predictor import ActionPredictor, ActionPredictorConfig
     from actaim2.modules.encoders import MultiViewEncoder, PixelEncoder
