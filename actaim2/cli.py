@@ -330,7 +330,7 @@ def _pipeline_config(args):
                  "action_predictor_view_size", "action_predictor_view_points", "balance", "balance_ways",
                  "mode_selector_coverage", "mode_selector_coverage_anchor", "mode_selector_obs_noise",
                  "mode_selector_decoder", "min_share",
-                 "min_way_share", "move_gain", "surface_stages"):
+                 "min_way_share", "move_gain", "surface_stages", "action_predictor_candidates", "selection_samples"):
         v = getattr(args, name, None)
         if v is not None:
             setattr(cfg, name, v)
@@ -498,15 +498,77 @@ def cmd_evaluate_policy(args) -> int:
     K = methods["actaim2"]["policy"].mode_selector.config.num_clusters
     if args.methods:
         methods = {name: methods[name] for name in args.methods}
+    visual = dataset = None
+    if args.visual:
+        from .collectors.success import TaskEmbedder
+        from .evaluation.visual import EpisodeChange
+        from .modules.encoders import MultiViewEncoder, make_image_encoder
+        from .pipeline import run_dataset
+
+        encoder = MultiViewEncoder(make_image_encoder("pixels"))  # the collection's (run_dataset checks)
+        try:
+            dataset = run_dataset(args.run, encoder)
+        except (FileNotFoundError, ValueError) as e:
+            raise SystemExit(f"actaim2 evaluate policy --visual: {e}") from None
+        visual = EpisodeChange(TaskEmbedder(encoder))
     res = evaluate_methods(objects, methods, num_clusters=K, samples=args.samples, gt_threshold=args.gt_threshold,
                            env_fn=lambda o: make_collection_env(o, camera_size=args.camera_size, stepwise=True),
-                           seed=args.seed)
+                           seed=args.seed, visual=visual)
     res.pop("frames", None)
     _add_comparison(res, args.budget, args.resample_objects)
+    if dataset is not None:
+        from .pipeline import judge_visually
+
+        res["visual"] = judge_visually(dataset, res)
     if args.json:
         print(json.dumps(res))
     else:
         print(markdown_tables(res, budget=args.budget))
+        if dataset is not None:
+            print(visual_table(res["visual"]))
+    return 0
+
+
+def visual_table(judged: dict) -> str:
+    """A markdown table of :func:`~actaim2.evaluation.visual.visual_metrics`' means over objects."""
+    lines = ["", "Judged by the visual filter (no labels; agreement: with the ground truth, for validation)", "",
+             "| method | visual ssr | visual modes | visual entropy | agreement |", "|---|---|---|---|---|"]
+    for name, v in judged["overall"].items():
+        agree = v["validation"]["agreement"]
+        lines.append(f"| {name} | {v['ssr']:.3f} | {v['modes']:.2f} of {v['modes_total']:.2f} | {v['entropy']:.3f} | "
+                     f"{'-' if agree is None else f'{agree:.3f}'} |")
+    return "\n".join(lines)
+
+
+def cmd_evaluate_select_predictor(args) -> int:
+    _quiet_sapien()
+    from .pipeline import install_action_predictor, select_action_predictor
+
+    run = Path(args.run)
+    surface_stages = run_surface_stages(run) if args.surface_stages is None else args.surface_stages
+    try:
+        sel = select_action_predictor(run, args.candidates, objects=args.objects, conditioned=not args.no_mode,
+                                      samples=args.samples, seed=args.seed, camera_size=args.camera_size,
+                                      move_gain=args.move_gain, surface_stages=surface_stages)
+    except (FileNotFoundError, ValueError) as e:
+        raise SystemExit(f"actaim2 evaluate select-predictor: {e}") from None
+    if args.install:
+        target = run / ("action_predictor_no_mode.pt" if args.no_mode else "action_predictor.pt")
+        try:
+            sel["installed"] = str(install_action_predictor(sel["chosen_path"], target))
+        except FileExistsError as e:
+            raise SystemExit(f"actaim2 evaluate select-predictor: {e}") from None
+    if args.json:
+        print(json.dumps(sel))
+        return 0
+    print("| candidate | visual ssr | visual modes | visual entropy | gt ssr (validation) |\n|---|---|---|---|---|")
+    for i, c in enumerate(sel["candidates"]):
+        v, g = c["visual"], c["validation"]
+        mark = " (chosen)" if i == sel["chosen"] else ""
+        print(f"| {c['path']}{mark} | {v['ssr']:.3f} | {v['modes']:.2f} of {v['modes_total']:.2f} | "
+              f"{v['entropy']:.3f} | {g['ssr']:.3f} |")
+    if "installed" in sel:
+        print(f"installed {sel['chosen_path']} as {sel['installed']}", file=sys.stderr)
     return 0
 
 
@@ -624,6 +686,9 @@ def build_parser() -> argparse.ArgumentParser:
     ep.add_argument("--surface-stages", type=_surface_stages, default=None,
                     help="the stages whose position the policies choose among the points of O_init's cloud "
                          "(comma-separated 0-3, or none; default: the run's own, from its summary, else none)")
+    ep.add_argument("--visual", action="store_true",
+                    help="also judge every episode by the visual filter against the run's collected trajectories "
+                         "(no labels; the result's 'visual')")
     ep.add_argument("--json", action="store_true")
     ep.set_defaults(func=cmd_evaluate_policy)
 
@@ -643,6 +708,26 @@ def build_parser() -> argparse.ArgumentParser:
     eg.add_argument("--figure", default=None, help="write the methods' bar charts and discovery curves here (PNG)")
     eg.add_argument("--json", action="store_true")
     eg.set_defaults(func=cmd_evaluate_merge)
+
+    es = evs.add_parser("select-predictor", help="choose among trainings of the action predictor by the visual "
+                                                 "filter's verdicts on closed-loop episodes (no labels)")
+    es.add_argument("--run", required=True, help="a pipeline output folder (its mode selector and dataset)")
+    es.add_argument("--candidates", nargs="+", required=True, metavar="CHECKPOINT",
+                    help="action-predictor checkpoints trained on the run's data")
+    es.add_argument("--objects", nargs="*", default=None, help="default: the run's training objects")
+    es.add_argument("--samples", type=_whole_number(1, "episode"), default=1, help="episodes per cluster")
+    es.add_argument("--seed", type=int, default=0, help="the mode selector's draws (the same for every candidate)")
+    es.add_argument("--camera-size", type=int, default=None, help="default: the run's dataset's")
+    es.add_argument("--no-mode", action="store_true",
+                    help="the candidates are predictors trained with no mode conditioning (the baseline)")
+    es.add_argument("--move-gain", type=_move_gain, default=1.0)
+    es.add_argument("--surface-stages", type=_surface_stages, default=None,
+                    help="as `evaluate policy --surface-stages` (default: the run's own)")
+    es.add_argument("--install", action="store_true",
+                    help="copy the chosen checkpoint to the run's action_predictor.pt (action_predictor_no_mode.pt "
+                         "with --no-mode); refused where another file is there")
+    es.add_argument("--json", action="store_true")
+    es.set_defaults(func=cmd_evaluate_select_predictor)
 
     pl = sub.add_parser("pipeline", help="collect, train, evaluate and write a report (resumes --out)")
     pl.add_argument("--out", required=True)
@@ -699,6 +784,12 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--min-way-share", type=float, default=None,
                     help="leave out of the models' data the visual ways whose largest change is under this share of "
                          "their object's largest, the ways that only nudged it (0 to 1; default: every way)")
+    pl.add_argument("--action-predictor-candidates", type=_whole_number(1, "training"), default=None, metavar="N",
+                    help="train each action predictor N times (seeds seed to seed + N - 1) and keep the training whose "
+                         "closed-loop episodes on the training objects the visual filter passes most often "
+                         "(default 1)")
+    pl.add_argument("--selection-samples", type=_whole_number(1, "episode"), default=None,
+                    help="episodes per cluster of that choice (default 1)")
     size = pl.add_mutually_exclusive_group()
     size.add_argument("--quick", action="store_true", help="smoke-test sizes (about two minutes)")
     size.add_argument("--large", action="store_true",

@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
+from collections import defaultdict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -147,9 +148,22 @@ class PipelineConfig:
     # 0.48 -> 0.55 on the training objects, but on the held-out ones ssr 0.58 -> 0.51 and modes found 1.67 -> 1.17,
     # behind the VQ-VAE on both (seed 0): off by default
     min_way_share: float | None = None
+    # trainings of each action predictor, seeds seed, seed + 1, ...: with more than one, the pipeline keeps the one
+    # whose closed-loop episodes on the training objects the visual filter passes most often
+    # (select_action_predictor, selection_samples episodes per cluster). Held-out success varied from 0.26 to
+    # 0.57 over five trainings of one run's predictor, and their success on the training objects ranked them
+    # as it did (the README's "Choosing a training of the action predictor without labels")
+    action_predictor_candidates: int = 1
+    selection_samples: int = 1
     gt_threshold: float = 0.3
     seed: int = 0
     progress: bool = True
+
+    def __post_init__(self):
+        if int(self.action_predictor_candidates) < 1:
+            raise ValueError(f"action_predictor_candidates must be 1 or more, got {self.action_predictor_candidates}")
+        if int(self.selection_samples) < 1:
+            raise ValueError(f"selection_samples must be 1 or more, got {self.selection_samples}")
 
     @classmethod
     def large(cls, **overrides) -> PipelineConfig:
@@ -311,24 +325,31 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
                                    joint_layers=3, cond_layers=2, image_size=S, patch_size=S // 8,
                                    view_points=cfg.action_predictor_view_points)
     ap_path, ap0_path = out / "action_predictor.pt", out / "action_predictor_no_mode.pt"
-    if ap_path.exists():  # a resumed run renders its samples as the saved predictor was trained on
-        ap_cfg = ActionPredictorConfig.from_dict(torch.load(ap_path, map_location="cpu", weights_only=False)["config"])
+    trained = next((p for p in (ap_path, candidate_path(ap_path, 0)) if p.exists()), None)
+    if trained is not None:  # a resumed run renders its samples as the saved predictor was trained on
+        ap_cfg = ActionPredictorConfig.from_dict(torch.load(trained, map_location="cpu", weights_only=False)["config"])
     ap_data = action_predictor_data(collector.dataset, ap_cfg.ortho_views(), num_points=ap_cfg.view_points,
                                     progress=cfg.progress, balance=cfg.balance,
                                     min_share=cfg.min_share, ways=cfg.balance_ways,
                                     min_way_share=cfg.min_way_share)
     train_ap = TrainConfig(steps=cfg.action_predictor_steps, batch_size=cfg.action_predictor_batch, lr=5e-4,
                            seed=cfg.seed, progress=cfg.progress, device="cpu")
-    if not _trained(ap_path, train_ap.steps):
-        _log(f"training the action predictor on {ap_data.shape[0]} key-pose samples")
-        train_action_predictor(ap_data, config=ap_cfg, train=train_ap, checkpoint=ap_path,
-                               shift=cfg.action_predictor_shift)
-    if not _trained(ap0_path, train_ap.steps):
-        _log("training the action predictor without mode conditioning (baseline)")
-        blind = ap_data.clone()
-        blind.set(keys.TASK_EMBEDDING, torch.zeros_like(blind.get(keys.TASK_EMBEDDING)))
-        train_action_predictor(blind, config=ap_cfg, train=train_ap, checkpoint=ap0_path,
-                               shift=cfg.action_predictor_shift)
+    blind = ap_data.clone()
+    blind.set(keys.TASK_EMBEDDING, torch.zeros_like(blind.get(keys.TASK_EMBEDDING)))
+    n_cand = int(cfg.action_predictor_candidates)
+    selection, already = None, _selected(out) if n_cand > 1 else {}
+    for conditioned, path, data in ((True, ap_path, ap_data), (False, ap0_path, blind)):
+        what = "the action predictor" + ("" if conditioned else " without mode conditioning (baseline)")
+        targets = [path] if n_cand == 1 else [candidate_path(path, i) for i in range(n_cand)]
+        for i, target in enumerate(targets):
+            if not _trained(target, train_ap.steps) and path.stem not in already:  # (a choice made needs none)
+                seed_i = dataclasses.replace(train_ap, seed=cfg.seed + i)
+                _log(f"training {what} on {data.shape[0]} key-pose samples"
+                     + (f" (candidate {i + 1} of {n_cand}, seed {seed_i.seed})" if n_cand > 1 else ""))
+                train_action_predictor(data, config=ap_cfg, train=seed_i, checkpoint=target,
+                                       shift=cfg.action_predictor_shift)
+    if n_cand > 1:
+        selection = _select_action_predictors(out, cfg, n_cand, (ap_path, ap0_path))
     ap = load_action_predictor(ap_path)
     with torch.no_grad():  # one observation, one generated embedding per cluster (the paper's figure 11)
         per_cluster = mode_selector.generate_all(ap_data[:1].get(keys.OBS_FEATURES), sample=False)[0]
@@ -362,11 +383,67 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
 
     summary = {"objects": cfg.objects, "heldout": cfg.heldout, "config": dataclasses.asdict(cfg),
                "dataset": {"n": stats["n"], "by_sampler": stats["by_sampler"]},
-               "mode_selector": ms_eval, "evaluation": results, "timings": timings,
+               "mode_selector": ms_eval, "action_predictor_selection": selection, "evaluation": results,
+               "timings": timings,
                "figures": {"tsne": tsne, "heatmaps": heat, "methods": fig, "video": video}}
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     write_report(out / "report.md", summary)
     return summary
+
+
+def candidate_path(path: Path, index: int) -> Path:
+    """Where the pipeline keeps training ``index`` of the predictor checkpointed at ``path``
+    (``action_predictor.pt`` -> ``action_predictor.candidate0.pt``)."""
+    return path.with_name(f"{path.stem}.candidate{index}{path.suffix}")
+
+
+def install_action_predictor(chosen: str | Path, target: str | Path) -> Path:
+    """Copy the checkpoint ``chosen`` to ``target`` (a run's ``action_predictor.pt`` or
+    ``action_predictor_no_mode.pt``), atomically. A ``target`` that exists and is neither ``chosen``
+    nor the same bytes is refused, not overwritten (move it away first)."""
+    import os
+    import shutil
+
+    chosen, target = Path(chosen), Path(target)
+    if target.exists():
+        if target.resolve() == chosen.resolve() or target.read_bytes() == chosen.read_bytes():
+            return target
+        raise FileExistsError(f"{target} exists and is not {chosen}: move it away before installing another predictor")
+    tmp = target.with_name(f".{target.name}.tmp")
+    shutil.copyfile(chosen, tmp)
+    os.replace(tmp, target)
+    return target
+
+
+#: Where a pipeline run keeps its choices among trainings of the action predictors (``action_predictor_candidates``).
+SELECTION_FILE = "action_predictor_selection.json"
+
+
+def _selected(out: Path) -> dict:
+    """The choices a pipeline run made already, ``{checkpoint stem: selection}`` (``{}`` before any)."""
+    record = out / SELECTION_FILE
+    return json.loads(record.read_text()) if record.exists() else {}
+
+
+def _select_action_predictors(out: Path, cfg: PipelineConfig, n: int, paths: tuple[Path, Path]) -> dict:
+    """The pipeline's choice among its trainings of each action predictor (:func:`select_action_predictor`),
+    installed at ``paths`` and kept in ``out/action_predictor_selection.json``; a resumed run reads it back."""
+    from .collectors.dataset import write_json_atomic
+
+    saved = _selected(out)
+    for conditioned, path in zip((True, False), paths, strict=True):
+        name = path.stem
+        if name not in saved:
+            _log(f"choosing among {n} trainings of {name} by the visual filter on the training objects")
+            chosen = select_action_predictor(out, [candidate_path(path, i) for i in range(n)], objects=cfg.objects,
+                                             conditioned=conditioned, samples=cfg.selection_samples, seed=cfg.seed,
+                                             clusters=cfg.clusters,
+                                             camera_size=cfg.camera_size, move_gain=cfg.move_gain,
+                                             surface_stages=cfg.surface_stages, progress=cfg.progress)
+            saved[name] = {k: v for k, v in chosen.items() if k not in ("visual", "episodes")}
+            write_json_atomic(out / SELECTION_FILE, saved)
+        install_action_predictor(candidate_path(path, saved[name]["chosen"]), path)  # (wherever the run is now)
+    return saved
 
 
 #: The methods :func:`build_methods` makes: ActAIM2, then its baselines.
@@ -420,6 +497,131 @@ def build_methods(run_dir: str | Path, *, encoder=None, seed: int = 0, reach: fl
     }
 
 
+def run_dataset(run_dir: str | Path, encoder):
+    """A pipeline run's collected dataset, checked to have been scored with ``encoder``'s image encoder (the
+    episodes :func:`judge_visually` judges against its trajectories must be measured alike)."""
+    from .collectors.dataset import TrajectoryDataset
+
+    root = Path(run_dir) / "data"
+    if not (root / "meta.json").exists():
+        raise FileNotFoundError(f"{root} is not the run's dataset: episodes are judged against its collected "
+                                "trajectories")
+    dataset = TrajectoryDataset(root, create=False)
+    source = getattr(encoder.image_encoder, "source", None)
+    if dataset.meta.get("encoder") not in (None, source):
+        raise ValueError(f"the run's trajectories were scored with {dataset.meta['encoder']!r}, and the episodes "
+                         f"would be with {source!r}: their changes would not compare")
+    return dataset
+
+
+def judge_visually(dataset, result: dict) -> dict:
+    """:func:`~actaim2.evaluation.visual.visual_metrics` of an evaluation run with ``visual=``, each object's
+    episodes judged with ``dataset``'s collected trajectories of it, by the part rule's settings the
+    collection used (its ``state.json``)."""
+    from .evaluation.visual import visual_metrics
+
+    reference = defaultdict(list)
+    for info in dataset.infos():
+        reference[info["object"]].append(info)
+    state = dataset.state
+    return visual_metrics(result, reference={o: reference[o] for o in result["objects"]},
+                          measure=state.get("part_measure", "blend"), ratio=state.get("part_ratio"),
+                          directional=state.get("part_directional", True))
+
+
+#: What :func:`select_action_predictor` ranks the candidates by, in order (ties go to the next, then to the
+#: earlier candidate): the visual filter's sample success rate, then the visual modes found.
+SELECTION_CRITERIA = ("ssr", "modes")
+
+
+def select_action_predictor(run_dir: str | Path, candidates: Sequence[str | Path], *, objects: Sequence[str] | None = None,
+                            conditioned: bool = True, samples: int = 1, seed: int = 0, clusters: int | None = None,
+                            camera_size: int | None = None,
+                            move_gain: float = 1.0, surface_stages: Sequence[int] = (), progress: bool = True) -> dict:
+    """Choose among trainings of the action predictor without labels: the one whose closed-loop episodes the
+    visual success filter passes most often.
+
+    Each candidate checkpoint drives the run's ActAIM2 policy (its CGMVAE mode selector;
+    ``conditioned=False``: the unconditioned baseline, each candidate a predictor trained with no mode
+    conditioning) for ``samples`` episodes per cluster on each of ``objects`` (default: the run's
+    training objects, from its ``summary.json``); ``clusters`` K (default: the mode selector's; unconditioned,
+    the run's, else 8) sets the episodes, ``K * samples`` per object, and every candidate draws the same
+    mode-selector latents. The episodes are judged by the collection's part rule
+    against the run's own collected trajectories of each object
+    (:func:`~actaim2.evaluation.visual.visual_metrics`, with the rule's settings from the dataset's
+    state), and the candidates are ranked by :data:`SELECTION_CRITERIA`. No ground truth is read to
+    choose; each candidate's ground-truth scores of the same episodes are kept under ``validation``.
+
+    Why this and not the fit: over five trainings of one run's predictor (seeds, schedules,
+    averages), ground-truth success on the training objects ranked them as their held-out success
+    did, while their fit to the collected key poses did not (the README's "Choosing a training of the
+    action predictor without labels").
+
+    Returns:
+        ``{"chosen": index, "chosen_path", "criteria", "candidates": [{"path", "visual": overall,
+        "validation": {"ssr", "modes_found", "normalized_entropy"}}], "objects", "visual": the
+        per-object :func:`~actaim2.evaluation.visual.visual_metrics`, "episodes": {obj: {"candidate<i>": the
+        object's metrics with the episodes' ``deltas`` and ``visual`` records}}}``.
+    """
+    from .collectors.iterative import make_collection_env
+    from .collectors.success import TaskEmbedder
+    from .evaluation.closed_loop import evaluate_methods
+    from .evaluation.visual import EpisodeChange
+    from .modules.action_predictor import load_action_predictor
+    from .modules.encoders import MultiViewEncoder, make_image_encoder
+    from .modules.mode_selector import load_mode_selector
+    from .modules.policy import ActAIM2Policy
+
+    run_dir = Path(run_dir)
+    candidates = [Path(c) for c in candidates]
+    if not candidates:
+        raise ValueError("select_action_predictor needs at least one candidate checkpoint")
+    missing = [str(c) for c in candidates if not c.exists()]
+    if missing:
+        raise FileNotFoundError(f"select_action_predictor: no checkpoint at {missing}")
+    if samples < 1:
+        raise ValueError(f"select_action_predictor: samples must be at least 1, got {samples}")
+    summary = run_dir / "summary.json"
+    saved = json.loads(summary.read_text()) if summary.exists() else {}
+    if objects is None:
+        if "objects" not in saved:
+            raise FileNotFoundError(f"select_action_predictor: {summary} not found: name the objects to score on")
+        objects = saved["objects"]
+    encoder = MultiViewEncoder(make_image_encoder("pixels"))
+    dataset = run_dataset(run_dir, encoder)
+    camera_size = int(camera_size or dataset.meta.get("camera_size") or saved.get("config", {}).get("camera_size", 128))
+    mode_selector = load_mode_selector(run_dir / "mode_selector.pt") if conditioned else None
+    if conditioned and clusters not in (None, mode_selector.config.num_clusters):
+        raise ValueError(f"select_action_predictor: the run's mode selector has {mode_selector.config.num_clusters} "
+                         f"clusters, not {clusters}")
+    clusters = int(clusters or (mode_selector.config.num_clusters if conditioned
+                                else saved.get("config", {}).get("clusters", 8)))
+    decoding = {"move_gain": move_gain, "surface_stages": tuple(surface_stages)}
+    names = [f"candidate{i}" for i in range(len(candidates))]
+    visual = EpisodeChange(TaskEmbedder(encoder))
+    result = {"objects": {obj: {} for obj in objects}}
+    for name, path in zip(names, candidates, strict=True):
+        # every candidate under the one method name, so that all of them draw the same mode-selector latents
+        # (evaluate_methods seeds each method's draws by its name): the candidates differ by their predictor only
+        policy = ActAIM2Policy(load_action_predictor(path), encoder, mode_selector, **decoding)
+        own = evaluate_methods(list(objects), {"actaim2": {"policy": policy, "conditioned": conditioned}},
+                               num_clusters=clusters, samples=samples, seed=seed, visual=visual, progress=progress,
+                               env_fn=lambda obj: make_collection_env(obj, camera_size=camera_size, stepwise=True))
+        for obj in objects:
+            result["objects"][obj][name] = own["objects"][obj]["actaim2"]
+        result[name], result["gt_threshold"] = own["overall"]["actaim2"], own["gt_threshold"]
+    judged = judge_visually(dataset, result)
+    rows = []
+    for name, path in zip(names, candidates, strict=True):
+        gt = result[name]
+        rows.append({"path": str(path), "visual": judged["overall"][name],
+                     "validation": {k: gt[k] for k in ("ssr", "modes_found", "normalized_entropy")}})
+    order = sorted(range(len(rows)), key=lambda i: tuple(-rows[i]["visual"][k] for k in SELECTION_CRITERIA) + (i,))
+    return {"chosen": order[0], "chosen_path": rows[order[0]]["path"], "criteria": list(SELECTION_CRITERIA),
+            "candidates": rows, "objects": list(objects), "samples": samples, "seed": seed,
+            "visual": judged["objects"], "episodes": result["objects"]}
+
+
 def write_report(path: Path, summary: dict) -> None:
     """The markdown report of a pipeline run."""
     from .evaluation.closed_loop import markdown_tables
@@ -454,6 +656,10 @@ def write_report(path: Path, summary: dict) -> None:
         lines += ["The three policies chose the positions of stages "
                   f"{', '.join(str(s) for s in cfg['surface_stages'])} among the points of O_init's fused cloud, the "
                   "best by the action predictor's heatmaps (surface_stages).", ""]
+    for name, sel in (summary.get("action_predictor_selection") or {}).items():
+        ranked = ", ".join(f"{c['visual']['ssr']:.3f}" for c in sel["candidates"])
+        lines += [f"{name}: of {len(sel['candidates'])} trainings, the one whose episodes on the training objects the "
+                  f"visual filter passed most often (candidate {sel['chosen']}; visual ssr {ranked}).", ""]
     if cfg.get("balance"):
         grouped = ("grouped by their task embeddings, as many groups per object as the filter saw it move ways"
                    if cfg.get("balance_ways") == "embedding" else "as the success filter saw its parts move")

@@ -402,3 +402,27 @@ def test_cli_spatial_mode_selector_needs_pixel_features(tmp_path):
         main(["train", "mode-selector", "--dataset", str(tmp_path / "d"), "--out", str(tmp_path / "ms.pt"),
               "--decoder", "spatial", "--steps", "2"])
     assert not (tmp_path / "ms.pt").exists()
+
+
+def test_cli_action_predictor_candidates_reach_the_pipeline_and_select_predictor_refuses_bad_runs(tmp_path, capsys):
+    from actaim2.cli import _pipeline_config, build_parser, main
+
+    parser = build_parser()
+    cfg = _pipeline_config(parser.parse_args(["pipeline", "--out", "x"]))
+    assert (cfg.action_predictor_candidates, cfg.selection_samples) == (1, 1)  # one training, no choice
+    cfg = _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--action-predictor-candidates", "3",
+                                              "--selection-samples", "2"]))
+    assert (cfg.action_predictor_candidates, cfg.selection_samples) == (3, 2)
+    with pytest.raises(SystemExit):
+        parser.parse_args(["pipeline", "--out", "x", "--action-predictor-candidates", "0"])
+    assert "--action-predictor-candidates: must be 1 or more trainings" in capsys.readouterr().err
+    # a checkpoint that is not there, and a run with no dataset, are named
+    ckpt = tmp_path / "a.pt"
+    with pytest.raises(SystemExit, match=r"no checkpoint at \['.*a\.pt'\]"):
+        main(["evaluate", "select-predictor", "--run", str(tmp_path), "--candidates", str(ckpt)])
+    ckpt.write_bytes(b"")
+    with pytest.raises(SystemExit, match="summary.json not found: name the objects"):
+        main(["evaluate", "select-predictor", "--run", str(tmp_path), "--candidates", str(ckpt)])
+    with pytest.raises(SystemExit, match="is not the run's dataset"):
+        main(["evaluate", "select-predictor", "--run", str(tmp_path), "--candidates", str(ckpt),
+              "--objects", "door:0"])

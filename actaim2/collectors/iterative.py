@@ -200,6 +200,21 @@ def unpack_mask(text: str) -> np.ndarray:
     return np.unpackbits(np.frombuffer(bytes.fromhex(bits), dtype=np.uint8), count=int(cells)).astype(bool)
 
 
+def change_record(scored, change: ChangeMask) -> dict:
+    """What the part rule reads of one trajectory, as a record's info keeps it: its ``score``, packed change
+    mask, depth change, motion and displacement, and the :class:`ChangeMask` settings that measured them.
+
+    ``scored`` is one trajectory's tensordict after :class:`TaskEmbedder` and ``change`` (no batch
+    dimension). The collection writes it into every record's info; the closed-loop evaluation scores its
+    episodes with it (:class:`~actaim2.evaluation.visual.EpisodeChange`).
+    """
+    return {"score": float(scored.get(keys.SUCCESS_SCORE)), "change": pack_mask(scored.get(keys.CHANGE_MASK)),
+            "change_depth": float(scored.get(keys.CHANGE_DEPTH)), "change_motion": float(scored.get(keys.CHANGE_MOTION)),
+            "change_neighbours": change.min_neighbours,
+            "change_displacement": float(scored.get(keys.CHANGE_DISPLACEMENT)),
+            "change_quantile": change.displacement_quantile}
+
+
 def distributed_collector(env_fn, policy, *, workers: int, total_frames: int):
     """The loop's collector over ``torch.distributed``: ``workers`` processes, one trajectory each per batch.
 
@@ -611,13 +626,8 @@ class IterativeCollector:
             "object": obj, "round": int(rnd), "sampler": keys.SAMPLER_NAMES[sid], "cluster": int(frame.get(keys.CLUSTER)),
             "reversed": bool(frame.get(keys.SAMPLER_REVERSED, False)),
             "mix": {k: round(float(v), 4) for k, v in mix.items()},
-            "score": float(rec.get(keys.SUCCESS_SCORE)), "valid": bool(rec.get((keys.PRIMITIVE, "valid"))),
-            "grasped": bool(rec.get((keys.PRIMITIVE, "grasped"))),
-            "reached": bool(rec.get((keys.PRIMITIVE, "reached")).all()),
-            "change": pack_mask(rec.get(keys.CHANGE_MASK)), "change_depth": float(rec.get(keys.CHANGE_DEPTH)),
-            "change_motion": float(rec.get(keys.CHANGE_MOTION)), "change_neighbours": self.change.min_neighbours,
-            "change_displacement": float(rec.get(keys.CHANGE_DISPLACEMENT)),
-            "change_quantile": self.change.displacement_quantile,
+            "valid": bool(rec.get((keys.PRIMITIVE, "valid"))), "grasped": bool(rec.get((keys.PRIMITIVE, "grasped"))),
+            "reached": bool(rec.get((keys.PRIMITIVE, "reached")).all()), **change_record(rec, self.change),
             "validation": {"delta": [round(float(d), 5) for d in delta]},
         }
 

@@ -41,13 +41,15 @@ from ..envs.keypose import NUM_STAGES
 
 
 def run_episode(env, *, policy=None, trajectory: torch.Tensor | None = None, cluster: int | None = None,
-                frames: list | None = None) -> list[float]:
+                frames: list | None = None, on_finish: Callable | None = None) -> list[float]:
     """One stepwise episode; returns the joints' changes (share of range, validation only).
 
     Either ``policy`` (a stepwise policy writing one key pose per step, e.g.
     :class:`~actaim2.modules.policy.ActAIM2Policy`) or ``trajectory``, a callable
     that maps the reset observation to key poses ``[1, 4, 8]`` (a sampler).
     ``frames`` collects the first camera's RGB after reset and each key pose.
+    ``on_finish`` is called with the last step's ``"next"`` tensordict (O_init and O_final,
+    robot hidden; e.g. :class:`~actaim2.evaluation.visual.EpisodeChange`).
     """
     td = env.reset()
     if cluster is not None:
@@ -66,6 +68,8 @@ def run_episode(env, *, policy=None, trajectory: torch.Tensor | None = None, clu
             frames.append(out.get(("next", keys.RGB))[0, 0].cpu().numpy())
         td = step_mdp(out)
     nxt = out.get("next")
+    if on_finish is not None:
+        on_finish(nxt)
     mask = nxt.get(keys.GT_DOF_MASK).reshape(-1).bool()
     return [float(d) for d in nxt.get(keys.GT_DELTA).reshape(-1)[mask]]
 
@@ -309,7 +313,7 @@ def compare_methods(result: dict, method: str = "actaim2", *, objects=None, resa
 
 def evaluate_methods(objects, methods: dict[str, dict], *, env_fn: Callable, num_clusters: int, samples: int = 2,
                      gt_threshold: float = 0.3, video_object: str | None = None, progress: bool = True,
-                     seed: int = 0) -> dict:
+                     seed: int = 0, visual: Callable | None = None) -> dict:
     """Run every method on every object; returns per object and per category metrics.
 
     Args:
@@ -326,6 +330,9 @@ def evaluate_methods(objects, methods: dict[str, dict], *, env_fn: Callable, num
             is left as it was). So a method's episodes do not depend on which other methods ran,
             and another ``seed`` gives an independent repetition (:func:`merge_results` pools
             them). The samplers of the baselines take their own seed when ``methods`` is built.
+        visual: an :class:`~actaim2.evaluation.visual.EpisodeChange`: each object's method metrics
+            also keep ``visual``, its measures of each episode, for
+            :func:`~actaim2.evaluation.visual.visual_metrics` (the episodes judged without labels).
 
     Returns:
         ``{"objects": {obj: {method: metrics}}, "categories": {cat: {method: means}},
@@ -345,9 +352,13 @@ def evaluate_methods(objects, methods: dict[str, dict], *, env_fn: Callable, num
                 sampler = m["sampler"](env) if "sampler" in m else None
                 with torch.random.fork_rng():
                     torch.manual_seed(episode_seed(seed, obj, name))
+                    seen = [] if visual is not None else None
                     deltas = _episodes(env, m, sampler, frames[name], num_clusters=num_clusters, samples=samples,
-                                       record=obj == video_object and bool(m.get("conditioned")), bar=bar)
+                                       record=obj == video_object and bool(m.get("conditioned")), bar=bar,
+                                       on_finish=None if visual is None else (lambda nxt, seen=seen: seen.append(visual(nxt))))
                 per_object[obj][name] = mode_metrics(deltas, gt_threshold=gt_threshold)
+                if seen is not None:
+                    per_object[obj][name]["visual"] = seen
                 # the episodes themselves, for comparisons with intervals (compare_methods); unrounded, so
                 # that a change just short of the threshold stays a failure there too
                 per_object[obj][name]["deltas"] = deltas
@@ -367,17 +378,19 @@ def episode_seed(seed: int, obj: str, method: str) -> int:
 
 
 def _episodes(env, m: dict, sampler, frames: dict, *, num_clusters: int, samples: int, record: bool,
-              bar) -> list[list[float]]:
+              bar, on_finish: Callable | None = None) -> list[list[float]]:
     """One method's episodes on one object, cluster by cluster: their joint changes; with ``record``
-    the first episode of each cluster keeps its frames in ``frames[cluster]``."""
+    the first episode of each cluster keeps its frames in ``frames[cluster]``; ``on_finish`` as
+    :func:`run_episode`'s."""
     deltas = []
     for k in range(num_clusters):
         for s in range(samples):
             fr = [] if record and s == 0 else None
             if sampler is not None:
-                d = run_episode(env, trajectory=lambda td, smp=sampler: smp(td).get(keys.ACTION))
+                d = run_episode(env, trajectory=lambda td, smp=sampler: smp(td).get(keys.ACTION), on_finish=on_finish)
             else:
-                d = run_episode(env, policy=m["policy"], cluster=k if m.get("conditioned") else 0, frames=fr)
+                d = run_episode(env, policy=m["policy"], cluster=k if m.get("conditioned") else 0, frames=fr,
+                                on_finish=on_finish)
             if fr is not None:
                 frames[k] = fr
             deltas.append(d)
@@ -403,7 +416,8 @@ def merge_results(*results: dict, runs: Sequence[str] | None = None) -> dict:
     Each object's metrics are computed again from the pooled episodes (``deltas``) of every
     result that ran that method on it: repetitions with another ``seed``, or methods evaluated
     apart (``actaim2 evaluate policy --methods ...``). A ``comparison`` in the inputs is
-    dropped (run :func:`compare_methods` on the merge).
+    dropped (run :func:`compare_methods` on the merge). The episodes' ``visual`` records
+    (``evaluate_methods``' ``visual=``) pool with them where every pooled result has them.
 
     ``runs`` names the run (the collection and models) behind each result. Results of one run
     pool as above; those of different runs stay apart, each object once per run, named
@@ -430,6 +444,7 @@ def merge_results(*results: dict, runs: Sequence[str] | None = None) -> dict:
         raise ValueError(f"merge_results: the results were scored at different gt_thresholds {sorted(thresholds)}")
     threshold = thresholds.pop()
     pooled: dict = {}
+    seen: dict = {}  # the episodes' visual records, where every part pooled had them (evaluate_methods' visual=)
     for i, r in enumerate(results):
         for obj, ms in r["objects"].items():
             for name, m in ms.items():
@@ -437,6 +452,9 @@ def merge_results(*results: dict, runs: Sequence[str] | None = None) -> dict:
                     raise ValueError(f"merge_results: {name!r} on {obj} in result {i} has no episodes ('deltas')")
                 key = obj if runs is None else f"{obj}@{runs[i]}"
                 pooled.setdefault(key, {}).setdefault(name, []).extend(m["deltas"])
+                records = seen.setdefault(key, {}).setdefault(name, [])
+                if records is not None:
+                    seen[key][name] = records + list(m["visual"]) if "visual" in m else None
     per_object = {}
     for obj, ms in pooled.items():
         per_object[obj] = {}
@@ -447,6 +465,8 @@ def merge_results(*results: dict, runs: Sequence[str] | None = None) -> dict:
                                  "the results are of different objects under one name")
             per_object[obj][name] = mode_metrics(deltas, gt_threshold=threshold)
             per_object[obj][name]["deltas"] = deltas
+            if seen[obj][name] is not None:
+                per_object[obj][name]["visual"] = seen[obj][name]
     sets = {obj: sorted(ms) for obj, ms in per_object.items()}
     if len({tuple(v) for v in sets.values()}) > 1:
         raise ValueError(f"merge_results: the objects were evaluated with different methods {sets}")

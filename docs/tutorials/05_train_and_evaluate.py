@@ -17,7 +17,11 @@ From a collected dataset to the two models and a closed-loop comparison:
    :func:`~actaim2.evaluation.closed_loop.compare_methods` says, with a bootstrap interval, where
    ActAIM2 is ahead of a baseline, tied with it or behind it;
    :func:`~actaim2.evaluation.closed_loop.discovery_curve` tells how many episodes each method
-   needed to find its modes (``modes_found`` counts what all of them found).
+   needed to find its modes (``modes_found`` counts what all of them found);
+4. :func:`~actaim2.evaluation.visual.visual_metrics` judges the same episodes as the collection
+   judged its trajectories, by the visual filter alone, what a user without ground truth can
+   measure (:func:`~actaim2.pipeline.select_action_predictor` chooses among trainings of the
+   action predictor that way).
 
 :func:`actaim2.pipeline.run_pipeline` (``actaim2 pipeline`` / ``make demo``) runs all of it.
 """
@@ -36,6 +40,7 @@ from actaim2.evaluation.closed_loop import (
                        markdown_tables,
                        methods_figure,
 )
+from actaim2.evaluation.visual import EpisodeChange, visual_metrics
 from actaim2.modules.action_predictor import ActionPredictorConfig, train_action_predictor
 from actaim2.modules.encoders import MultiViewEncoder, make_image_encoder
 from actaim2.modules.mode_selector import (
@@ -83,8 +88,10 @@ methods = {
     "actaim2": {"policy": ActAIM2Policy(ap, encoder, ms), "conditioned": True},
     "random": {"sampler": lambda env: RandomSampler(env.base_env.base_env.workspace_bounds(margin=0.05), seed=0)},
 }
+# visual=: each episode also keeps the visual filter's measures of O_init against O_final (robot hidden)
 res = evaluate_methods([OBJ], methods, num_clusters=K, samples=1 if SMALL else 2, progress=not SMALL,
-                       env_fn=lambda o: make_collection_env(o, camera_size=SIZE, stepwise=True))
+                       env_fn=lambda o: make_collection_env(o, camera_size=SIZE, stepwise=True),
+                       visual=EpisodeChange(collector.embedder))
 res.pop("frames")
 # ActAIM2 minus the baseline on each metric, with a bootstrap interval over the episodes: with this
 # few episodes a gap is mostly a tie (the verdict says so); markdown_tables prints it after the scores
@@ -94,3 +101,12 @@ print(markdown_tables(res))
 for name, r in res["overall"].items():
     print(f"{name}: modes found in 1..{len(r['discovery'])} episodes", r["discovery"])
 print("wrote", methods_figure(res, OUT / "05_methods.png"))
+
+# %%
+# The same episodes judged without labels: each against the largest move of its part among them and
+# the collected trajectories of the object (the collection's part rule). ``validation`` holds the
+# share of episodes the filter judged as the ground truth has them.
+judged = visual_metrics(res, reference={OBJ: collector.dataset.infos(object=OBJ)})
+for name, v in judged["overall"].items():
+    print(f"{name}: visual ssr {v['ssr']:.2f}, visual modes {v['modes']:.0f} of {v['modes_total']:.0f}, "
+          f"agreement with the ground truth {v['validation']['agreement']}")

@@ -4,6 +4,7 @@ import json
 import math
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -455,7 +456,7 @@ def test_pipeline_quick_run_writes_the_report(tmp_path):
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "actaim2.cli", "pipeline", "--out", str(out), "--quick", "--objects",
            "storage_furniture:2", "--heldout", "--move-gain", "1.3", "--action-predictor-view-size", "32",
-           "--action-predictor-view-points", "4096", "--json"]
+           "--action-predictor-view-points", "4096", "--action-predictor-candidates", "2", "--json"]
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
     assert res.returncode == 0, res.stderr[-3000:]
     report = (out / "report.md").read_text()
@@ -474,13 +475,33 @@ def test_pipeline_quick_run_writes_the_report(tmp_path):
     for name in ("action_predictor.pt", "action_predictor_no_mode.pt"):  # both trained on the views asked for
         saved = torch.load(out / name, weights_only=False)["config"]
         assert (saved["image_size"], saved["patch_size"], saved["view_points"]) == (32, 4, 4096)
+        # two trainings of each, and the one the visual filter passed most often is the run's
+        chosen = summary["action_predictor_selection"][name[:-3]]
+        paths = [str(out / name.replace(".pt", f".candidate{i}.pt")) for i in range(2)]
+        assert [c["path"] for c in chosen["candidates"]] == paths and chosen["chosen_path"] == paths[chosen["chosen"]]
+        assert (out / name).read_bytes() == Path(chosen["chosen_path"]).read_bytes()
+        assert all(c["visual"]["n"] == 2 and 0 <= c["visual"]["ssr"] <= 1 for c in chosen["candidates"])
+    assert "action_predictor: of 2 trainings" in report
+    # the same choice again from the command line (the same draws), and installing it changes nothing
+    sel = subprocess.run([sys.executable, "-m", "actaim2.cli", "evaluate", "select-predictor", "--run", str(out),
+                          "--candidates", *(str(out / f"action_predictor.candidate{i}.pt") for i in range(2)),
+                          "--camera-size", "64", "--move-gain", "1.3", "--install", "--json"], capture_output=True,
+                         text=True, timeout=900)
+    assert sel.returncode == 0, sel.stderr[-3000:]
+    again = json.loads(sel.stdout.strip().splitlines()[-1])
+    first = summary["action_predictor_selection"]["action_predictor"]
+    assert again["chosen"] == first["chosen"] and again["installed"] == str(out / "action_predictor.pt")
+    assert [c["visual"] for c in again["candidates"]] == [c["visual"] for c in first["candidates"]]
     # evaluate policy reuses the run's checkpoints, here for two of the methods
     ev = subprocess.run([sys.executable, "-m", "actaim2.cli", "evaluate", "policy", "--run", str(out), "--samples", "1",
-                         "--camera-size", "64", "--methods", "actaim2", "grasp", "--json"],
+                         "--camera-size", "64", "--methods", "actaim2", "grasp", "--visual", "--json"],
                         capture_output=True, text=True, timeout=900)
     assert ev.returncode == 0, ev.stderr[-3000:]
     got = json.loads(ev.stdout.strip().splitlines()[-1])
     assert set(got["categories"]["storage_furniture"]) == {"actaim2", "grasp"}
     assert set(got["comparison"]["baselines"]) == {"grasp"}
     assert len(got["objects"]["storage_furniture:2"]["grasp"]["deltas"]) == 2  # K = 2 episodes, one per cluster
+    # --visual: the same episodes judged by the visual filter against the run's collection
+    assert set(got["visual"]["overall"]) == {"actaim2", "grasp"}
+    assert all(v["n"] == 2 and 0 <= v["ssr"] <= 1 for v in got["visual"]["overall"].values())
     assert summary["evaluation"]["train"]["comparison"]["method"] == "actaim2" and "against each baseline" in report
