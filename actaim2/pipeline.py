@@ -334,16 +334,21 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
                                     min_way_share=cfg.min_way_share)
     train_ap = TrainConfig(steps=cfg.action_predictor_steps, batch_size=cfg.action_predictor_batch, lr=5e-4,
                            seed=cfg.seed, progress=cfg.progress, device="cpu")
-    blind = ap_data.clone()
-    blind.set(keys.TASK_EMBEDDING, torch.zeros_like(blind.get(keys.TASK_EMBEDDING)))
+
+    def blind():  # the unconditioned baseline's samples: z = 0 (made only when it trains)
+        data = ap_data.clone()
+        return data.set(keys.TASK_EMBEDDING, torch.zeros_like(data.get(keys.TASK_EMBEDDING)))
+
     n_cand = int(cfg.action_predictor_candidates)
     selection, already = None, _selected(out) if n_cand > 1 else {}
-    for conditioned, path, data in ((True, ap_path, ap_data), (False, ap0_path, blind)):
+    for conditioned, path, samples_of in ((True, ap_path, lambda: ap_data), (False, ap0_path, blind)):
+        data = None
         what = "the action predictor" + ("" if conditioned else " without mode conditioning (baseline)")
         targets = [path] if n_cand == 1 else [candidate_path(path, i) for i in range(n_cand)]
         for i, target in enumerate(targets):
             if not _trained(target, train_ap.steps) and path.stem not in already:  # (a choice made needs none)
                 seed_i = dataclasses.replace(train_ap, seed=cfg.seed + i)
+                data = samples_of() if data is None else data
                 _log(f"training {what} on {data.shape[0]} key-pose samples"
                      + (f" (candidate {i + 1} of {n_cand}, seed {seed_i.seed})" if n_cand > 1 else ""))
                 train_action_predictor(data, config=ap_cfg, train=seed_i, checkpoint=target,
@@ -598,22 +603,18 @@ def select_action_predictor(run_dir: str | Path, candidates: Sequence[str | Path
                                 else saved.get("config", {}).get("clusters", 8)))
     decoding = {"move_gain": move_gain, "surface_stages": tuple(surface_stages)}
     names = [f"candidate{i}" for i in range(len(candidates))]
-    visual = EpisodeChange(TaskEmbedder(encoder))
-    result = {"objects": {obj: {} for obj in objects}}
-    for name, path in zip(names, candidates, strict=True):
-        # every candidate under the one method name, so that all of them draw the same mode-selector latents
-        # (evaluate_methods seeds each method's draws by its name): the candidates differ by their predictor only
-        policy = ActAIM2Policy(load_action_predictor(path), encoder, mode_selector, **decoding)
-        own = evaluate_methods(list(objects), {"actaim2": {"policy": policy, "conditioned": conditioned}},
-                               num_clusters=clusters, samples=samples, seed=seed, visual=visual, progress=progress,
-                               env_fn=lambda obj: make_collection_env(obj, camera_size=camera_size, stepwise=True))
-        for obj in objects:
-            result["objects"][obj][name] = own["objects"][obj]["actaim2"]
-        result[name], result["gt_threshold"] = own["overall"]["actaim2"], own["gt_threshold"]
+    # every candidate takes ActAIM2's draws, so all of them draw the same mode-selector latents: they differ by
+    # their predictor only
+    methods = {name: {"policy": ActAIM2Policy(load_action_predictor(path), encoder, mode_selector, **decoding),
+                      "conditioned": conditioned, "draws": "actaim2"} for name, path in zip(names, candidates, strict=True)}
+    result = evaluate_methods(list(objects), methods, num_clusters=clusters, samples=samples, seed=seed,
+                              visual=EpisodeChange(TaskEmbedder(encoder)), progress=progress,
+                              env_fn=lambda obj: make_collection_env(obj, camera_size=camera_size, stepwise=True))
+    result.pop("frames", None)
     judged = judge_visually(dataset, result)
     rows = []
     for name, path in zip(names, candidates, strict=True):
-        gt = result[name]
+        gt = result["overall"][name]
         rows.append({"path": str(path), "visual": judged["overall"][name],
                      "validation": {k: gt[k] for k in ("ssr", "modes_found", "normalized_entropy")}})
     order = sorted(range(len(rows)), key=lambda i: tuple(-rows[i]["visual"][k] for k in SELECTION_CRITERIA) + (i,))

@@ -319,7 +319,9 @@ def evaluate_methods(objects, methods: dict[str, dict], *, env_fn: Callable, num
     Args:
         objects: object specs.
         methods: ``{name: {"policy": stepwise policy, "conditioned": bool}}`` or
-            ``{name: {"sampler": factory(env) -> module writing [B, 4, 8] actions}}``.
+            ``{name: {"sampler": factory(env) -> module writing [B, 4, 8] actions}}``; an entry's
+            ``"draws"``: the name whose draws the method takes (default its own, see ``seed``), so
+            that methods differing by one part (trainings of a predictor) see the same latents.
         env_fn: ``env_fn(obj)`` -> a stepwise env (with the fused cloud samplers read).
         num_clusters: K; conditioned policies run ``samples`` episodes per cluster,
             the others ``K * samples`` episodes.
@@ -351,7 +353,7 @@ def evaluate_methods(objects, methods: dict[str, dict], *, env_fn: Callable, num
             for name, m in methods.items():
                 sampler = m["sampler"](env) if "sampler" in m else None
                 with torch.random.fork_rng():
-                    torch.manual_seed(episode_seed(seed, obj, name))
+                    torch.manual_seed(episode_seed(seed, obj, m.get("draws", name)))
                     seen = [] if visual is not None else None
                     deltas = _episodes(env, m, sampler, frames[name], num_clusters=num_clusters, samples=samples,
                                        record=obj == video_object and bool(m.get("conditioned")), bar=bar,

@@ -188,6 +188,9 @@ def test_evaluate_methods_seeds_each_method_apart_and_leaves_the_callers_generat
     assert len(d) == 8 and d == after_another["objects"]["door:0"]["actaim2"]["deltas"]
     assert after_another["objects"]["door:0"]["other"]["deltas"] != d  # each method its own stream
     assert _evaluate({"actaim2": noisy}, seed=1)["objects"]["door:0"]["actaim2"]["deltas"] != d
+    # a method that takes another's draws sees the same stream (trainings of one predictor compared alike)
+    shared = _evaluate({"other": {**noisy, "draws": "actaim2"}}, seed=0)
+    assert shared["objects"]["door:0"]["other"]["deltas"] == d
 
 
 def test_merge_results_pools_the_episodes_of_repetitions_and_of_methods_run_apart():
