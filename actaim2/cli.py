@@ -33,6 +33,7 @@ BALANCE_WAYS = ("visual", "embedding")  # actaim2.collectors.training_data.BALAN
 COVERAGE_ANCHORS = ("scene", "global", "both")  # actaim2.objectives.gmvae.COVERAGE_ANCHORS, without torch
 DECODERS = ("transformer", "spatial")  # actaim2.modules.mode_selector.DECODERS, without torch
 METHODS = ("actaim2", "vqvae", "ap_no_mode", "random", "grasp")  # actaim2.pipeline.METHODS, without torch
+WORKSPACES = ("fixed", "data")  # actaim2.pipeline.WORKSPACES, without torch
 PART_MEASURE_HELP = ("what the part rule compares: a blend (default) of the task embedding's size (score) and how "
                      "far the surface seen before moved in 3D (displacement), either alone, or how far the scene "
                      "moved along the cameras' rays (motion)")
@@ -330,7 +331,8 @@ def _pipeline_config(args):
                  "action_predictor_view_size", "action_predictor_view_points", "balance", "balance_ways",
                  "mode_selector_coverage", "mode_selector_coverage_anchor", "mode_selector_obs_noise",
                  "mode_selector_decoder", "min_share",
-                 "min_way_share", "move_gain", "surface_stages", "action_predictor_candidates", "selection_samples"):
+                 "min_way_share", "move_gain", "surface_stages", "action_predictor_candidates", "selection_samples",
+                 "action_predictor_workspace"):
         v = getattr(args, name, None)
         if v is not None:
             setattr(cfg, name, v)
@@ -470,24 +472,23 @@ def cmd_evaluate_merge(args) -> int:
 def run_surface_stages(run) -> tuple[int, ...]:
     """The ``surface_stages`` a pipeline run's policies were evaluated with, from its ``summary.json``
     (``()`` for a run without one, or from before the option)."""
-    summary = Path(run) / "summary.json"
-    saved = json.loads(summary.read_text()).get("config", {}) if summary.exists() else {}
-    return tuple(int(s) for s in saved.get("surface_stages") or ())
+    from .pipeline import run_summary
+
+    return tuple(int(s) for s in run_summary(run).get("config", {}).get("surface_stages") or ())
 
 
 def cmd_evaluate_policy(args) -> int:
     _quiet_sapien()
     from .collectors.iterative import make_collection_env
     from .evaluation.closed_loop import evaluate_methods, markdown_tables
-    from .pipeline import build_methods
+    from .pipeline import build_methods, run_summary
 
     objects = args.objects
     if not objects:  # the run's training objects, from its summary
-        summary = Path(args.run) / "summary.json"
-        if not summary.exists():
-            raise SystemExit(f"actaim2 evaluate policy: {summary} not found (a run not finished?): the run's "
-                             "objects are read from it, so name them with --objects")
-        objects = json.loads(summary.read_text())["objects"]
+        objects = run_summary(args.run).get("objects")
+        if not objects:
+            raise SystemExit(f"actaim2 evaluate policy: {Path(args.run) / 'summary.json'} not found (a run not "
+                             "finished?): the run's objects are read from it, so name them with --objects")
     surface_stages = run_surface_stages(args.run) if args.surface_stages is None else args.surface_stages
     try:
         methods = build_methods(args.run, seed=args.seed, reach=args.reach or None,
@@ -748,6 +749,9 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--action-predictor-view-points", type=_whole_number(1, "point"), default=None, metavar="POINTS",
                     help="points of the fused cloud rendered into those views (default 8192; a 96 px view "
                          "wants about 16384 to leave few holes)")
+    pl.add_argument("--action-predictor-workspace", choices=WORKSPACES, default=None,
+                    help="where the action predictors' 1 m workspace cube stands: 'fixed' (default), at the default "
+                         "centre, or 'data', moved as little as fits the training data's key poses")
     pl.add_argument("--clusters", type=int, default=None)
     pl.add_argument("--samples", type=int, default=None)
     pl.add_argument("--camera-size", type=int, default=None)

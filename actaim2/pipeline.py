@@ -33,6 +33,16 @@ def check_view_size(size: int) -> int:
     return size
 
 
+WORKSPACES = ("fixed", "data")
+
+
+def check_workspace(workspace: str) -> str:
+    """``workspace`` if it is one of :data:`WORKSPACES`; a ValueError that names them otherwise."""
+    if workspace not in WORKSPACES:
+        raise ValueError(f"action_predictor_workspace must be one of {WORKSPACES}, got {workspace!r}")
+    return workspace
+
+
 def check_mode_selector_decoder(decoder: str) -> str:
     """``decoder`` if :attr:`PipelineConfig.mode_selector_decoder` may be it (a ModeSelectorConfig decoder),
     else ValueError."""
@@ -107,6 +117,11 @@ class PipelineConfig:
     # each view is cut into 8 x 8 patches), and the points of the fused cloud rendered into them
     action_predictor_view_size: int = 64
     action_predictor_view_points: int = 8192
+    # where the action predictors' workspace cube (the views' 1 m cube) stands: "fixed", at
+    # ActionPredictorConfig's default centre, or "data", moved as little as fits the training data's key poses
+    # (fit_workspace_center). The heatmaps cannot point outside the cube, and in the six categories' data a
+    # tenth of the manipulating poses lay outside the fixed one (door openings pulled 6 cm past its face)
+    action_predictor_workspace: str = "fixed"
     # both action predictors train on samples moved, views and key pose together, by up to this many voxels
     # along each axis (train_action_predictor's shift, RandomViewShift; 0: as collected). On one two-instance
     # run, 4 lifted ActAIM2's held-out ssr from 0.33 to 0.54 and lowered its training objects' from 0.64 to 0.56;
@@ -235,6 +250,7 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
         action_predictor_data,
         check_min_share,
         check_ways,
+        keypose_positions,
         mode_selector_data,
     )
     from .evaluation.closed_loop import (
@@ -246,6 +262,7 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
     from .evaluation.figures import heatmap_figure, tsne_figure
     from .modules.action_predictor import (
         ActionPredictorConfig,
+        fit_workspace_center,
         load_action_predictor,
         train_action_predictor,
     )
@@ -268,6 +285,7 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
     check_min_share(cfg.min_way_share, "min_way_share")
     check_ways(cfg.balance_ways, "balance_ways")
     check_view_size(cfg.action_predictor_view_size)
+    check_workspace(cfg.action_predictor_workspace)
     check_coverage_anchor(cfg.mode_selector_coverage_anchor)
     check_obs_noise(cfg.mode_selector_obs_noise, "mode_selector_obs_noise")
     check_mode_selector_decoder(cfg.mode_selector_decoder)
@@ -328,6 +346,12 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
     trained = next((p for p in (ap_path, candidate_path(ap_path, 0)) if p.exists()), None)
     if trained is not None:  # a resumed run renders its samples as the saved predictor was trained on
         ap_cfg = ActionPredictorConfig.from_dict(torch.load(trained, map_location="cpu", weights_only=False)["config"])
+    elif cfg.action_predictor_workspace == "data":
+        positions = keypose_positions(collector.dataset, min_share=cfg.min_share, min_way_share=cfg.min_way_share)
+        ap_cfg.workspace_center = fit_workspace_center(positions, center=ap_cfg.workspace_center,
+                                                       half_size=ap_cfg.workspace_half_size)
+        _log(f"the action predictors' workspace cube: centre {ap_cfg.workspace_center}, half side "
+             f"{ap_cfg.workspace_half_size} m (fitted to {positions.shape[0]} key poses)")
     ap_data = action_predictor_data(collector.dataset, ap_cfg.ortho_views(), num_points=ap_cfg.view_points,
                                     progress=cfg.progress, balance=cfg.balance,
                                     min_share=cfg.min_share, ways=cfg.balance_ways,
@@ -388,7 +412,10 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
 
     summary = {"objects": cfg.objects, "heldout": cfg.heldout, "config": dataclasses.asdict(cfg),
                "dataset": {"n": stats["n"], "by_sampler": stats["by_sampler"]},
-               "mode_selector": ms_eval, "action_predictor_selection": selection, "evaluation": results,
+               "mode_selector": ms_eval, "action_predictor_selection": selection,
+               "action_predictor_workspace": {"center": list(ap.config.workspace_center),
+                                              "half_size": ap.config.workspace_half_size},
+               "evaluation": results,
                "timings": timings,
                "figures": {"tsne": tsne, "heatmaps": heat, "methods": fig, "video": video}}
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
@@ -502,6 +529,21 @@ def build_methods(run_dir: str | Path, *, encoder=None, seed: int = 0, reach: fl
     }
 
 
+def run_summary(run_dir: str | Path) -> dict:
+    """A pipeline run's ``summary.json``, or ``{}`` for a run without one (not finished, or a folder put
+    together by hand); a file there that is not a JSON object is named."""
+    path = Path(run_dir) / "summary.json"
+    if not path.exists():
+        return {}
+    try:
+        summary = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path} is not a pipeline summary: not JSON ({e})") from None
+    if not isinstance(summary, dict):
+        raise ValueError(f"{path} is not a pipeline summary: a JSON {type(summary).__name__}, not an object")
+    return summary
+
+
 def run_dataset(run_dir: str | Path, encoder):
     """A pipeline run's collected dataset, checked to have been scored with ``encoder``'s image encoder (the
     episodes :func:`judge_visually` judges against its trajectories must be measured alike)."""
@@ -586,11 +628,11 @@ def select_action_predictor(run_dir: str | Path, candidates: Sequence[str | Path
         raise FileNotFoundError(f"select_action_predictor: no checkpoint at {missing}")
     if samples < 1:
         raise ValueError(f"select_action_predictor: samples must be at least 1, got {samples}")
-    summary = run_dir / "summary.json"
-    saved = json.loads(summary.read_text()) if summary.exists() else {}
+    saved = run_summary(run_dir)
     if objects is None:
         if "objects" not in saved:
-            raise FileNotFoundError(f"select_action_predictor: {summary} not found: name the objects to score on")
+            raise FileNotFoundError(f"select_action_predictor: {run_dir / 'summary.json'} not found: name the objects "
+                                    "to score on")
         objects = saved["objects"]
     encoder = MultiViewEncoder(make_image_encoder("pixels"))
     dataset = run_dataset(run_dir, encoder)
@@ -642,9 +684,15 @@ def write_report(path: Path, summary: dict) -> None:
     ms = summary["mode_selector"]
     lines += ["", "## Mode selector", "", "```", json.dumps(ms, indent=1), "```", "",
               f"![t-SNE of real and generated task embeddings]({Path(summary['figures']['tsne']).name})", "",
-              "## Action predictor", "", f"![heatmaps]({Path(summary['figures']['heatmaps']).name})", "",
-              "## Closed-loop evaluation", ""]
+              "## Action predictor", ""]
     cfg = summary.get("config", {})
+    ws = summary.get("action_predictor_workspace")
+    if ws:  # runs from before it was recorded had the default cube
+        how = ("fitted to the training data's key poses" if cfg.get("action_predictor_workspace") == "data"
+               else "the default")
+        lines += [f"Workspace cube of the views and heatmaps: centre {ws['center']}, half side {ws['half_size']} m "
+                  f"({how}).", ""]
+    lines += [f"![heatmaps]({Path(summary['figures']['heatmaps']).name})", "", "## Closed-loop evaluation", ""]
     if cfg.get("clusters"):
         k, n = cfg["clusters"], cfg.get("samples", 1)
         lines += [f"ActAIM2 and the VQ-VAE variant run {n} episode{'s' if n != 1 else ''} for each of their "

@@ -284,6 +284,13 @@ def test_evaluate_policy_takes_the_runs_own_surface_stages_from_its_summary(tmp_
     assert run_surface_stages(tmp_path) == ()  # a run from before the option
     (tmp_path / "summary.json").write_text(json.dumps({"config": {"surface_stages": [1, 2]}}))
     assert run_surface_stages(tmp_path) == (1, 2)
+    # a summary cut short, or not a summary at all, is named (run_summary, which every reader shares)
+    (tmp_path / "summary.json").write_text('{"config": {"surface_')
+    with pytest.raises(ValueError, match=r"summary.json is not a pipeline summary: not JSON"):
+        run_surface_stages(tmp_path)
+    (tmp_path / "summary.json").write_text("[1, 2]")
+    with pytest.raises(ValueError, match=r"summary.json is not a pipeline summary: a JSON list, not an object"):
+        run_surface_stages(tmp_path)
 
 
 def test_cli_move_gain_defaults_to_the_predictors_poses_and_refuses_a_non_positive_one(capsys):
@@ -426,3 +433,22 @@ def test_cli_action_predictor_candidates_reach_the_pipeline_and_select_predictor
     with pytest.raises(SystemExit, match="is not the run's dataset"):
         main(["evaluate", "select-predictor", "--run", str(tmp_path), "--candidates", str(ckpt),
               "--objects", "door:0"])
+
+
+def test_cli_action_predictor_workspace_reaches_the_pipeline_and_a_bad_one_is_named(tmp_path):
+    from actaim2.cli import WORKSPACES as CLI_WORKSPACES
+    from actaim2.cli import _pipeline_config, build_parser
+    from actaim2.pipeline import WORKSPACES, PipelineConfig, run_pipeline
+
+    assert CLI_WORKSPACES == WORKSPACES
+    parser = build_parser()
+    assert _pipeline_config(parser.parse_args(["pipeline", "--out", "x"])).action_predictor_workspace \
+        == PipelineConfig().action_predictor_workspace == "fixed"
+    assert _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--action-predictor-workspace", "data"])
+                            ).action_predictor_workspace == "data"
+    with pytest.raises(SystemExit):
+        parser.parse_args(["pipeline", "--out", "x", "--action-predictor-workspace", "everywhere"])
+    # named before any collection starts
+    with pytest.raises(ValueError, match=r"action_predictor_workspace must be one of \('fixed', 'data'\)"):
+        run_pipeline(tmp_path / "run", PipelineConfig(action_predictor_workspace="everywhere"))
+    assert not (tmp_path / "run" / "data").exists()

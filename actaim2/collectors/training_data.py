@@ -73,6 +73,16 @@ def successful_records(ds: TrajectoryDataset, threshold: float | None = None, *,
     return [r for r, v in zip(recs, share, strict=True) if v >= float(min_share)]
 
 
+def keypose_positions(ds: TrajectoryDataset, threshold: float | None = None, *, min_share: float | None = None,
+                      min_way_share: float | None = None) -> torch.Tensor:
+    """``[4 M, 3]``: the key poses' positions of the M trajectories :func:`successful_records` keeps (the
+    samples :func:`action_predictor_data` would render), read without rendering anything."""
+    recs = successful_records(ds, threshold, min_share=min_share, min_way_share=min_way_share)
+    if not recs:
+        raise ValueError(f"{ds.root}: no trajectory passed the success filter")
+    return ds.stack([r["id"] for r in recs], select=[keys.ACTION]).get(keys.ACTION)[..., :3].reshape(-1, 3)
+
+
 def check_min_share(min_share: float | None, name: str = "min_share") -> float | None:
     """``min_share`` (or ``min_way_share``, by ``name``) as :func:`successful_records` takes it (None, or
     0 to 1), else ValueError."""

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 
 import torch
@@ -89,6 +90,42 @@ class ActionPredictorConfig:
 
     def ortho_views(self) -> OrthoViews:
         return OrthoViews(torch.tensor(self.workspace_center), self.workspace_half_size, self.image_size, tuple(self.views))
+
+
+def fit_workspace_center(positions: torch.Tensor, *, center: Sequence[float] = (0.7, 0.0, 0.6),
+                         half_size: float = 0.5, margin: float = 0.03, quantile: float = 0.005) -> list[float]:
+    """The centre nearest ``center`` of a cube of ``half_size`` that holds the key poses' positions.
+
+    Per axis, the positions' ``quantile`` to ``1 - quantile`` range widened by ``margin`` (metres) must
+    lie in the cube; of the centres that do that, the one nearest ``center`` is kept, so the views move
+    no more than the data ask. An axis whose range is wider than the cube gets the range's middle.
+    The heatmaps cannot point outside the cube: a key pose beyond it is learned, and executed, at the
+    cube's face. In the six categories' data 10 % of the manipulating poses lay outside the default
+    cube (door openings pulled to x = 0.14 m, its face at 0.2), and the predictor's doors opened short.
+
+    Args:
+        positions: ``[N, 3]`` world positions (the training data's key poses).
+        center: the centre to stay nearest (the default cube's).
+        half_size: the cube's half side, unchanged (it sets the views' resolution).
+        margin: room kept between the range and the cube's faces.
+        quantile: share of the positions left out at each end of each axis (outliers).
+
+    Examples:
+        >>> fit_workspace_center(torch.tensor([[0.14, 0.0, 0.5], [0.8, 0.2, 0.7]]), quantile=0.0)
+        [0.61, 0.0, 0.6]
+    """
+    p = torch.as_tensor(positions, dtype=torch.float64)
+    if p.ndim != 2 or p.shape[-1] != 3 or len(p) == 0 or not bool(torch.isfinite(p).all()):
+        raise ValueError(f"fit_workspace_center needs finite positions [N, 3], N >= 1; got shape {tuple(p.shape)}")
+    if not 0.0 <= quantile < 0.5 or margin < 0 or half_size <= 0:
+        raise ValueError(f"fit_workspace_center: need 0 <= quantile < 0.5, margin >= 0 and half_size > 0, got "
+                         f"{quantile}, {margin}, {half_size}")
+    lo = torch.quantile(p, quantile, dim=0) - margin
+    hi = torch.quantile(p, 1.0 - quantile, dim=0) + margin
+    first, last = hi - half_size, lo + half_size  # the centres whose cube holds [lo, hi]
+    c = torch.as_tensor(center, dtype=torch.float64)
+    fitted = torch.where(first <= last, torch.minimum(torch.maximum(c, first), last), (lo + hi) / 2)
+    return [round(float(v), 4) for v in fitted]
 
 
 def condition_input(embedding: torch.Tensor, views: int, *, eps: float = 1e-6) -> torch.Tensor:

@@ -429,3 +429,28 @@ def test_training_data_can_leave_out_the_ways_that_only_nudged_their_object(tmp_
     assert td.get(keys.SAMPLE_WEIGHT).tolist() == pytest.approx([0.5, 0.5, 0.5])
     with pytest.raises(ValueError, match="min_way_share is a share of its object's largest change"):
         successful_records(ds, min_way_share=1.5)
+
+
+def test_keypose_positions_are_those_of_the_kept_trajectories_key_poses(tmp_path):
+    """``keypose_positions``: the positions of the key poses the action predictor would train on (the
+    ``min_share`` cut applied), read from the records without rendering a view."""
+    from actaim2.collectors.training_data import keypose_positions
+
+    ds = TrajectoryDataset(tmp_path / "d", meta={"camera_size": 64})
+    ids = []
+    for i, size in enumerate((0.2, 0.1)):  # a full pull and a half one of the same way
+        rec = TensorDict({keys.ACTION: torch.arange(32.0).reshape(4, 8) + 100 * i}, [])
+        ids.append(ds.append(rec, {**_info(i, score=size, delta=(0.5,)), "change_depth": -0.02,
+                                   "change_displacement": size}))
+    with pytest.raises(ValueError, match="no calibrated success filter"):
+        keypose_positions(ds)
+    ds.save_state({"success_rule": "part", "passed": ids, "parts": {ids[0]: 0, ids[1]: 0},
+                   "part_directional": True, "part_measure": "blend"})
+    both = keypose_positions(ds)
+    assert both.shape == (8, 3)
+    assert both[:4].tolist() == [[0.0, 1.0, 2.0], [8.0, 9.0, 10.0], [16.0, 17.0, 18.0], [24.0, 25.0, 26.0]]
+    assert both[4:].tolist() == (both[:4] + 100).tolist()
+    assert keypose_positions(ds, min_share=0.8).tolist() == both[:4].tolist()
+    ds.save_state({**ds.state, "passed": []})
+    with pytest.raises(ValueError, match="no trajectory passed the success filter"):
+        keypose_positions(ds)

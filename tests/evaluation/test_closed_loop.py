@@ -459,7 +459,8 @@ def test_pipeline_quick_run_writes_the_report(tmp_path):
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "actaim2.cli", "pipeline", "--out", str(out), "--quick", "--objects",
            "storage_furniture:2", "--heldout", "--move-gain", "1.3", "--action-predictor-view-size", "32",
-           "--action-predictor-view-points", "4096", "--action-predictor-candidates", "2", "--json"]
+           "--action-predictor-view-points", "4096", "--action-predictor-candidates", "2",
+           "--action-predictor-workspace", "data", "--json"]
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
     assert res.returncode == 0, res.stderr[-3000:]
     report = (out / "report.md").read_text()
@@ -485,6 +486,16 @@ def test_pipeline_quick_run_writes_the_report(tmp_path):
         assert (out / name).read_bytes() == Path(chosen["chosen_path"]).read_bytes()
         assert all(c["visual"]["n"] == 2 and 0 <= c["visual"]["ssr"] <= 1 for c in chosen["candidates"])
     assert "action_predictor: of 2 trainings" in report
+    # the views' cube fitted to the collected key poses, and both predictors trained and run in it
+    from actaim2.collectors.dataset import TrajectoryDataset
+    from actaim2.collectors.training_data import keypose_positions
+    from actaim2.modules.action_predictor import fit_workspace_center
+
+    fitted = fit_workspace_center(keypose_positions(TrajectoryDataset(out / "data", create=False)))
+    assert summary["action_predictor_workspace"] == {"center": fitted, "half_size": 0.5}
+    for name in ("action_predictor.pt", "action_predictor_no_mode.pt"):
+        assert torch.load(out / name, weights_only=False)["config"]["workspace_center"] == fitted
+    assert f"centre {fitted}, half side 0.5 m (fitted to the training data's key poses)" in report
     # the same choice again from the command line (the same draws), and installing it changes nothing
     sel = subprocess.run([sys.executable, "-m", "actaim2.cli", "evaluate", "select-predictor", "--run", str(out),
                           "--candidates", *(str(out / f"action_predictor.candidate{i}.pt") for i in range(2)),

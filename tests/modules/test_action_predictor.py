@@ -238,3 +238,31 @@ def test_training_follows_its_seed_whatever_the_global_generator_holds():
 
     assert torch.equal(trained(0, 1), trained(0, 2))
     assert not torch.equal(trained(0, 1), trained(1, 1))
+
+
+def test_fit_workspace_center_moves_the_cube_as_little_as_the_key_poses_ask():
+    """The default cube stays where the data fit in it; an axis whose poses pass a face moves just enough to
+    hold them, with the margin; a range wider than the cube is centred; the quantiles drop outliers."""
+    from actaim2.modules.action_predictor import fit_workspace_center
+
+    inside = torch.tensor([[0.5, -0.2, 0.4], [0.9, 0.3, 0.8]])
+    assert fit_workspace_center(inside) == [0.7, 0.0, 0.6]  # nothing to move
+    # door openings pulled to x = 0.14 (the default cube's face at 0.2) and one pose low at z = 0.05
+    doors = torch.tensor([[0.14, 0.0, 0.6], [0.85, 0.1, 0.6], [0.6, 0.0, 0.05]])
+    c = fit_workspace_center(doors, quantile=0.0)
+    assert c == pytest.approx([0.61, 0.0, 0.52])
+    lo, hi = torch.tensor(c) - 0.5, torch.tensor(c) + 0.5
+    assert bool(((doors >= lo + 0.03 - 1e-6) & (doors <= hi - 0.03 + 1e-6)).all())
+    # wider than the cube along y: the range's middle, whatever the default
+    wide = torch.tensor([[0.7, -0.7, 0.6], [0.7, 0.5, 0.6]])
+    assert fit_workspace_center(wide, quantile=0.0)[1] == pytest.approx(-0.1)
+    # one far outlier among 400 poses is left out by the quantile, not followed
+    many = torch.cat([torch.rand(399, 3) * 0.4 + torch.tensor([0.5, -0.2, 0.4]), torch.tensor([[0.7, 0.0, 5.0]])])
+    assert fit_workspace_center(many) == pytest.approx([0.7, 0.0, 0.6])
+    assert fit_workspace_center(many, quantile=0.0)[2] > 2.0
+    for bad, match in ((torch.zeros(0, 3), "finite positions"), (torch.zeros(4, 2), "finite positions"),
+                       (torch.tensor([[float("nan"), 0.0, 0.0]]), "finite positions")):
+        with pytest.raises(ValueError, match=match):
+            fit_workspace_center(bad)
+    with pytest.raises(ValueError, match="quantile < 0.5"):
+        fit_workspace_center(inside, quantile=0.5)
