@@ -805,8 +805,9 @@ def build_parser() -> argparse.ArgumentParser:
                       help="all six categories, N training instances (1, the default, or 2) and one held-out "
                            "instance of each (PipelineConfig.categories: 32 successes per object, 2000 "
                            "action-predictor steps, 3 episodes per cluster, --min-share 0.8, "
-                           "--action-predictor-shift 2; on 2 cores about 50 "
-                           "minutes with one instance, 71 with two)")
+                           "--action-predictor-shift 2, the spatial decoders, three trainings of each "
+                           "action predictor and the visual filter's choice; on 2 cores about 75 minutes with "
+                           "one instance, 100 with two)")
     pl.add_argument("--json", action="store_true")
     pl.set_defaults(func=cmd_pipeline)
 

@@ -120,7 +120,9 @@ class PipelineConfig:
     # where the action predictors' workspace cube (the views' 1 m cube) stands: "fixed", at
     # ActionPredictorConfig's default centre, or "data", moved as little as fits the training data's key poses
     # (fit_workspace_center). The heatmaps cannot point outside the cube, and in the six categories' data a
-    # tenth of the manipulating poses lay outside the fixed one (door openings pulled 6 cm past its face)
+    # tenth of the manipulating poses lay outside the fixed one (door openings pulled 6 cm past its face). The
+    # best of three trainings in the fitted cube scored less than the best of three in the fixed one, on the
+    # training objects (ssr 0.61 against 0.71) and held out (0.32 against 0.57): fixed in every preset
     action_predictor_workspace: str = "fixed"
     # both action predictors train on samples moved, views and key pose together, by up to this many voxels
     # along each axis (train_action_predictor's shift, RandomViewShift; 0: as collected). On one two-instance
@@ -167,7 +169,7 @@ class PipelineConfig:
     # whose closed-loop episodes on the training objects the visual filter passes most often
     # (select_action_predictor, selection_samples episodes per cluster). Held-out success varied from 0.26 to
     # 0.57 over five trainings of one run's predictor, and their success on the training objects ranked them
-    # as it did (the README's "Choosing a training of the action predictor without labels")
+    # as it did (the README's "Choosing a training of the action predictor without labels"); categories() trains 3
     action_predictor_candidates: int = 1
     selection_samples: int = 1
     gt_threshold: float = 0.3
@@ -213,6 +215,16 @@ class PipelineConfig:
         closed-loop episodes); one with two, 71 minutes (collection 14, evaluation 45: 2160 episodes).
         Both were before the spatial decoders, which on the second one's data trained the two mode
         selectors in about 7 minutes (220 s and 200 s).
+
+        Each action predictor is trained three times (seeds ``seed`` to ``seed + 2``) and the training
+        whose closed-loop episodes on the training objects the visual filter passes most often is kept
+        (``action_predictor_candidates=3``, one episode per cluster; the README's "Choosing a training of
+        the action predictor without labels"). Over six trainings of the conditioned predictor on one
+        two-instance run's data the held-out ssr ran from 0.26 to 0.57, and the choice among seeds 0 to 2
+        kept the one that was best on both splits (0.705 on the training objects against 0.52 and 0.63
+        for the other two; 0.570 held out against 0.26 and 0.40). It adds two trainings of each
+        predictor (about 5 minutes each at 2000 steps) and the choice's closed-loop episodes (288 per
+        predictor with two instances, about 7 minutes each): about half an hour.
         ``overrides`` set any other field.
         """
         if instances not in (1, 2):
@@ -220,7 +232,7 @@ class PipelineConfig:
         objects = list(CATEGORY_OBJECTS) + (list(CATEGORY_OBJECTS_SECOND) if instances == 2 else [])
         sizes = {"objects": objects, "heldout": list(CATEGORY_HELDOUT), "per_object": 32,
                  "max_rounds": 6, "action_predictor_steps": 2000, "samples": 3, "min_share": 0.8,
-                 "action_predictor_shift": 2, "mode_selector_decoder": "spatial"}
+                 "action_predictor_shift": 2, "mode_selector_decoder": "spatial", "action_predictor_candidates": 3}
         return cls(**{**sizes, **overrides})
 
 

@@ -226,6 +226,11 @@ def test_cli_categories_preset_trains_on_one_or_two_instances_and_holds_out_anot
         assert set(split) <= instances
     assert not set(cfg.objects) & set(cfg.heldout)
     assert (cfg.per_object, cfg.samples, cfg.min_share, cfg.action_predictor_shift) == (32, 3, 0.8, 2)
+    # three trainings of each action predictor, the visual filter's choice kept; the demo trains one
+    assert (cfg.action_predictor_candidates, cfg.selection_samples) == (3, 1)
+    assert PipelineConfig().action_predictor_candidates == PipelineConfig.large().action_predictor_candidates == 1
+    assert _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--categories",
+                                               "--action-predictor-candidates", "1"])).action_predictor_candidates == 1
     # the demo's own objects and sizes are left alone; the other options still override the preset's
     assert PipelineConfig().objects == ["storage_furniture:2", "storage_furniture:3", "faucet:1"]
     tuned = _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--categories", "--samples", "1"]))

@@ -101,7 +101,9 @@ def fit_workspace_center(positions: torch.Tensor, *, center: Sequence[float] = (
     no more than the data ask. An axis whose range is wider than the cube gets the range's middle.
     The heatmaps cannot point outside the cube: a key pose beyond it is learned, and executed, at the
     cube's face. In the six categories' data 10 % of the manipulating poses lay outside the default
-    cube (door openings pulled to x = 0.14 m, its face at 0.2), and the predictor's doors opened short.
+    cube (door openings pulled to x = 0.14 m, its face at 0.2); the cube fitted to them left 3 of 1260
+    key poses out instead of 39, but its predictors did no better in closed loop (the README's "Fitting
+    the workspace cube to the key poses").
 
     Args:
         positions: ``[N, 3]`` world positions (the training data's key poses).
