@@ -332,7 +332,7 @@ def _pipeline_config(args):
                  "mode_selector_coverage", "mode_selector_coverage_anchor", "mode_selector_obs_noise",
                  "mode_selector_decoder", "min_share",
                  "min_way_share", "move_gain", "surface_stages", "action_predictor_candidates", "selection_samples",
-                 "action_predictor_workspace"):
+                 "action_predictor_workspace", "action_predictor_generated"):
         v = getattr(args, name, None)
         if v is not None:
             setattr(cfg, name, v)
@@ -752,6 +752,9 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--action-predictor-workspace", choices=WORKSPACES, default=None,
                     help="where the action predictors' 1 m workspace cube stands: 'fixed' (default), at the default "
                          "centre, or 'data', moved as little as fits the training data's key poses")
+    pl.add_argument("--action-predictor-generated", action=argparse.BooleanOptionalAction, default=None,
+                    help="train the conditioned action predictor on the mode selector's generated embeddings as well "
+                         "as the real ones (default: real ones only)")
     pl.add_argument("--clusters", type=int, default=None)
     pl.add_argument("--samples", type=int, default=None)
     pl.add_argument("--camera-size", type=int, default=None)

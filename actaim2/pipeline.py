@@ -124,6 +124,12 @@ class PipelineConfig:
     # best of three trainings in the fitted cube scored less than the best of three in the fixed one, on the
     # training objects (ssr 0.61 against 0.71) and held out (0.32 against 0.57): fixed in every preset
     action_predictor_workspace: str = "fixed"
+    # the conditioned action predictor trains on the real task embeddings and, on a copy of its samples, on the
+    # mode selector's generations for each sample's assigned cluster (with_generated_embeddings), which is what the
+    # policy feeds it; False: the real ones only. On six4's data (best of three trainings each) it raised ActAIM2's
+    # training-object entropy from 0.51 to 0.75 and modes from 2.17 to 2.42, at ssr 0.71 -> 0.60, and held out
+    # lost most of it (ssr 0.57 -> 0.26): off in every preset
+    action_predictor_generated: bool = False
     # both action predictors train on samples moved, views and key pose together, by up to this many voxels
     # along each axis (train_action_predictor's shift, RandomViewShift; 0: as collected). On one two-instance
     # run, 4 lifted ActAIM2's held-out ssr from 0.33 to 0.54 and lowered its training objects' from 0.64 to 0.56;
@@ -264,6 +270,7 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
         check_ways,
         keypose_positions,
         mode_selector_data,
+        with_generated_embeddings,
     )
     from .evaluation.closed_loop import (
         cluster_video,
@@ -375,9 +382,15 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
         data = ap_data.clone()
         return data.set(keys.TASK_EMBEDDING, torch.zeros_like(data.get(keys.TASK_EMBEDDING)))
 
+    def conditioned_samples():  # the real embeddings, and with action_predictor_generated the generated ones too
+        if not cfg.action_predictor_generated:
+            return ap_data
+        _log("adding the mode selector's generated embeddings to the action predictor's samples")
+        return with_generated_embeddings(ap_data, mode_selector, seed=cfg.seed)
+
     n_cand = int(cfg.action_predictor_candidates)
     selection, already = None, _selected(out) if n_cand > 1 else {}
-    for conditioned, path, samples_of in ((True, ap_path, lambda: ap_data), (False, ap0_path, blind)):
+    for conditioned, path, samples_of in ((True, ap_path, conditioned_samples), (False, ap0_path, blind)):
         data = None
         what = "the action predictor" + ("" if conditioned else " without mode conditioning (baseline)")
         targets = [path] if n_cand == 1 else [candidate_path(path, i) for i in range(n_cand)]
@@ -704,6 +717,9 @@ def write_report(path: Path, summary: dict) -> None:
                else "the default")
         lines += [f"Workspace cube of the views and heatmaps: centre {ws['center']}, half side {ws['half_size']} m "
                   f"({how}).", ""]
+    if cfg.get("action_predictor_generated"):
+        lines += ["The conditioned action predictor trained on the real task embeddings and, on a copy of its "
+                  "samples, on the mode selector's generations for each sample's cluster.", ""]
     lines += [f"![heatmaps]({Path(summary['figures']['heatmaps']).name})", "", "## Closed-loop evaluation", ""]
     if cfg.get("clusters"):
         k, n = cfg["clusters"], cfg.get("samples", 1)

@@ -457,3 +457,17 @@ def test_cli_action_predictor_workspace_reaches_the_pipeline_and_a_bad_one_is_na
     with pytest.raises(ValueError, match=r"action_predictor_workspace must be one of \('fixed', 'data'\)"):
         run_pipeline(tmp_path / "run", PipelineConfig(action_predictor_workspace="everywhere"))
     assert not (tmp_path / "run" / "data").exists()
+
+
+def test_cli_action_predictor_generated_reaches_the_pipeline_and_is_off_by_default():
+    from actaim2.cli import _pipeline_config, build_parser
+    from actaim2.pipeline import PipelineConfig
+
+    parser = build_parser()
+    assert _pipeline_config(parser.parse_args(["pipeline", "--out", "x"])).action_predictor_generated is False
+    assert PipelineConfig().action_predictor_generated is PipelineConfig.large().action_predictor_generated is False
+    on = _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--action-predictor-generated"]))
+    assert on.action_predictor_generated is True
+    off = _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--categories",
+                                              "--no-action-predictor-generated"]))
+    assert off.action_predictor_generated is False

@@ -321,3 +321,36 @@ def action_predictor_data(ds: TrajectoryDataset, views: OrthoViews, *, threshold
             **({} if weights is None else {keys.SAMPLE_WEIGHT: weights[n].expand(NUM_STAGES).clone()}),
         }, [NUM_STAGES]))
     return torch.cat(out)
+
+
+def with_generated_embeddings(data: TensorDict, mode_selector, *, seed: int = 0) -> TensorDict:
+    """``data`` (key-pose samples, :func:`action_predictor_data`) followed by a copy of it whose task embedding is
+    the mode selector's generation for each sample's own cluster: ``[2 N]``.
+
+    The policy feeds the action predictor generated embeddings, and it is trained on real ones. Each
+    sample's cluster is the one the mode selector assigns its real embedding (``mode_selector.assign``,
+    no label read), and its copy takes one draw of that cluster's generation for its observation
+    (``mode_selector.generate(..., sample=True)``), so the predictor also learns what each cluster's
+    generations ask of it. On six4's data a draw's cosine with the real embedding was 0.85 (median); the
+    predictor trained so spread ActAIM2 over more modes on the training objects and lost most of its
+    success on held-out ones (the README's "Training the action predictor on generated embeddings too").
+    The draws come from ``seed`` and leave torch's global generator as it was. Sample weights are
+    copied with the samples.
+    """
+    need = [keys.OBS_FEATURES, keys.TASK_EMBEDDING]
+    missing = [k for k in need if data.get(k, None) is None]
+    if missing:
+        raise KeyError(f"with_generated_embeddings needs {missing} in the key-pose samples")
+    feats = data.get(keys.OBS_FEATURES)
+    eps = data.get(keys.TASK_EMBEDDING)
+    if feats.dim() != 3 or eps.shape[0] != feats.shape[0] or eps[0].numel() % feats.shape[1]:
+        raise ValueError(f"with_generated_embeddings: obs_features {tuple(feats.shape)} are not [N, V, D] for "
+                         f"task embeddings {tuple(eps.shape)}")
+    pairs = TensorDict({keys.OBS_FEATURES: feats.float(),
+                        keys.TASK_EMBEDDING: eps.reshape(eps.shape[0], feats.shape[1], -1).float()}, [eps.shape[0]])
+    with torch.no_grad(), torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        clusters = mode_selector.assign(pairs)
+        generated = mode_selector.generate(pairs.get(keys.OBS_FEATURES), clusters, sample=True)
+    copy = data.clone().set(keys.TASK_EMBEDDING, generated.reshape(eps.shape).to(eps.dtype))
+    return torch.cat([data, copy])

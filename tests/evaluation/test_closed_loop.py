@@ -460,7 +460,7 @@ def test_pipeline_quick_run_writes_the_report(tmp_path):
     cmd = [sys.executable, "-m", "actaim2.cli", "pipeline", "--out", str(out), "--quick", "--objects",
            "storage_furniture:2", "--heldout", "--move-gain", "1.3", "--action-predictor-view-size", "32",
            "--action-predictor-view-points", "4096", "--action-predictor-candidates", "2",
-           "--action-predictor-workspace", "data", "--json"]
+           "--action-predictor-workspace", "data", "--action-predictor-generated", "--json"]
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
     assert res.returncode == 0, res.stderr[-3000:]
     report = (out / "report.md").read_text()
@@ -486,6 +486,8 @@ def test_pipeline_quick_run_writes_the_report(tmp_path):
         assert (out / name).read_bytes() == Path(chosen["chosen_path"]).read_bytes()
         assert all(c["visual"]["n"] == 2 and 0 <= c["visual"]["ssr"] <= 1 for c in chosen["candidates"])
     assert "action_predictor: of 2 trainings" in report
+    assert summary["config"]["action_predictor_generated"] is True  # trained on real and generated embeddings
+    assert "on the mode selector's generations for each sample's cluster" in report
     # the views' cube fitted to the collected key poses, and both predictors trained and run in it
     from actaim2.collectors.dataset import TrajectoryDataset
     from actaim2.collectors.training_data import keypose_positions

@@ -577,3 +577,37 @@ def test_resuming_a_mode_selector_under_other_coverage_options_is_refused(tmp_pa
                             coverage_weight=0.0, coverage_anchor="global")
     train_mode_selector(data, config=cfg, train=dataclasses.replace(quick, steps=8), checkpoint=tmp_path / "ms.pt")
     assert torch.load(tmp_path / "ms.pt", weights_only=False)["step"] == 8
+
+
+def test_with_generated_embeddings_adds_each_samples_cluster_generation_and_leaves_the_global_generator():
+    """The action predictor's samples, then a copy whose embedding is the mode selector's draw for the cluster
+    it assigns each sample: the same draws for the same seed, whatever torch's global generator holds."""
+    from actaim2.collectors.training_data import with_generated_embeddings
+
+    model = ModeSelector(ModeSelectorConfig(**SMALL, num_clusters=4)).eval()
+    modes = synthetic_modes(6, num_modes=2, num_views=3, obs_dim=8, embedding_dim=8)
+    data = TensorDict({keys.OBS_FEATURES: modes.get(keys.OBS_FEATURES),
+                       keys.TASK_EMBEDDING: modes.get(keys.TASK_EMBEDDING).flatten(1),  # flattened, as stored
+                       keys.STAGE: torch.arange(6) % 4, keys.SAMPLE_WEIGHT: torch.linspace(0.5, 1.0, 6)}, [6])
+    torch.manual_seed(5)
+    out = with_generated_embeddings(data, model, seed=3)
+    after = torch.rand(1)
+    torch.manual_seed(5)
+    assert torch.equal(torch.rand(1), after)  # the draws did not touch the global generator
+    assert out.shape == (12,) and torch.equal(out[:6].get(keys.TASK_EMBEDDING), data.get(keys.TASK_EMBEDDING))
+    for k in (keys.OBS_FEATURES, keys.STAGE, keys.SAMPLE_WEIGHT):  # everything else copied with the samples
+        assert torch.equal(out[6:].get(k), data.get(k))
+    gen = out[6:].get(keys.TASK_EMBEDDING)
+    assert gen.shape == (6, 24) and not torch.allclose(gen, data.get(keys.TASK_EMBEDDING))
+    # each copy is a draw of the cluster its real embedding is assigned to
+    pairs = TensorDict({keys.OBS_FEATURES: data.get(keys.OBS_FEATURES),
+                        keys.TASK_EMBEDDING: data.get(keys.TASK_EMBEDDING).reshape(6, 3, 8)}, [6])
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(3)
+        clusters = model.assign(pairs)
+        expected = model.generate(pairs.get(keys.OBS_FEATURES), clusters, sample=True)
+    assert torch.allclose(gen, expected.reshape(6, 24), atol=1e-5)  # (batched apart: float rounding)
+    assert torch.equal(with_generated_embeddings(data, model, seed=3).get(keys.TASK_EMBEDDING), out.get(keys.TASK_EMBEDDING))
+    assert not torch.equal(with_generated_embeddings(data, model, seed=4)[6:].get(keys.TASK_EMBEDDING), gen)
+    with pytest.raises(KeyError, match="needs \\['obs_features'\\]"):
+        with_generated_embeddings(data.exclude(keys.OBS_FEATURES), model)
