@@ -77,10 +77,17 @@ def keypose_positions(ds: TrajectoryDataset, threshold: float | None = None, *, 
                       min_way_share: float | None = None) -> torch.Tensor:
     """``[4 M, 3]``: the key poses' positions of the M trajectories :func:`successful_records` keeps (the
     samples :func:`action_predictor_data` would render), read without rendering anything."""
+    recs = _training_records(ds, threshold, min_share=min_share, min_way_share=min_way_share)
+    return ds.stack([r["id"] for r in recs], select=[keys.ACTION]).get(keys.ACTION)[..., :3].reshape(-1, 3)
+
+
+def _training_records(ds: TrajectoryDataset, threshold: float | None, *, min_share: float | None,
+                      min_way_share: float | None) -> list[dict]:
+    """:func:`successful_records`, refusing a dataset where none is left (the models' training sets need one)."""
     recs = successful_records(ds, threshold, min_share=min_share, min_way_share=min_way_share)
     if not recs:
         raise ValueError(f"{ds.root}: no trajectory passed the success filter")
-    return ds.stack([r["id"] for r in recs], select=[keys.ACTION]).get(keys.ACTION)[..., :3].reshape(-1, 3)
+    return recs
 
 
 def check_min_share(min_share: float | None, name: str = "min_share") -> float | None:
@@ -275,9 +282,7 @@ def mode_selector_data(ds: TrajectoryDataset, *, threshold: float | None = None,
     (``balance``: and their ``sample_weight``, :func:`visual_mode_weights` with ``ways``; ``min_share``:
     only each visual way's largest changes, ``min_way_share``: only the ways that moved their object
     more than a nudge, see :func:`successful_records`)."""
-    recs = successful_records(ds, threshold, min_share=min_share, min_way_share=min_way_share)
-    if not recs:
-        raise ValueError(f"{ds.root}: no trajectory passed the success filter")
+    recs = _training_records(ds, threshold, min_share=min_share, min_way_share=min_way_share)
     td = ds.stack([r["id"] for r in recs], select=[keys.OBS_FEATURES, keys.TASK_EMBEDDING])
     if balance:
         td.set(keys.SAMPLE_WEIGHT, visual_mode_weights(ds, recs, ways=ways))
@@ -297,9 +302,7 @@ def action_predictor_data(ds: TrajectoryDataset, views: OrthoViews, *, threshold
     record's ``sample_weight``, :func:`visual_mode_weights` with ``ways``, on each of its key poses; ``min_share``:
     only each visual way's largest changes, ``min_way_share``: only the ways that moved their object more
     than a nudge, see :func:`successful_records`)."""
-    recs = successful_records(ds, threshold, min_share=min_share, min_way_share=min_way_share)
-    if not recs:
-        raise ValueError(f"{ds.root}: no trajectory passed the success filter")
+    recs = _training_records(ds, threshold, min_share=min_share, min_way_share=min_way_share)
     weights = visual_mode_weights(ds, recs, ways=ways) if balance else None
     render_init = ObservationViews(views, prefix=keys.OBS_INIT, num_points=num_points)
     render_kp = ObservationViews(views, prefix=keys.OBS_KEYPOSES, num_points=num_points)
