@@ -6,7 +6,14 @@ trained the predictor on (each visual way's moves of at least ``--min-share`` of
 ``PipelineConfig.categories()`` trains; 0 for every success). The views are rendered at the
 predictor's own size and points (``ActionPredictorConfig.image_size``, ``view_points``). Prints JSON.
 
+``--colour`` also predicts every sample from its views recoloured (validation only: how much the
+predictor leans on the colours of the instances it was trained on, which a new instance of the
+category does not share), and reports each stage's median over all samples under ``by_colour``:
+``as_is`` (the views as rendered), ``gray`` (each point's RGB replaced by its mean), ``swap`` (RGB
+read as BGR), ``dark`` (RGB times 0.6) and ``none`` (RGB zeroed; depth, coordinates and occupancy kept).
+
     .venv/bin/python benchmarks/keypose_error.py --run outputs/fs2 --json
+    .venv/bin/python benchmarks/keypose_error.py --run outputs/six4 --colour as_is gray swap dark none
 """
 
 from __future__ import annotations
@@ -15,11 +22,33 @@ import argparse
 import json
 from pathlib import Path
 
+#: ``--colour``'s recolourings of the views' RGB channels (see the module docstring)
+COLOURS = ("as_is", "gray", "swap", "dark", "none")
+
+
+def recolour(views, how: str):
+    """``views`` ``[B, V, 10, S, S]`` (channels ``VIEW_CHANNELS``) with the RGB of their occupied pixels
+    changed as ``how`` (one of :data:`COLOURS`) says; a new tensor, the other channels as they were."""
+    import torch
+
+    from actaim2.envs.geometry import VIEW_CHANNELS
+
+    if how not in COLOURS:
+        raise ValueError(f"recolour: {how!r} is not one of {COLOURS}")
+    rgb, occupied = views[:, :, :3], VIEW_CHANNELS.index("occupancy")
+    new = {"as_is": rgb, "gray": rgb.mean(2, keepdim=True).expand_as(rgb), "swap": rgb.flip(2),
+           "dark": rgb * 0.6, "none": torch.zeros_like(rgb)}[how]
+    out = views.clone()
+    out[:, :, :3] = torch.where(views[:, :, occupied:occupied + 1] > 0, new, rgb)  # empty pixels stay 0
+    return out
+
 
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--run", required=True, help="a pipeline output folder (data/ and action_predictor.pt)")
     p.add_argument("--min-share", type=float, default=0.8)
+    p.add_argument("--colour", nargs="+", choices=COLOURS, default=None,
+                   help="also predict from the views recoloured so (by_colour: each stage's median, cm)")
     p.add_argument("--json", action="store_true", help="only the JSON, on one line")
     args = p.parse_args(argv)
     run = Path(args.run)
@@ -41,9 +70,12 @@ def main(argv=None) -> dict:
     recs = successful_records(ds, min_share=share)
     data = action_predictor_data(ds, ap.config.ortho_views(), num_points=ap.config.view_points, progress=False,
                                  min_share=share)
-    with torch.no_grad():
-        pred = torch.cat([ap.predict_keypose(data[i:i + 64]) for i in range(0, data.shape[0], 64)])
-    err = (pred[:, :3] - data.get(keys.ACTION)[:, :3]).norm(dim=-1)
+    def errors(samples):
+        with torch.no_grad():
+            pred = torch.cat([ap.predict_keypose(samples[i:i + 64]) for i in range(0, samples.shape[0], 64)])
+        return (pred[:, :3] - samples.get(keys.ACTION)[:, :3]).norm(dim=-1)
+
+    err = errors(data)
     objects = [recs[int(r)]["object"] for r in data.get((keys.VALIDATION, "record"))]
     stage = data.get(keys.STAGE)
     per_object = {}
@@ -53,6 +85,13 @@ def main(argv=None) -> dict:
                            for s in range(NUM_STAGES)}
     out = {"run": str(run), "image_size": ap.config.image_size, "view_points": ap.config.view_points,
            "samples": int(data.shape[0]), "median_error_cm": per_object}
+    if args.colour:
+        out["by_colour"] = {}
+        for how in args.colour:
+            e = err if how == "as_is" else errors(data.clone(False).set(keys.ORTHO_VIEWS,
+                                                                          recolour(data.get(keys.ORTHO_VIEWS), how)))
+            out["by_colour"][how] = {f"stage{s}": round(float(e[stage == s].median()) * 100, 2)
+                                     for s in range(NUM_STAGES)}
     print(json.dumps(out) if args.json else json.dumps(out, indent=1))
     return out
 

@@ -76,6 +76,32 @@ def test_keypose_error_benchmark_names_what_a_folder_that_is_not_a_run_lacks(tmp
     assert out.returncode == 2 and "not a pipeline run" in out.stderr and "action_predictor.pt" in out.stderr
 
 
+def test_keypose_error_recolour_changes_only_the_rgb_of_occupied_pixels():
+    import importlib.util
+
+    import torch
+
+    spec = importlib.util.spec_from_file_location("keypose_error", ROOT / "benchmarks" / "keypose_error.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    views = torch.rand(2, 5, 10, 8, 8)
+    views[..., 9, :, :] = (torch.rand(2, 5, 8, 8) > 0.5).float()  # occupancy
+    views[..., :7, :, :] *= views[..., 9:10, :, :]  # empty pixels: 0 but the pixel-location channels
+    occ = views[:, :, 9:10] > 0
+    for how in bench.COLOURS:
+        got = bench.recolour(views, how)
+        assert torch.equal(got[:, :, 3:], views[:, :, 3:])  # depth, coordinates, pixel location, occupancy
+        assert torch.equal(torch.where(occ, 0.0, got[:, :, :3]), torch.zeros_like(got[:, :, :3]))
+    rgb = views[:, :, :3]
+    assert torch.equal(bench.recolour(views, "as_is"), views)
+    assert torch.allclose(bench.recolour(views, "swap")[:, :, :3], rgb.flip(2))
+    assert torch.allclose(bench.recolour(views, "gray")[:, :, 0], rgb.mean(2))
+    assert torch.allclose(bench.recolour(views, "dark")[:, :, :3], 0.6 * rgb)
+    assert not bench.recolour(views, "none")[:, :, :3].any()
+    with pytest.raises(ValueError, match="'sepia' is not one of"):
+        bench.recolour(views, "sepia")
+
+
 def test_retrain_mode_selector_benchmark_names_what_a_folder_that_is_not_a_run_lacks(tmp_path):
     out = _run("retrain_mode_selector.py", "--run", str(tmp_path), "--out", str(tmp_path / "new"), timeout=120)
     assert out.returncode == 2 and "not a finished pipeline run" in out.stderr and "summary.json" in out.stderr

@@ -521,3 +521,12 @@ def test_pipeline_quick_run_writes_the_report(tmp_path):
     assert set(got["visual"]["overall"]) == {"actaim2", "grasp"}
     assert all(v["n"] == 2 and 0 <= v["ssr"] <= 1 for v in got["visual"]["overall"].values())
     assert summary["evaluation"]["train"]["comparison"]["method"] == "actaim2" and "against each baseline" in report
+    # the key-pose error benchmark on this run, with the views as rendered and without their colour
+    err = subprocess.run([sys.executable, str(Path(__file__).resolve().parents[2] / "benchmarks" / "keypose_error.py"),
+                          "--run", str(out), "--min-share", "0", "--colour", "as_is", "none", "--json"],
+                         capture_output=True, text=True, timeout=600)
+    assert err.returncode == 0, err.stderr[-3000:]
+    got = json.loads(err.stdout.strip().splitlines()[-1])
+    assert set(got["by_colour"]) == {"as_is", "none"} and got["samples"] > 0
+    assert got["by_colour"]["as_is"] == got["median_error_cm"]["storage_furniture:2"]  # one object: the same medians
+    assert all(v >= 0 for row in got["by_colour"].values() for v in row.values())
