@@ -78,11 +78,11 @@ def main(argv=None) -> dict:
     err = errors(data)
     objects = [recs[int(r)]["object"] for r in data.get((keys.VALIDATION, "record"))]
     stage = data.get(keys.STAGE)
-    per_object = {}
-    for obj in sorted(set(objects)):
-        mine = torch.tensor([o == obj for o in objects])
-        per_object[obj] = {f"stage{s}": round(float(err[mine & (stage == s)].median()) * 100, 2)
-                           for s in range(NUM_STAGES)}
+
+    def stage_medians(e, among=True):  # each stage's median error (cm) over the samples ``among`` selects
+        return {f"stage{s}": round(float(e[among & (stage == s)].median()) * 100, 2) for s in range(NUM_STAGES)}
+
+    per_object = {obj: stage_medians(err, torch.tensor([o == obj for o in objects])) for obj in sorted(set(objects))}
     out = {"run": str(run), "image_size": ap.config.image_size, "view_points": ap.config.view_points,
            "samples": int(data.shape[0]), "median_error_cm": per_object}
     if args.colour:
@@ -90,8 +90,7 @@ def main(argv=None) -> dict:
         for how in args.colour:
             e = err if how == "as_is" else errors(data.clone(False).set(keys.ORTHO_VIEWS,
                                                                           recolour(data.get(keys.ORTHO_VIEWS), how)))
-            out["by_colour"][how] = {f"stage{s}": round(float(e[stage == s].median()) * 100, 2)
-                                     for s in range(NUM_STAGES)}
+            out["by_colour"][how] = stage_medians(e)
     print(json.dumps(out) if args.json else json.dumps(out, indent=1))
     return out
 
