@@ -200,6 +200,7 @@ def cmd_train_action_predictor(args) -> int:
         cfg.workspace_center, cfg.workspace_half_size = [cx, cy, cz], half
     data.set(keys.TASK_EMBEDDING, data.get(keys.TASK_EMBEDDING).flatten(1))
     _, history = train_action_predictor(data, config=cfg, checkpoint=args.out, log_dir=args.log_dir, shift=args.shift,
+                                        scale=args.scale,
                                         train=TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                                                           device=args.device, amp=args.amp, seed=args.seed))
     print(json.dumps({"checkpoint": args.out, "final": history[-1] if history else None}))
@@ -328,6 +329,7 @@ def _pipeline_config(args):
         PipelineConfig.categories(args.categories) if getattr(args, "categories", None) else PipelineConfig()
     for name in ("objects", "heldout", "per_object", "round_size", "max_rounds", "workers", "clusters", "samples",
                  "camera_size", "mode_selector_steps", "action_predictor_steps", "action_predictor_shift",
+                 "action_predictor_scale",
                  "action_predictor_view_size", "action_predictor_view_points", "balance", "balance_ways",
                  "mode_selector_coverage", "mode_selector_coverage_anchor", "mode_selector_obs_noise",
                  "mode_selector_decoder", "min_share",
@@ -647,6 +649,9 @@ def build_parser() -> argparse.ArgumentParser:
     ta.add_argument("--shift", type=_shift, default=0, metavar="VOXELS",
                     help="train on samples moved, views and key pose together, by up to this many voxels along "
                          "each axis (RandomViewShift; default 0: as they are)")
+    ta.add_argument("--scale", type=_non_negative, default=0.0, metavar="FRACTION",
+                    help="train on samples scaled, views and key pose together, about the workspace centre by a "
+                         "factor from 1/(1+FRACTION) to 1+FRACTION, before any shift (RandomViewScale; default 0)")
     ta.add_argument("--seed", type=int, default=0)
     ta.add_argument("--log-dir", default=None)
     ta.set_defaults(func=cmd_train_action_predictor)
@@ -743,6 +748,10 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--action-predictor-shift", type=_shift, default=None, metavar="VOXELS",
                     help="both action predictors train on samples moved, views and key pose together, by up to "
                          "this many voxels along each axis (RandomViewShift; default 0: as collected)")
+    pl.add_argument("--action-predictor-scale", type=_non_negative, default=None, metavar="FRACTION",
+                    help="both action predictors train on samples scaled, views and key pose together, about the "
+                         "workspace centre by a factor from 1/(1+FRACTION) to 1+FRACTION (RandomViewScale; "
+                         "default 0: as collected)")
     pl.add_argument("--action-predictor-view-size", type=_view_size, default=None, metavar="PIXELS",
                     help="the action predictors' orthographic views, pixels a side over the 1 m workspace cube "
                          "(a multiple of 8; default 64: 1.56 cm pixels)")

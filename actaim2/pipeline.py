@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import time
 from collections import defaultdict
 from collections.abc import Sequence
@@ -135,6 +136,9 @@ class PipelineConfig:
     # run, 4 lifted ActAIM2's held-out ssr from 0.33 to 0.54 and lowered its training objects' from 0.64 to 0.56;
     # 2, which categories() uses, lifted it to 0.47 and left the training objects at 0.63
     action_predictor_shift: int = 0
+    # both action predictors train on samples scaled, views and key pose together, about the workspace centre by a
+    # factor from 1 / (1 + this) to 1 + this (train_action_predictor's scale, RandomViewScale; 0: as collected)
+    action_predictor_scale: float = 0.0
     # the models draw each way the filter saw an object's parts move as often as every other (visual_mode_weights):
     # unbalanced, a mode the samplers found twice, against ten times for the other, was never generated (a way
     # seen once counts half: two of one demo's three such ways had failed by ground truth)
@@ -185,6 +189,8 @@ class PipelineConfig:
     def __post_init__(self):
         if int(self.action_predictor_candidates) < 1:
             raise ValueError(f"action_predictor_candidates must be 1 or more, got {self.action_predictor_candidates}")
+        if not math.isfinite(float(self.action_predictor_scale)) or float(self.action_predictor_scale) < 0:
+            raise ValueError(f"action_predictor_scale must be a finite number >= 0, got {self.action_predictor_scale}")
         if int(self.selection_samples) < 1:
             raise ValueError(f"selection_samples must be 1 or more, got {self.selection_samples}")
 
@@ -401,7 +407,7 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
                 _log(f"training {what} on {data.shape[0]} key-pose samples"
                      + (f" (candidate {i + 1} of {n_cand}, seed {seed_i.seed})" if n_cand > 1 else ""))
                 train_action_predictor(data, config=ap_cfg, train=seed_i, checkpoint=target,
-                                       shift=cfg.action_predictor_shift)
+                                       shift=cfg.action_predictor_shift, scale=cfg.action_predictor_scale)
     if n_cand > 1:
         selection = _select_action_predictors(out, cfg, n_cand, (ap_path, ap0_path))
     ap = load_action_predictor(ap_path)

@@ -471,3 +471,19 @@ def test_cli_action_predictor_generated_reaches_the_pipeline_and_is_off_by_defau
     off = _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--categories",
                                               "--no-action-predictor-generated"]))
     assert off.action_predictor_generated is False
+
+
+def test_cli_action_predictor_scale_is_off_by_default_and_refuses_a_negative_one(capsys):
+    from actaim2.cli import _pipeline_config, build_parser
+    from actaim2.pipeline import PipelineConfig
+
+    parser = build_parser()
+    assert PipelineConfig().action_predictor_scale == PipelineConfig.categories(2).action_predictor_scale == 0
+    args = ["pipeline", "--out", "x", "--categories", "2", "--action-predictor-scale", "0.15"]
+    assert _pipeline_config(parser.parse_args(args)).action_predictor_scale == 0.15
+    for bad in ("-0.1", "inf", "big"):
+        with pytest.raises(SystemExit):
+            parser.parse_args(["pipeline", "--out", "x", "--action-predictor-scale", bad])
+    assert "--action-predictor-scale" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="action_predictor_scale must be a finite number >= 0"):
+        PipelineConfig(action_predictor_scale=-1)

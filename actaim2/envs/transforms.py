@@ -8,6 +8,7 @@ from :mod:`actaim2.keys`.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
@@ -206,7 +207,46 @@ class ObservationViews(TensorDictModuleBase):
         return tensordict
 
 
-class RandomViewShift(TensorDictModuleBase):
+class _RandomSampleAugment(TensorDictModuleBase):
+    """Shared by the key-pose sample augmentations: a generator of their own whose state is part of the
+    module's ``state_dict``, the keys (:data:`~actaim2.keys.ORTHO_VIEWS` ``[B, V, 10, S, S]`` and
+    :data:`~actaim2.keys.ACTION` ``[B, 8]``, read and written) and their checks; a subclass's
+    ``_augment(views, action)`` returns both changed."""
+
+    def __init__(self, views: OrthoViews, seed: int):
+        super().__init__()
+        self.views = views
+        self.generator = torch.Generator().manual_seed(seed)
+        self.in_keys = [keys.ORTHO_VIEWS, keys.ACTION]
+        self.out_keys = [keys.ORTHO_VIEWS, keys.ACTION]
+
+    def get_extra_state(self) -> dict:
+        return {"generator": self.generator.get_state()}
+
+    def set_extra_state(self, state: dict) -> None:
+        self.generator.set_state(state["generator"])
+
+    def _off(self) -> bool:
+        raise NotImplementedError
+
+    def _augment(self, views: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        raise NotImplementedError
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        _require(tensordict, self.in_keys, type(self).__name__)
+        if self._off():
+            return tensordict
+        views, action = tensordict.get(keys.ORTHO_VIEWS), tensordict.get(keys.ACTION)
+        if views.dim() != 5 or action.dim() != 2:
+            raise ValueError(f"{type(self).__name__} needs one batch dimension: views {tuple(views.shape)}, "
+                             f"action {tuple(action.shape)}")
+        views, action = self._augment(views, action)
+        tensordict.set(keys.ORTHO_VIEWS, views)
+        tensordict.set(keys.ACTION, action)
+        return tensordict
+
+
+class RandomViewShift(_RandomSampleAugment):
     """Training-time augmentation of key-pose samples: the scene and its key pose moved together.
 
     Each sample's orthographic views are shifted as if its point cloud had moved by a random whole
@@ -228,29 +268,15 @@ class RandomViewShift(TensorDictModuleBase):
     """
 
     def __init__(self, views: OrthoViews, *, max_shift: int = 4, seed: int = 0):
-        super().__init__()
         if int(max_shift) != max_shift or max_shift < 0:
             raise ValueError(f"RandomViewShift: max_shift must be a whole number of voxels >= 0, got {max_shift}")
-        self.views = views
+        super().__init__(views, seed)
         self.max_shift = int(max_shift)
-        self.generator = torch.Generator().manual_seed(seed)
-        self.in_keys = [keys.ORTHO_VIEWS, keys.ACTION]
-        self.out_keys = [keys.ORTHO_VIEWS, keys.ACTION]
 
-    def get_extra_state(self) -> dict:
-        return {"generator": self.generator.get_state()}
+    def _off(self) -> bool:
+        return self.max_shift == 0
 
-    def set_extra_state(self, state: dict) -> None:
-        self.generator.set_state(state["generator"])
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        _require(tensordict, self.in_keys, type(self).__name__)
-        if self.max_shift == 0:
-            return tensordict
-        views, action = tensordict.get(keys.ORTHO_VIEWS), tensordict.get(keys.ACTION)
-        if views.dim() != 5 or action.dim() != 2:
-            raise ValueError(f"RandomViewShift needs one batch dimension: views {tuple(views.shape)}, "
-                             f"action {tuple(action.shape)}")
+    def _augment(self, views, action):
         B = views.shape[0]
         shift = torch.randint(-self.max_shift, self.max_shift + 1, (B, 3), generator=self.generator).float()
         ov = self.views
@@ -258,6 +284,49 @@ class RandomViewShift(TensorDictModuleBase):
         keep = ((moved - ov.center.to(action)).abs() <= ov.half_size - ov.pixel_size).all(-1, keepdim=True)
         shift = shift * keep.to(shift)
         action = torch.cat([torch.where(keep, moved, action[:, :3]), action[:, 3:]], -1)
-        tensordict.set(keys.ORTHO_VIEWS, ov.shift_views(views, shift.to(views.device)))
-        tensordict.set(keys.ACTION, action)
-        return tensordict
+        return ov.shift_views(views, shift.to(views.device)), action
+
+
+class RandomViewScale(_RandomSampleAugment):
+    """Training-time augmentation of key-pose samples: the scene and its key pose scaled together.
+
+    Each sample's orthographic views are rescaled as if its point cloud had been scaled about the
+    workspace centre by a random factor between ``1 / (1 + max_scale)`` and ``1 + max_scale``
+    (log-uniform, so shrinking and growing are drawn alike; :meth:`~actaim2.envs.geometry.OrthoViews.scale_views`),
+    and its key pose's position by the same factor about the same centre; the rotation and the gripper
+    are left as they are. A sample whose scaled position would leave the workspace cube (less one
+    voxel) is left unscaled. Where :class:`RandomViewShift` teaches the heatmaps to follow what the
+    views show wherever it is, this shows them parts and objects of other sizes than the few
+    instances collected on.
+
+    Args:
+        views: the action predictor's :class:`~actaim2.envs.geometry.OrthoViews`.
+        max_scale: the largest relative change, ``>= 0`` (0: samples pass unchanged; 0.1: factors
+            from 1/1.1 to 1.1).
+        seed: of the module's own generator (the draws do not touch torch's global one); its state is
+            part of the module's ``state_dict``, as :class:`RandomViewShift`'s is.
+
+    Keys: reads and writes :data:`~actaim2.keys.ORTHO_VIEWS` ``[B, V, 10, S, S]`` and
+    :data:`~actaim2.keys.ACTION` ``[B, 8]``.
+    """
+
+    def __init__(self, views: OrthoViews, *, max_scale: float = 0.1, seed: int = 0):
+        if not math.isfinite(max_scale) or max_scale < 0:
+            raise ValueError(f"RandomViewScale: max_scale must be a finite number >= 0, got {max_scale}")
+        super().__init__(views, seed)
+        self.max_scale = float(max_scale)
+
+    def _off(self) -> bool:
+        return self.max_scale == 0
+
+    def _augment(self, views, action):
+        B = views.shape[0]
+        span = math.log1p(self.max_scale)
+        scale = ((torch.rand(B, generator=self.generator) * 2 - 1) * span).exp()
+        ov = self.views
+        c = ov.center.to(action)
+        scaled = c + (action[:, :3] - c) * scale[:, None].to(action)
+        keep = ((scaled - c).abs() <= ov.half_size - ov.pixel_size).all(-1)
+        scale = torch.where(keep.cpu(), scale, torch.ones_like(scale))
+        action = torch.cat([torch.where(keep[:, None], scaled, action[:, :3]), action[:, 3:]], -1)
+        return ov.scale_views(views, scale.to(views.device)), action

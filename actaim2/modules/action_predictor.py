@@ -22,7 +22,7 @@ from dataclasses import asdict, dataclass, field
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModule
+from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 
 from .. import keys
@@ -382,13 +382,16 @@ def synthetic_keypose_data(n: int, *, config: ActionPredictorConfig, scenes: int
 
 
 def train_action_predictor(data: TensorDictBase, *, config: ActionPredictorConfig, train=None, checkpoint=None,
-                           log_dir=None, sigma: float = 1.5, shift: int = 0):
+                           log_dir=None, sigma: float = 1.5, shift: int = 0, scale: float = 0.0):
     """Fit an :class:`ActionPredictor` on ``data`` (``ortho_views``, ``task_embedding``, ``stage``, ``action``).
 
     ``shift``: each minibatch's samples move, views and key pose together, by up to this many voxels
     along each axis (:class:`~actaim2.envs.transforms.RandomViewShift`, seeded from ``train.seed``;
-    0, the default: as they are). Resuming a ``checkpoint`` written under another ``sigma`` or ``shift``
-    is refused, naming them.
+    0, the default: as they are). ``scale``: each minibatch's samples are scaled, views and key pose
+    together, about the workspace centre by a factor from ``1 / (1 + scale)`` to ``1 + scale``
+    (:class:`~actaim2.envs.transforms.RandomViewScale`; 0, the default: as they are), before any shift.
+    Resuming a ``checkpoint`` written under another ``sigma``, ``shift`` or ``scale`` is refused, naming
+    them.
 
     Returns ``(model, history)``.
     """
@@ -405,14 +408,17 @@ def train_action_predictor(data: TensorDictBase, *, config: ActionPredictorConfi
     model.set_rotation_vocabulary(data)
     loss = ActionPredictorLoss(model, sigma=sigma)
     sel = data.select(keys.ORTHO_VIEWS, keys.TASK_EMBEDDING, keys.STAGE, keys.ACTION, keys.SAMPLE_WEIGHT, strict=False)
-    augment = None
-    if shift:
-        from ..envs.transforms import RandomViewShift
+    from ..envs.transforms import RandomViewScale, RandomViewShift
 
-        augment = RandomViewShift(model.views, max_shift=shift, seed=train.seed)
+    steps = []  # scaled about the cube's centre first, then moved
+    if scale:  # its own generator's seed, apart from the shift's (the same seed would draw the same bits)
+        steps.append(RandomViewScale(model.views, max_scale=scale, seed=train.seed + 7919))
+    if shift:
+        steps.append(RandomViewShift(model.views, max_shift=shift, seed=train.seed))
+    augment = None if not steps else steps[0] if len(steps) == 1 else TensorDictSequential(*steps)
     history = fit(model, loss, sel, config=train, checkpoint=checkpoint,
                   logger=make_logger(log_dir, "action_predictor"), model_config=config.to_dict(), transform=augment,
-                  loss_config={"sigma": float(sigma), "shift": int(shift)})
+                  loss_config={"sigma": float(sigma), "shift": int(shift), "scale": float(scale)})
     return model, history
 
 

@@ -264,6 +264,78 @@ def test_shift_views_matches_rendering_the_moved_cloud():
         ov.shift_views(torch.zeros(1, 5, 4, 32, 32), torch.zeros(1, 3))
 
 
+def test_scale_views_shows_the_scaled_cloud():
+    ov, pts, col = _cloud(n=20000, spread=0.7)
+    views = ov.render(pts, col)
+    assert torch.equal(ov.scale_views(views, torch.ones(2)), views)
+    for s in (0.8, 0.95, 1.1, 1.25):
+        scale = torch.full((2,), s)
+        out = ov.scale_views(views, scale)
+        truth = ov.render(ov.center + (pts - ov.center) * s, col)
+        occ, occ_t = out[:, :, 9] > 0.5, truth[:, :, 9] > 0.5
+        assert (occ & occ_t).sum() / (occ | occ_t).sum() > 0.9  # the same silhouettes
+        # each occupied pixel shows a scaled point of the cloud at its depth, in the pixel or, where a hole
+        # took a neighbour's point (two passes), within two pixels of it
+        world = ov.center + out[:, :, 4:7].permute(0, 1, 3, 4, 2) * ov.half_size  # [B, V, S, S, 3]
+        reach = 2.5
+        for v in range(len(ov.views)):
+            b, row, colm = occ[:, v].nonzero(as_tuple=True)
+            p = world[b, v, row, colm]
+            view = ov.to_view(p[:, None])[:, v, 0]  # [P, 3]: column, row, depth
+            assert (view[:, 0] - (colm + 0.5)).abs().max() <= reach + 1e-4
+            assert (view[:, 1] - (row + 0.5)).abs().max() <= reach + 1e-4
+            assert torch.allclose(view[:, 2], out[b, v, 3, row, colm], atol=1e-5)
+            scaled = ov.center + (pts[b] - ov.center) * s  # [P, N, 3]
+            assert (scaled - p[:, None]).norm(dim=-1).amin(1).max() < 1e-4
+        assert torch.equal(out[:, :, 7:9], views[:, :, 7:9])  # the pixel-location channels stay
+    # a cloud filling the cube, grown: what leaves the cube is dropped, every point shown stays inside
+    ov, pts, col = _cloud(batch=1, spread=0.999)
+    out = ov.scale_views(ov.render(pts, col), torch.tensor([1.5]))
+    occupied = out[:, :, 9] > 0
+    assert occupied.any() and (out[:, :, 4:7].abs().amax(2)[occupied] <= 1).all()
+    assert ((out[:, :, 3][occupied] >= 0) & (out[:, :, 3][occupied] <= 1)).all()
+    with pytest.raises(ValueError, match=r"scale must be \[B\]"):
+        ov.scale_views(ov.render(pts, col), torch.ones(1, 3))
+    with pytest.raises(ValueError, match="must be > 0"):
+        ov.scale_views(ov.render(pts, col), torch.zeros(1))
+    with pytest.raises(ValueError, match="are not"):
+        ov.scale_views(torch.zeros(1, 5, 4, 32, 32), torch.ones(1))
+
+
+def test_random_view_scale_scales_views_and_key_pose_together():
+    from actaim2.envs.transforms import RandomViewScale
+
+    ov, pts, col = _cloud(batch=64, n=3000, spread=0.3)
+    target = pts[:, 0].clone()  # each key pose on a point of its own scene
+    action = torch.cat([target, torch.tensor([1.0, 0, 0, 0, 1]).expand(64, 5)], -1)
+    td = TensorDict({keys.ORTHO_VIEWS: ov.render(pts, col), keys.ACTION: action}, [64])
+    out = RandomViewScale(ov, max_scale=0.25, seed=0)(td.clone())
+    rel, rel0 = out[keys.ACTION][:, :3] - ov.center, action[:, :3] - ov.center
+    scale = rel.norm(dim=-1) / rel0.norm(dim=-1)
+    assert torch.allclose(rel, rel0 * scale[:, None], atol=1e-5)  # about the centre, the same factor on each axis
+    assert scale.min() >= 1 / 1.25 - 1e-4 and scale.max() <= 1.25 + 1e-4
+    assert (scale < 0.97).any() and (scale > 1.03).any()  # both ways
+    assert torch.equal(out[keys.ACTION][:, 3:], action[:, 3:])
+    assert torch.allclose(out[keys.ORTHO_VIEWS], ov.scale_views(td[keys.ORTHO_VIEWS], scale), atol=1e-5)
+    # the scaled key pose still lands on an occupied pixel in most views
+    pix = ov.point_to_pixel(out[keys.ACTION][:, None, :3])[:, 0].floor().long().clamp(0, ov.image_size - 1)
+    occ = out[keys.ORTHO_VIEWS][:, :, 9]
+    hit = occ[torch.arange(64)[:, None], torch.arange(5)[None], pix[..., 1], pix[..., 0]]
+    assert hit.float().mean() > 0.9
+    # a key pose one voxel inside the cube's face cannot leave it; max_scale=0 passes samples as they are
+    edge = action.clone()
+    edge[:, 0] = ov.center[0] + ov.half_size - ov.pixel_size
+    grown = RandomViewScale(ov, max_scale=0.25, seed=1)(TensorDict({keys.ORTHO_VIEWS: td[keys.ORTHO_VIEWS],
+                                                                     keys.ACTION: edge}, [64]))
+    assert (grown[keys.ACTION][:, 0] <= ov.center[0] + ov.half_size - ov.pixel_size + 1e-5).all()
+    same = RandomViewScale(ov, max_scale=0)(td.clone())
+    assert torch.equal(same[keys.ACTION], action) and torch.equal(same[keys.ORTHO_VIEWS], td[keys.ORTHO_VIEWS])
+    with pytest.raises(ValueError, match="finite number >= 0"):
+        RandomViewScale(ov, max_scale=-0.1)
+    with pytest.raises(KeyError, match="RandomViewScale needs"):
+        RandomViewScale(ov)(td.exclude(keys.ACTION))
+
+
 def test_random_view_shift_moves_views_and_key_pose_together():
     from actaim2.envs.transforms import RandomViewShift
 

@@ -172,6 +172,10 @@ def test_cli_train_action_predictor_and_bad_dataset(tmp_path, capsys):
     assert main(["train", "action-predictor", "--dataset", str(tmp_path / "d"), "--out", str(shifted), "--steps", "2",
                  "--workspace", "0.6", "0", "0.5", "0.4", "--shift", "2"]) == 0
     assert shifted.exists()
+    scaled = tmp_path / "ap_scale.pt"
+    assert main(["train", "action-predictor", "--dataset", str(tmp_path / "d"), "--out", str(scaled), "--steps", "2",
+                 "--workspace", "0.6", "0", "0.5", "0.4", "--scale", "0.1", "--shift", "1"]) == 0
+    assert torch.load(scaled, weights_only=False)["loss_config"]["scale"] == pytest.approx(0.1)
     with pytest.raises(SystemExit):
         main(["train", "action-predictor", "--dataset", str(tmp_path / "d"), "--out", str(shifted), "--shift", "-2"])
     assert "--shift: must be 0 or more voxels" in capsys.readouterr().err
@@ -204,16 +208,18 @@ def test_training_with_shift_moves_minibatches_not_the_dataset(tmp_path, monkeyp
     assert any(not torch.isin(t[:, 0], targets[:, 0]).all() for t in seen)  # and some have moved
 
 
-def test_a_resumed_shifted_training_ends_where_an_uninterrupted_one_does(tmp_path):
-    """The checkpoint holds the minibatch draws' and RandomViewShift's generators: three steps, a
-    stop and three more give the same model as six steps at once."""
+@pytest.mark.parametrize("scale", [0.0, 0.15])
+def test_a_resumed_shifted_training_ends_where_an_uninterrupted_one_does(tmp_path, scale):
+    """The checkpoint holds the minibatch draws' and the augmentations' generators (RandomViewShift's,
+    and RandomViewScale's before it): three steps, a stop and three more give the same model as six
+    steps at once."""
     torch.manual_seed(0)
     cfg = ActionPredictorConfig(**CFG)
     data = synthetic_keypose_data(16, config=cfg, scenes=2)
 
-    def train(steps, path):
+    def train(steps, path, scale=scale):
         torch.manual_seed(1)  # the same initial weights
-        return train_action_predictor(data, config=cfg, shift=2, checkpoint=path,
+        return train_action_predictor(data, config=cfg, shift=2, scale=scale, checkpoint=path,
                                       train=TrainConfig(steps=steps, batch_size=4, progress=False,
                                                         checkpoint_every=100))[0]
 
@@ -224,6 +230,8 @@ def test_a_resumed_shifted_training_ends_where_an_uninterrupted_one_does(tmp_pat
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     saved = torch.load(tmp_path / "parts.pt", weights_only=False)
     assert saved["step"] == 6 and {"generator", "transform"} <= saved.keys()
+    with pytest.raises(ValueError, match="scale"):  # resumed under another scale: refused, naming it
+        train(8, tmp_path / "parts.pt", scale=0.3)
 
 
 def test_training_follows_its_seed_whatever_the_global_generator_holds():
