@@ -216,6 +216,25 @@ def _fill_holes(feats: torch.Tensor, occ: torch.Tensor, *, where: torch.Tensor, 
     return out, filled
 
 
+def _zbuffer(col: torch.Tensor, row: torch.Tensor, depth: torch.Tensor, inside: torch.Tensor, ids: torch.Tensor,
+             S: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Z-buffered splatting into ``B x V`` images of ``S x S``: each of the ``[B, V, P]`` entries (pixel
+    ``col``, ``row``; ``depth`` in [0, 1]; counted where ``inside``) lands in its pixel, the nearest of a
+    pixel's entries kept (the largest ``ids`` among equally near ones). Returns ``(winner, zbuf)``, each
+    ``[B * V * S * S]``: the kept entry's id (-1: none) and its depth."""
+    B, V = col.shape[:2]
+    slots = B * V * S * S
+    pix = torch.arange(B * V, device=col.device).reshape(B, V, 1) * S * S + row.clamp(0, S - 1) * S + col.clamp(0, S - 1)
+    pix = torch.where(inside, pix, torch.full_like(pix, slots)).reshape(-1)  # a dump slot
+    d = torch.where(inside, depth, torch.full_like(depth, 2.0)).reshape(-1)
+    zbuf = torch.full((slots + 1,), 3.0, device=col.device).scatter_reduce(0, pix, d, "amin")
+    ids = ids.reshape(-1)
+    front = (d <= zbuf[pix]) & inside.reshape(-1)
+    winner = torch.full((slots + 1,), -1, dtype=torch.long, device=col.device).scatter_reduce(
+        0, pix, torch.where(front, ids, torch.full_like(ids, -1)), "amax")
+    return winner[:-1], zbuf[:-1]
+
+
 #: Channels of a rendered view, in order.
 VIEW_CHANNELS = ("r", "g", "b", "depth", "x", "y", "z", "u", "v", "occupancy")
 
@@ -313,21 +332,13 @@ class OrthoViews:
         row = coords[..., 1].floor().long()
         depth = coords[..., 2]
         inside = mask[:, None] & (col >= 0) & (col < S) & (row >= 0) & (row < S) & (depth >= 0) & (depth <= 1)
-        pix = (torch.arange(B * V, device=points.device).reshape(B, V, 1) * S * S
-               + row.clamp(0, S - 1) * S + col.clamp(0, S - 1))
-        pix = torch.where(inside, pix, torch.full_like(pix, B * V * S * S))  # a dump slot
-        flat_pix, flat_d = pix.reshape(-1), torch.where(inside, depth, torch.full_like(depth, 2.0)).reshape(-1)
-        zbuf = torch.full((B * V * S * S + 1,), 3.0, device=points.device).scatter_reduce(0, flat_pix, flat_d, "amin")
-        point_id = torch.arange(N, device=points.device).expand(B, V, N).reshape(-1)
-        is_front = (flat_d <= zbuf[flat_pix]) & inside.reshape(-1)
-        winner = torch.full((B * V * S * S + 1,), -1, dtype=torch.long, device=points.device).scatter_reduce(
-            0, flat_pix, torch.where(is_front, point_id, torch.full_like(point_id, -1)), "amax")[:-1]
+        winner, zbuf = _zbuffer(col, row, depth, inside, torch.arange(N, device=points.device).expand(B, V, N), S)
         winner = winner.reshape(B, V, S * S)
         occ = winner >= 0
         w = winner.clamp_min(0)
         feats = torch.cat([colors, (points - self.center.to(points)) / self.half_size], -1)  # [B, N, 6]
         gathered = feats[:, None].expand(B, V, N, 6).gather(2, w[..., None].expand(-1, -1, -1, 6))
-        d = zbuf[:-1].reshape(B, V, S * S)
+        d = zbuf.reshape(B, V, S * S)
         out = torch.zeros((B, V, len(VIEW_CHANNELS), S * S), device=points.device)
         occf = occ.float()
         out[:, :, 0:3] = (gathered[..., 0:3] * occf[..., None]).transpose(-1, -2)
@@ -407,15 +418,7 @@ class OrthoViews:
         col, row, depth = (local[:, :, 0] * S).floor().long(), (local[:, :, 1] * S).floor().long(), local[:, :, 2]
         inside = ((flat[:, :, 9] > 0.5) & (coords.abs() <= 1).all(2) & (col >= 0) & (col < S) & (row >= 0)
                   & (row < S) & (depth >= 0) & (depth <= 1))
-        slot = (torch.arange(B * V, device=views.device).reshape(B, V, 1) * S * S
-                + row.clamp(0, S - 1) * S + col.clamp(0, S - 1))
-        slot = torch.where(inside, slot, torch.full_like(slot, B * V * S * S)).reshape(-1)  # a dump slot
-        d = torch.where(inside, depth, torch.full_like(depth, 2.0)).reshape(-1)
-        zbuf = torch.full((B * V * S * S + 1,), 3.0, device=views.device).scatter_reduce(0, slot, d, "amin")
-        source = torch.arange(B * V * S * S, device=views.device)
-        front = (d <= zbuf[slot]) & inside.reshape(-1)
-        winner = torch.full((B * V * S * S + 1,), -1, dtype=torch.long, device=views.device).scatter_reduce(
-            0, slot, torch.where(front, source, torch.full_like(source, -1)), "amax")[:-1]
+        winner, _ = _zbuffer(col, row, depth, inside, torch.arange(B * V * S * S, device=views.device), S)
         occ = winner >= 0
         feats = torch.cat([flat[:, :, 0:3], depth[:, :, None], coords], 2).transpose(2, 3).reshape(-1, 7)
         picked = feats[winner.clamp_min(0)] * occ[:, None].to(views)  # [B*V*S*S, 7]
