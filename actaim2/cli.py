@@ -195,6 +195,7 @@ def cmd_train_action_predictor(args) -> int:
     eps = data.get(keys.TASK_EMBEDDING)
     cfg.image_size, cfg.embedding_dim = int(S), int(eps[0].numel())
     cfg.embedding_views = int(eps.shape[1]) if eps.dim() == 3 else 1  # one size per camera's part
+    cfg.embedding_pool = args.embedding_pool
     if args.workspace:
         cx, cy, cz, half = args.workspace
         cfg.workspace_center, cfg.workspace_half_size = [cx, cy, cz], half
@@ -329,7 +330,7 @@ def _pipeline_config(args):
         PipelineConfig.categories(args.categories) if getattr(args, "categories", None) else PipelineConfig()
     for name in ("objects", "heldout", "per_object", "round_size", "max_rounds", "workers", "clusters", "samples",
                  "camera_size", "mode_selector_steps", "action_predictor_steps", "action_predictor_shift",
-                 "action_predictor_scale",
+                 "action_predictor_scale", "action_predictor_embedding_pool",
                  "action_predictor_view_size", "action_predictor_view_points", "balance", "balance_ways",
                  "mode_selector_coverage", "mode_selector_coverage_anchor", "mode_selector_obs_noise",
                  "mode_selector_decoder", "min_share",
@@ -652,6 +653,9 @@ def build_parser() -> argparse.ArgumentParser:
     ta.add_argument("--scale", type=_non_negative, default=0.0, metavar="FRACTION",
                     help="train on samples scaled, views and key pose together, about the workspace centre by a "
                          "factor from 1/(1+FRACTION) to 1+FRACTION, before any shift (RandomViewScale; default 0)")
+    ta.add_argument("--embedding-pool", type=_whole_number(0, "cell"), default=0, metavar="CELLS",
+                    help="read each camera's part of the task embedding area-averaged to CELLS x CELLS (its pixel "
+                         "grid's side a multiple of CELLS; default 0: whole)")
     ta.add_argument("--seed", type=int, default=0)
     ta.add_argument("--log-dir", default=None)
     ta.set_defaults(func=cmd_train_action_predictor)
@@ -752,6 +756,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="both action predictors train on samples scaled, views and key pose together, about the "
                          "workspace centre by a factor from 1/(1+FRACTION) to 1+FRACTION (RandomViewScale; "
                          "default 0: as collected)")
+    pl.add_argument("--action-predictor-embedding-pool", type=_whole_number(0, "cell"), default=None, metavar="CELLS",
+                    help="the action predictors read each camera's part of the task embedding area-averaged to "
+                         "CELLS x CELLS (a divisor of the pixel encoder's grid side; default 0: whole)")
     pl.add_argument("--action-predictor-view-size", type=_view_size, default=None, metavar="PIXELS",
                     help="the action predictors' orthographic views, pixels a side over the 1 m workspace cube "
                          "(a multiple of 8; default 64: 1.56 cm pixels)")

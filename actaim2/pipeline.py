@@ -139,6 +139,11 @@ class PipelineConfig:
     # both action predictors train on samples scaled, views and key pose together, about the workspace centre by a
     # factor from 1 / (1 + this) to 1 + this (train_action_predictor's scale, RandomViewScale; 0: as collected)
     action_predictor_scale: float = 0.0
+    # the action predictors read each camera's part of the task embedding area-averaged to this many cells a side
+    # (ActionPredictorConfig.embedding_pool; 0: whole). On one two-instance run, 4 (which categories() uses) raised
+    # ActAIM2's held-out modes from 1.17 to 1.56 and entropy from 0.13 to 0.29 at the same ssr (three trainings'
+    # mean), and lowered the training objects' ssr from 0.63 to 0.60 (two)
+    action_predictor_embedding_pool: int = 0
     # the models draw each way the filter saw an object's parts move as often as every other (visual_mode_weights):
     # unbalanced, a mode the samplers found twice, against ten times for the other, was never generated (a way
     # seen once counts half: two of one demo's three such ways had failed by ground truth)
@@ -220,7 +225,9 @@ class PipelineConfig:
         per object (up to 72 attempts), 2000 action-predictor steps, 3 episodes per cluster (24 per
         object and method), models trained on ``min_share`` 0.8, action predictors trained on samples
         moved by up to 2 voxels (``action_predictor_shift``; the README's "Moving the action predictors'
-        samples" gives what that did on one run with two instances), both mode selectors decoding with
+        samples" gives what that did on one run with two instances), both reading each camera's part of the
+        task embedding as 4 x 4 cells of its pixel grid (``action_predictor_embedding_pool``; the README's
+        "Pooling the task embedding for the action predictors"), both mode selectors decoding with
         convolutions over the pixel grid (``mode_selector_decoder="spatial"``; the README's "Decoding
         where the part is"). One such run with one instance took
         47 minutes: collection 6, mode selectors 2, action predictors 9, evaluation 30 (1440
@@ -244,7 +251,8 @@ class PipelineConfig:
         objects = list(CATEGORY_OBJECTS) + (list(CATEGORY_OBJECTS_SECOND) if instances == 2 else [])
         sizes = {"objects": objects, "heldout": list(CATEGORY_HELDOUT), "per_object": 32,
                  "max_rounds": 6, "action_predictor_steps": 2000, "samples": 3, "min_share": 0.8,
-                 "action_predictor_shift": 2, "mode_selector_decoder": "spatial", "action_predictor_candidates": 3}
+                 "action_predictor_shift": 2, "action_predictor_embedding_pool": 4, "mode_selector_decoder": "spatial",
+                 "action_predictor_candidates": 3}
         return cls(**{**sizes, **overrides})
 
 
@@ -287,6 +295,7 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
     from .evaluation.figures import heatmap_figure, tsne_figure
     from .modules.action_predictor import (
         ActionPredictorConfig,
+        embedding_grid,
         fit_workspace_center,
         load_action_predictor,
         train_action_predictor,
@@ -314,11 +323,17 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
     check_coverage_anchor(cfg.mode_selector_coverage_anchor)
     check_obs_noise(cfg.mode_selector_obs_noise, "mode_selector_obs_noise")
     check_mode_selector_decoder(cfg.mode_selector_decoder)
+    encoder = MultiViewEncoder(make_image_encoder("pixels"))
+    if cfg.action_predictor_embedding_pool:  # a pool the embedding's grid cannot take, named now, not after collection
+        try:
+            embedding_grid(ActionPredictorConfig(embedding_dim=encoder.image_encoder.out_dim, embedding_views=1,
+                                                 embedding_pool=cfg.action_predictor_embedding_pool))
+        except ValueError as e:
+            raise ValueError(f"action_predictor_embedding_pool: {e}") from None
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     timings: dict = {}
     t = time.perf_counter()
-    encoder = MultiViewEncoder(make_image_encoder("pixels"))
 
     # 1. collection (Algorithm 1)
     _log(f"collecting on {cfg.objects} ({cfg.per_object} successes per object, {cfg.workers} workers)")
@@ -366,7 +381,8 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
     S = cfg.action_predictor_view_size
     ap_cfg = ActionPredictorConfig(embedding_dim=V * De, embedding_views=V, dim=cfg.action_predictor_dim, view_layers=1,
                                    joint_layers=3, cond_layers=2, image_size=S, patch_size=S // 8,
-                                   view_points=cfg.action_predictor_view_points)
+                                   view_points=cfg.action_predictor_view_points,
+                                   embedding_pool=cfg.action_predictor_embedding_pool)
     ap_path, ap0_path = out / "action_predictor.pt", out / "action_predictor_no_mode.pt"
     trained = next((p for p in (ap_path, candidate_path(ap_path, 0)) if p.exists()), None)
     if trained is not None:  # a resumed run renders its samples as the saved predictor was trained on

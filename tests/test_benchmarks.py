@@ -112,3 +112,25 @@ def test_retrain_mode_selector_benchmark_refuses_the_cgmvae_options_for_the_vqva
     out = _run("retrain_mode_selector.py", "--run", str(tmp_path), "--out", str(tmp_path / "new"), "--model", "vqvae",
                "--coverage-anchor", "global", timeout=120)
     assert out.returncode == 2 and "['--coverage-anchor'] are the CGMVAE's options" in out.stderr
+
+
+def test_cluster_generations_benchmark_names_what_a_folder_that_is_not_a_run_lacks(tmp_path):
+    out = _run("cluster_generations.py", "--run", str(tmp_path), timeout=120)
+    assert out.returncode == 2 and "lacks ['data', 'mode_selector.pt', 'vqvae.pt']" in out.stderr
+
+
+def test_cluster_generations_labels_each_generation_by_its_nearest_real_embedding():
+    import importlib.util
+
+    import torch
+
+    spec = importlib.util.spec_from_file_location("cluster_generations", ROOT / "benchmarks" / "cluster_generations.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    real = torch.tensor([[[1.0, 0.0]], [[0.0, 1.0]], [[-1.0, 0.0]]])  # [N, V, D]
+    labels = [mod.mode_label(m, o) for m, o in ((0, "door:0"), (1, "door:1"), (3, "door:0"))]
+    assert labels == ["0+:0", "0-:1", "1-:0"]
+    gen = torch.tensor([[[5.0, 1.0]], [[0.1, 2.0]], [[-3.0, -0.5]]])  # by cosine, not by distance
+    assert mod.nearest_labels(gen, real, labels) == ["0+:0", "0-:1", "1-:0"]
+    with pytest.raises(ValueError, match="one label per real embedding"):
+        mod.nearest_labels(gen, real, labels[:2])

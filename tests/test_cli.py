@@ -487,3 +487,24 @@ def test_cli_action_predictor_scale_is_off_by_default_and_refuses_a_negative_one
     assert "--action-predictor-scale" in capsys.readouterr().err
     with pytest.raises(ValueError, match="action_predictor_scale must be a finite number >= 0"):
         PipelineConfig(action_predictor_scale=-1)
+
+
+def test_cli_action_predictor_embedding_pool_round_trip_and_refusal_before_collection(tmp_path, capsys):
+    from actaim2.cli import _pipeline_config, build_parser
+    from actaim2.pipeline import PipelineConfig, run_pipeline
+
+    parser = build_parser()
+    assert PipelineConfig().action_predictor_embedding_pool == PipelineConfig.large().action_predictor_embedding_pool == 0
+    assert PipelineConfig.categories(2).action_predictor_embedding_pool == 4
+    args = ["pipeline", "--out", "x", "--categories", "2", "--action-predictor-embedding-pool", "0"]
+    assert _pipeline_config(parser.parse_args(args)).action_predictor_embedding_pool == 0
+    args = ["pipeline", "--out", "x", "--action-predictor-embedding-pool", "8"]
+    assert _pipeline_config(parser.parse_args(args)).action_predictor_embedding_pool == 8
+    for bad in ("-1", "two"):
+        with pytest.raises(SystemExit):
+            parser.parse_args(["pipeline", "--out", "x", "--action-predictor-embedding-pool", bad])
+    assert "--action-predictor-embedding-pool" in capsys.readouterr().err
+    # the pixel encoder's 16 x 16 grid: 3 cells a side is refused before anything is collected
+    with pytest.raises(ValueError, match="action_predictor_embedding_pool: embedding_pool 3 does not divide"):
+        run_pipeline(tmp_path / "run", PipelineConfig(action_predictor_embedding_pool=3))
+    assert not (tmp_path / "run").exists()

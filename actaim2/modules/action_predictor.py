@@ -35,6 +35,7 @@ from ..envs.keypose import (
     quat_to_euler_xyz,
 )
 from .common import direction_and_log_size
+from .encoders import pixel_grid
 
 AP = keys.ACTION_PREDICTOR
 
@@ -51,6 +52,11 @@ class ActionPredictorConfig:
     predictor fed them raw turned its initiation pose for one of the faucet's ways away from eight of
     that way's nine trajectories (to the ninth one's roll and yaw), and conditioned on the way's real
     embeddings it succeeded in none of 18 episodes; normalised, in all 56 of the faucet's.
+
+    ``embedding_pool``: each of the ``embedding_views`` parts of the task embedding is read as the pixel
+    encoder's grid (channels x side x side, :func:`~actaim2.modules.encoders.pixel_grid`) and area-averaged
+    to ``embedding_pool`` x ``embedding_pool`` cells before it enters (:func:`pool_embedding`); 0, the
+    default, takes it whole. See the README's "Pooling the task embedding for the action predictor".
     """
 
     image_size: int = 64
@@ -66,6 +72,7 @@ class ActionPredictorConfig:
     rotation_bins: int = 72
     embedding_norm: bool = True
     embedding_views: int = 1
+    embedding_pool: int = 0
     workspace_center: list[float] = field(default_factory=lambda: [0.7, 0.0, 0.6])
     workspace_half_size: float = 0.5
     view_points: int = 8192  # points of the fused cloud rendered into the views (ObservationViews' num_points)
@@ -143,6 +150,37 @@ def condition_input(embedding: torch.Tensor, views: int, *, eps: float = 1e-6) -
     return torch.cat([direction.flatten(1), log_size], -1)
 
 
+def embedding_grid(cfg: ActionPredictorConfig) -> tuple[int, int, int] | None:
+    """The grid ``(channels, side, side)`` each embedding part is pooled from (None: ``embedding_pool`` is 0);
+    a ValueError names a pool the embedding cannot take."""
+    pool = cfg.embedding_pool
+    if not isinstance(pool, int) or isinstance(pool, bool) or pool < 0:
+        raise ValueError(f"embedding_pool must be 0 (off) or a positive number of cells per side, got {pool!r}")
+    if not pool:
+        return None
+    if cfg.embedding_dim % cfg.embedding_views:
+        raise ValueError(f"embedding_dim {cfg.embedding_dim} is not a multiple of embedding_views {cfg.embedding_views}")
+    try:
+        grid = pixel_grid(cfg.embedding_dim // cfg.embedding_views)
+    except ValueError as e:
+        raise ValueError(f"embedding_pool {pool} needs each embedding part to be a pixel encoder's grid: {e}") from None
+    if grid[1] % pool:
+        raise ValueError(f"embedding_pool {pool} does not divide the embedding's {grid[1]} x {grid[2]} grid")
+    return grid
+
+
+def pool_embedding(embedding: torch.Tensor, views: int, grid: tuple[int, int, int], pool: int) -> torch.Tensor:
+    """``[B, views * C * H * W]`` -> ``[B, views * C * pool * pool]``: each part's ``(C, H, W)`` grid area-averaged.
+
+    Examples:
+        >>> pool_embedding(torch.arange(16.0).reshape(1, 16), 1, (1, 4, 4), 2)
+        tensor([[ 2.5000,  4.5000, 10.5000, 12.5000]])
+    """
+    B = embedding.shape[0]
+    cells = nn.functional.avg_pool2d(embedding.reshape(B * views, *grid), grid[1] // pool)
+    return cells.reshape(B, -1)
+
+
 def _layer(cfg: ActionPredictorConfig) -> nn.TransformerEncoderLayer:
     return nn.TransformerEncoderLayer(cfg.dim, cfg.heads, dim_feedforward=4 * cfg.dim, dropout=0.0,
                                       batch_first=True, norm_first=True)
@@ -163,7 +201,10 @@ class MultiViewTransformer(nn.Module):
         self.view_embed = nn.Parameter(torch.randn(1, V, 1, cfg.dim) * 0.02)
         if cfg.embedding_norm and cfg.embedding_dim % cfg.embedding_views:
             raise ValueError(f"embedding_dim {cfg.embedding_dim} is not a multiple of embedding_views {cfg.embedding_views}")
-        cond_in = cfg.embedding_dim + (cfg.embedding_views if cfg.embedding_norm else 0)
+        self.embedding_grid = embedding_grid(cfg)
+        pooled = cfg.embedding_dim if self.embedding_grid is None else \
+            cfg.embedding_views * self.embedding_grid[0] * cfg.embedding_pool ** 2
+        cond_in = pooled + (cfg.embedding_views if cfg.embedding_norm else 0)
         self.cond = nn.Sequential(nn.Linear(cond_in, cfg.dim), nn.GELU(), nn.Linear(cfg.dim, cfg.dim))
         self.stage = nn.Embedding(NUM_STAGES, cfg.dim)
         self.view_layers = nn.ModuleList([_layer(cfg) for _ in range(cfg.view_layers)])
@@ -180,6 +221,8 @@ class MultiViewTransformer(nn.Module):
         tok = self.patch(views.flatten(0, 1)).flatten(2).transpose(1, 2).reshape(B, V, g * g, cfg.dim)
         tok = tok + self.pos + self.view_embed
         e = embedding.flatten(1)
+        if self.embedding_grid is not None:
+            e = pool_embedding(e, cfg.embedding_views, self.embedding_grid, cfg.embedding_pool)
         e = condition_input(e, cfg.embedding_views) if cfg.embedding_norm else e
         cond = (self.cond(e) + self.stage(stage.long().clamp(0, NUM_STAGES - 1)))[:, None, None]
         for layer in self.view_layers:

@@ -12,6 +12,7 @@ from actaim2.modules.action_predictor import (
     condition_input,
     evaluate_action_predictor,
     load_action_predictor,
+    pool_embedding,
     synthetic_keypose_data,
     train_action_predictor,
 )
@@ -134,6 +135,39 @@ def test_condition_input_keeps_the_embeddings_direction_and_size_apart(tmp_path)
     assert load_action_predictor(tmp_path / "old.pt").config.embedding_norm is False
 
 
+def test_a_pooled_embedding_is_read_cell_by_cell(tmp_path):
+    # two cameras' parts, each a pixel encoder's 4 x 8 x 8 grid, read as 2 x 2 cells of 4 x 4 pixels
+    cfg = ActionPredictorConfig(**{**CFG, "embedding_dim": 2 * 256, "embedding_views": 2, "embedding_pool": 2})
+    model = ActionPredictor(cfg).eval()
+    assert model.net.module.cond[0].in_features == 2 * 4 * 2 * 2 + 2  # the cells, then each part's log size
+    e = torch.randn(3, 2 * 256)
+    cells = pool_embedding(e, 2, (4, 8, 8), 2)
+    assert torch.allclose(cells.reshape(3, 2, 4, 2, 2)[:, 1, 3, 0, 1],
+                          e.reshape(3, 2, 4, 8, 8)[:, 1, 3, :4, 4:].mean((-1, -2)))
+    # pixels moved within their cell do not change what the predictor does; moved to another cell they do
+    grid = e.reshape(3, 2, 4, 8, 8)
+    within = grid.clone()
+    within[..., :4, :4] = grid[..., :4, :4].flip(-1)
+    across = grid.roll(4, -1)
+    views = torch.rand(3, 5, 10, 48, 48)
+    stage = torch.tensor([0, 1, 3])
+
+    def heat(emb):
+        return model.net.module(views, emb.reshape(3, -1), stage)[0]
+
+    assert torch.allclose(heat(grid), heat(within), atol=1e-5)
+    assert not torch.allclose(heat(grid), heat(across), atol=1e-3)
+    ckpt = tmp_path / "pooled.pt"
+    torch.save({"model": model.state_dict(), "config": cfg.to_dict()}, ckpt)
+    assert load_action_predictor(ckpt).config.embedding_pool == 2
+    for bad, match in ((3, "does not divide the embedding's 8 x 8 grid"), (-1, "embedding_pool must be 0"),
+                       (True, "embedding_pool must be 0")):
+        with pytest.raises(ValueError, match=match):
+            ActionPredictor(ActionPredictorConfig(**{**cfg.to_dict(), "views": cfg.views, "embedding_pool": bad}))
+    with pytest.raises(ValueError, match="needs each embedding part to be a pixel encoder's grid"):
+        ActionPredictor(ActionPredictorConfig(**{**CFG, "embedding_dim": 20, "embedding_pool": 2}))  # no 4 x s x s
+
+
 @pytest.mark.slow
 def test_a_scene_with_thirty_times_smaller_embeddings_is_learnt_as_well():
     # a faucet's two ways differ by about a thirtieth of a cabinet's: fed raw, the predictor did not
@@ -176,6 +210,10 @@ def test_cli_train_action_predictor_and_bad_dataset(tmp_path, capsys):
     assert main(["train", "action-predictor", "--dataset", str(tmp_path / "d"), "--out", str(scaled), "--steps", "2",
                  "--workspace", "0.6", "0", "0.5", "0.4", "--scale", "0.1", "--shift", "1"]) == 0
     assert torch.load(scaled, weights_only=False)["loss_config"]["scale"] == pytest.approx(0.1)
+    pooled = tmp_path / "ap_pool.pt"  # the synthetic 16-feature embedding is a 4 x 2 x 2 grid
+    assert main(["train", "action-predictor", "--dataset", str(tmp_path / "d"), "--out", str(pooled), "--steps", "2",
+                 "--workspace", "0.6", "0", "0.5", "0.4", "--embedding-pool", "1"]) == 0
+    assert load_action_predictor(pooled).config.embedding_pool == 1
     with pytest.raises(SystemExit):
         main(["train", "action-predictor", "--dataset", str(tmp_path / "d"), "--out", str(shifted), "--shift", "-2"])
     assert "--shift: must be 0 or more voxels" in capsys.readouterr().err
