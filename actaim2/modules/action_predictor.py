@@ -56,7 +56,7 @@ class ActionPredictorConfig:
     ``embedding_pool``: each of the ``embedding_views`` parts of the task embedding is read as the pixel
     encoder's grid (channels x side x side, :func:`~actaim2.modules.encoders.pixel_grid`) and area-averaged
     to ``embedding_pool`` x ``embedding_pool`` cells before it enters (:func:`pool_embedding`); 0, the
-    default, takes it whole. See the README's "Pooling the task embedding for the action predictor".
+    default, takes it whole. See the README's "Pooling the task embedding for the action predictors".
     """
 
     image_size: int = 64
