@@ -302,6 +302,30 @@ def test_scale_views_shows_the_scaled_cloud():
         ov.scale_views(torch.zeros(1, 5, 4, 32, 32), torch.ones(1))
 
 
+def test_scale_views_keeps_a_hole_the_view_already_had():
+    # a dense plate through the cube's centre with a square hole 3 pixels wide: seen from the top, the hole is
+    # the view's own, and scaling the view (either way) must not fill it, only scale it with the plate (filling
+    # every empty pixel with 5 occupied neighbours, not only those the scaling opened, fills it at 0.87)
+    ov = OrthoViews(torch.tensor([0.7, 0.0, 0.6]), 0.5, 32)
+    g = torch.Generator().manual_seed(0)
+    xy = (torch.rand(40000, 2, generator=g) - 0.5) * 0.6
+    hole = 1.5 * ov.pixel_size
+    keep = (xy.abs() > hole).any(-1)
+    pts = torch.cat([xy[keep], torch.zeros(int(keep.sum()), 1)], -1) + ov.center
+    views = ov.render(pts[None], torch.rand(1, len(pts), 3, generator=g))
+    top = ov.views.index("top")
+    for s in (0.87, 1.15):
+        out = ov.scale_views(views, torch.tensor([s]))
+        occ = out[0, top, 9] > 0.5
+        assert occ.sum() > 0.5 * (views[0, top, 9] > 0.5).sum()  # the plate is still there
+        # the pixels under the scaled hole, a pixel clear of its rim, stay empty
+        side = torch.linspace(-1, 1, 41) * (s * hole - ov.pixel_size)
+        inner = torch.stack(torch.meshgrid(side, side, indexing="ij"), -1).reshape(-1, 2)
+        world = torch.cat([inner, torch.zeros(len(inner), 1)], -1) + ov.center
+        pix = ov.point_to_pixel(world[None])[0, :, top].floor().long()
+        assert len(set(map(tuple, pix.tolist()))) >= 4 and not occ[pix[:, 1], pix[:, 0]].any()
+
+
 def test_random_view_scale_scales_views_and_key_pose_together():
     from actaim2.envs.transforms import RandomViewScale
 
