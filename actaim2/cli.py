@@ -472,12 +472,14 @@ def cmd_evaluate_merge(args) -> int:
     return 0
 
 
-def run_surface_stages(run) -> tuple[int, ...]:
+def run_surface_stages(run, *, summary: dict | None = None) -> tuple[int, ...]:
     """The ``surface_stages`` a pipeline run's policies were evaluated with, from its ``summary.json``
-    (``()`` for a run without one, or from before the option)."""
+    (``()`` for a run without one, or from before the option); ``summary``: that file already read
+    (:func:`~actaim2.pipeline.run_summary`), so it is not read again."""
     from .pipeline import run_summary
 
-    return tuple(int(s) for s in run_summary(run).get("config", {}).get("surface_stages") or ())
+    summary = run_summary(run) if summary is None else summary
+    return tuple(int(s) for s in summary.get("config", {}).get("surface_stages") or ())
 
 
 def cmd_evaluate_policy(args) -> int:
@@ -486,13 +488,15 @@ def cmd_evaluate_policy(args) -> int:
     from .evaluation.closed_loop import evaluate_methods, markdown_tables
     from .pipeline import build_methods, run_summary
 
+    summary = run_summary(args.run)
     objects = args.objects
     if not objects:  # the run's training objects, from its summary
-        objects = run_summary(args.run).get("objects")
+        objects = summary.get("objects")
         if not objects:
             raise SystemExit(f"actaim2 evaluate policy: {Path(args.run) / 'summary.json'} not found (a run not "
                              "finished?): the run's objects are read from it, so name them with --objects")
-    surface_stages = run_surface_stages(args.run) if args.surface_stages is None else args.surface_stages
+    surface_stages = run_surface_stages(args.run, summary=summary) if args.surface_stages is None else \
+        args.surface_stages
     try:
         methods = build_methods(args.run, seed=args.seed, reach=args.reach or None,
                                 grasp_proposer=args.grasp_proposer, move_gain=args.move_gain,
@@ -820,8 +824,8 @@ def build_parser() -> argparse.ArgumentParser:
                            "successes per object, 3000 action-predictor steps, 6 episodes per cluster, models trained "
                            "on --min-share 0.8; about an "
                            "hour on 2 cores); the other options still override them")
-    size.add_argument("--categories", type=int, nargs="?", const=1, default=None, choices=(1, 2), metavar="N",
-                      help="all six categories, N training instances (1, the default, or 2) and one held-out "
+    size.add_argument("--categories", type=int, nargs="?", const=1, default=None, choices=(1, 2, 4), metavar="N",
+                      help="all six categories, N training instances (1, the default, 2 or 4) and one held-out "
                            "instance of each (PipelineConfig.categories: 32 successes per object, 2000 "
                            "action-predictor steps, 3 episodes per cluster, --min-share 0.8, "
                            "--action-predictor-shift 2, the spatial decoders, three trainings of each "

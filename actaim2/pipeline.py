@@ -221,7 +221,8 @@ class PipelineConfig:
         """All six categories: ``instances`` training instances and one held-out instance of each.
 
         The training instances are :data:`CATEGORY_OBJECTS` (with ``instances=2``, also
-        :data:`CATEGORY_OBJECTS_SECOND`), the held-out ones :data:`CATEGORY_HELDOUT`. 32 successes
+        :data:`CATEGORY_OBJECTS_SECOND`; with 4, also :data:`CATEGORY_OBJECTS_MORE`), the held-out ones
+        :data:`CATEGORY_HELDOUT`. 32 successes
         per object (up to 72 attempts), 2000 action-predictor steps, 3 episodes per cluster (24 per
         object and method), models trained on ``min_share`` 0.8, action predictors trained on samples
         moved by up to 2 voxels (``action_predictor_shift``; the README's "Moving the action predictors'
@@ -246,9 +247,11 @@ class PipelineConfig:
         predictor with two instances, about 7 minutes each): about half an hour.
         ``overrides`` set any other field.
         """
-        if instances not in (1, 2):
-            raise ValueError(f"PipelineConfig.categories trains on 1 or 2 instances of each category, got {instances}")
-        objects = list(CATEGORY_OBJECTS) + (list(CATEGORY_OBJECTS_SECOND) if instances == 2 else [])
+        if isinstance(instances, bool) or instances not in CATEGORY_INSTANCES:
+            raise ValueError(f"PipelineConfig.categories trains on {' or '.join(map(str, CATEGORY_INSTANCES))} "
+                             f"instances of each category, got {instances!r}")
+        objects = list(CATEGORY_OBJECTS) + (list(CATEGORY_OBJECTS_SECOND) if instances >= 2 else []) + (
+            list(CATEGORY_OBJECTS_MORE) if instances == 4 else [])
         sizes = {"objects": objects, "heldout": list(CATEGORY_HELDOUT), "per_object": 32,
                  "max_rounds": 6, "action_predictor_steps": 2000, "samples": 3, "min_share": 0.8,
                  "action_predictor_shift": 2, "action_predictor_embedding_pool": 4, "mode_selector_decoder": "spatial",
@@ -268,6 +271,12 @@ CATEGORY_OBJECTS_SECOND = ("faucet:0", "storage_furniture:0", "table:0", "door:1
 #: ``evaluate policy --objects``): its lowest-numbered instance in none of the three tuples above (chosen by
 #: that rule, not by results)
 CATEGORY_HELDOUT_SECOND = ("faucet:2", "storage_furniture:1", "table:2", "door:2", "refrigerator:2", "switch:1")
+#: ``PipelineConfig.categories(instances=4)``'s third and fourth training instances of each category: its two
+#: lowest-numbered instances in none of the four tuples above (chosen by that rule, not by results)
+CATEGORY_OBJECTS_MORE = ("faucet:3", "faucet:4", "storage_furniture:2", "storage_furniture:4", "table:3", "table:4",
+                         "door:3", "door:4", "refrigerator:3", "refrigerator:4", "switch:2", "switch:5")
+#: the training instances of each category :meth:`PipelineConfig.categories` takes
+CATEGORY_INSTANCES = (1, 2, 4)
 
 
 def _log(msg: str) -> None:

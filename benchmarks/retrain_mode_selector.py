@@ -1,9 +1,10 @@
-"""Retrain only one of a pipeline run's mode selectors, with another decoder, coverage anchor, noise or seed.
+"""Retrain only one of a pipeline run's mode selectors, with another decoder, coverage anchor, noise, seed or length.
 
 Copies the run's other checkpoints (the other mode selector and both action predictors) into ``--out``,
 links its ``data/``, and trains ``mode_selector.pt`` (``--model cgmvae``) or ``vqvae.pt`` (``--model
 vqvae``) there on the data the pipeline trained it on (the run's ``summary.json`` config: balance, ways,
-min_share, min_way_share, clusters, steps), so that ``actaim2 evaluate policy --run OUT --methods actaim2``
+min_share, min_way_share, clusters, steps; ``--steps`` and ``--batch-size`` change the last and the batch of
+64), so that ``actaim2 evaluate policy --run OUT --methods actaim2``
 (or ``vqvae``) ``--objects ...`` measures that mode selector alone. Prints JSON: the options and the
 model's report (``evaluate_mode_selector``'s, or the pipeline's for the VQ-VAE; ``direction_agreement`` in both).
 
@@ -46,8 +47,13 @@ def main(argv=None) -> dict:
                    help="(cgmvae) the coverage term's weight (default: the run's mode_selector_coverage)")
     p.add_argument("--no-prior-observation", action="store_true",
                    help="(cgmvae) the cluster prior p(x | y, c) does not read the observation")
+    p.add_argument("--steps", type=int, default=None,
+                   help="training steps, the warm-up's share included (default: the run's mode_selector_steps)")
+    p.add_argument("--batch-size", type=int, default=64, help="samples per step (default 64, the pipeline's)")
     p.add_argument("--json", action="store_true", help="only the JSON, on one line")
     args = p.parse_args(argv)
+    if (args.steps is not None and args.steps < 1) or args.batch_size < 1:
+        p.error(f"--steps and --batch-size must be 1 or more, got {args.steps} and {args.batch_size}")
     run, out = Path(args.run), Path(args.out)
     only = {"--coverage-anchor": args.coverage_anchor is not None, "--obs-noise": args.obs_noise is not None,
             "--coverage-weight": args.coverage_weight is not None, "--no-prior-observation": args.no_prior_observation}
@@ -95,9 +101,10 @@ def main(argv=None) -> dict:
     spatial = args.decoder == "spatial"
     sizes = dict(num_views=V, obs_dim=Do, embedding_dim=data.get(keys.TASK_EMBEDDING).shape[-1],
                  num_clusters=cfg["clusters"], spatial_grid=pixel_grid(Do) if spatial else None)
-    train = TrainConfig(steps=cfg["mode_selector_steps"], batch_size=64, lr=1e-3, seed=args.seed, progress=False,
-                        device="cpu")
-    res = {"run": str(run), "out": str(out), "model": args.model, "seed": args.seed, "decoder": args.decoder}
+    steps = cfg["mode_selector_steps"] if args.steps is None else args.steps
+    train = TrainConfig(steps=steps, batch_size=args.batch_size, lr=1e-3, seed=args.seed, progress=False, device="cpu")
+    res = {"run": str(run), "out": str(out), "model": args.model, "seed": args.seed, "decoder": args.decoder,
+           "steps": steps, "batch_size": args.batch_size}
     t = time.perf_counter()
     if args.model == "vqvae":
         model, _ = train_vqvae_mode_selector(data, config=VQVAEConfig(**sizes, decoder="spatial" if spatial else "mlp"),

@@ -114,6 +114,13 @@ def test_retrain_mode_selector_benchmark_refuses_the_cgmvae_options_for_the_vqva
     assert out.returncode == 2 and "['--coverage-anchor'] are the CGMVAE's options" in out.stderr
 
 
+@pytest.mark.parametrize("option", [["--steps", "0"], ["--batch-size", "0"]])
+def test_retrain_mode_selector_benchmark_refuses_no_steps_or_an_empty_batch(tmp_path, option):
+    out = _run("retrain_mode_selector.py", "--run", str(tmp_path), "--out", str(tmp_path / "new"), *option, timeout=120)
+    assert out.returncode == 2 and "--steps and --batch-size must be 1 or more" in out.stderr
+    assert not (tmp_path / "new").exists()
+
+
 def test_cluster_generations_benchmark_names_what_a_folder_that_is_not_a_run_lacks(tmp_path):
     out = _run("cluster_generations.py", "--run", str(tmp_path), timeout=120)
     assert out.returncode == 2 and "lacks ['data', 'mode_selector.pt', 'vqvae.pt']" in out.stderr

@@ -212,10 +212,15 @@ def test_cli_large_preset_sets_the_sizes_and_the_options_override_them():
         parser.parse_args(["pipeline", "--out", "x", "--large", "--quick"])
 
 
-def test_cli_categories_preset_trains_on_one_or_two_instances_and_holds_out_another_of_every_category():
+def test_cli_categories_preset_trains_on_one_two_or_four_instances_and_holds_out_another_of_every_category():
     from actaim2.cli import _pipeline_config, build_parser
     from actaim2.envs.objects import CATEGORIES, list_procedural
-    from actaim2.pipeline import CATEGORY_HELDOUT_SECOND, CATEGORY_OBJECTS_SECOND, PipelineConfig
+    from actaim2.pipeline import (
+        CATEGORY_HELDOUT_SECOND,
+        CATEGORY_OBJECTS_MORE,
+        CATEGORY_OBJECTS_SECOND,
+        PipelineConfig,
+    )
 
     parser = build_parser()
     cfg = _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--categories"]))
@@ -255,8 +260,21 @@ def test_cli_categories_preset_trains_on_one_or_two_instances_and_holds_out_anot
     unmoved = _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--categories", "2",
                                                   "--action-predictor-shift", "0"]))
     assert unmoved.action_predictor_shift == 0
-    with pytest.raises(ValueError, match="1 or 2 instances"):
-        PipelineConfig.categories(3)
+    # four: the two's and each category's two lowest-numbered instances in none of the tuples above
+    four = _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--categories", "4"]))
+    assert four == PipelineConfig.categories(4) and four.heldout == cfg.heldout
+    assert sorted(o.split(":")[0] for o in four.objects) == sorted(4 * list(CATEGORIES))
+    assert len(set(four.objects)) == 24 and set(four.objects) <= instances and set(two.objects) < set(four.objects)
+    assert not set(four.objects) & {*four.heldout, *CATEGORY_HELDOUT_SECOND}
+    for cat in CATEGORIES:
+        used = {int(o.split(":")[1]) for o in (*two.objects, *two.heldout, *CATEGORY_HELDOUT_SECOND)
+                if o.split(":")[0] == cat}
+        more = sorted(int(o.split(":")[1]) for o in CATEGORY_OBJECTS_MORE if o.split(":")[0] == cat)
+        assert more == sorted(i for c, i in list_procedural([cat]) if i not in used)[:2]
+    assert (four.per_object, four.samples, four.action_predictor_embedding_pool) == (32, 3, 4)
+    for bad in (0, 3, 5, True):
+        with pytest.raises(ValueError, match="1 or 2 or 4 instances of each category"):
+            PipelineConfig.categories(bad)
     with pytest.raises(SystemExit):
         parser.parse_args(["pipeline", "--out", "x", "--categories", "3"])
 
@@ -289,6 +307,8 @@ def test_evaluate_policy_takes_the_runs_own_surface_stages_from_its_summary(tmp_
     assert run_surface_stages(tmp_path) == ()  # a run from before the option
     (tmp_path / "summary.json").write_text(json.dumps({"config": {"surface_stages": [1, 2]}}))
     assert run_surface_stages(tmp_path) == (1, 2)
+    # a summary already read is not read again
+    assert run_surface_stages(tmp_path / "elsewhere", summary={"config": {"surface_stages": [3]}}) == (3,)
     # a summary cut short, or not a summary at all, is named (run_summary, which every reader shares)
     (tmp_path / "summary.json").write_text('{"config": {"surface_')
     with pytest.raises(ValueError, match=r"summary.json is not a pipeline summary: not JSON"):
