@@ -830,7 +830,7 @@ def build_parser() -> argparse.ArgumentParser:
                            "action-predictor steps, 3 episodes per cluster, --min-share 0.8, "
                            "--action-predictor-shift 2, the spatial decoders, three trainings of each "
                            "action predictor and the visual filter's choice; on 2 cores about 75 minutes with "
-                           "one instance, 100 with two)")
+                           "one instance, 100 with two; four collect for about an hour)")
     pl.add_argument("--json", action="store_true")
     pl.set_defaults(func=cmd_pipeline)
 
