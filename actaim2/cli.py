@@ -488,7 +488,8 @@ def cmd_evaluate_policy(args) -> int:
     from .evaluation.closed_loop import evaluate_methods, markdown_tables
     from .pipeline import build_methods, run_summary
 
-    summary = run_summary(args.run)
+    # read only when the run's objects or surface stages are wanted, and then once
+    summary = run_summary(args.run) if not args.objects or args.surface_stages is None else {}
     objects = args.objects
     if not objects:  # the run's training objects, from its summary
         objects = summary.get("objects")

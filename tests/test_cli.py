@@ -297,6 +297,16 @@ def test_cli_surface_stages_parse_to_stage_indices_and_refuse_others(capsys):
         assert "--surface-stages takes stage indices 0-3" in capsys.readouterr().err
 
 
+def test_evaluate_policy_reads_no_summary_when_told_the_objects_and_the_surface_stages(tmp_path):
+    from actaim2.cli import main
+
+    (tmp_path / "summary.json").write_text('{"config": {"surface_')  # cut short: reading it would fail
+    with pytest.raises(SystemExit, match="lacks"):  # it goes on to the checkpoints, which are not there
+        main(["evaluate", "policy", "--run", str(tmp_path), "--objects", "faucet:1", "--surface-stages", "none"])
+    with pytest.raises(ValueError, match="not a pipeline summary"):  # wanting the surface stages, it reads it
+        main(["evaluate", "policy", "--run", str(tmp_path), "--objects", "faucet:1"])
+
+
 def test_evaluate_policy_takes_the_runs_own_surface_stages_from_its_summary(tmp_path):
     import json
 
