@@ -34,6 +34,7 @@ COVERAGE_ANCHORS = ("scene", "global", "both")  # actaim2.objectives.gmvae.COVER
 DECODERS = ("transformer", "spatial")  # actaim2.modules.mode_selector.DECODERS, without torch
 METHODS = ("actaim2", "vqvae", "ap_no_mode", "random", "grasp")  # actaim2.pipeline.METHODS, without torch
 WORKSPACES = ("fixed", "data")  # actaim2.pipeline.WORKSPACES, without torch
+SURFACE_CHOICES = ("cloud", "handles")  # actaim2.modules.policy.SURFACES, without torch
 PART_MEASURE_HELP = ("what the part rule compares: a blend (default) of the task embedding's size (score) and how "
                      "far the surface seen before moved in 3D (displacement), either alone, or how far the scene "
                      "moved along the cameras' rays (motion)")
@@ -334,7 +335,7 @@ def _pipeline_config(args):
                  "action_predictor_view_size", "action_predictor_view_points", "balance", "balance_ways",
                  "mode_selector_coverage", "mode_selector_coverage_anchor", "mode_selector_obs_noise",
                  "mode_selector_decoder", "min_share",
-                 "min_way_share", "move_gain", "surface_stages", "action_predictor_candidates", "selection_samples",
+                 "min_way_share", "move_gain", "surface_stages", "surface", "action_predictor_candidates", "selection_samples",
                  "action_predictor_workspace", "action_predictor_generated"):
         v = getattr(args, name, None)
         if v is not None:
@@ -482,14 +483,24 @@ def run_surface_stages(run, *, summary: dict | None = None) -> tuple[int, ...]:
     return tuple(int(s) for s in summary.get("config", {}).get("surface_stages") or ())
 
 
+def run_surface(run, *, summary: dict | None = None) -> str:
+    """The ``surface`` a pipeline run's policies were evaluated with, from its ``summary.json`` (``"cloud"``
+    for a run without one, or from before the option); ``summary`` as :func:`run_surface_stages`."""
+    from .pipeline import run_summary
+
+    summary = run_summary(run) if summary is None else summary
+    return str(summary.get("config", {}).get("surface") or "cloud")
+
+
 def cmd_evaluate_policy(args) -> int:
     _quiet_sapien()
     from .collectors.iterative import make_collection_env
     from .evaluation.closed_loop import evaluate_methods, markdown_tables
     from .pipeline import build_methods, run_summary
 
-    # read only when the run's objects or surface stages are wanted, and then once
-    summary = run_summary(args.run) if not args.objects or args.surface_stages is None else {}
+    # read only when the run's objects, surface stages or surface are wanted, and then once
+    summary = run_summary(args.run) if not args.objects or args.surface_stages is None or args.surface is None \
+        else {}
     objects = args.objects
     if not objects:  # the run's training objects, from its summary
         objects = summary.get("objects")
@@ -498,11 +509,12 @@ def cmd_evaluate_policy(args) -> int:
                              "finished?): the run's objects are read from it, so name them with --objects")
     surface_stages = run_surface_stages(args.run, summary=summary) if args.surface_stages is None else \
         args.surface_stages
+    surface = run_surface(args.run, summary=summary) if args.surface is None else args.surface
     try:
         methods = build_methods(args.run, seed=args.seed, reach=args.reach or None,
                                 grasp_proposer=args.grasp_proposer, move_gain=args.move_gain,
-                                surface_stages=surface_stages)
-    except FileNotFoundError as e:
+                                surface_stages=surface_stages, surface=surface)
+    except (FileNotFoundError, ValueError) as e:
         raise SystemExit(f"actaim2 evaluate policy: {e}") from None
     K = methods["actaim2"]["policy"].mode_selector.config.num_clusters
     if args.methods:
@@ -555,10 +567,11 @@ def cmd_evaluate_select_predictor(args) -> int:
 
     run = Path(args.run)
     surface_stages = run_surface_stages(run) if args.surface_stages is None else args.surface_stages
+    surface = run_surface(run) if args.surface is None else args.surface
     try:
         sel = select_action_predictor(run, args.candidates, objects=args.objects, conditioned=not args.no_mode,
                                       samples=args.samples, seed=args.seed, camera_size=args.camera_size,
-                                      move_gain=args.move_gain, surface_stages=surface_stages)
+                                      move_gain=args.move_gain, surface_stages=surface_stages, surface=surface)
     except (FileNotFoundError, ValueError) as e:
         raise SystemExit(f"actaim2 evaluate select-predictor: {e}") from None
     if args.install:
@@ -701,6 +714,9 @@ def build_parser() -> argparse.ArgumentParser:
     ep.add_argument("--surface-stages", type=_surface_stages, default=None,
                     help="the stages whose position the policies choose among the points of O_init's cloud "
                          "(comma-separated 0-3, or none; default: the run's own, from its summary, else none)")
+    ep.add_argument("--surface", choices=SURFACE_CHOICES, default=None,
+                    help="which of the cloud's points: all (cloud) or those of its handle-like segments (handles, "
+                         "all where it has none); default: the run's own, else cloud")
     ep.add_argument("--visual", action="store_true",
                     help="also judge every episode by the visual filter against the run's collected trajectories "
                          "(no labels; the result's 'visual')")
@@ -738,6 +754,8 @@ def build_parser() -> argparse.ArgumentParser:
     es.add_argument("--move-gain", type=_move_gain, default=1.0)
     es.add_argument("--surface-stages", type=_surface_stages, default=None,
                     help="as `evaluate policy --surface-stages` (default: the run's own)")
+    es.add_argument("--surface", choices=SURFACE_CHOICES, default=None,
+                    help="as `evaluate policy --surface` (default: the run's own)")
     es.add_argument("--install", action="store_true",
                     help="copy the chosen checkpoint to the run's action_predictor.pt (action_predictor_no_mode.pt "
                          "with --no-mode); refused where another file is there")
@@ -806,6 +824,9 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--surface-stages", type=_surface_stages, default=None,
                     help="the stages whose position the evaluated policies choose among the points of O_init's "
                          "cloud (comma-separated 0-3, or none; default: the configuration's)")
+    pl.add_argument("--surface", choices=SURFACE_CHOICES, default=None,
+                    help="which of the cloud's points: all (cloud, the default) or those of its handle-like "
+                         "segments (handles, all where it has none)")
     pl.add_argument("--min-share", type=float, default=None,
                     help="train the models only on the successes whose change is at least this share of the "
                          "largest of their visual way (0 to 1; default: every success the filter passed)")

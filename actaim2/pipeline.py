@@ -107,6 +107,9 @@ class PipelineConfig:
     # the stages whose position the evaluated policies choose among the points of O_init's fused cloud, the best
     # by the action predictor's heatmaps (ActAIM2Policy's surface_stages; (): anywhere in the workspace)
     surface_stages: tuple = ()
+    # which points those are (ActAIM2Policy's surface): "cloud", all of the cloud's; "handles", those of its
+    # handle-like segments (handle_segments), all of them where it has none
+    surface: str = "cloud"
     # both mode selectors' steps: at 600 the faucet's two ways, 30 times smaller changes than a cabinet's, were
     # reconstructed no closer than their spread and three of its clusters generated 1.1-4.3 spreads off its data
     # (0.5-1.9 at 1200); ActAIM2's ssr 0.82 against 0.85 at 1200 (144 episodes on the same data and predictor)
@@ -315,6 +318,7 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
         load_mode_selector,
         train_mode_selector,
     )
+    from .modules.policy import check_surface, check_surface_stages
     from .modules.vqvae import (
         evaluate_vqvae_mode_selector,
         load_vqvae_mode_selector,
@@ -332,6 +336,7 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
     check_coverage_anchor(cfg.mode_selector_coverage_anchor)
     check_obs_noise(cfg.mode_selector_obs_noise, "mode_selector_obs_noise")
     check_mode_selector_decoder(cfg.mode_selector_decoder)
+    check_surface(cfg.surface, check_surface_stages(cfg.surface_stages))
     encoder = MultiViewEncoder(make_image_encoder("pixels"))
     if cfg.action_predictor_embedding_pool:  # a pool the embedding's grid cannot take, named now, not after collection
         try:
@@ -445,7 +450,7 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
     # 4. closed-loop evaluation against the baselines, on training and held-out instances
     t = time.perf_counter()
     methods = build_methods(out, encoder=encoder, seed=cfg.seed, reach=cfg.reach, grasp_proposer=cfg.grasp_proposer,
-                            move_gain=cfg.move_gain, surface_stages=cfg.surface_stages)
+                            move_gain=cfg.move_gain, surface_stages=cfg.surface_stages, surface=cfg.surface)
 
     def env_fn(obj):
         return make_collection_env(obj, camera_size=cfg.camera_size, stepwise=True)
@@ -527,7 +532,8 @@ def _select_action_predictors(out: Path, cfg: PipelineConfig, n: int, paths: tup
                                              conditioned=conditioned, samples=cfg.selection_samples, seed=cfg.seed,
                                              clusters=cfg.clusters,
                                              camera_size=cfg.camera_size, move_gain=cfg.move_gain,
-                                             surface_stages=cfg.surface_stages, progress=cfg.progress)
+                                             surface_stages=cfg.surface_stages, surface=cfg.surface,
+                                             progress=cfg.progress)
             saved[name] = {k: v for k, v in chosen.items() if k not in ("visual", "episodes")}
             write_json_atomic(out / SELECTION_FILE, saved)
         install_action_predictor(candidate_path(path, saved[name]["chosen"]), path)  # (wherever the run is now)
@@ -540,7 +546,7 @@ METHODS = ("actaim2", "vqvae", "ap_no_mode", "random", "grasp")
 
 def build_methods(run_dir: str | Path, *, encoder=None, seed: int = 0, reach: float | None = REACH,
                   grasp_proposer: str = "antipodal", move_gain: float = 1.0,
-                  surface_stages: Sequence[int] = ()) -> dict:
+                  surface_stages: Sequence[int] = (), surface: str = "cloud") -> dict:
     """ActAIM2 and its baselines (:data:`METHODS`) from a pipeline run's checkpoints, for
     :func:`~actaim2.evaluation.closed_loop.evaluate_methods`.
 
@@ -551,7 +557,8 @@ def build_methods(run_dir: str | Path, *, encoder=None, seed: int = 0, reach: fl
     sampler's ``grasp_proposer`` (:func:`~actaim2.collectors.iterative.make_grasp_sampler`). The three
     policies stretch their last move by ``move_gain`` (see
     :class:`~actaim2.modules.policy.ActAIM2Policy`; 1.0: the predictors' poses as they are) and choose
-    the positions of ``surface_stages`` among the points of O_init's cloud (``()``: anywhere).
+    the positions of ``surface_stages`` among the points of O_init's cloud (``()``: anywhere), all of
+    them or (``surface="handles"``) those of its handle-like segments.
     """
     from .collectors.iterative import make_grasp_sampler
     from .collectors.samplers import RandomSampler
@@ -573,7 +580,7 @@ def build_methods(run_dir: str | Path, *, encoder=None, seed: int = 0, reach: fl
     def bounds(env):
         return env.base_env.base_env.workspace_bounds(margin=0.05)
 
-    decoding = {"move_gain": move_gain, "surface_stages": tuple(surface_stages)}
+    decoding = {"move_gain": move_gain, "surface_stages": tuple(surface_stages), "surface": surface}
     return {
         "actaim2": {"policy": ActAIM2Policy(ap, encoder, load_mode_selector(run_dir / "mode_selector.pt"),
                                             **decoding), "conditioned": True},
@@ -640,7 +647,8 @@ SELECTION_CRITERIA = ("ssr", "modes")
 def select_action_predictor(run_dir: str | Path, candidates: Sequence[str | Path], *, objects: Sequence[str] | None = None,
                             conditioned: bool = True, samples: int = 1, seed: int = 0, clusters: int | None = None,
                             camera_size: int | None = None,
-                            move_gain: float = 1.0, surface_stages: Sequence[int] = (), progress: bool = True) -> dict:
+                            move_gain: float = 1.0, surface_stages: Sequence[int] = (), surface: str = "cloud",
+                            progress: bool = True) -> dict:
     """Choose among trainings of the action predictor without labels: the one whose closed-loop episodes the
     visual success filter passes most often.
 
@@ -699,7 +707,7 @@ def select_action_predictor(run_dir: str | Path, candidates: Sequence[str | Path
                          f"clusters, not {clusters}")
     clusters = int(clusters or (mode_selector.config.num_clusters if conditioned
                                 else saved.get("config", {}).get("clusters", 8)))
-    decoding = {"move_gain": move_gain, "surface_stages": tuple(surface_stages)}
+    decoding = {"move_gain": move_gain, "surface_stages": tuple(surface_stages), "surface": surface}
     names = [f"candidate{i}" for i in range(len(candidates))]
     # every candidate takes ActAIM2's draws, so all of them draw the same mode-selector latents: they differ by
     # their predictor only
@@ -761,9 +769,11 @@ def write_report(path: Path, summary: dict) -> None:
         lines += [f"The three policies stretched their last key pose's move from the grasp by {cfg['move_gain']} "
                   "(move_gain).", ""]
     if cfg.get("surface_stages"):
+        among = "the points of the handle-like segments of O_init's fused cloud (all of its points where it had " \
+                "none)" if cfg.get("surface") == "handles" else "the points of O_init's fused cloud"
         lines += ["The three policies chose the positions of stages "
-                  f"{', '.join(str(s) for s in cfg['surface_stages'])} among the points of O_init's fused cloud, the "
-                  "best by the action predictor's heatmaps (surface_stages).", ""]
+                  f"{', '.join(str(s) for s in cfg['surface_stages'])} among {among}, the "
+                  "best by the action predictor's heatmaps (surface_stages, surface).", ""]
     for name, sel in (summary.get("action_predictor_selection") or {}).items():
         ranked = ", ".join(f"{c['visual']['ssr']:.3f}" for c in sel["candidates"])
         lines += [f"{name}: of {len(sel['candidates'])} trainings, the one whose episodes on the training objects the "

@@ -65,14 +65,14 @@ def main(argv=None) -> dict:
     from actaim2 import keys
     from actaim2.collectors.dataset import TrajectoryDataset
     from actaim2.collectors.iterative import make_collection_env
-    from actaim2.collectors.training_data import mode_selector_data, successful_records
+    from actaim2.collectors.training_data import mode_selector_data, mode_selector_objects
     from actaim2.modules.encoders import MultiViewEncoder, make_image_encoder
     from actaim2.modules.mode_selector import load_mode_selector
     from actaim2.modules.vqvae import load_vqvae_mode_selector
 
     ds = TrajectoryDataset(run / "data", create=False)
     data = mode_selector_data(ds)
-    names = sorted({r["object"] for r in successful_records(ds)})  # mode_selector_data's object index
+    names = mode_selector_objects(ds)  # what data's ("validation", "object") indexes
     objs = [names[i] for i in data.get((keys.VALIDATION, "object")).tolist()]
     modes = data.get((keys.VALIDATION, "mode")).tolist()
     real = data.get(keys.TASK_EMBEDDING)

@@ -302,9 +302,38 @@ def test_evaluate_policy_reads_no_summary_when_told_the_objects_and_the_surface_
 
     (tmp_path / "summary.json").write_text('{"config": {"surface_')  # cut short: reading it would fail
     with pytest.raises(SystemExit, match="lacks"):  # it goes on to the checkpoints, which are not there
-        main(["evaluate", "policy", "--run", str(tmp_path), "--objects", "faucet:1", "--surface-stages", "none"])
+        main(["evaluate", "policy", "--run", str(tmp_path), "--objects", "faucet:1", "--surface-stages", "none",
+              "--surface", "cloud"])
     with pytest.raises(ValueError, match="not a pipeline summary"):  # wanting the surface stages, it reads it
-        main(["evaluate", "policy", "--run", str(tmp_path), "--objects", "faucet:1"])
+        main(["evaluate", "policy", "--run", str(tmp_path), "--objects", "faucet:1", "--surface", "cloud"])
+    with pytest.raises(ValueError, match="not a pipeline summary"):  # and wanting the surface
+        main(["evaluate", "policy", "--run", str(tmp_path), "--objects", "faucet:1", "--surface-stages", "none"])
+
+
+def test_cli_surface_names_the_policies_point_sets_and_takes_the_runs_own_by_default(tmp_path, capsys):
+    import json
+
+    from actaim2.cli import SURFACE_CHOICES, _pipeline_config, build_parser, run_surface
+    from actaim2.modules.policy import SURFACES
+    from actaim2.pipeline import PipelineConfig
+
+    assert SURFACE_CHOICES == SURFACES  # the parser's copy, made without importing torch
+    parser = build_parser()
+    assert PipelineConfig().surface == "cloud"
+    assert _pipeline_config(parser.parse_args(["pipeline", "--out", "x"])).surface == "cloud"
+    assert _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--surface", "handles"])).surface == "handles"
+    assert parser.parse_args(["evaluate", "policy", "--run", "x"]).surface is None  # the run's own
+    assert parser.parse_args(["evaluate", "select-predictor", "--run", "x", "--candidates", "a.pt",
+                              "--surface", "handles"]).surface == "handles"
+    with pytest.raises(SystemExit):
+        parser.parse_args(["evaluate", "policy", "--run", "x", "--surface", "handle"])
+    assert "invalid choice: 'handle'" in capsys.readouterr().err
+    assert run_surface(tmp_path) == "cloud"  # no summary
+    (tmp_path / "summary.json").write_text(json.dumps({"config": {"surface_stages": [1, 2]}}))
+    assert run_surface(tmp_path) == "cloud"  # a run from before the option
+    (tmp_path / "summary.json").write_text(json.dumps({"config": {"surface_stages": [1, 2], "surface": "handles"}}))
+    assert run_surface(tmp_path) == "handles"
+    assert run_surface(tmp_path / "elsewhere", summary={"config": {"surface": "handles"}}) == "handles"
 
 
 def test_evaluate_policy_takes_the_runs_own_surface_stages_from_its_summary(tmp_path):
@@ -373,6 +402,12 @@ def test_pipeline_refuses_a_min_share_out_of_range_before_collecting(tmp_path):
         run_pipeline(tmp_path / "run", PipelineConfig(mode_selector_obs_noise=-1.0))
     with pytest.raises(ValueError, match="mode_selector_decoder 'lstm': choose one of"):
         run_pipeline(tmp_path / "run", PipelineConfig(mode_selector_decoder="lstm"))
+    with pytest.raises(ValueError, match="surface_stages must be stage indices"):
+        run_pipeline(tmp_path / "run", PipelineConfig(surface_stages=(5,)))
+    with pytest.raises(ValueError, match="surface must be one of"):
+        run_pipeline(tmp_path / "run", PipelineConfig(surface="grasps", surface_stages=(1, 2)))
+    with pytest.raises(ValueError, match="surface='handles' chooses the positions of the surface_stages"):
+        run_pipeline(tmp_path / "run", PipelineConfig(surface="handles"))
     assert not (tmp_path / "run").exists()
 
 
@@ -538,3 +573,20 @@ def test_cli_action_predictor_embedding_pool_round_trip_and_refusal_before_colle
     with pytest.raises(ValueError, match="action_predictor_embedding_pool: embedding_pool 3 does not divide"):
         run_pipeline(tmp_path / "run", PipelineConfig(action_predictor_embedding_pool=3))
     assert not (tmp_path / "run").exists()
+
+
+def test_the_report_says_which_points_the_policies_chose_their_surface_stages_among(tmp_path):
+    from actaim2.pipeline import write_report
+
+    def report(config):
+        summary = {"objects": ["faucet:1"], "heldout": [], "dataset": {"by_sampler": {}}, "mode_selector": {},
+                   "figures": {"tsne": "tsne.png", "heatmaps": "heatmaps.png", "methods": "methods.png"},
+                   "config": config, "evaluation": {}, "timings": {}}
+        write_report(tmp_path / "report.md", summary)
+        return (tmp_path / "report.md").read_text()
+
+    assert "surface_stages" not in report({})  # anywhere: nothing to say
+    cloud = report({"surface_stages": [1, 2]})  # a run from before the option, or surface="cloud"
+    assert "stages 1, 2 among the points of O_init's fused cloud" in cloud and "handle" not in cloud
+    assert "stages 1, 2 among the points of the handle-like segments of O_init's fused cloud" in report(
+        {"surface_stages": [1, 2], "surface": "handles"})

@@ -286,11 +286,22 @@ def mode_selector_data(ds: TrajectoryDataset, *, threshold: float | None = None,
     td = ds.stack([r["id"] for r in recs], select=[keys.OBS_FEATURES, keys.TASK_EMBEDDING])
     if balance:
         td.set(keys.SAMPLE_WEIGHT, visual_mode_weights(ds, recs, ways=ways))
-    objects = sorted({r["object"] for r in recs})
+    objects = _object_names(recs)
     td.set((keys.VALIDATION, "mode"), torch.tensor([_primary_mode(r["validation"]["delta"], gt_threshold)
                                                     for r in recs]))
     td.set((keys.VALIDATION, "object"), torch.tensor([objects.index(r["object"]) for r in recs]))
     return td
+
+
+def mode_selector_objects(ds: TrajectoryDataset, *, threshold: float | None = None, min_share: float | None = None,
+                          min_way_share: float | None = None) -> list[str]:
+    """The object names that :func:`mode_selector_data`'s ``("validation", "object")`` indexes, for the same
+    ``threshold``, ``min_share`` and ``min_way_share`` (the objects of the successes it keeps, sorted)."""
+    return _object_names(_training_records(ds, threshold, min_share=min_share, min_way_share=min_way_share))
+
+
+def _object_names(recs: list[dict]) -> list[str]:
+    return sorted({r["object"] for r in recs})
 
 
 def action_predictor_data(ds: TrajectoryDataset, views: OrthoViews, *, threshold: float | None = None,

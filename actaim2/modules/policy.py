@@ -30,6 +30,13 @@ within 0.014 m), but a predictor may put them in the air on an instance it has
 not seen: on a held-out faucet one training's grasps were 0.08 to 0.17 m from
 any point. Each row picks among its own points; a row whose cloud has no point
 in the workspace takes the free estimate.
+
+``surface="handles"`` narrows those points to the handle-like segments of the same
+cloud (:func:`handle_points`, the grasp sampler's :func:`~actaim2.collectors.samplers.handle_segments`:
+no label, the observation's geometry only); a row where none is found keeps the whole
+cloud. On a held-out door whose handle sits 9 cm higher than the training doors', one
+training's predictor, given the door's own opening embedding, put the grasp at the
+training doors' height, under the handle; among the handle's points it takes the handle.
 """
 
 from __future__ import annotations
@@ -38,6 +45,7 @@ import math
 import numbers
 from collections.abc import Sequence
 
+import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
@@ -66,6 +74,8 @@ class ActAIM2Policy(TensorDictModuleBase):
         surface_stages: the stages (0-3) whose position is chosen among the points of O_init's
             fused cloud, the best by the predictor's heatmaps, instead of anywhere in the
             workspace (``()``, the default: anywhere). See the module docstring.
+        surface: which of those points: ``"cloud"`` (default), all of them; ``"handles"``, those of the
+            cloud's handle-like segments (:func:`handle_points`), all of them where there is none.
 
     Keys: reads the camera keys, ``obs_init``, ``stage`` and ``cluster``; writes
     ``action`` ``[B, 8]``, ``obs_features``, ``generated_embedding`` and ``("policy",
@@ -74,12 +84,13 @@ class ActAIM2Policy(TensorDictModuleBase):
 
     def __init__(self, action_predictor: ActionPredictor, encoder: MultiViewEncoder, mode_selector=None, *,
                  sample: bool = True, num_points: int | None = None, move_gain: float = 1.0,
-                 surface_stages: Sequence[int] = ()):
+                 surface_stages: Sequence[int] = (), surface: str = "cloud"):
         super().__init__()
         if not math.isfinite(move_gain) or move_gain <= 0:
             raise ValueError(f"move_gain must be a positive number, got {move_gain}")
         self.move_gain = float(move_gain)
         self.surface_stages = check_surface_stages(surface_stages)
+        self.surface = check_surface(surface, self.surface_stages)
         self.action_predictor = action_predictor
         self.encoder = encoder
         self.mode_selector = mode_selector
@@ -135,6 +146,8 @@ class ActAIM2Policy(TensorDictModuleBase):
         if bool(on_surface.any()):  # those stages' positions: points of the object as O_init saw it
             cands, _, mask, _ = self.views_init.cloud(sub.clone(False))
             mask = mask & on_surface.to(mask.device)[:, None]
+            if self.surface == "handles":
+                mask = handle_points(cands, mask)
         act = self.action_predictor.predict_keypose(inp, candidates=cands, candidate_mask=mask)
         prev = tensordict.get(keys.PREVIOUS_POSITION, None)
         last = (stage == NUM_STAGES - 1).to(act.device)
@@ -160,3 +173,46 @@ def check_surface_stages(stages: Sequence[int]) -> tuple[int, ...]:
     if bad:
         raise ValueError(f"surface_stages must be stage indices 0-{NUM_STAGES - 1}, got {bad}")
     return tuple(sorted({int(s) for s in stages}))
+
+
+#: The point sets :class:`ActAIM2Policy` may choose its ``surface_stages``' positions among.
+SURFACES = ("cloud", "handles")
+
+
+def check_surface(surface: str, surface_stages: Sequence[int] = (1, 2)) -> str:
+    """``surface`` if it is one of :data:`SURFACES`, else a ValueError naming them; ``"handles"`` with no
+    ``surface_stages`` is refused too (it would choose no stage's position)."""
+    if surface not in SURFACES:
+        raise ValueError(f"surface must be one of {SURFACES}, got {surface!r}")
+    if surface != "cloud" and not surface_stages:
+        raise ValueError(f"surface={surface!r} chooses the positions of the surface_stages, and there are none: "
+                         "name them (surface_stages=(1, 2), --surface-stages 1,2: the reaching and grasping poses)")
+    return surface
+
+
+def handle_points(points: torch.Tensor, mask: torch.Tensor, *, seed: int = 0) -> torch.Tensor:
+    """``mask`` ``[B, P]`` narrowed, row by row, to the points of the handle-like segments of that row's cloud.
+
+    Each row's points ``points[b][mask[b]]`` are segmented by
+    :func:`~actaim2.collectors.samplers.handle_segments` (planes removed, DBSCAN, handle-like
+    segments kept; RANSAC seeded by ``seed``, so one cloud always gives one answer), and only the
+    points of its segments stay. A row with no point, or where no segment is found, keeps its mask.
+    """
+    from ..collectors.samplers import handle_segments
+
+    if points.dim() != 3 or points.shape[-1] != 3 or mask.shape != points.shape[:2]:
+        raise ValueError(f"handle_points: points must be [B, P, 3] and mask [B, P], got {tuple(points.shape)} and "
+                         f"{tuple(mask.shape)}")
+    out = mask.clone()
+    for b in range(points.shape[0]):
+        idx = torch.nonzero(mask[b]).reshape(-1)
+        if not len(idx):
+            continue
+        segments = handle_segments(points[b, idx].double().cpu().numpy(), seed=seed)
+        if not segments:
+            continue
+        keep = torch.as_tensor(np.concatenate([s.indices for s in segments]), dtype=torch.long, device=idx.device)
+        row = torch.zeros_like(out[b])
+        row[idx[keep]] = True
+        out[b] = row
+    return out

@@ -300,7 +300,11 @@ def test_part_rule_recomputes_changes_recorded_with_other_change_mask_settings(t
 def test_balanced_training_data_weighs_each_visual_mode_of_an_object_alike(tmp_path):
     """Weights from what the filter saw (the part group and the way it moved), not from ground truth:
     three pulls of a drawer, one push of it, one swing of a door."""
-    from actaim2.collectors.training_data import mode_selector_data, visual_mode_weights
+    from actaim2.collectors.training_data import (
+        mode_selector_data,
+        mode_selector_objects,
+        visual_mode_weights,
+    )
 
     ds = TrajectoryDataset(tmp_path / "d", meta={"camera_size": 64})
     rows = [("cabinet:0", 0, -0.01), ("cabinet:0", 0, -0.02), ("cabinet:0", 0, -0.01), ("cabinet:0", 0, 0.01),
@@ -319,6 +323,9 @@ def test_balanced_training_data_weighs_each_visual_mode_of_an_object_alike(tmp_p
     td = mode_selector_data(ds, balance=True, **v)
     assert td.get(keys.SAMPLE_WEIGHT).tolist() == pytest.approx([1 / 3, 1 / 3, 1 / 3, 0.5, 0.5, 0.5])
     assert keys.SAMPLE_WEIGHT not in mode_selector_data(ds).keys()
+    names = mode_selector_objects(ds)  # what the samples' object index counts
+    assert names == ["cabinet:0", "door:0"]
+    assert [names[i] for i in td.get((keys.VALIDATION, "object")).tolist()] == [obj for obj, _, _ in rows]
     with pytest.raises(ValueError, match="min_count must be at least 1"):
         visual_mode_weights(ds, recs, min_count=0)
     with pytest.raises(ValueError, match="ways is one of"):

@@ -4,6 +4,7 @@ import math
 
 import pytest
 import torch
+from conftest import wall_with_bar
 from tensordict import TensorDict
 from torchrl.envs import TransformedEnv
 
@@ -62,16 +63,6 @@ def test_random_sampler_drives_the_keypose_env():
         assert clearance(p1[None, None], td[keys.POINTS][:1]).item() < 1e-3  # on the observed cloud
     finally:
         env.close()
-
-
-def wall_with_bar(n_wall=3000, n_bar=600, seed=0):
-    """A wall (x = 0.7) and a horizontal bar handle 4 cm in front of it, along y."""
-    g = torch.Generator().manual_seed(seed)
-    wall = torch.rand(n_wall, 3, generator=g) * torch.tensor([0.0, 0.6, 0.6]) + torch.tensor([0.7, -0.3, 0.3])
-    t = torch.rand(n_bar, generator=g) * 0.16 - 0.08
-    ang = torch.rand(n_bar, generator=g) * 2 * torch.pi
-    bar = torch.stack([0.66 + 0.007 * torch.cos(ang), t, 0.6 + 0.007 * torch.sin(ang)], -1)
-    return torch.cat([wall, bar])
 
 
 def test_handle_segments_and_antipodal_grasps_find_the_bar():

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import wall_with_bar
 from tensordict import TensorDict
 
 from actaim2 import keys
@@ -339,6 +340,17 @@ def _obs(B=2, V=3, S=16):
     return td
 
 
+def _obs_in_cube():
+    """:func:`_obs` with an O_init whose surface lies in the workspace cube (metres)."""
+    obs = _obs()
+    init = obs.get(keys.OBS_INIT)
+    init.set(keys.DEPTH, 0.6 + 0.2 * torch.rand(2, 3, 16, 16, 1))
+    c2w = torch.eye(4).expand(2, 3, 4, 4).clone()
+    c2w[..., 0, 3] = 0.7
+    init.set(keys.CAM2WORLD, c2w)
+    return obs
+
+
 def test_policy_keeps_one_embedding_per_episode_and_writes_a_keypose():
     from actaim2.modules.action_predictor import ActionPredictor, ActionPredictorConfig
     from actaim2.modules.encoders import MultiViewEncoder, PixelEncoder
@@ -413,12 +425,7 @@ def test_surface_stages_put_those_stages_positions_on_o_inits_cloud_and_leave_th
     plain = ActAIM2Policy(ap, enc, None, num_points=256)
     surface = ActAIM2Policy(ap, enc, None, num_points=256, surface_stages=[2, 1])
     assert surface.surface_stages == (1, 2)
-    obs = _obs()
-    init = obs.get(keys.OBS_INIT)  # an O_init whose surface lies in the workspace cube (metres)
-    init.set(keys.DEPTH, 0.6 + 0.2 * torch.rand(2, 3, 16, 16, 1))
-    c2w = torch.eye(4).expand(2, 3, 4, 4).clone()
-    c2w[..., 0, 3] = 0.7
-    init.set(keys.CAM2WORLD, c2w)
+    obs = _obs_in_cube()
     pts, _, mask, _ = surface.views_init.cloud(obs.clone())
     assert mask.sum(1).min() > 100
     for stage in range(4):
@@ -437,6 +444,65 @@ def test_surface_stages_put_those_stages_positions_on_o_inits_cloud_and_leave_th
     for bad in ([4], [-1], [1.5], "12", 2, [True]):
         with pytest.raises(ValueError, match="surface_stages must be"):
             ActAIM2Policy(ap, enc, None, surface_stages=bad)
+
+
+def test_handle_points_keep_the_handles_of_each_rows_cloud_and_all_of_a_cloud_without_one():
+    from actaim2.modules.policy import handle_points
+
+    pts = wall_with_bar()  # [3600, 3]: the wall's 3000 points, then the bar's 600
+    points = torch.stack([pts, pts, pts])
+    mask = torch.ones(3, len(pts), dtype=torch.bool)
+    mask[1, 3000:] = False  # the wall alone: no handle
+    mask[2] = False  # no point at all
+    out = handle_points(points, mask)
+    kept = torch.nonzero(out[0]).reshape(-1)
+    assert len(kept) > 500 and (kept >= 3000).float().mean() > 0.95  # the bar's points, not the wall's
+    assert not bool((out[0] & ~mask[0]).any())  # only points the mask had
+    assert torch.equal(out[1], mask[1]) and torch.equal(out[2], mask[2])  # kept as they were
+    assert torch.equal(handle_points(points, mask), out)  # one cloud, one answer
+    for bad_points, bad_mask in ((pts, mask[0]), (points[..., :2], mask), (points, mask[:, :10])):
+        with pytest.raises(ValueError, match="handle_points: points must be"):
+            handle_points(bad_points, bad_mask)
+
+
+def test_surface_handles_chooses_those_stages_positions_among_the_handle_points(monkeypatch):
+    import actaim2.modules.policy as policy_module
+    from actaim2.modules.action_predictor import ActionPredictor, ActionPredictorConfig
+    from actaim2.modules.encoders import MultiViewEncoder, PixelEncoder
+    from actaim2.modules.policy import ActAIM2Policy
+
+    torch.manual_seed(0)
+    enc = MultiViewEncoder(PixelEncoder(size=4))
+    ap = ActionPredictor(ActionPredictorConfig(image_size=16, patch_size=8, embedding_dim=3 * 64, dim=16,
+                                               view_layers=1, joint_layers=1, cond_layers=1))
+    obs = _obs_in_cube()
+    chosen = {}
+
+    def one_point(points, mask):  # stands in for the segmentation: each row's last point of its mask
+        out = torch.zeros_like(mask)
+        for b in range(len(mask)):
+            i = int(torch.nonzero(mask[b]).reshape(-1)[-1])
+            out[b, i] = True
+            chosen[b] = points[b, i]
+        return out
+
+    monkeypatch.setattr(policy_module, "handle_points", one_point)
+    handles = ActAIM2Policy(ap, enc, None, num_points=256, surface_stages=[1], surface="handles")
+    cloud = ActAIM2Policy(ap, enc, None, num_points=256, surface_stages=[1])
+    for stage in (0, 1):
+        td_h, td_c = obs.clone(), obs.clone()
+        for td in (td_h, td_c):
+            td.set(keys.STAGE, torch.full((2,), stage, dtype=torch.long))
+        a, b = handles(td_h)[keys.ACTION], cloud(td_c)[keys.ACTION]
+        if stage == 1:
+            for row in range(2):
+                assert torch.allclose(a[row, :3], chosen[row])
+        else:
+            assert torch.equal(a, b) and not chosen  # a stage off the surface does not segment
+    with pytest.raises(ValueError, match="surface must be one of"):
+        ActAIM2Policy(ap, enc, None, surface="handle", surface_stages=[1])
+    with pytest.raises(ValueError, match="there are none: name them"):  # it would change nothing
+        ActAIM2Policy(ap, enc, None, surface="handles")
 
 
 def test_the_policy_renders_its_views_from_as_many_points_as_its_predictor_was_trained_on():
