@@ -179,12 +179,13 @@ def check_surface_stages(stages: Sequence[int]) -> tuple[int, ...]:
 SURFACES = ("cloud", "handles")
 
 
-def check_surface(surface: str, surface_stages: Sequence[int] = (1, 2)) -> str:
-    """``surface`` if it is one of :data:`SURFACES`, else a ValueError naming them; ``"handles"`` with no
-    ``surface_stages`` is refused too (it would choose no stage's position)."""
+def check_surface(surface: str, surface_stages: Sequence[int] | None = None) -> str:
+    """``surface`` if it is one of :data:`SURFACES`, else a ValueError naming them. Given the
+    ``surface_stages`` it goes with, ``"handles"`` with none is refused too (it would choose no stage's
+    position)."""
     if surface not in SURFACES:
         raise ValueError(f"surface must be one of {SURFACES}, got {surface!r}")
-    if surface != "cloud" and not surface_stages:
+    if surface != "cloud" and surface_stages is not None and not surface_stages:
         raise ValueError(f"surface={surface!r} chooses the positions of the surface_stages, and there are none: "
                          "name them (surface_stages=(1, 2), --surface-stages 1,2: the reaching and grasping poses)")
     return surface
