@@ -563,11 +563,13 @@ def visual_table(judged: dict) -> str:
 
 def cmd_evaluate_select_predictor(args) -> int:
     _quiet_sapien()
-    from .pipeline import install_action_predictor, select_action_predictor
+    from .pipeline import install_action_predictor, run_summary, select_action_predictor
 
     run = Path(args.run)
-    surface_stages = run_surface_stages(run) if args.surface_stages is None else args.surface_stages
-    surface = run_surface(run) if args.surface is None else args.surface
+    # the run's summary, read once, where its surface stages or surface are wanted
+    summary = run_summary(run) if args.surface_stages is None or args.surface is None else {}
+    surface_stages = run_surface_stages(run, summary=summary) if args.surface_stages is None else args.surface_stages
+    surface = run_surface(run, summary=summary) if args.surface is None else args.surface
     try:
         sel = select_action_predictor(run, args.candidates, objects=args.objects, conditioned=not args.no_mode,
                                       samples=args.samples, seed=args.seed, camera_size=args.camera_size,
