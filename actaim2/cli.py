@@ -334,7 +334,7 @@ def _pipeline_config(args):
                  "action_predictor_scale", "action_predictor_embedding_pool",
                  "action_predictor_view_size", "action_predictor_view_points", "balance", "balance_ways",
                  "mode_selector_coverage", "mode_selector_coverage_anchor", "mode_selector_obs_noise",
-                 "mode_selector_decoder", "min_share",
+                 "mode_selector_decoder", "mode_selector_prior_latent", "min_share",
                  "min_way_share", "move_gain", "surface_stages", "surface", "action_predictor_candidates", "selection_samples",
                  "action_predictor_workspace", "action_predictor_generated"):
         v = getattr(args, name, None)
@@ -821,6 +821,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="both mode selectors' decoders: each its own over the flattened features (transformer, "
                          "the default) or convolutions over the pixel features' image grid (spatial, the "
                          "--categories default)")
+    pl.add_argument("--mode-selector-prior-latent", action=argparse.BooleanOptionalAction, default=None,
+                    help="the CGMVAE's cluster prior reads the global latent y, p(x | y, c, O) (default: on, the "
+                         "paper's); --no-mode-selector-prior-latent: p(x | c, O)")
     pl.add_argument("--move-gain", type=_move_gain, default=None,
                     help="the evaluated policies stretch their last key pose's move by this factor (default 1)")
     pl.add_argument("--surface-stages", type=_surface_stages, default=None,

@@ -62,6 +62,7 @@ def mode_selector_configs(cfg: PipelineConfig, views: int, obs_dim: int, embeddi
     with all else alike: ``"transformer"`` gives each its decoder over the flattened features (the CGMVAE's
     transformer, the VQ-VAE's MLP), ``"spatial"`` both the convolutions over ``grid``, a view's features
     as an image (:attr:`~actaim2.modules.encoders.PixelEncoder.grid`; a ValueError without one).
+    ``cfg.mode_selector_prior_latent`` is the CGMVAE's alone (the VQ-VAE has no latent y).
     """
     from .modules.mode_selector import ModeSelectorConfig
     from .modules.vqvae import VQVAEConfig
@@ -72,7 +73,8 @@ def mode_selector_configs(cfg: PipelineConfig, views: int, obs_dim: int, embeddi
         raise ValueError("mode_selector_decoder='spatial' needs features that are an image grid (the pixel encoder's)")
     sizes = dict(num_views=views, obs_dim=obs_dim, embedding_dim=embedding_dim, num_clusters=cfg.clusters,
                  spatial_grid=grid if spatial else None)
-    return (ModeSelectorConfig(**sizes, decoder="spatial" if spatial else "transformer"),
+    return (ModeSelectorConfig(**sizes, decoder="spatial" if spatial else "transformer",
+                               prior_latent=bool(cfg.mode_selector_prior_latent)),
             VQVAEConfig(**sizes, decoder="spatial" if spatial else "mlp"))
 
 
@@ -172,6 +174,10 @@ class PipelineConfig:
     # ssr 0.40 -> 0.57 and entropy 0.02 -> 0.24 (means of two seeds), and the VQ-VAE's training modes 2.17 -> 2.50;
     # it doubles the CGMVAE's training time there (100 s -> 220 s): categories() uses it, the demo keeps "transformer"
     mode_selector_decoder: str = "transformer"
+    # the CGMVAE's cluster prior reads the global latent y, p(x | y, c, O), as the paper's (True), or not,
+    # p(x | c, O) (False; ModeSelectorConfig's prior_latent): training fits the prior at the posterior's y, and
+    # generation draws y from N(0, I)
+    mode_selector_prior_latent: bool = True
     # the models train on each visual way's largest changes only (successful_records' min_share; None: every
     # success the filter passed, whose part rule lets 0.7 of a way's largest through)
     min_share: float | None = None
@@ -796,6 +802,9 @@ def write_report(path: Path, summary: dict) -> None:
     if cfg.get("mode_selector_decoder") == "spatial":
         lines += ["Both mode selectors decoded their embeddings with convolutions over each view's pixel grid "
                   "(mode_selector_decoder='spatial').", ""]
+    if cfg.get("mode_selector_prior_latent") is False:
+        lines += ["The mode selector's cluster prior did not read the global latent y: p(x | c, O) "
+                  "(mode_selector_prior_latent=False).", ""]
     if cfg.get("mode_selector_obs_noise"):
         lines += [f"The mode selector trained on observation features with noise of {cfg['mode_selector_obs_noise']} "
                   "of their std added (obs_noise).", ""]

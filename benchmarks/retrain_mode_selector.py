@@ -13,7 +13,7 @@ model's report (``evaluate_mode_selector``'s, or the pipeline's for the VQ-VAE; 
     .venv/bin/python benchmarks/retrain_mode_selector.py --run outputs/six4 --out outputs/six4_vqsp \\
         --model vqvae --decoder spatial --seed 0
 
-The CGMVAE-only options (coverage anchor, weight and noise, the prior's observation) are refused with
+The CGMVAE-only options (coverage anchor, weight and noise, the prior's observation and latent) are refused with
 ``--model vqvae``.
 """
 
@@ -47,6 +47,8 @@ def main(argv=None) -> dict:
                    help="(cgmvae) the coverage term's weight (default: the run's mode_selector_coverage)")
     p.add_argument("--no-prior-observation", action="store_true",
                    help="(cgmvae) the cluster prior p(x | y, c) does not read the observation")
+    p.add_argument("--no-prior-latent", action="store_true",
+                   help="(cgmvae) the cluster prior p(x | c, O) does not read the global latent y")
     p.add_argument("--steps", type=int, default=None,
                    help="training steps, the warm-up's share included (default: the run's mode_selector_steps)")
     p.add_argument("--batch-size", type=int, default=64, help="samples per step (default 64, the pipeline's)")
@@ -56,9 +58,12 @@ def main(argv=None) -> dict:
         p.error(f"--steps and --batch-size must be 1 or more, got {args.steps} and {args.batch_size}")
     run, out = Path(args.run), Path(args.out)
     only = {"--coverage-anchor": args.coverage_anchor is not None, "--obs-noise": args.obs_noise is not None,
-            "--coverage-weight": args.coverage_weight is not None, "--no-prior-observation": args.no_prior_observation}
+            "--coverage-weight": args.coverage_weight is not None, "--no-prior-observation": args.no_prior_observation,
+            "--no-prior-latent": args.no_prior_latent}
     if args.model == "vqvae" and any(only.values()):
         p.error(f"{[k for k, v in only.items() if v]} are the CGMVAE's options, not the VQ-VAE's")
+    if args.no_prior_observation and args.no_prior_latent:
+        p.error("--no-prior-observation with --no-prior-latent leaves the cluster prior no input")
     missing = [str(run / n) for n in NEED if not (run / n).exists()]
     if missing:
         p.error(f"--run {run}: not a finished pipeline run, missing {missing}")
@@ -114,11 +119,13 @@ def main(argv=None) -> dict:
         coverage_weight = cfg.get("mode_selector_coverage", 1.0) if args.coverage_weight is None else args.coverage_weight
         model, _ = train_mode_selector(
             data, config=ModeSelectorConfig(**sizes, decoder="spatial" if spatial else "transformer",
-                                            prior_observation=not args.no_prior_observation),
+                                            prior_observation=not args.no_prior_observation,
+                                            prior_latent=not args.no_prior_latent),
             train=train, checkpoint=out / CHECKPOINT["cgmvae"], coverage_weight=coverage_weight,
             coverage_anchor=anchor, obs_noise=obs_noise)
         res |= {"coverage_anchor": anchor, "obs_noise": obs_noise, "coverage_weight": coverage_weight,
-                "prior_observation": not args.no_prior_observation, "train_s": round(time.perf_counter() - t, 1),
+                "prior_observation": not args.no_prior_observation, "prior_latent": not args.no_prior_latent,
+                "train_s": round(time.perf_counter() - t, 1),
                 "mode_selector": evaluate_mode_selector(model, data)}
     print(json.dumps(res) if args.json else json.dumps(res, indent=1))
     return res

@@ -112,6 +112,13 @@ def test_retrain_mode_selector_benchmark_refuses_the_cgmvae_options_for_the_vqva
     out = _run("retrain_mode_selector.py", "--run", str(tmp_path), "--out", str(tmp_path / "new"), "--model", "vqvae",
                "--coverage-anchor", "global", timeout=120)
     assert out.returncode == 2 and "['--coverage-anchor'] are the CGMVAE's options" in out.stderr
+    out = _run("retrain_mode_selector.py", "--run", str(tmp_path), "--out", str(tmp_path / "new"), "--model", "vqvae",
+               "--no-prior-latent", timeout=120)
+    assert out.returncode == 2 and "['--no-prior-latent'] are the CGMVAE's options" in out.stderr
+    out = _run("retrain_mode_selector.py", "--run", str(tmp_path), "--out", str(tmp_path / "new"),
+               "--no-prior-latent", "--no-prior-observation", timeout=120)
+    assert out.returncode == 2 and "leaves the cluster prior no input" in out.stderr
+    assert not (tmp_path / "new").exists()
 
 
 @pytest.mark.parametrize("option", [["--steps", "0"], ["--batch-size", "0"]])

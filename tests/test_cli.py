@@ -190,6 +190,12 @@ def test_cli_mode_selector_coverage_reaches_the_library():
     assert args.decoder == ModeSelectorConfig().decoder == PipelineConfig().mode_selector_decoder
     assert _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--mode-selector-decoder", "spatial"])
                             ).mode_selector_decoder == "spatial"
+    # the cluster prior's latent y: on by default, as the model's own default
+    assert _pipeline_config(args_default := parser.parse_args(["pipeline", "--out", "x"])).mode_selector_prior_latent \
+        is PipelineConfig().mode_selector_prior_latent is ModeSelectorConfig().prior_latent is True
+    assert args_default.mode_selector_prior_latent is None
+    assert _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--no-mode-selector-prior-latent"])
+                            ).mode_selector_prior_latent is False
 
 
 def test_cli_large_preset_sets_the_sizes_and_the_options_override_them():
@@ -590,3 +596,6 @@ def test_the_report_says_which_points_the_policies_chose_their_surface_stages_am
     assert "stages 1, 2 among the points of O_init's fused cloud" in cloud and "handle" not in cloud
     assert "stages 1, 2 among the points of the handle-like segments of O_init's fused cloud" in report(
         {"surface_stages": [1, 2], "surface": "handles"})
+    # the mode selector's prior: said only when it left out y
+    assert "global latent y" not in report({"mode_selector_prior_latent": True})
+    assert "did not read the global latent y: p(x | c, O)" in report({"mode_selector_prior_latent": False})

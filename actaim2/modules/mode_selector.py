@@ -93,6 +93,11 @@ class ModeSelectorConfig:
         prior_observation: the cluster prior p(x | y, c, O) reads the observation (True, the paper's), or
             p(x | y, c) does not (False): then a cluster is one region of x for every object, and the decoder
             alone says what it does to the object in view.
+        prior_latent: the cluster prior reads the global latent y (True, the paper's p(x | y, c, O)), or
+            p(x | c, O) does not (False). Training gives the prior the posterior's y, drawn from q(y | eps, O),
+            which reads the embedding; generation has no embedding and takes y from N(0, I). Without y the
+            prior that the ELBO fits is the one that generates. One of ``prior_latent`` and
+            ``prior_observation`` must be True.
     """
 
     num_views: int = 5
@@ -112,8 +117,11 @@ class ModeSelectorConfig:
     spatial_grid: tuple[int, int, int] | None = None
     spatial_channels: int = 32
     prior_observation: bool = True
+    prior_latent: bool = True
 
     def __post_init__(self):
+        if not (self.prior_latent or self.prior_observation):
+            raise ValueError("the cluster prior needs an input: prior_latent and prior_observation cannot both be False")
         if self.decoder not in DECODERS:
             raise ValueError(f"unknown decoder {self.decoder!r}; choose one of {DECODERS}")
         self.spatial_grid = check_spatial_grid(self.spatial_grid, self.obs_dim, self.embedding_dim,
@@ -170,7 +178,8 @@ class PosteriorX(nn.Module):
 
 
 class ClusterPrior(nn.Module):
-    """p(x | y, c, O) for every cluster: per-cluster mean and scale networks (residual MLPs).
+    """p(x | y, c, O) for every cluster: per-cluster mean and scale networks (residual MLPs), reading y and O
+    as the config's ``prior_latent`` and ``prior_observation`` say.
 
     Returns ``loc`` and ``scale`` of shape ``[..., K, V, D_x]``.
     """
@@ -178,7 +187,7 @@ class ClusterPrior(nn.Module):
     def __init__(self, cfg: ModeSelectorConfig):
         super().__init__()
         self.cfg = cfg
-        in_dim = cfg.y_dim + (cfg.obs_dim if cfg.prior_observation else 0)
+        in_dim = (cfg.y_dim if cfg.prior_latent else 0) + (cfg.obs_dim if cfg.prior_observation else 0)
         self.view_embed = nn.Parameter(torch.zeros(cfg.num_views, in_dim))
         self.mean = ResidualMLP(in_dim, cfg.num_clusters * cfg.x_dim, cfg.hidden, cfg.mlp_depth)
         self.scale = ResidualMLP(in_dim, cfg.num_clusters * cfg.x_dim, cfg.hidden, cfg.mlp_depth)
@@ -211,8 +220,8 @@ class ClusterPrior(nn.Module):
 
     def forward(self, y: torch.Tensor, obs: torch.Tensor):
         K, D = self.cfg.num_clusters, self.cfg.x_dim
-        h = y.unsqueeze(-2).expand(*obs.shape[:-1], y.shape[-1])
-        h = (torch.cat([h, obs], -1) if self.cfg.prior_observation else h) + self.view_embed
+        parts = [y.unsqueeze(-2).expand(*obs.shape[:-1], y.shape[-1])] if self.cfg.prior_latent else []
+        h = torch.cat(parts + ([obs] if self.cfg.prior_observation else []), -1) + self.view_embed
         loc = self.mean(h).unflatten(-1, (K, D)).movedim(-2, -3) + self.cluster_offset  # [..., K, V, D]
         # bounded scales: a cluster cannot widen to cover every mode (the usual GMVAE collapse)
         scale = self.min_scale + (self.max_scale - self.min_scale) * torch.sigmoid(
@@ -565,8 +574,9 @@ def train_mode_selector(data: TensorDictBase, *, config: ModeSelectorConfig | No
         data: TensorDict ``[N]``.
         config: model sizes (default: inferred from ``data``'s shapes).
         train: a :class:`~actaim2.training.TrainConfig` (``steps`` counts both phases).
-        checkpoint: path to write and resume from. A resumed run takes the checkpoint's model config;
-            one cut off under other loss options (the ones below) is refused, naming them.
+        checkpoint: path to write and resume from. A resumed run takes the checkpoint's model config; one
+            cut off under another ``config`` (a field the checkpoint holds with another value) or other loss
+            options (the ones below) is refused, naming them.
         log_dir: where the CSV logger writes (None: no logging).
         warmup_fraction: share of the steps spent warming up.
         temperature: Gumbel-softmax ``(initial, minimum, anneal rate per step)``.
@@ -584,6 +594,7 @@ def train_mode_selector(data: TensorDictBase, *, config: ModeSelectorConfig | No
     train = train or TrainConfig()
     V, Do = data.get(keys.OBS_FEATURES).shape[-2:]
     De = data.get(keys.TASK_EMBEDDING).shape[-1]
+    given = config
     if config is None:
         config = ModeSelectorConfig(num_views=V, obs_dim=Do, embedding_dim=De)
     if (config.num_views, config.obs_dim, config.embedding_dim) != (V, Do, De):
@@ -592,7 +603,12 @@ def train_mode_selector(data: TensorDictBase, *, config: ModeSelectorConfig | No
     resumed_step = 0
     if checkpoint is not None and os.path.exists(checkpoint):
         saved = torch.load(checkpoint, map_location="cpu", weights_only=False)
-        config = ModeSelectorConfig.from_dict(saved["config"]) if saved.get("config") else config
+        if saved.get("config"):
+            if given is not None:  # a field the checkpoint holds with another value is refused, named
+                from ..training import _check_resumed
+
+                _check_resumed(checkpoint, "model config", saved["config"], config.to_dict())
+            config = ModeSelectorConfig.from_dict(saved["config"])
         resumed_step = int(saved.get("step", 0))
     # the initialisation and the model's own draws (latents, Gumbel-softmax, obs_noise) follow train.seed, as
     # the minibatches do: unseeded, two trainings of six4's mode selector under one seed differed (its

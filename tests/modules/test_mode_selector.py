@@ -460,6 +460,33 @@ def test_prior_without_the_observation_is_the_same_for_every_object():
     assert not torch.allclose(seeing(y, torch.randn(4, 3, 8))[0], seeing(y, torch.randn(4, 3, 8))[0])
 
 
+def test_prior_without_the_latent_ignores_y_so_training_fits_the_prior_that_generates(tmp_path):
+    with pytest.raises(ValueError, match="prior_latent and prior_observation cannot both be False"):
+        ModeSelectorConfig(**SMALL, prior_latent=False, prior_observation=False)
+    cfg = ModeSelectorConfig(**SMALL, prior_latent=False)
+    model = ModeSelector(cfg)
+    prior = model.prior.module
+    for net in (prior.mean, prior.scale):  # away from the zero start, so that a dependence would show
+        torch.nn.init.normal_(net.out[-1].weight)
+    obs = torch.randn(4, 3, 8)
+    a, b = prior(torch.randn(4, SMALL["y_dim"]), obs), prior(torch.randn(4, SMALL["y_dim"]), obs)
+    assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
+    assert not torch.allclose(prior(torch.zeros(4, SMALL["y_dim"]), torch.randn(4, 3, 8))[0], a[0])
+    # generation is deterministic at the prior's mean whatever y is given, and the config survives a checkpoint
+    g1 = model.generate(obs, 2, y=torch.randn(4, SMALL["y_dim"]), sample=False)
+    g2 = model.generate(obs, 2, y=torch.randn(4, SMALL["y_dim"]), sample=False)
+    assert torch.equal(g1, g2)
+    torch.save({"model": model.state_dict(), "config": cfg.to_dict()}, tmp_path / "ms.pt")
+    loaded = load_mode_selector(tmp_path / "ms.pt")
+    assert loaded.config.prior_latent is False
+    assert torch.allclose(loaded.generate(obs, 2, sample=False), g1)
+    # the ELBO's x term then reads the prior only through O and c: every parameter still learns
+    data = TensorDict({keys.OBS_FEATURES: obs, keys.TASK_EMBEDDING: torch.randn(4, 3, 8)}, [4])
+    out = ModeSelectorLoss(model)(data)
+    sum(v for k, v in out.items() if k.startswith("loss_")).backward()
+    assert not [n for n, p in model.named_parameters() if p.grad is None]
+
+
 def _part_scenes(n_scenes: int, per_mode: int, *, seed: int) -> TensorDict:
     """Scenes of one 8 x 8 view (RGB + depth) with a 2 x 2 part at a random place; its two modes move the
     part nearer the camera (depth - 0.3, colour + 0.2) or away (depth + 0.3, colour - 0.2)."""
@@ -551,6 +578,8 @@ def test_pipeline_gives_both_mode_selectors_one_decoder():
     assert (ms.num_clusters, vq.num_clusters) == (8, 8)
     with pytest.raises(ValueError, match="needs features that are an image grid"):
         mode_selector_configs(PipelineConfig.categories(), 5, 512, 512, grid=None)
+    ms, _ = mode_selector_configs(PipelineConfig(mode_selector_prior_latent=False), 5, 1024, 1024)
+    assert (ms.prior_latent, ms.prior_observation) == (False, True)
 
 
 def test_resuming_a_checkpoint_with_another_decoder_names_the_difference(tmp_path):
@@ -575,8 +604,15 @@ def test_resuming_a_mode_selector_under_other_coverage_options_is_refused(tmp_pa
                                          r"\(coverage_anchor='scene', not 'global'; coverage_weight=1.0, not 0.0\)"):
         train_mode_selector(data, config=cfg, train=dataclasses.replace(quick, steps=8), checkpoint=tmp_path / "ms.pt",
                             coverage_weight=0.0, coverage_anchor="global")
+    with pytest.raises(ValueError, match=r"ms.pt: the checkpoint was trained with another model config "
+                                         r"\(prior_latent=True, not False\)"):
+        train_mode_selector(data, config=dataclasses.replace(cfg, prior_latent=False),
+                            train=dataclasses.replace(quick, steps=8), checkpoint=tmp_path / "ms.pt")
     train_mode_selector(data, config=cfg, train=dataclasses.replace(quick, steps=8), checkpoint=tmp_path / "ms.pt")
     assert torch.load(tmp_path / "ms.pt", weights_only=False)["step"] == 8
+    # without a config of its own, a resumed run takes the checkpoint's
+    model, _ = train_mode_selector(data, train=dataclasses.replace(quick, steps=10), checkpoint=tmp_path / "ms.pt")
+    assert model.config.num_clusters == 2
 
 
 def test_with_generated_embeddings_adds_each_samples_cluster_generation_and_leaves_the_global_generator():
