@@ -139,6 +139,17 @@ def _load_dataset(path):
     return td
 
 
+def _train_or_exit(fn, /, *args, **kwargs):
+    """``fn(*args, **kwargs)`` (a training function), with a checkpoint's refusal to resume under other options
+    (the ValueError that names them) turned into the command's error message."""
+    try:
+        return fn(*args, **kwargs)
+    except ValueError as e:
+        if "the checkpoint was trained with another" in str(e):
+            raise SystemExit(f"actaim2: {e}") from None
+        raise
+
+
 def cmd_train_mode_selector(args) -> int:
     from .modules.mode_selector import ModeSelectorConfig, train_mode_selector
     from .training import TrainConfig
@@ -155,11 +166,11 @@ def cmd_train_mode_selector(args) -> int:
             raise SystemExit(f"actaim2: --decoder spatial: {e}") from None
     cfg = ModeSelectorConfig(num_views=V, obs_dim=Do, embedding_dim=data.get("task_embedding").shape[-1],
                              num_clusters=args.clusters, decoder=args.decoder, spatial_grid=grid)
-    _, history = train_mode_selector(data, config=cfg, checkpoint=args.out, log_dir=args.log_dir,
-                                     train=TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr,
-                                                       device=args.device, seed=args.seed),
-                                     coverage_weight=args.coverage_weight, coverage=args.coverage,
-                                     coverage_anchor=args.coverage_anchor, obs_noise=args.obs_noise)
+    _, history = _train_or_exit(train_mode_selector, data, config=cfg, checkpoint=args.out, log_dir=args.log_dir,
+                                train=TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr,
+                                                  device=args.device, seed=args.seed),
+                                coverage_weight=args.coverage_weight, coverage=args.coverage,
+                                coverage_anchor=args.coverage_anchor, obs_noise=args.obs_noise)
     print(json.dumps({"checkpoint": args.out, "final": history[-1] if history else None}))
     return 0
 
@@ -201,10 +212,10 @@ def cmd_train_action_predictor(args) -> int:
         cx, cy, cz, half = args.workspace
         cfg.workspace_center, cfg.workspace_half_size = [cx, cy, cz], half
     data.set(keys.TASK_EMBEDDING, data.get(keys.TASK_EMBEDDING).flatten(1))
-    _, history = train_action_predictor(data, config=cfg, checkpoint=args.out, log_dir=args.log_dir, shift=args.shift,
-                                        scale=args.scale,
-                                        train=TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr,
-                                                          device=args.device, amp=args.amp, seed=args.seed))
+    _, history = _train_or_exit(train_action_predictor, data, config=cfg, checkpoint=args.out, log_dir=args.log_dir,
+                                shift=args.shift, scale=args.scale,
+                                train=TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr,
+                                                  device=args.device, amp=args.amp, seed=args.seed))
     print(json.dumps({"checkpoint": args.out, "final": history[-1] if history else None}))
     return 0
 

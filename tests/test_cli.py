@@ -599,3 +599,19 @@ def test_the_report_says_which_points_the_policies_chose_their_surface_stages_am
     # the mode selector's prior: said only when it left out y
     assert "global latent y" not in report({"mode_selector_prior_latent": True})
     assert "did not read the global latent y: p(x | c, O)" in report({"mode_selector_prior_latent": False})
+
+
+def test_cli_train_mode_selector_refuses_to_resume_under_another_config_naming_it(tmp_path):
+    import torch
+
+    from actaim2.modules.mode_selector import synthetic_modes
+
+    data = tmp_path / "data"
+    synthetic_modes(64, num_views=3, obs_dim=8, embedding_dim=8).memmap(data)
+    args = ["train", "mode-selector", "--dataset", str(data), "--out", str(tmp_path / "ms.pt"), "--batch-size", "16",
+            "--device", "cpu"]
+    assert main(args + ["--steps", "4", "--clusters", "3"]) == 0
+    with pytest.raises(SystemExit, match=r"actaim2: .*ms.pt: the checkpoint was trained with another model config "
+                                         r"\(num_clusters=3, not 4\)"):
+        main(args + ["--steps", "6", "--clusters", "4"])
+    assert torch.load(tmp_path / "ms.pt", weights_only=False)["step"] == 4
