@@ -141,13 +141,13 @@ def _load_dataset(path):
 
 def _train_or_exit(fn, /, *args, **kwargs):
     """``fn(*args, **kwargs)`` (a training function), with a checkpoint's refusal to resume under other options
-    (the ValueError that names them) turned into the command's error message."""
+    (:class:`~actaim2.training.ResumeRefused`, which names them) turned into the command's error message."""
+    from .training import ResumeRefused
+
     try:
         return fn(*args, **kwargs)
-    except ValueError as e:
-        if "the checkpoint was trained with another" in str(e):
-            raise SystemExit(f"actaim2: {e}") from None
-        raise
+    except ResumeRefused as e:
+        raise SystemExit(f"actaim2: {e}") from None
 
 
 def cmd_train_mode_selector(args) -> int:

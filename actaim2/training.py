@@ -115,12 +115,19 @@ def _plain(config: dict) -> dict:
     return {k: list(v) if isinstance(v, tuple) else v for k, v in config.items()}
 
 
-def _check_resumed(checkpoint, what: str, saved: dict, given: dict) -> None:
-    """ValueError naming each field of ``given`` that the checkpoint's ``saved`` holds with another value."""
+class ResumeRefused(ValueError):
+    """A checkpoint cannot be resumed under the options given: it was trained under others (the message names
+    them). A ValueError, so that callers that catch those keep working."""
+
+
+def check_resumed(checkpoint, what: str, saved: dict, given: dict) -> None:
+    """:class:`ResumeRefused` naming each field of ``given`` that the checkpoint's ``saved`` holds with another
+    value (``what``: which of its configs, e.g. ``"model config"``); fields only one of them holds are not
+    compared, so a checkpoint from before a field existed resumes."""
     saved, given = _plain(saved), _plain(given)
     differ = sorted(k for k in set(saved) & set(given) if saved[k] != given[k])
     if differ:
-        raise ValueError(f"{checkpoint}: the checkpoint was trained with another {what} "
+        raise ResumeRefused(f"{checkpoint}: the checkpoint was trained with another {what} "
                          f"({'; '.join(f'{k}={saved[k]!r}, not {given[k]!r}' for k in differ)}); "
                          "resume it with its own options, or delete it to train anew")
 
@@ -180,7 +187,7 @@ def fit(model: torch.nn.Module, loss_module: torch.nn.Module, data: TensorDictBa
         state = torch.load(checkpoint, map_location=device, weights_only=False)
         for what, entry, given in (("model config", "config", model_config), ("loss config", "loss_config", loss_config),
                                    ("training schedule", "train_options", train_options)):
-            _check_resumed(checkpoint, what, state.get(entry) or {}, given or {})
+            check_resumed(checkpoint, what, state.get(entry) or {}, given or {})
         model.load_state_dict(state["model"])
         optim.load_state_dict(state["optim"])
         step = int(state["step"])

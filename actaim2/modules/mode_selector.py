@@ -605,9 +605,9 @@ def train_mode_selector(data: TensorDictBase, *, config: ModeSelectorConfig | No
         saved = torch.load(checkpoint, map_location="cpu", weights_only=False)
         if saved.get("config"):
             if given is not None:  # a field the checkpoint holds with another value is refused, named
-                from ..training import _check_resumed
+                from ..training import check_resumed
 
-                _check_resumed(checkpoint, "model config", saved["config"], config.to_dict())
+                check_resumed(checkpoint, "model config", saved["config"], config.to_dict())
             config = ModeSelectorConfig.from_dict(saved["config"])
         resumed_step = int(saved.get("step", 0))
     # the initialisation and the model's own draws (latents, Gumbel-softmax, obs_noise) follow train.seed, as

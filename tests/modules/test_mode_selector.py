@@ -604,8 +604,10 @@ def test_resuming_a_mode_selector_under_other_coverage_options_is_refused(tmp_pa
                                          r"\(coverage_anchor='scene', not 'global'; coverage_weight=1.0, not 0.0\)"):
         train_mode_selector(data, config=cfg, train=dataclasses.replace(quick, steps=8), checkpoint=tmp_path / "ms.pt",
                             coverage_weight=0.0, coverage_anchor="global")
-    with pytest.raises(ValueError, match=r"ms.pt: the checkpoint was trained with another model config "
-                                         r"\(prior_latent=True, not False\)"):
+    from actaim2.training import ResumeRefused
+
+    with pytest.raises(ResumeRefused, match=r"ms.pt: the checkpoint was trained with another model config "
+                                            r"\(prior_latent=True, not False\)"):
         train_mode_selector(data, config=dataclasses.replace(cfg, prior_latent=False),
                             train=dataclasses.replace(quick, steps=8), checkpoint=tmp_path / "ms.pt")
     train_mode_selector(data, config=cfg, train=dataclasses.replace(quick, steps=8), checkpoint=tmp_path / "ms.pt")
