@@ -213,7 +213,7 @@ def cmd_train_action_predictor(args) -> int:
         cfg.workspace_center, cfg.workspace_half_size = [cx, cy, cz], half
     data.set(keys.TASK_EMBEDDING, data.get(keys.TASK_EMBEDDING).flatten(1))
     _, history = _train_or_exit(train_action_predictor, data, config=cfg, checkpoint=args.out, log_dir=args.log_dir,
-                                shift=args.shift, scale=args.scale,
+                                shift=args.shift, scale=args.scale, stretch=args.stretch,
                                 train=TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                                                   device=args.device, amp=args.amp, seed=args.seed))
     print(json.dumps({"checkpoint": args.out, "final": history[-1] if history else None}))
@@ -342,7 +342,7 @@ def _pipeline_config(args):
         PipelineConfig.categories(args.categories) if getattr(args, "categories", None) else PipelineConfig()
     for name in ("objects", "heldout", "per_object", "round_size", "max_rounds", "workers", "clusters", "samples",
                  "camera_size", "mode_selector_steps", "action_predictor_steps", "action_predictor_shift",
-                 "action_predictor_scale", "action_predictor_embedding_pool",
+                 "action_predictor_scale", "action_predictor_stretch", "action_predictor_embedding_pool",
                  "action_predictor_view_size", "action_predictor_view_points", "balance", "balance_ways",
                  "mode_selector_coverage", "mode_selector_coverage_anchor", "mode_selector_obs_noise",
                  "mode_selector_decoder", "mode_selector_prior_latent", "min_share",
@@ -439,6 +439,16 @@ def _non_negative(value: str) -> float:
     if not 0 <= v < float("inf"):
         raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {value}")
     return v
+
+
+def _stretch(value: str) -> tuple[float, float, float]:
+    """``--stretch`` / ``--action-predictor-stretch``: one fraction (the vertical) or ``X,Y,Z``, each a finite
+    number >= 0, as ``(x, y, z)``."""
+    parts = value.split(",")
+    if len(parts) not in (1, 3):
+        raise argparse.ArgumentTypeError(f"takes one number (the vertical) or three as X,Y,Z, got {value!r}")
+    vals = [_non_negative(p.strip()) for p in parts]
+    return (0.0, 0.0, vals[0]) if len(vals) == 1 else tuple(vals)
 
 
 def _view_size(value: str) -> int:
@@ -684,6 +694,10 @@ def build_parser() -> argparse.ArgumentParser:
     ta.add_argument("--scale", type=_non_negative, default=0.0, metavar="FRACTION",
                     help="train on samples scaled, views and key pose together, about the workspace centre by a "
                          "factor from 1/(1+FRACTION) to 1+FRACTION, before any shift (RandomViewScale; default 0)")
+    ta.add_argument("--stretch", type=_stretch, default=0.0, metavar="FRACTION",
+                    help="train on samples stretched, views and key pose together, about the floor under the "
+                         "workspace centre: one FRACTION, the vertical by a factor from 1/(1+FRACTION) to "
+                         "1+FRACTION; or X,Y,Z, one per axis (RandomViewStretch; default 0)")
     ta.add_argument("--embedding-pool", type=_whole_number(0, "cell"), default=0, metavar="CELLS",
                     help="read each camera's part of the task embedding area-averaged to CELLS x CELLS (its pixel "
                          "grid's side a multiple of CELLS; default 0: whole)")
@@ -792,6 +806,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="both action predictors train on samples scaled, views and key pose together, about the "
                          "workspace centre by a factor from 1/(1+FRACTION) to 1+FRACTION (RandomViewScale; "
                          "default 0: as collected)")
+    pl.add_argument("--action-predictor-stretch", type=_stretch, default=None, metavar="FRACTION",
+                    help="both action predictors train on samples stretched, views and key pose together, about "
+                         "the floor under the workspace centre: one FRACTION, the vertical by a factor from "
+                         "1/(1+FRACTION) to 1+FRACTION; or X,Y,Z, one per axis (RandomViewStretch; default 0)")
     pl.add_argument("--action-predictor-embedding-pool", type=_whole_number(0, "cell"), default=None, metavar="CELLS",
                     help="the action predictors read each camera's part of the task embedding area-averaged to "
                          "CELLS x CELLS (a divisor of the pixel encoder's grid side; default 0: whole)")

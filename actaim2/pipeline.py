@@ -144,6 +144,10 @@ class PipelineConfig:
     # both action predictors train on samples scaled, views and key pose together, about the workspace centre by a
     # factor from 1 / (1 + this) to 1 + this (train_action_predictor's scale, RandomViewScale; 0: as collected)
     action_predictor_scale: float = 0.0
+    # both action predictors train on samples stretched, views and key pose together, along x, y and z about the
+    # floor under the workspace centre by factors from 1 / (1 + m) to 1 + m, m this field's entry for the axis
+    # (train_action_predictor's stretch, RandomViewStretch; one number: z alone; 0: as collected)
+    action_predictor_stretch: tuple[float, float, float] = (0.0, 0.0, 0.0)
     # the action predictors read each camera's part of the task embedding area-averaged to this many cells a side
     # (ActionPredictorConfig.embedding_pool; 0: whole). On one two-instance run, 4 (which categories() uses) raised
     # ActAIM2's held-out modes from 1.17 to 1.56 and entropy from 0.13 to 0.29 at the same ssr (three trainings'
@@ -205,6 +209,10 @@ class PipelineConfig:
             raise ValueError(f"action_predictor_candidates must be 1 or more, got {self.action_predictor_candidates}")
         if not math.isfinite(float(self.action_predictor_scale)) or float(self.action_predictor_scale) < 0:
             raise ValueError(f"action_predictor_scale must be a finite number >= 0, got {self.action_predictor_scale}")
+        from .envs.transforms import stretch_fractions
+
+        self.action_predictor_stretch = stretch_fractions(self.action_predictor_stretch,
+                                                          "PipelineConfig.action_predictor_stretch")
         if int(self.selection_samples) < 1:
             raise ValueError(f"selection_samples must be 1 or more, got {self.selection_samples}")
 
@@ -443,7 +451,8 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
                 _log(f"training {what} on {data.shape[0]} key-pose samples"
                      + (f" (candidate {i + 1} of {n_cand}, seed {seed_i.seed})" if n_cand > 1 else ""))
                 train_action_predictor(data, config=ap_cfg, train=seed_i, checkpoint=target,
-                                       shift=cfg.action_predictor_shift, scale=cfg.action_predictor_scale)
+                                       shift=cfg.action_predictor_shift, scale=cfg.action_predictor_scale,
+                                       stretch=cfg.action_predictor_stretch)
     if n_cand > 1:
         selection = _select_action_predictors(out, cfg, n_cand, (ap_path, ap0_path))
     ap = load_action_predictor(ap_path)

@@ -560,6 +560,26 @@ def test_cli_action_predictor_scale_is_off_by_default_and_refuses_a_negative_one
         PipelineConfig(action_predictor_scale=-1)
 
 
+def test_cli_action_predictor_stretch_is_off_by_default_takes_one_axis_or_three(capsys):
+    from actaim2.cli import _pipeline_config, build_parser
+    from actaim2.pipeline import PipelineConfig
+
+    parser = build_parser()
+    assert PipelineConfig().action_predictor_stretch == PipelineConfig.categories(2).action_predictor_stretch \
+        == (0.0, 0.0, 0.0)
+    one = ["pipeline", "--out", "x", "--categories", "2", "--action-predictor-stretch", "0.4"]
+    assert _pipeline_config(parser.parse_args(one)).action_predictor_stretch == (0.0, 0.0, 0.4)
+    three = ["pipeline", "--out", "x", "--action-predictor-stretch", "0.1,0,0.3"]
+    assert _pipeline_config(parser.parse_args(three)).action_predictor_stretch == (0.1, 0.0, 0.3)
+    for bad in ("-0.1", "0.1,0.2", "inf", "big"):
+        with pytest.raises(SystemExit):
+            parser.parse_args(["pipeline", "--out", "x", "--action-predictor-stretch", bad])
+        assert "--action-predictor-stretch" in capsys.readouterr().err
+    assert PipelineConfig(action_predictor_stretch=0.2).action_predictor_stretch == (0.0, 0.0, 0.2)
+    with pytest.raises(ValueError, match="PipelineConfig.action_predictor_stretch must be one number or three"):
+        PipelineConfig(action_predictor_stretch=(0.1, -1, 0))
+
+
 def test_cli_action_predictor_embedding_pool_round_trip_and_refusal_before_collection(tmp_path, capsys):
     from actaim2.cli import _pipeline_config, build_parser
     from actaim2.pipeline import PipelineConfig, run_pipeline

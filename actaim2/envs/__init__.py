@@ -42,10 +42,11 @@ from .transforms import (  # noqa: E402
     OrthographicViews,
     RandomViewScale,
     RandomViewShift,
+    RandomViewStretch,
 )
 
 __all__ += ["FusedPointCloud", "ObservationViews", "OrthoViews", "OrthographicViews", "RandomViewScale",
-            "RandomViewShift", "backproject_depth", "fuse_point_cloud"]
+            "RandomViewShift", "RandomViewStretch", "backproject_depth", "fuse_point_cloud"]
 
 from .keypose import STAGES, InvalidKeyPoseError, KeyPoses  # noqa: E402
 from .keypose_env import KeyPoseEnv  # noqa: E402

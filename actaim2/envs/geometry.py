@@ -351,6 +351,14 @@ class OrthoViews:
         out[:, :, 9] = occf
         return out.reshape(B, V, len(VIEW_CHANNELS), S, S)
 
+    def _check_views(self, views: torch.Tensor, what: str) -> tuple[int, ...]:
+        """``views``' shape ``(B, V, C, S, S)``, or ValueError naming ``what`` where they are not rendered views of
+        these orthographic views."""
+        if views.dim() != 5 or views.shape[2] != len(VIEW_CHANNELS) or views.shape[1] != len(self.views):
+            raise ValueError(f"{what}: views {tuple(views.shape)} are not [B, {len(self.views)}, "
+                             f"{len(VIEW_CHANNELS)}, S, S] views of these {len(self.views)} orthographic views")
+        return tuple(views.shape)
+
     def shift_views(self, views: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
         """Rendered views ``[B, V, 10, S, S]`` of a cloud, as they would be of the same cloud moved by
         ``shift`` ``[B, 3]`` whole voxels (:attr:`pixel_size`) along the world axes.
@@ -362,10 +370,7 @@ class OrthoViews:
         leaves the cube is left empty where :meth:`render` would show the point behind it. RVT augments its
         training samples with moves like these.
         """
-        B, V, C, S, _ = views.shape
-        if C != len(VIEW_CHANNELS) or V != len(self.views):
-            raise ValueError(f"shift_views: views {tuple(views.shape)} are not [B, {len(self.views)}, "
-                             f"{len(VIEW_CHANNELS)}, S, S] views of these {len(self.views)} orthographic views")
+        B, V, C, S, _ = self._check_views(views, "shift_views")
         if shift.shape != (B, 3):
             raise ValueError(f"shift_views: shift must be [B, 3] = [{B}, 3] voxels, got {tuple(shift.shape)}")
         t = shift.to(views).round()
@@ -403,18 +408,39 @@ class OrthoViews:
         rendered), points scaled out of it are dropped, and a pixel whose point was hidden behind
         another in the unscaled view stays hidden.
         """
-        B, V, C, S, _ = views.shape
-        if C != len(VIEW_CHANNELS) or V != len(self.views):
-            raise ValueError(f"scale_views: views {tuple(views.shape)} are not [B, {len(self.views)}, "
-                             f"{len(VIEW_CHANNELS)}, S, S] views of these {len(self.views)} orthographic views")
+        B, V, C, S, _ = self._check_views(views, "scale_views")
         if scale.shape != (B,):
             raise ValueError(f"scale_views: scale must be [B] = [{B}], got {tuple(scale.shape)}")
-        s = scale.to(views)
-        if not bool((s > 0).all()):
-            raise ValueError(f"scale_views: scale factors must be > 0, got {s.min().item():g}")
+        if not bool((scale > 0).all()):
+            raise ValueError(f"scale_views: scale factors must be > 0, got {scale.min().item():g}")
+        return self.stretch_views(views, scale[:, None].expand(B, 3), self.center)
+
+    def stretch_views(self, views: torch.Tensor, factors: torch.Tensor, about: torch.Tensor | Sequence[float]
+                      ) -> torch.Tensor:
+        """Rendered views ``[B, V, 10, S, S]`` of a cloud, as they would be of the same cloud stretched along
+        each world axis by its own factor, ``factors`` ``[B, 3]`` (x, y, z), about the world point ``about``
+        ``[3]``: a point ``p`` goes to ``about + (p - about) * factors``.
+
+        :meth:`scale_views` is the case of one factor for all three axes about the cube's centre, and what
+        it says of re-rendering holds here: every occupied pixel's point is moved and splatted back into its
+        own view (the views look along the world's axes, so each keeps its points' order in depth), and a
+        hole the stretch opened among occupied pixels takes its nearest neighbour's point, twice over. A
+        stretch of the vertical alone about the floor shows the same object taller or lower, its handle
+        higher or lower with it, as instances of a category differ.
+        """
+        B, V, C, S, _ = self._check_views(views, "stretch_views")
+        if factors.shape != (B, 3):
+            raise ValueError(f"stretch_views: factors must be [B, 3] = [{B}, 3], got {tuple(factors.shape)}")
+        f = factors.to(views)
+        if not bool((f > 0).all()):
+            raise ValueError(f"stretch_views: stretch factors must be > 0, got {f.min().item():g}")
+        about = torch.as_tensor(about, dtype=views.dtype, device=views.device).reshape(3)
+        o = (about - self.center.to(views)) / self.half_size  # the fixed point, in the coordinate channels' units
         flat = views.reshape(B, V, C, S * S)
-        coords = flat[:, :, 4:7] * s[:, None, None, None]  # [B, V, 3, S*S]: (p - c) / half_size, scaled
-        local = torch.einsum("vij,bvjp->bvip", self.frames.to(views), coords) / 2 + 0.5  # [B, V, 3, P] in [0, 1]
+        # [B, V, 3, S*S]: (p - c) / half_size, stretched about o
+        coords = o[None, None, :, None] + (flat[:, :, 4:7] - o[None, None, :, None]) * f[:, None, :, None]
+        frames = self.frames.to(views)
+        local = torch.einsum("vij,bvjp->bvip", frames, coords) / 2 + 0.5  # [B, V, 3, P] in [0, 1]
         col, row, depth = (local[:, :, 0] * S).floor().long(), (local[:, :, 1] * S).floor().long(), local[:, :, 2]
         inside = ((flat[:, :, 9] > 0.5) & (coords.abs() <= 1).all(2) & (col >= 0) & (col < S) & (row >= 0)
                   & (row < S) & (depth >= 0) & (depth <= 1))
@@ -424,14 +450,19 @@ class OrthoViews:
         picked = feats[winner.clamp_min(0)] * occ[:, None].to(views)  # [B*V*S*S, 7]
         picked = picked.reshape(B, V, S, S, 7).permute(0, 1, 4, 2, 3)
         occ = occ.reshape(B, V, S, S)
-        # the unscaled pixel under each pixel's centre: a hole the scaling opened had a point there (a hole
-        # the view had already stays one)
+        # the unstretched pixel under each pixel's centre: a hole the stretch opened had a point there (a hole
+        # the view had already stays one). A view's columns and rows run along world axes (its frame's rows
+        # are signed unit axes), each stretched by that axis's factor about o's pixel along it.
+        axis = frames[:, :2].abs().argmax(-1)  # [V, 2]: the world axis of the columns, of the rows
+        fixed = torch.einsum("vkj,j->vk", frames[:, :2], o) * (S / 2)  # [V, 2]: o, in pixels from the image centre
         centre = torch.arange(S, device=views.device, dtype=views.dtype) + 0.5 - S / 2
-        src = (centre[None] / s[:, None] + S / 2).floor().long()  # [B, S]
-        ok = (src >= 0) & (src < S)
+        fa = f[:, axis]  # [B, V, 2]
+        src = (fixed[None, :, :, None] + (centre - fixed[None, :, :, None]) / fa[..., None] + S / 2).floor().long()
+        ok = (src >= 0) & (src < S)  # [B, V, 2, S]
         src = src.clamp(0, S - 1)
-        under = flat[:, :, 9].gather(-1, (src[:, :, None] * S + src[:, None, :]).reshape(B, 1, S * S).expand(B, V, -1))
-        fillable = (under > 0.5).reshape(B, V, S, S) & (ok[:, :, None] & ok[:, None, :])[:, None]
+        idx = (src[:, :, 1, :, None] * S + src[:, :, 0, None, :]).reshape(B, V, S * S)
+        under = flat[:, :, 9].gather(-1, idx)
+        fillable = (under > 0.5).reshape(B, V, S, S) & (ok[:, :, 1, :, None] & ok[:, :, 0, None, :])
         for _ in range(2):  # such a hole among occupied pixels takes its nearest neighbour's point (twice: 2 px holes)
             picked, occ = _fill_holes(picked, occ, where=fillable)
         return torch.cat([picked[:, :, 0:4], picked[:, :, 4:7], views[:, :, 7:9], occ[:, :, None].to(views)], 2)

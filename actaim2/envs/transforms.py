@@ -330,3 +330,71 @@ class RandomViewScale(_RandomSampleAugment):
         scale = torch.where(keep.cpu(), scale, torch.ones_like(scale))
         action = torch.cat([torch.where(keep[:, None], scaled, action[:, :3]), action[:, 3:]], -1)
         return ov.scale_views(views, scale.to(views.device)), action
+
+
+class RandomViewStretch(_RandomSampleAugment):
+    """Training-time augmentation of key-pose samples: the scene and its key pose stretched together,
+    each world axis by a factor of its own.
+
+    Each sample's orthographic views are re-rendered as if its point cloud had been stretched about the
+    point ``about`` (by default the floor under the workspace's centre) by a factor along each axis drawn
+    log-uniformly between ``1 / (1 + m)`` and ``1 + m``, ``m`` that axis's entry of ``max_stretch``
+    (:meth:`~actaim2.envs.geometry.OrthoViews.stretch_views`), and its key pose's position by the same
+    stretch; the rotation and the gripper are left as they are. A sample whose stretched position would
+    leave the workspace cube (less one voxel) is left unstretched. Where :class:`RandomViewScale` keeps an
+    object's proportions, this changes them as the instances of a category do: ``max_stretch=(0, 0, 0.4)``
+    shows a fridge whose handle is at 0.7 m with it anywhere from 0.5 m to 0.98 m, so that the heatmaps
+    have to find the handle rather than learn the height the few collected instances had it at.
+
+    Args:
+        views: the action predictor's :class:`~actaim2.envs.geometry.OrthoViews`.
+        max_stretch: the largest relative change along x, y and z, each ``>= 0`` (all 0: samples pass
+            unchanged); one number stretches the vertical alone.
+        about: the world point that stays put (default: ``(centre x, centre y, 0)``, the floor under the
+            cube's centre).
+        seed: of the module's own generator (the draws do not touch torch's global one); its state is
+            part of the module's ``state_dict``, as :class:`RandomViewShift`'s is.
+
+    Keys: reads and writes :data:`~actaim2.keys.ORTHO_VIEWS` ``[B, V, 10, S, S]`` and
+    :data:`~actaim2.keys.ACTION` ``[B, 8]``.
+    """
+
+    def __init__(self, views: OrthoViews, *, max_stretch: float | Sequence[float] = (0.0, 0.0, 0.4),
+                 about: Sequence[float] | None = None, seed: int = 0):
+        m = stretch_fractions(max_stretch, "RandomViewStretch: max_stretch")
+        super().__init__(views, seed)
+        self.max_stretch = m
+        c = views.center.tolist()
+        self.about = [float(v) for v in (about if about is not None else (c[0], c[1], 0.0))]
+        if len(self.about) != 3 or not all(math.isfinite(v) for v in self.about):
+            raise ValueError(f"RandomViewStretch: about must be 3 finite numbers (a world point), got {about}")
+
+    def _off(self) -> bool:
+        return not any(self.max_stretch)
+
+    def _augment(self, views, action):
+        B = views.shape[0]
+        span = torch.tensor([math.log1p(m) for m in self.max_stretch])
+        factors = ((torch.rand(B, 3, generator=self.generator) * 2 - 1) * span).exp()
+        ov = self.views
+        c, o = ov.center.to(action), torch.tensor(self.about).to(action)
+        moved = o + (action[:, :3] - o) * factors.to(action)
+        keep = ((moved - c).abs() <= ov.half_size - ov.pixel_size).all(-1)
+        factors = torch.where(keep.cpu()[:, None], factors, torch.ones_like(factors))
+        action = torch.cat([torch.where(keep[:, None], moved, action[:, :3]), action[:, 3:]], -1)
+        return ov.stretch_views(views, factors.to(views.device), self.about), action
+
+
+def stretch_fractions(value: float | Sequence[float], what: str = "stretch") -> tuple[float, float, float]:
+    """``(x, y, z)`` largest relative stretches from one number (the vertical alone) or three, each a finite
+    number ``>= 0``; anything else is refused, naming ``what``."""
+    def number(v) -> bool:
+        return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+    vals = [value] if number(value) else list(value) if isinstance(value, Sequence) and not isinstance(value, str) \
+        else None
+    if vals is not None and len(vals) == 1:
+        vals = [0.0, 0.0, vals[0]]
+    if vals is None or len(vals) != 3 or not all(number(v) and math.isfinite(v) and v >= 0 for v in vals):
+        raise ValueError(f"{what} must be one number or three (x, y, z), each finite and >= 0, got {value!r}")
+    return tuple(float(v) for v in vals)

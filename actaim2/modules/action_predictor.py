@@ -425,7 +425,8 @@ def synthetic_keypose_data(n: int, *, config: ActionPredictorConfig, scenes: int
 
 
 def train_action_predictor(data: TensorDictBase, *, config: ActionPredictorConfig, train=None, checkpoint=None,
-                           log_dir=None, sigma: float = 1.5, shift: int = 0, scale: float = 0.0):
+                           log_dir=None, sigma: float = 1.5, shift: int = 0, scale: float = 0.0,
+                           stretch: float | Sequence[float] = 0.0):
     """Fit an :class:`ActionPredictor` on ``data`` (``ortho_views``, ``task_embedding``, ``stage``, ``action``).
 
     ``shift``: each minibatch's samples move, views and key pose together, by up to this many voxels
@@ -433,8 +434,11 @@ def train_action_predictor(data: TensorDictBase, *, config: ActionPredictorConfi
     0, the default: as they are). ``scale``: each minibatch's samples are scaled, views and key pose
     together, about the workspace centre by a factor from ``1 / (1 + scale)`` to ``1 + scale``
     (:class:`~actaim2.envs.transforms.RandomViewScale`; 0, the default: as they are), before any shift.
-    Resuming a ``checkpoint`` written under another ``sigma``, ``shift`` or ``scale`` is refused, naming
-    them.
+    ``stretch``: the largest relative stretch along x, y and z (one number: z alone) of each minibatch's
+    samples, views and key pose together, about the floor under the cube's centre
+    (:class:`~actaim2.envs.transforms.RandomViewStretch`; 0, the default: as they are), before the scale.
+    Resuming a ``checkpoint`` written under another ``sigma``, ``shift``, ``scale`` or ``stretch`` is
+    refused, naming them.
 
     Returns ``(model, history)``.
     """
@@ -451,9 +455,17 @@ def train_action_predictor(data: TensorDictBase, *, config: ActionPredictorConfi
     model.set_rotation_vocabulary(data)
     loss = ActionPredictorLoss(model, sigma=sigma)
     sel = data.select(keys.ORTHO_VIEWS, keys.TASK_EMBEDDING, keys.STAGE, keys.ACTION, keys.SAMPLE_WEIGHT, strict=False)
-    from ..envs.transforms import RandomViewScale, RandomViewShift
+    from ..envs.transforms import (
+        RandomViewScale,
+        RandomViewShift,
+        RandomViewStretch,
+        stretch_fractions,
+    )
 
-    steps = []  # scaled about the cube's centre first, then moved
+    stretch = stretch_fractions(stretch, "train_action_predictor: stretch")
+    steps = []  # stretched about the floor first, then scaled about the cube's centre, then moved
+    if any(stretch):  # a generator of its own too
+        steps.append(RandomViewStretch(model.views, max_stretch=stretch, seed=train.seed + 104729))
     if scale:  # its own generator's seed, apart from the shift's (the same seed would draw the same bits)
         steps.append(RandomViewScale(model.views, max_scale=scale, seed=train.seed + 7919))
     if shift:
@@ -461,7 +473,8 @@ def train_action_predictor(data: TensorDictBase, *, config: ActionPredictorConfi
     augment = None if not steps else steps[0] if len(steps) == 1 else TensorDictSequential(*steps)
     history = fit(model, loss, sel, config=train, checkpoint=checkpoint,
                   logger=make_logger(log_dir, "action_predictor"), model_config=config.to_dict(), transform=augment,
-                  loss_config={"sigma": float(sigma), "shift": int(shift), "scale": float(scale)})
+                  loss_config={"sigma": float(sigma), "shift": int(shift), "scale": float(scale),
+                               "stretch": list(stretch)})
     return model, history
 
 

@@ -242,6 +242,27 @@ def _cloud(batch=2, n=3000, seed=0, spread=0.5):
     return ov, pts, torch.rand(batch, n, 3, generator=g)
 
 
+def _share_on_occupied(ov, views, positions):
+    """The share of (sample, view) pairs whose key pose ``positions`` ``[B, 3]`` falls on an occupied pixel of its
+    sample's ``views``."""
+    B = positions.shape[0]
+    pix = ov.point_to_pixel(positions[:, None])[:, 0].floor().long().clamp(0, ov.image_size - 1)  # [B, V, 2]
+    occ = views[:, :, 9]
+    return occ[torch.arange(B)[:, None], torch.arange(len(ov.views))[None], pix[..., 1], pix[..., 0]].float().mean()
+
+
+def _stays_inside_and_off_passes(ov, td, axis, grown, off):
+    """Under the augmentation ``grown`` a key pose one voxel inside the cube's face along ``axis`` stays inside the
+    cube; the augmentation ``off`` (its size 0) passes the samples ``td`` as they are."""
+    action = td[keys.ACTION]
+    edge = action.clone()
+    edge[:, axis] = ov.center[axis] + ov.half_size - ov.pixel_size
+    out = grown(TensorDict({keys.ORTHO_VIEWS: td[keys.ORTHO_VIEWS], keys.ACTION: edge}, [action.shape[0]]))
+    assert (out[keys.ACTION][:, axis] <= ov.center[axis] + ov.half_size - ov.pixel_size + 1e-5).all()
+    same = off(td.clone())
+    assert torch.equal(same[keys.ACTION], action) and torch.equal(same[keys.ORTHO_VIEWS], td[keys.ORTHO_VIEWS])
+
+
 def test_shift_views_matches_rendering_the_moved_cloud():
     ov, pts, col = _cloud()
     shift = torch.tensor([[2.0, -3.0, 1.0], [0.0, 4.0, -2.0]])
@@ -342,22 +363,82 @@ def test_random_view_scale_scales_views_and_key_pose_together():
     assert torch.equal(out[keys.ACTION][:, 3:], action[:, 3:])
     assert torch.allclose(out[keys.ORTHO_VIEWS], ov.scale_views(td[keys.ORTHO_VIEWS], scale), atol=1e-5)
     # the scaled key pose still lands on an occupied pixel in most views
-    pix = ov.point_to_pixel(out[keys.ACTION][:, None, :3])[:, 0].floor().long().clamp(0, ov.image_size - 1)
-    occ = out[keys.ORTHO_VIEWS][:, :, 9]
-    hit = occ[torch.arange(64)[:, None], torch.arange(5)[None], pix[..., 1], pix[..., 0]]
-    assert hit.float().mean() > 0.9
+    assert _share_on_occupied(ov, out[keys.ORTHO_VIEWS], out[keys.ACTION][:, :3]) > 0.9
     # a key pose one voxel inside the cube's face cannot leave it; max_scale=0 passes samples as they are
-    edge = action.clone()
-    edge[:, 0] = ov.center[0] + ov.half_size - ov.pixel_size
-    grown = RandomViewScale(ov, max_scale=0.25, seed=1)(TensorDict({keys.ORTHO_VIEWS: td[keys.ORTHO_VIEWS],
-                                                                     keys.ACTION: edge}, [64]))
-    assert (grown[keys.ACTION][:, 0] <= ov.center[0] + ov.half_size - ov.pixel_size + 1e-5).all()
-    same = RandomViewScale(ov, max_scale=0)(td.clone())
-    assert torch.equal(same[keys.ACTION], action) and torch.equal(same[keys.ORTHO_VIEWS], td[keys.ORTHO_VIEWS])
+    _stays_inside_and_off_passes(ov, td, 0, RandomViewScale(ov, max_scale=0.25, seed=1), RandomViewScale(ov, max_scale=0))
     with pytest.raises(ValueError, match="finite number >= 0"):
         RandomViewScale(ov, max_scale=-0.1)
     with pytest.raises(KeyError, match="RandomViewScale needs"):
         RandomViewScale(ov)(td.exclude(keys.ACTION))
+
+
+def test_stretch_views_shows_the_stretched_cloud_along_each_axis():
+    ov, pts, col = _cloud(n=20000, spread=0.6)
+    views = ov.render(pts, col)
+    floor = torch.tensor([0.7, 0.0, 0.0])
+    assert torch.equal(ov.stretch_views(views, torch.ones(2, 3), floor), views)
+    # one factor for every axis about the centre is scale_views
+    assert torch.equal(ov.stretch_views(views, torch.full((2, 3), 1.1), ov.center),
+                       ov.scale_views(views, torch.full((2,), 1.1)))
+    for f in ([1.0, 1.0, 0.8], [1.0, 1.0, 1.2], [0.9, 1.15, 1.1]):  # the stretched cloud stays in the cube
+        factors = torch.tensor([f, f])
+        out = ov.stretch_views(views, factors, floor)
+        truth = ov.render(floor + (pts - floor) * factors[:, None], col)
+        occ, occ_t = out[:, :, 9] > 0.5, truth[:, :, 9] > 0.5
+        assert (occ & occ_t).sum() / (occ | occ_t).sum() > 0.9  # the same silhouettes in every view
+        world = ov.center + out[:, :, 4:7].permute(0, 1, 3, 4, 2) * ov.half_size  # [B, V, S, S, 3]
+        for v in range(len(ov.views)):
+            b, row, colm = occ[:, v].nonzero(as_tuple=True)
+            p = world[b, v, row, colm]
+            view = ov.to_view(p[:, None])[:, v, 0]
+            assert (view[:, 0] - (colm + 0.5)).abs().max() <= 2.5 + 1e-4  # in its pixel, or a filled hole's
+            assert (view[:, 1] - (row + 0.5)).abs().max() <= 2.5 + 1e-4
+            assert torch.allclose(view[:, 2], out[b, v, 3, row, colm], atol=1e-5)
+            stretched = floor + (pts[b] - floor) * factors[b, None]  # every point shown is a stretched one
+            assert (stretched - p[:, None]).norm(dim=-1).amin(1).max() < 1e-4
+    # a vertical stretch about the floor moves a point at 0.7 m to 0.7 * f, and the top view keeps its pixels
+    top = ov.views.index("top")
+    out = ov.stretch_views(views, torch.tensor([[1.0, 1.0, 1.2]] * 2), floor)
+    assert torch.equal(out[:, top, 9], views[:, top, 9]) and torch.equal(out[:, top, 0:3], views[:, top, 0:3])
+    with pytest.raises(ValueError, match=r"factors must be \[B, 3\]"):
+        ov.stretch_views(views, torch.ones(2), floor)
+    with pytest.raises(ValueError, match="must be > 0"):
+        ov.stretch_views(views, torch.tensor([[1.0, 0.0, 1.0]] * 2), floor)
+
+
+def test_random_view_stretch_stretches_views_and_key_pose_together():
+    from actaim2.envs.transforms import RandomViewStretch, stretch_fractions
+
+    ov, pts, col = _cloud(batch=64, n=3000, spread=0.3)
+    target = pts[:, 0].clone()
+    action = torch.cat([target, torch.tensor([1.0, 0, 0, 0, 1]).expand(64, 5)], -1)
+    td = TensorDict({keys.ORTHO_VIEWS: ov.render(pts, col), keys.ACTION: action}, [64])
+    aug = RandomViewStretch(ov, max_stretch=0.3, seed=0)  # one number: the vertical alone, about the floor
+    assert aug.max_stretch == (0.0, 0.0, 0.3) and aug.about == pytest.approx([0.7, 0.0, 0.0])
+    out = aug(td.clone())
+    moved = out[keys.ACTION][:, :3]
+    assert torch.equal(moved[:, :2], action[:, :2])  # x and y stay
+    f = moved[:, 2] / action[:, 2]  # z about the floor
+    assert f.min() >= 1 / 1.3 - 1e-4 and f.max() <= 1.3 + 1e-4 and (f < 0.95).any() and (f > 1.05).any()
+    assert torch.equal(out[keys.ACTION][:, 3:], action[:, 3:])
+    factors = torch.stack([torch.ones(64), torch.ones(64), f], -1)
+    assert torch.allclose(out[keys.ORTHO_VIEWS], ov.stretch_views(td[keys.ORTHO_VIEWS], factors, aug.about),
+                          atol=1e-4)
+    assert _share_on_occupied(ov, out[keys.ORTHO_VIEWS], moved) > 0.9  # still on its stretched point
+    # each axis its own factor; a key pose one voxel inside the top face cannot leave the cube
+    out3 = RandomViewStretch(ov, max_stretch=(0.2, 0.1, 0.3), about=(0.5, 0.1, 0.0), seed=1)(td.clone())
+    rel = (out3[keys.ACTION][:, :3] - torch.tensor([0.5, 0.1, 0.0])) / (action[:, :3] - torch.tensor([0.5, 0.1, 0.0]))
+    assert (rel.amax(0) > 1.02).all() and (rel.amin(0) < 0.98).all()
+    _stays_inside_and_off_passes(ov, td, 2, RandomViewStretch(ov, max_stretch=0.3, seed=2),
+                                 RandomViewStretch(ov, max_stretch=0))
+    assert stretch_fractions([0.1, 0, 0.2]) == (0.1, 0.0, 0.2)
+    for bad in (-0.1, (0.1, 0.2), (0.1, float("nan"), 0.0), True):
+        with pytest.raises(ValueError, match="one number or three"):
+            RandomViewStretch(ov, max_stretch=bad)
+    with pytest.raises(ValueError, match="about must be 3 finite numbers"):
+        RandomViewStretch(ov, about=(0.0, 1.0))
+    with pytest.raises(KeyError, match="RandomViewStretch needs"):
+        RandomViewStretch(ov)(td.exclude(keys.ACTION))
 
 
 def test_random_view_shift_moves_views_and_key_pose_together():
@@ -374,10 +455,8 @@ def test_random_view_shift_moves_views_and_key_pose_together():
     assert torch.equal(out[keys.ACTION][:, 3:], action[:, 3:])
     assert torch.allclose(out[keys.ORTHO_VIEWS], ov.shift_views(td[keys.ORTHO_VIEWS], move.round()), atol=1e-6)
     # the moved key pose still lands on the occupied pixel of its point in every view
-    pix = ov.point_to_pixel(out[keys.ACTION][:, None, :3])[:, 0].floor().long()  # [B, V, 2]
-    occ = out[keys.ORTHO_VIEWS][:, :, 9]
-    hit = occ[torch.arange(64)[:, None], torch.arange(5)[None], pix[..., 1], pix[..., 0]]
-    assert hit.float().mean() > 0.9  # a nearer point may hide it in a view or two
+    # a nearer point may hide it in a view or two
+    assert _share_on_occupied(ov, out[keys.ORTHO_VIEWS], out[keys.ACTION][:, :3]) > 0.9
     # a key pose one voxel inside the cube's face cannot move out through it; max_shift=0 passes samples as they are
     edge = action.clone()
     edge[:, 0] = ov.center[0] + ov.half_size - ov.pixel_size

@@ -210,6 +210,15 @@ def test_cli_train_action_predictor_and_bad_dataset(tmp_path, capsys):
     assert main(["train", "action-predictor", "--dataset", str(tmp_path / "d"), "--out", str(scaled), "--steps", "2",
                  "--workspace", "0.6", "0", "0.5", "0.4", "--scale", "0.1", "--shift", "1"]) == 0
     assert torch.load(scaled, weights_only=False)["loss_config"]["scale"] == pytest.approx(0.1)
+    stretched = tmp_path / "ap_stretch.pt"  # one number: the vertical; three: one per axis
+    assert main(["train", "action-predictor", "--dataset", str(tmp_path / "d"), "--out", str(stretched), "--steps",
+                 "2", "--workspace", "0.6", "0", "0.5", "0.4", "--stretch", "0.3"]) == 0
+    assert torch.load(stretched, weights_only=False)["loss_config"]["stretch"] == pytest.approx([0, 0, 0.3])
+    for bad in ("-0.1", "0.1,0.2", "a"):
+        with pytest.raises(SystemExit):
+            main(["train", "action-predictor", "--dataset", str(tmp_path / "d"), "--out", str(stretched),
+                  "--stretch", bad])
+        assert "--stretch" in capsys.readouterr().err
     pooled = tmp_path / "ap_pool.pt"  # the synthetic 16-feature embedding is a 4 x 2 x 2 grid
     assert main(["train", "action-predictor", "--dataset", str(tmp_path / "d"), "--out", str(pooled), "--steps", "2",
                  "--workspace", "0.6", "0", "0.5", "0.4", "--embedding-pool", "1"]) == 0
@@ -246,18 +255,18 @@ def test_training_with_shift_moves_minibatches_not_the_dataset(tmp_path, monkeyp
     assert any(not torch.isin(t[:, 0], targets[:, 0]).all() for t in seen)  # and some have moved
 
 
-@pytest.mark.parametrize("scale", [0.0, 0.15])
-def test_a_resumed_shifted_training_ends_where_an_uninterrupted_one_does(tmp_path, scale):
+@pytest.mark.parametrize("scale, stretch", [(0.0, 0.0), (0.15, 0.0), (0.15, 0.3)])
+def test_a_resumed_shifted_training_ends_where_an_uninterrupted_one_does(tmp_path, scale, stretch):
     """The checkpoint holds the minibatch draws' and the augmentations' generators (RandomViewShift's,
-    and RandomViewScale's before it): three steps, a stop and three more give the same model as six
-    steps at once."""
+    and RandomViewScale's and RandomViewStretch's before it): three steps, a stop and three more give the
+    same model as six steps at once."""
     torch.manual_seed(0)
     cfg = ActionPredictorConfig(**CFG)
     data = synthetic_keypose_data(16, config=cfg, scenes=2)
 
-    def train(steps, path, scale=scale):
+    def train(steps, path, scale=scale, stretch=stretch):
         torch.manual_seed(1)  # the same initial weights
-        return train_action_predictor(data, config=cfg, shift=2, scale=scale, checkpoint=path,
+        return train_action_predictor(data, config=cfg, shift=2, scale=scale, stretch=stretch, checkpoint=path,
                                       train=TrainConfig(steps=steps, batch_size=4, progress=False,
                                                         checkpoint_every=100))[0]
 
@@ -270,6 +279,8 @@ def test_a_resumed_shifted_training_ends_where_an_uninterrupted_one_does(tmp_pat
     assert saved["step"] == 6 and {"generator", "transform"} <= saved.keys()
     with pytest.raises(ValueError, match="scale"):  # resumed under another scale: refused, naming it
         train(8, tmp_path / "parts.pt", scale=0.3)
+    with pytest.raises(ValueError, match="stretch"):  # and under another stretch
+        train(8, tmp_path / "parts.pt", stretch=0.2)
 
 
 def test_training_follows_its_seed_whatever_the_global_generator_holds():
