@@ -443,12 +443,14 @@ def _non_negative(value: str) -> float:
 
 def _stretch(value: str) -> tuple[float, float, float]:
     """``--stretch`` / ``--action-predictor-stretch``: one fraction (the vertical) or ``X,Y,Z``, each a finite
-    number >= 0, as ``(x, y, z)``."""
-    parts = value.split(",")
-    if len(parts) not in (1, 3):
-        raise argparse.ArgumentTypeError(f"takes one number (the vertical) or three as X,Y,Z, got {value!r}")
-    vals = [_non_negative(p.strip()) for p in parts]
-    return (0.0, 0.0, vals[0]) if len(vals) == 1 else tuple(vals)
+    number >= 0, as ``(x, y, z)`` (:func:`~actaim2.training.stretch_fractions`)."""
+    from .training import stretch_fractions
+
+    try:
+        return stretch_fractions([float(p) for p in value.split(",")], "the stretch")
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"takes one number (the vertical) or three as X,Y,Z, each finite and "
+                                         f">= 0, got {value!r}") from None
 
 
 def _view_size(value: str) -> int:

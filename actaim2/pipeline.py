@@ -209,7 +209,7 @@ class PipelineConfig:
             raise ValueError(f"action_predictor_candidates must be 1 or more, got {self.action_predictor_candidates}")
         if not math.isfinite(float(self.action_predictor_scale)) or float(self.action_predictor_scale) < 0:
             raise ValueError(f"action_predictor_scale must be a finite number >= 0, got {self.action_predictor_scale}")
-        from .envs.transforms import stretch_fractions
+        from .training import stretch_fractions
 
         self.action_predictor_stretch = stretch_fractions(self.action_predictor_stretch,
                                                           "PipelineConfig.action_predictor_stretch")

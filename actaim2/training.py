@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -130,6 +130,24 @@ def check_resumed(checkpoint, what: str, saved: dict, given: dict) -> None:
         raise ResumeRefused(f"{checkpoint}: the checkpoint was trained with another {what} "
                          f"({'; '.join(f'{k}={saved[k]!r}, not {given[k]!r}' for k in differ)}); "
                          "resume it with its own options, or delete it to train anew")
+
+
+def stretch_fractions(value: float | Sequence[float], what: str = "stretch") -> tuple[float, float, float]:
+    """``(x, y, z)`` largest relative stretches from one number (the vertical alone) or three, each a finite
+    number ``>= 0``; anything else is refused, naming ``what``. The one reading of the action predictor's
+    ``stretch`` option (:class:`~actaim2.envs.transforms.RandomViewStretch`, ``train_action_predictor``,
+    ``PipelineConfig.action_predictor_stretch`` and the CLI), kept here, where a config can read it without
+    importing the simulator."""
+    def number(v) -> bool:
+        return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+    vals = [value] if number(value) else list(value) if isinstance(value, Sequence) and not isinstance(value, str) \
+        else None
+    if vals is not None and len(vals) == 1:
+        vals = [0.0, 0.0, vals[0]]
+    if vals is None or len(vals) != 3 or not all(number(v) and math.isfinite(v) and v >= 0 for v in vals):
+        raise ValueError(f"{what} must be one number or three (x, y, z), each finite and >= 0, got {value!r}")
+    return tuple(float(v) for v in vals)
 
 
 def fit(model: torch.nn.Module, loss_module: torch.nn.Module, data: TensorDictBase, *, config: TrainConfig,

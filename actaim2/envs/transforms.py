@@ -18,6 +18,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from .. import keys
+from ..training import stretch_fractions
 from .geometry import VIEW_CHANNELS, VIEW_FRAMES, OrthoViews, fuse_point_cloud
 
 
@@ -232,6 +233,18 @@ class _RandomSampleAugment(TensorDictModuleBase):
     def _augment(self, views: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         raise NotImplementedError
 
+    def _stretch_poses(self, action: torch.Tensor, factors: torch.Tensor, about: torch.Tensor
+                       ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Each key pose's position moved to ``about + (p - about) * factors`` (``factors`` ``[B, 3]``), unless
+        that would leave the workspace cube (less one voxel): such a sample keeps its pose and gets factors of 1.
+        Returns the key poses and the factors the views are to be stretched by."""
+        ov = self.views
+        c = ov.center.to(action)
+        moved = about + (action[:, :3] - about) * factors.to(action)
+        keep = ((moved - c).abs() <= ov.half_size - ov.pixel_size).all(-1)
+        factors = torch.where(keep.cpu()[:, None], factors, torch.ones_like(factors))
+        return torch.cat([torch.where(keep[:, None], moved, action[:, :3]), action[:, 3:]], -1), factors
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         _require(tensordict, self.in_keys, type(self).__name__)
         if self._off():
@@ -324,12 +337,8 @@ class RandomViewScale(_RandomSampleAugment):
         span = math.log1p(self.max_scale)
         scale = ((torch.rand(B, generator=self.generator) * 2 - 1) * span).exp()
         ov = self.views
-        c = ov.center.to(action)
-        scaled = c + (action[:, :3] - c) * scale[:, None].to(action)
-        keep = ((scaled - c).abs() <= ov.half_size - ov.pixel_size).all(-1)
-        scale = torch.where(keep.cpu(), scale, torch.ones_like(scale))
-        action = torch.cat([torch.where(keep[:, None], scaled, action[:, :3]), action[:, 3:]], -1)
-        return ov.scale_views(views, scale.to(views.device)), action
+        action, factors = self._stretch_poses(action, scale[:, None].expand(B, 3), ov.center.to(action))
+        return ov.scale_views(views, factors[:, 0].to(views.device)), action
 
 
 class RandomViewStretch(_RandomSampleAugment):
@@ -376,25 +385,6 @@ class RandomViewStretch(_RandomSampleAugment):
         B = views.shape[0]
         span = torch.tensor([math.log1p(m) for m in self.max_stretch])
         factors = ((torch.rand(B, 3, generator=self.generator) * 2 - 1) * span).exp()
-        ov = self.views
-        c, o = ov.center.to(action), torch.tensor(self.about).to(action)
-        moved = o + (action[:, :3] - o) * factors.to(action)
-        keep = ((moved - c).abs() <= ov.half_size - ov.pixel_size).all(-1)
-        factors = torch.where(keep.cpu()[:, None], factors, torch.ones_like(factors))
-        action = torch.cat([torch.where(keep[:, None], moved, action[:, :3]), action[:, 3:]], -1)
-        return ov.stretch_views(views, factors.to(views.device), self.about), action
+        action, factors = self._stretch_poses(action, factors, torch.tensor(self.about).to(action))
+        return self.views.stretch_views(views, factors.to(views.device), self.about), action
 
-
-def stretch_fractions(value: float | Sequence[float], what: str = "stretch") -> tuple[float, float, float]:
-    """``(x, y, z)`` largest relative stretches from one number (the vertical alone) or three, each a finite
-    number ``>= 0``; anything else is refused, naming ``what``."""
-    def number(v) -> bool:
-        return isinstance(v, (int, float)) and not isinstance(v, bool)
-
-    vals = [value] if number(value) else list(value) if isinstance(value, Sequence) and not isinstance(value, str) \
-        else None
-    if vals is not None and len(vals) == 1:
-        vals = [0.0, 0.0, vals[0]]
-    if vals is None or len(vals) != 3 or not all(number(v) and math.isfinite(v) and v >= 0 for v in vals):
-        raise ValueError(f"{what} must be one number or three (x, y, z), each finite and >= 0, got {value!r}")
-    return tuple(float(v) for v in vals)

@@ -455,12 +455,8 @@ def train_action_predictor(data: TensorDictBase, *, config: ActionPredictorConfi
     model.set_rotation_vocabulary(data)
     loss = ActionPredictorLoss(model, sigma=sigma)
     sel = data.select(keys.ORTHO_VIEWS, keys.TASK_EMBEDDING, keys.STAGE, keys.ACTION, keys.SAMPLE_WEIGHT, strict=False)
-    from ..envs.transforms import (
-        RandomViewScale,
-        RandomViewShift,
-        RandomViewStretch,
-        stretch_fractions,
-    )
+    from ..envs.transforms import RandomViewScale, RandomViewShift, RandomViewStretch
+    from ..training import stretch_fractions
 
     stretch = stretch_fractions(stretch, "train_action_predictor: stretch")
     steps = []  # stretched about the floor first, then scaled about the cube's centre, then moved

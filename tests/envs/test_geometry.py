@@ -407,7 +407,8 @@ def test_stretch_views_shows_the_stretched_cloud_along_each_axis():
 
 
 def test_random_view_stretch_stretches_views_and_key_pose_together():
-    from actaim2.envs.transforms import RandomViewStretch, stretch_fractions
+    from actaim2.envs.transforms import RandomViewStretch
+    from actaim2.training import stretch_fractions
 
     ov, pts, col = _cloud(batch=64, n=3000, spread=0.3)
     target = pts[:, 0].clone()
