@@ -35,6 +35,7 @@ DECODERS = ("transformer", "spatial")  # actaim2.modules.mode_selector.DECODERS,
 METHODS = ("actaim2", "vqvae", "ap_no_mode", "random", "grasp")  # actaim2.pipeline.METHODS, without torch
 WORKSPACES = ("fixed", "data")  # actaim2.pipeline.WORKSPACES, without torch
 SURFACE_CHOICES = ("cloud", "handles")  # actaim2.modules.policy.SURFACES, without torch
+ACTION_PREDICTOR_COMBINES = ("select", "ensemble")  # actaim2.pipeline.ACTION_PREDICTOR_COMBINES, without torch
 PART_MEASURE_HELP = ("what the part rule compares: a blend (default) of the task embedding's size (score) and how "
                      "far the surface seen before moved in 3D (displacement), either alone, or how far the scene "
                      "moved along the cameras' rays (motion)")
@@ -172,6 +173,28 @@ def cmd_train_mode_selector(args) -> int:
                                 coverage_weight=args.coverage_weight, coverage=args.coverage,
                                 coverage_anchor=args.coverage_anchor, obs_noise=args.obs_noise)
     print(json.dumps({"checkpoint": args.out, "final": history[-1] if history else None}))
+    return 0
+
+
+def cmd_train_ensemble(args) -> int:
+    from .modules.action_predictor import (
+        ActionPredictor,
+        load_action_predictor,
+        save_action_predictor,
+    )
+
+    out = Path(args.out)
+    if out.exists():
+        raise SystemExit(f"actaim2 train ensemble: {out} exists: move it away or name another --out")
+    missing = [c for c in args.checkpoints if not Path(c).is_file()]
+    if missing:
+        raise SystemExit(f"actaim2 train ensemble: no checkpoint at {', '.join(missing)}")
+    try:
+        model = ActionPredictor.ensemble([load_action_predictor(c) for c in args.checkpoints])
+    except (ValueError, KeyError, RuntimeError) as e:
+        raise SystemExit(f"actaim2 train ensemble: {e}") from None
+    save_action_predictor(model, out)
+    print(json.dumps({"out": str(out), "members": model.members}))
     return 0
 
 
@@ -346,7 +369,8 @@ def _pipeline_config(args):
                  "action_predictor_view_size", "action_predictor_view_points", "balance", "balance_ways",
                  "mode_selector_coverage", "mode_selector_coverage_anchor", "mode_selector_obs_noise",
                  "mode_selector_decoder", "mode_selector_prior_latent", "min_share",
-                 "min_way_share", "move_gain", "surface_stages", "surface", "action_predictor_candidates", "selection_samples",
+                 "min_way_share", "move_gain", "surface_stages", "surface", "action_predictor_candidates",
+                 "action_predictor_combine", "selection_samples",
                  "action_predictor_workspace", "action_predictor_generated"):
         v = getattr(args, name, None)
         if v is not None:
@@ -707,6 +731,12 @@ def build_parser() -> argparse.ArgumentParser:
     ta.add_argument("--log-dir", default=None)
     ta.set_defaults(func=cmd_train_action_predictor)
 
+    te = trs.add_parser("ensemble", help="read several trainings of the action predictor as one (the mean of "
+                                         "their probabilities)")
+    te.add_argument("checkpoints", nargs="+", help="the trainings: one configuration, one dataset")
+    te.add_argument("--out", required=True, help="where the ensemble is written (not over an existing file)")
+    te.set_defaults(func=cmd_train_ensemble)
+
     ev = sub.add_parser("evaluate", help="evaluate a model")
     evs = ev.add_subparsers(dest="evaluate_command", required=True)
     em = evs.add_parser("mode-selector", help="reconstruction error, NMI / ARI, t-SNE figure")
@@ -872,7 +902,10 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--action-predictor-candidates", type=_whole_number(1, "training"), default=None, metavar="N",
                     help="train each action predictor N times (seeds seed to seed + N - 1) and keep the training whose "
                          "closed-loop episodes on the training objects the visual filter passes most often "
-                         "(default 1)")
+                         "(default 1; --action-predictor-combine ensemble: keep them all, read as one)")
+    pl.add_argument("--action-predictor-combine", choices=ACTION_PREDICTOR_COMBINES, default=None,
+                    help="what becomes of those trainings: the visual filter's choice (select, the default) or all "
+                         "of them read as one predictor, the mean of their probabilities (ensemble)")
     pl.add_argument("--selection-samples", type=_whole_number(1, "episode"), default=None,
                     help="episodes per cluster of that choice (default 1)")
     size = pl.add_mutually_exclusive_group()

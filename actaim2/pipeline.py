@@ -199,6 +199,10 @@ class PipelineConfig:
     # 0.57 over five trainings of one run's predictor, and their success on the training objects ranked them
     # as it did (the README's "Choosing a training of the action predictor without labels"); categories() trains 3
     action_predictor_candidates: int = 1
+    # what becomes of those trainings: "select", the visual filter's choice among them (above); "ensemble", all of
+    # them read as one predictor, each output the mean of their probabilities (ActionPredictor.ensemble; no
+    # choice's episodes). The README's "Reading several trainings of the action predictor as one" gives what it did
+    action_predictor_combine: str = "select"
     selection_samples: int = 1
     gt_threshold: float = 0.3
     seed: int = 0
@@ -213,6 +217,9 @@ class PipelineConfig:
 
         self.action_predictor_stretch = stretch_fractions(self.action_predictor_stretch,
                                                           "PipelineConfig.action_predictor_stretch")
+        if self.action_predictor_combine not in ACTION_PREDICTOR_COMBINES:
+            raise ValueError(f"action_predictor_combine must be one of {ACTION_PREDICTOR_COMBINES}, got "
+                             f"{self.action_predictor_combine!r}")
         if int(self.selection_samples) < 1:
             raise ValueError(f"selection_samples must be 1 or more, got {self.selection_samples}")
 
@@ -453,7 +460,9 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
                 train_action_predictor(data, config=ap_cfg, train=seed_i, checkpoint=target,
                                        shift=cfg.action_predictor_shift, scale=cfg.action_predictor_scale,
                                        stretch=cfg.action_predictor_stretch)
-    if n_cand > 1:
+    if n_cand > 1 and cfg.action_predictor_combine == "ensemble":
+        selection = _ensemble_action_predictors(n_cand, (ap_path, ap0_path))
+    elif n_cand > 1:
         selection = _select_action_predictors(out, cfg, n_cand, (ap_path, ap0_path))
     ap = load_action_predictor(ap_path)
     with torch.no_grad():  # one observation, one generated embedding per cluster (the paper's figure 11)
@@ -522,6 +531,36 @@ def install_action_predictor(chosen: str | Path, target: str | Path) -> Path:
     os.replace(tmp, target)
     return target
 
+
+def _ensemble_action_predictors(n: int, paths: tuple[Path, Path]) -> dict:
+    """Each of ``paths`` written as the ensemble of its ``n`` trainings (:meth:`ActionPredictor.ensemble`,
+    ``action_predictor_combine="ensemble"``); ``{checkpoint stem: {"ensemble": n, "members": [paths]}}``.
+
+    A resumed run keeps an ensemble of ``n`` already written; anything else at a path (a chosen training,
+    an ensemble of another size) is refused, not overwritten."""
+    from .modules.action_predictor import (
+        ActionPredictor,
+        load_action_predictor,
+        save_action_predictor,
+    )
+
+    done = {}
+    for path in paths:
+        members = [candidate_path(path, i) for i in range(n)]
+        if path.exists():
+            have = int(torch.load(path, map_location="cpu", weights_only=False).get("members", 1))
+            if have != n:
+                raise FileExistsError(f"{path} exists and is not the ensemble of {n} trainings (it has {have}): move "
+                                      "it away to combine the trainings anew")
+        else:
+            _log(f"reading the {n} trainings of {path.stem} as one (their mean probabilities)")
+            save_action_predictor(ActionPredictor.ensemble([load_action_predictor(m) for m in members]), path)
+        done[path.stem] = {"ensemble": n, "members": [m.name for m in members]}
+    return done
+
+
+#: How :class:`PipelineConfig` combines several trainings of each action predictor (``action_predictor_combine``).
+ACTION_PREDICTOR_COMBINES = ("select", "ensemble")
 
 #: Where a pipeline run keeps its choices among trainings of the action predictors (``action_predictor_candidates``).
 SELECTION_FILE = "action_predictor_selection.json"
@@ -790,6 +829,10 @@ def write_report(path: Path, summary: dict) -> None:
                   f"{', '.join(str(s) for s in cfg['surface_stages'])} among {among}, the "
                   "best by the action predictor's heatmaps (surface_stages, surface).", ""]
     for name, sel in (summary.get("action_predictor_selection") or {}).items():
+        if sel.get("ensemble"):
+            lines += [f"{name}: its {sel['ensemble']} trainings read as one, each output the mean of their "
+                      "probabilities (action_predictor_combine='ensemble').", ""]
+            continue
         ranked = ", ".join(f"{c['visual']['ssr']:.3f}" for c in sel["candidates"])
         lines += [f"{name}: of {len(sel['candidates'])} trainings, the one whose episodes on the training objects the "
                   f"visual filter passed most often (candidate {sel['chosen']}; visual ssr {ranked}).", ""]

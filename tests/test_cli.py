@@ -635,3 +635,70 @@ def test_cli_train_mode_selector_refuses_to_resume_under_another_config_naming_i
                                          r"\(num_clusters=3, not 4\)"):
         main(args + ["--steps", "6", "--clusters", "4"])
     assert torch.load(tmp_path / "ms.pt", weights_only=False)["step"] == 4
+
+
+def test_action_predictor_combine_ensembles_each_predictors_trainings_and_refuses_what_is_not_one(tmp_path):
+    import torch
+
+    from actaim2.cli import ACTION_PREDICTOR_COMBINES as CLI_COMBINES
+    from actaim2.cli import _pipeline_config, build_parser
+    from actaim2.modules.action_predictor import (
+        ActionPredictor,
+        ActionPredictorConfig,
+        load_action_predictor,
+        save_action_predictor,
+        synthetic_keypose_data,
+    )
+    from actaim2.pipeline import (
+        ACTION_PREDICTOR_COMBINES,
+        PipelineConfig,
+        _ensemble_action_predictors,
+        candidate_path,
+    )
+
+    assert CLI_COMBINES == ACTION_PREDICTOR_COMBINES
+    parser = build_parser()
+    assert _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--categories"])).action_predictor_combine \
+        == PipelineConfig().action_predictor_combine == "select"
+    assert _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--action-predictor-combine", "ensemble"])
+                            ).action_predictor_combine == "ensemble"
+    with pytest.raises(SystemExit):
+        parser.parse_args(["pipeline", "--out", "x", "--action-predictor-combine", "vote"])
+    with pytest.raises(ValueError, match=r"action_predictor_combine must be one of \('select', 'ensemble'\)"):
+        PipelineConfig(action_predictor_combine="vote")
+    cfg = ActionPredictorConfig(image_size=16, patch_size=8, embedding_dim=8, dim=16, view_layers=1, joint_layers=1,
+                                cond_layers=1)
+    data = synthetic_keypose_data(8, config=cfg, scenes=1)
+    paths = (tmp_path / "action_predictor.pt", tmp_path / "action_predictor_no_mode.pt")
+    for path in paths:
+        for i in range(2):
+            torch.manual_seed(i)
+            model = ActionPredictor(cfg)
+            model.set_rotation_vocabulary(data)
+            save_action_predictor(model, candidate_path(path, i))
+    got = _ensemble_action_predictors(2, paths)
+    assert got["action_predictor"] == {"ensemble": 2, "members": ["action_predictor.candidate0.pt",
+                                                                  "action_predictor.candidate1.pt"]}
+    for path in paths:
+        pair = load_action_predictor(path)
+        want = ActionPredictor.ensemble([load_action_predictor(candidate_path(path, i)) for i in range(2)])
+        assert pair.members == 2 and torch.equal(pair.predict_keypose(data), want.predict_keypose(data))
+    before = paths[0].read_bytes()
+    assert _ensemble_action_predictors(2, paths) == got and paths[0].read_bytes() == before  # a resumed run keeps it
+    with pytest.raises(FileExistsError, match="is not the ensemble of 3 trainings \\(it has 2\\)"):
+        _ensemble_action_predictors(3, paths)
+    save_action_predictor(load_action_predictor(candidate_path(paths[0], 0)), paths[0])  # a chosen training
+    with pytest.raises(FileExistsError, match="it has 1"):
+        _ensemble_action_predictors(2, paths)
+    # the same from the command line, for any trainings of one configuration
+    out = tmp_path / "pair.pt"
+    members = [str(candidate_path(paths[1], i)) for i in range(2)]
+    assert main(["train", "ensemble", "--out", str(out), *members]) == 0
+    assert torch.equal(load_action_predictor(out).predict_keypose(data), load_action_predictor(paths[1]).predict_keypose(data))
+    with pytest.raises(SystemExit, match="pair.pt exists: move it away"):
+        main(["train", "ensemble", "--out", str(out), *members])
+    with pytest.raises(SystemExit, match="no checkpoint at .*nowhere.pt"):
+        main(["train", "ensemble", "--out", str(tmp_path / "o.pt"), members[0], str(tmp_path / "nowhere.pt")])
+    save_action_predictor(ActionPredictor(ActionPredictorConfig(**{**cfg.to_dict(), "dim": 32})), tmp_path / "wide.pt")
+    with pytest.raises(SystemExit, match=r"configuration differs from the first's in \['dim'\]"):
+        main(["train", "ensemble", "--out", str(tmp_path / "o.pt"), members[0], str(tmp_path / "wide.pt")])

@@ -11,6 +11,8 @@ layers). Outputs: a translation heatmap per view at full resolution
 and gripper open / closed logits. :func:`decode` turns them into a key pose; trained by
 :func:`train_action_predictor`, it picks the rotation among the training data's
 (:meth:`ActionPredictor.set_rotation_vocabulary`) rather than axis by axis.
+:meth:`ActionPredictor.ensemble` reads several trainings as one predictor (:class:`MeanOfNetworks`, the mean
+of their probabilities), which :func:`save_action_predictor` and :func:`load_action_predictor` keep whole.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import math
 import os
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -238,6 +241,32 @@ class MultiViewTransformer(nn.Module):
         return heat, self.rot(h).reshape(B, 3, cfg.rotation_bins), self.grip(h)
 
 
+class MeanOfNetworks(nn.Module):
+    """Several :class:`MultiViewTransformer` trainings read as one network (an ensemble).
+
+    Each output is the log of the members' mean probabilities: per view over the heatmap's
+    pixels, per Euler axis over the rotation bins, and over the gripper's two states. So
+    :meth:`ActionPredictor.decode` reads it as it reads one network's logits.
+    """
+
+    def __init__(self, nets: Sequence[MultiViewTransformer]):
+        super().__init__()
+        if not nets:
+            raise ValueError("MeanOfNetworks needs at least one network")
+        self.nets = nn.ModuleList(nets)
+
+    def forward(self, views: torch.Tensor, embedding: torch.Tensor, stage: torch.Tensor):
+        outs = [net(views, embedding, stage) for net in self.nets]
+        log_n = math.log(len(outs))
+
+        def mean(parts, dims):  # log of the mean probability over the last `dims` dimensions
+            flat = torch.stack([p.flatten(-dims).log_softmax(-1) for p in parts])
+            return (flat.logsumexp(0) - log_n).reshape(parts[0].shape)
+
+        heat, rot, grip = zip(*outs, strict=True)
+        return mean(heat, 2), mean(rot, 1), mean(grip, 1)
+
+
 class ActionPredictor(nn.Module):
     """The action predictor as a TensorDictModule plus decoding to key poses.
 
@@ -255,10 +284,15 @@ class ActionPredictor(nn.Module):
         torch.Size([2, 8])
     """
 
-    def __init__(self, config: ActionPredictorConfig | None = None):
+    def __init__(self, config: ActionPredictorConfig | None = None, *, members: int = 1):
         super().__init__()
         self.config = cfg = config or ActionPredictorConfig()
-        self.net = TensorDictModule(MultiViewTransformer(cfg), in_keys=[keys.ORTHO_VIEWS, keys.TASK_EMBEDDING, keys.STAGE],
+        if int(members) < 1:
+            raise ValueError(f"ActionPredictor: members must be 1 or more, got {members}")
+        self.members = int(members)
+        network = MultiViewTransformer(cfg) if members == 1 else \
+            MeanOfNetworks([MultiViewTransformer(cfg) for _ in range(members)])
+        self.net = TensorDictModule(network, in_keys=[keys.ORTHO_VIEWS, keys.TASK_EMBEDDING, keys.STAGE],
                                     out_keys=[(AP, "heatmap_logits"), (AP, "rotation_logits"), (AP, "gripper_logits")])
         keys.assert_no_validation_keys(self.net.in_keys, owner="ActionPredictor")
         self.views = cfg.ortho_views()
@@ -268,6 +302,36 @@ class ActionPredictor(nn.Module):
         # is empty, rotations decode bin by bin
         self.register_buffer("rotation_vocabulary", torch.zeros(0, 4))
         self.register_buffer("rotation_vocabulary_stage", torch.zeros(0, dtype=torch.long))
+
+    @classmethod
+    def ensemble(cls, predictors: Sequence[ActionPredictor]) -> ActionPredictor:
+        """One predictor that reads several trainings of one configuration as one (:class:`MeanOfNetworks`).
+
+        The trainings must share their configuration and their rotation vocabulary (trainings on one
+        dataset do); an ensemble among them counts as its members. A ValueError names what differs.
+        """
+        if not predictors:
+            raise ValueError("ActionPredictor.ensemble needs at least one predictor")
+        first = predictors[0]
+        for i, p in enumerate(predictors[1:], 1):
+            if p.config.to_dict() != first.config.to_dict():
+                diff = sorted(k for k, v in p.config.to_dict().items() if first.config.to_dict().get(k) != v)
+                raise ValueError(f"ActionPredictor.ensemble: predictor {i}'s configuration differs from the first's "
+                                 f"in {diff}")
+            same = p.rotation_vocabulary.shape == first.rotation_vocabulary.shape and \
+                torch.equal(p.rotation_vocabulary.cpu(), first.rotation_vocabulary.cpu()) and \
+                torch.equal(p.rotation_vocabulary_stage.cpu(), first.rotation_vocabulary_stage.cpu())
+            if not same:
+                raise ValueError(f"ActionPredictor.ensemble: predictor {i}'s rotation vocabulary differs from the "
+                                 "first's (trained on other data?)")
+        nets = [n for p in predictors for n in (p.net.module.nets if isinstance(p.net.module, MeanOfNetworks)
+                                                  else [p.net.module])]
+        out = cls(first.config, members=len(nets))
+        for mine, theirs in zip(out.net.module.nets if len(nets) > 1 else [out.net.module], nets, strict=True):
+            mine.load_state_dict(theirs.state_dict())
+        out.rotation_vocabulary = first.rotation_vocabulary.detach().clone()
+        out.rotation_vocabulary_stage = first.rotation_vocabulary_stage.detach().clone()
+        return out.to(first.bin_centres.device).eval()
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         # the vocabulary's size is the training data's; a checkpoint from before it existed has none
@@ -377,10 +441,20 @@ def _first_of_each(rows: torch.Tensor) -> torch.Tensor:
 
 
 def load_action_predictor(checkpoint: str | os.PathLike, map_location="cpu") -> ActionPredictor:
+    """The predictor saved at ``checkpoint`` (a training's checkpoint or :func:`save_action_predictor`'s file,
+    an ensemble included), in eval mode."""
     state = torch.load(checkpoint, map_location=map_location, weights_only=False)
-    model = ActionPredictor(ActionPredictorConfig.from_dict(state["config"]))
+    model = ActionPredictor(ActionPredictorConfig.from_dict(state["config"]), members=int(state.get("members", 1)))
     model.load_state_dict(state["model"])
     return model.eval()
+
+
+def save_action_predictor(model: ActionPredictor, path: str | os.PathLike) -> Path:
+    """Write ``model`` (an ensemble included) to ``path`` atomically, for :func:`load_action_predictor`."""
+    from ..training import save_checkpoint
+
+    save_checkpoint(path, {"model": model.state_dict(), "config": model.config.to_dict(), "members": model.members})
+    return Path(path)
 
 
 def synthetic_keypose_data(n: int, *, config: ActionPredictorConfig, scenes: int = 4, seed: int = 0) -> TensorDict:
@@ -446,7 +520,11 @@ def train_action_predictor(data: TensorDictBase, *, config: ActionPredictorConfi
     from ..training import TrainConfig, fit, make_logger
 
     if checkpoint is not None and os.path.exists(checkpoint):
-        saved = torch.load(checkpoint, map_location="cpu", weights_only=False).get("config")
+        state = torch.load(checkpoint, map_location="cpu", weights_only=False)
+        if int(state.get("members", 1)) > 1:
+            raise ValueError(f"train_action_predictor: {checkpoint} is an ensemble of {state['members']} trainings "
+                             "(ActionPredictor.ensemble), not a training to resume: name another checkpoint")
+        saved = state.get("config")
         if saved:
             config = ActionPredictorConfig.from_dict(saved)
     train = train or TrainConfig()

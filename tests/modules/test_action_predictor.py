@@ -13,6 +13,7 @@ from actaim2.modules.action_predictor import (
     evaluate_action_predictor,
     load_action_predictor,
     pool_embedding,
+    save_action_predictor,
     synthetic_keypose_data,
     train_action_predictor,
 )
@@ -81,6 +82,41 @@ def test_rotation_vocabulary_keeps_decoded_rotations_among_the_training_ones(tmp
     assert torch.allclose(load_action_predictor(path).decode_rotation(logits, torch.tensor([1])), plain)
     with pytest.raises(KeyError, match="action"):
         model.set_rotation_vocabulary(data.exclude(keys.ACTION))
+
+
+def test_an_ensemble_reads_its_members_mean_probabilities_and_saves_and_loads_whole(tmp_path):
+    cfg = ActionPredictorConfig(**CFG)
+    data = synthetic_keypose_data(6, config=cfg, scenes=2)
+    members = []
+    for seed in (0, 1):
+        torch.manual_seed(seed)
+        m = ActionPredictor(cfg).eval()
+        m.set_rotation_vocabulary(data)
+        members.append(m)
+    one = ActionPredictor.ensemble(members[:1])
+    assert one.members == 1 and torch.equal(one.predict_keypose(data), members[0].predict_keypose(data))
+    pair = ActionPredictor.ensemble(members)
+    assert pair.members == 2 and torch.equal(pair.rotation_vocabulary, members[0].rotation_vocabulary)
+    outs = [m(data.clone()) for m in (*members, pair)]
+    heat = [o[keys.ACTION_PREDICTOR, "heatmap_logits"].flatten(2).softmax(-1) for o in outs]
+    assert torch.allclose(heat[2], (heat[0] + heat[1]) / 2, atol=1e-6)  # per view, over its pixels
+    for name in ("rotation_logits", "gripper_logits"):
+        p = [o[keys.ACTION_PREDICTOR, name].softmax(-1) for o in outs]
+        assert torch.allclose(p[2], (p[0] + p[1]) / 2, atol=1e-6)
+    assert not torch.equal(pair.predict_keypose(data), members[0].predict_keypose(data))
+    path = save_action_predictor(pair, tmp_path / "pair.pt")
+    back = load_action_predictor(path)
+    assert back.members == 2 and torch.equal(back.predict_keypose(data), pair.predict_keypose(data))
+    assert ActionPredictor.ensemble([pair, members[0]]).members == 3  # an ensemble counts as its members
+    with pytest.raises(ValueError, match="is an ensemble of 2 trainings .* not a training to resume"):
+        train_action_predictor(data, config=cfg, train=TrainConfig(steps=1, batch_size=2), checkpoint=path)
+    other = ActionPredictor(ActionPredictorConfig(**{**CFG, "dim": 32}))
+    with pytest.raises(ValueError, match=r"predictor 1's configuration differs from the first's in \['dim'\]"):
+        ActionPredictor.ensemble([members[0], other])
+    with pytest.raises(ValueError, match="predictor 1's rotation vocabulary differs"):
+        ActionPredictor.ensemble([members[0], ActionPredictor(cfg)])
+    with pytest.raises(ValueError, match="at least one"):
+        ActionPredictor.ensemble([])
 
 
 def test_gaussian_targets_peak_at_the_pixel():
