@@ -542,13 +542,14 @@ def _ensemble_action_predictors(n: int, paths: tuple[Path, Path]) -> dict:
         ActionPredictor,
         load_action_predictor,
         save_action_predictor,
+        saved_members,
     )
 
     done = {}
     for path in paths:
         members = [candidate_path(path, i) for i in range(n)]
         if path.exists():
-            have = int(torch.load(path, map_location="cpu", weights_only=False).get("members", 1))
+            have = saved_members(torch.load(path, map_location="cpu", weights_only=False))
             if have != n:
                 raise FileExistsError(f"{path} exists and is not the ensemble of {n} trainings (it has {have}): move "
                                       "it away to combine the trainings anew")

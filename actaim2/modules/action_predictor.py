@@ -289,7 +289,6 @@ class ActionPredictor(nn.Module):
         self.config = cfg = config or ActionPredictorConfig()
         if int(members) < 1:
             raise ValueError(f"ActionPredictor: members must be 1 or more, got {members}")
-        self.members = int(members)
         network = MultiViewTransformer(cfg) if members == 1 else \
             MeanOfNetworks([MultiViewTransformer(cfg) for _ in range(members)])
         self.net = TensorDictModule(network, in_keys=[keys.ORTHO_VIEWS, keys.TASK_EMBEDDING, keys.STAGE],
@@ -302,6 +301,11 @@ class ActionPredictor(nn.Module):
         # is empty, rotations decode bin by bin
         self.register_buffer("rotation_vocabulary", torch.zeros(0, 4))
         self.register_buffer("rotation_vocabulary_stage", torch.zeros(0, dtype=torch.long))
+
+    @property
+    def members(self) -> int:
+        """How many trainings this predictor reads as one (1 for a single training)."""
+        return len(_networks(self))
 
     @classmethod
     def ensemble(cls, predictors: Sequence[ActionPredictor]) -> ActionPredictor:
@@ -324,10 +328,9 @@ class ActionPredictor(nn.Module):
             if not same:
                 raise ValueError(f"ActionPredictor.ensemble: predictor {i}'s rotation vocabulary differs from the "
                                  "first's (trained on other data?)")
-        nets = [n for p in predictors for n in (p.net.module.nets if isinstance(p.net.module, MeanOfNetworks)
-                                                  else [p.net.module])]
+        nets = [n for p in predictors for n in _networks(p)]
         out = cls(first.config, members=len(nets))
-        for mine, theirs in zip(out.net.module.nets if len(nets) > 1 else [out.net.module], nets, strict=True):
+        for mine, theirs in zip(_networks(out), nets, strict=True):
             mine.load_state_dict(theirs.state_dict())
         out.rotation_vocabulary = first.rotation_vocabulary.detach().clone()
         out.rotation_vocabulary_stage = first.rotation_vocabulary_stage.detach().clone()
@@ -433,6 +436,18 @@ class ActionPredictor(nn.Module):
         return self.predict_keypose(td).reshape(B, NUM_STAGES, KEYPOSE_DIM)
 
 
+def _networks(predictor: ActionPredictor) -> list[MultiViewTransformer]:
+    """The trained networks ``predictor`` reads: its ensemble's members, or its one network."""
+    net = predictor.net.module
+    return list(net.nets) if isinstance(net, MeanOfNetworks) else [net]
+
+
+def saved_members(state: dict) -> int:
+    """How many trainings a saved predictor's ``state`` holds (:func:`save_action_predictor`'s ``members``; 1 for
+    a training's checkpoint)."""
+    return int(state.get("members", 1))
+
+
 def _first_of_each(rows: torch.Tensor) -> torch.Tensor:
     """Indices (ascending) of the first occurrence of each distinct row of ``rows`` ``[N, k]``."""
     uniq, inverse = torch.unique(rows, dim=0, return_inverse=True)
@@ -444,7 +459,7 @@ def load_action_predictor(checkpoint: str | os.PathLike, map_location="cpu") -> 
     """The predictor saved at ``checkpoint`` (a training's checkpoint or :func:`save_action_predictor`'s file,
     an ensemble included), in eval mode."""
     state = torch.load(checkpoint, map_location=map_location, weights_only=False)
-    model = ActionPredictor(ActionPredictorConfig.from_dict(state["config"]), members=int(state.get("members", 1)))
+    model = ActionPredictor(ActionPredictorConfig.from_dict(state["config"]), members=saved_members(state))
     model.load_state_dict(state["model"])
     return model.eval()
 
@@ -521,8 +536,8 @@ def train_action_predictor(data: TensorDictBase, *, config: ActionPredictorConfi
 
     if checkpoint is not None and os.path.exists(checkpoint):
         state = torch.load(checkpoint, map_location="cpu", weights_only=False)
-        if int(state.get("members", 1)) > 1:
-            raise ValueError(f"train_action_predictor: {checkpoint} is an ensemble of {state['members']} trainings "
+        if saved_members(state) > 1:
+            raise ValueError(f"train_action_predictor: {checkpoint} is an ensemble of {saved_members(state)} trainings "
                              "(ActionPredictor.ensemble), not a training to resume: name another checkpoint")
         saved = state.get("config")
         if saved:
