@@ -148,3 +148,67 @@ def test_cluster_generations_labels_each_generation_by_its_nearest_real_embeddin
     assert mod.nearest_labels(gen, real, labels) == ["0+:0", "0-:1", "1-:0"]
     with pytest.raises(ValueError, match="one label per real embedding"):
         mod.nearest_labels(gen, real, labels[:2])
+
+
+def _embedding_transfer():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("embedding_transfer", ROOT / "benchmarks" / "embedding_transfer.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_embedding_transfer_guesses_a_direction_from_another_instance_by_what_each_reading_keeps():
+    import torch
+
+    mod = _embedding_transfer()
+    # two instances of a category: each moves its part up or down in depth, in other pixels than the other's,
+    # with a colour change of the same pattern either way
+    recs, embs = [], []
+    for obj, (r, c) in (("door:0", (0, 0)), ("door:1", (8, 8))):
+        for way, sign in (("0+", 1.0), ("0-", -1.0), ("0-", -1.0)):
+            g = torch.zeros(2, 4, 16, 16)  # two cameras
+            g[:, 3, r:r + 8, c:c + 8] = sign * 0.1
+            g[:, :3, r:r + 8, c:c + 8] = 0.5
+            recs.append({"object": obj, "way": way, "id": str(len(recs))})
+            embs.append(g.flatten())
+    emb = torch.stack(embs)
+    res = mod.transfer(recs, emb, recs, emb, views=2, readings=mod.READINGS, neighbours=1, leave_instance_out=True)
+    assert {r: v["queries"] for r, v in res.items()} == dict.fromkeys(mod.READINGS, 6)
+    # the depth signs carry the direction across instances; whole grids that share no pixel do not
+    assert res["depth"]["balanced_accuracy"] == 1.0 and res["pool1"]["balanced_accuracy"] == 1.0
+    assert res["depth"]["by_way"]["door:1"] == {"0+": {"+": 1}, "0-": {"-": 2}}
+    assert res["whole"]["balanced_accuracy"] < 1.0
+    # against its own instance (no instance left out) the whole grid finds its direction again
+    own = mod.transfer(recs, emb, recs, emb, views=2, readings=("whole",), neighbours=1, leave_instance_out=False)
+    assert own["whole"]["balanced_accuracy"] == 1.0
+    assert mod.balanced_accuracy(["+", "-", "-", "-"], ["-", "-", "-", "-"]) == 0.5  # leaning to one way is chance
+    with pytest.raises(ValueError, match="unknown reading"):
+        mod.read_embedding(emb, "pool3", 2)
+    with pytest.raises(ValueError, match="one direction per candidate"):
+        mod.guess_directions(emb[:1], emb, ["+"], torch.ones(1, 6, dtype=torch.bool))
+
+
+def test_embedding_transfer_benchmark_refuses_a_folder_that_is_not_a_dataset_and_a_grid_reading_of_vgg(tmp_path):
+    out = _run("embedding_transfer.py", "--data", str(tmp_path), timeout=120)
+    assert out.returncode == 2 and "not a collection's dataset folder" in out.stderr
+    out = _run("embedding_transfer.py", "--data", str(tmp_path), "--encoder", "vgg19-random", "--readings", "pool4",
+               timeout=120)
+    assert out.returncode == 2 and "read the pixels encoder's grid" in out.stderr
+
+
+def test_embedding_transfer_keeps_the_first_successes_of_each_way():
+    mod = _embedding_transfer()
+    recs = [{"object": o, "way": w, "id": str(i)} for i, (o, w) in
+            enumerate([("a:0", "0+"), ("a:0", "0+"), ("a:0", "0-"), ("a:1", "0+"), ("a:0", "0+")])]
+    assert [r["id"] for r in mod.first_per_way(recs, 1)] == ["0", "2", "3"]
+    assert mod.first_per_way(recs, None) == recs
+
+
+def test_embedding_transfer_benchmark_refuses_datasets_whose_embeddings_do_not_compare(tmp_path):
+    for name, encoder in (("a", "pixels(16x16, rgb+depth)"), ("b", "vgg19")):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "meta.json").write_text(json.dumps({"num_cameras": 5, "encoder": encoder}))
+    out = _run("embedding_transfer.py", "--data", str(tmp_path / "a"), "--heldout", str(tmp_path / "b"), timeout=120)
+    assert out.returncode == 2 and "differ in encoder" in out.stderr
