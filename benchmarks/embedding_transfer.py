@@ -41,9 +41,9 @@ PIXEL_READINGS = READINGS[1:]
 ENCODERS = ("pixels", "vgg19", "vgg19-random")
 
 
-def read_embedding(embedding, reading: str, views: int):
-    """``[N, E]`` task embeddings -> ``[N, F]`` unit vectors: each of the ``views`` parts of ``reading`` (see the
-    module's docstring) over its root mean square, the whole then normalised."""
+def read_embedding(embedding, reading: str):
+    """``[N, V, D]`` task embeddings (a part per camera) -> ``[N, F]`` unit vectors: each camera's part of
+    ``reading`` (see the module's docstring) over its root mean square, the whole then normalised."""
     from torch.nn.functional import avg_pool2d, normalize
 
     from actaim2.modules.common import direction_and_log_size
@@ -51,8 +51,8 @@ def read_embedding(embedding, reading: str, views: int):
 
     if reading not in READINGS:
         raise ValueError(f"unknown reading {reading!r}; choose from {READINGS}")
-    N = embedding.shape[0]
-    parts = embedding.reshape(N, views, -1).float()
+    N, views = embedding.shape[:2]
+    parts = embedding.float()
     if reading != "whole":
         c, h, w = pixel_grid(parts.shape[-1])
         grid = parts.reshape(N * views, c, h, w)
@@ -76,11 +76,12 @@ def guess_directions(queries, candidates, directions: list[str], allowed, *, nei
     if neighbours < 1:
         raise ValueError(f"neighbours must be 1 or more, got {neighbours}")
     sim = queries @ candidates.T
+    of = {d: torch.tensor([x == d for x in directions], dtype=torch.bool) for d in ("+", "-")}
     out: list[str | None] = []
     for q in range(sim.shape[0]):
         best, guess = None, None
         for d in ("+", "-"):
-            keep = allowed[q] & torch.tensor([x == d for x in directions], dtype=torch.bool)
+            keep = allowed[q] & of[d]
             if not keep.any():
                 continue
             score = float(sim[q][keep].topk(min(neighbours, int(keep.sum()))).values.mean())
@@ -102,14 +103,13 @@ def balanced_accuracy(truth: list[str], guesses: list[str | None]) -> float | No
 def labelled_successes(ds, gt_threshold: float) -> list[dict]:
     """The dataset's successes whose largest joint change is at least ``gt_threshold`` of the range, each with its
     ``object``, ``way`` (``"0+"``: joint 0 grew) and record ``id``."""
-    from actaim2.collectors.training_data import successful_records
+    from actaim2.collectors.training_data import _primary_mode, successful_records
 
     out = []
     for r in successful_records(ds):
-        d = r["validation"]["delta"]
-        j = max(range(len(d)), key=lambda i: abs(d[i]))
-        if abs(d[j]) >= gt_threshold:
-            out.append({"id": r["id"], "object": r["object"], "way": f"{j}{'+' if d[j] > 0 else '-'}"})
+        m = _primary_mode(r["validation"]["delta"], gt_threshold)  # 2 j (+) or 2 j + 1 (-), -1: none
+        if m >= 0:
+            out.append({"id": r["id"], "object": r["object"], "way": f"{m // 2}{'+-'[m % 2]}"})
     return out
 
 
@@ -125,14 +125,14 @@ def first_per_way(recs: list[dict], limit: int | None) -> list[dict]:
 
 
 def embeddings(ds, recs: list[dict], encoder: str):
-    """``[N, E]``: the stored task embeddings (``pixels``, what the collection wrote) or ``encoder``'s from each
+    """``[N, V, D]``: the stored task embeddings (``pixels``, what the collection wrote) or ``encoder``'s from each
     record's O_init and O_final."""
     import torch
 
     from actaim2 import keys
 
     if encoder == "pixels":
-        return torch.stack([ds.load(r["id"]).get(keys.TASK_EMBEDDING).reshape(-1).float() for r in recs])
+        return torch.stack([ds.load(r["id"]).get(keys.TASK_EMBEDDING).float() for r in recs])
     from actaim2.collectors.success import TaskEmbedder
     from actaim2.modules.encoders import MultiViewEncoder, make_image_encoder
 
@@ -140,13 +140,13 @@ def embeddings(ds, recs: list[dict], encoder: str):
     out = []
     for r in recs:
         td = ds.load(r["id"]).select(*embed.in_keys).to_tensordict().unsqueeze(0)
-        out.append(embed(td).get(keys.TASK_EMBEDDING).reshape(-1).float())
+        out.append(embed(td).get(keys.TASK_EMBEDDING)[0].float())
     return torch.stack(out)
 
 
-def transfer(query_recs, query_emb, cand_recs, cand_emb, *, views: int, readings, neighbours: int,
+def transfer(query_recs, query_emb, cand_recs, cand_emb, *, readings, neighbours: int,
              leave_instance_out: bool) -> dict:
-    """Per reading, the guesses of each query's direction among the candidates of its category (of another
+    """Per reading, the guesses (embeddings ``[N, V, D]``) of each query's direction among the candidates of its category (of another
     instance where ``leave_instance_out``)."""
     import torch
 
@@ -156,7 +156,7 @@ def transfer(query_recs, query_emb, cand_recs, cand_emb, *, views: int, readings
     directions = [c["way"][-1] for c in cand_recs]
     res = {}
     for reading in readings:
-        guesses = guess_directions(read_embedding(query_emb, reading, views), read_embedding(cand_emb, reading, views),
+        guesses = guess_directions(read_embedding(query_emb, reading), read_embedding(cand_emb, reading),
                                    directions, allowed, neighbours=neighbours)
         asked = [i for i, g in enumerate(guesses) if g is not None]
         by_way: dict = defaultdict(lambda: defaultdict(Counter))
@@ -211,23 +211,13 @@ def main(argv=None) -> dict:
         if not recs:
             p.error(f"{f} holds no success that moved a joint by {args.gt_threshold} of its range")
         sets.append((recs, embeddings(ds, recs, args.encoder)))
-    views = _views(folders[0])
     (cand_recs, cand_emb), (query_recs, query_emb) = sets[0], sets[-1]
     out = {"data": str(folders[0]), "heldout": args.heldout, "encoder": args.encoder, "neighbours": args.neighbours,
            "max_per_way": args.max_per_way,
-           "readings": transfer(query_recs, query_emb, cand_recs, cand_emb, views=views, readings=readings,
+           "readings": transfer(query_recs, query_emb, cand_recs, cand_emb, readings=readings,
                                 neighbours=args.neighbours, leave_instance_out=args.heldout is None)}
     print(json.dumps(out))
     return out
-
-
-def _views(folder: Path) -> int:
-    """The cameras of a dataset's records (the embedding's parts)."""
-    from actaim2 import keys
-    from actaim2.collectors.dataset import TrajectoryDataset
-
-    ds = TrajectoryDataset(folder, create=False)
-    return int(ds.load(ds.ids()[0]).get((keys.OBS_INIT, keys.RGB)).shape[-4])
 
 
 if __name__ == "__main__":

@@ -172,22 +172,22 @@ def test_embedding_transfer_guesses_a_direction_from_another_instance_by_what_ea
             g[:, 3, r:r + 8, c:c + 8] = sign * 0.1
             g[:, :3, r:r + 8, c:c + 8] = 0.5
             recs.append({"object": obj, "way": way, "id": str(len(recs))})
-            embs.append(g.flatten())
+            embs.append(g.flatten(1))  # [cameras, features]
     emb = torch.stack(embs)
-    res = mod.transfer(recs, emb, recs, emb, views=2, readings=mod.READINGS, neighbours=1, leave_instance_out=True)
+    res = mod.transfer(recs, emb, recs, emb, readings=mod.READINGS, neighbours=1, leave_instance_out=True)
     assert {r: v["queries"] for r, v in res.items()} == dict.fromkeys(mod.READINGS, 6)
     # the depth signs carry the direction across instances; whole grids that share no pixel do not
     assert res["depth"]["balanced_accuracy"] == 1.0 and res["pool1"]["balanced_accuracy"] == 1.0
     assert res["depth"]["by_way"]["door:1"] == {"0+": {"+": 1}, "0-": {"-": 2}}
     assert res["whole"]["balanced_accuracy"] < 1.0
     # against its own instance (no instance left out) the whole grid finds its direction again
-    own = mod.transfer(recs, emb, recs, emb, views=2, readings=("whole",), neighbours=1, leave_instance_out=False)
+    own = mod.transfer(recs, emb, recs, emb, readings=("whole",), neighbours=1, leave_instance_out=False)
     assert own["whole"]["balanced_accuracy"] == 1.0
     assert mod.balanced_accuracy(["+", "-", "-", "-"], ["-", "-", "-", "-"]) == 0.5  # leaning to one way is chance
     with pytest.raises(ValueError, match="unknown reading"):
-        mod.read_embedding(emb, "pool3", 2)
+        mod.read_embedding(emb, "pool3")
     with pytest.raises(ValueError, match="one direction per candidate"):
-        mod.guess_directions(emb[:1], emb, ["+"], torch.ones(1, 6, dtype=torch.bool))
+        mod.guess_directions(emb[:1].flatten(1), emb.flatten(1), ["+"], torch.ones(1, 6, dtype=torch.bool))
 
 
 def test_embedding_transfer_benchmark_refuses_a_folder_that_is_not_a_dataset_and_a_grid_reading_of_vgg(tmp_path):
