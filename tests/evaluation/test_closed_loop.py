@@ -20,6 +20,7 @@ from actaim2.evaluation.closed_loop import (
     markdown_tables,
     merge_results,
     mode_metrics,
+    moving_stages,
     resampled_metrics,
     wilson_interval,
 )
@@ -201,7 +202,11 @@ def test_merge_results_pools_the_episodes_of_repetitions_and_of_methods_run_apar
     merged = merge_results(json.loads(json.dumps(a)), b, other)  # JSON-loaded or not
     m = merged["objects"]["door:0"]["actaim2"]
     assert m["deltas"] == a["objects"]["door:0"]["actaim2"]["deltas"] + b["objects"]["door:0"]["actaim2"]["deltas"]
-    assert m == {**mode_metrics(m["deltas"]), "deltas": m["deltas"]} and m["n"] == 16
+    staged = a["objects"]["door:0"]["actaim2"]["stage_deltas"] + b["objects"]["door:0"]["actaim2"]["stage_deltas"]
+    assert m["stage_deltas"] == staged and m["moving_stage"] == moving_stages(staged)
+    assert m == {**mode_metrics(m["deltas"]), "deltas": m["deltas"], "stage_deltas": staged,
+                 "moving_stage": m["moving_stage"]} and m["n"] == 16
+    assert "stage_deltas" not in merge_results(a, _result({"actaim2": [[0.5]] * 8}))["objects"]["door:0"]["actaim2"]
     assert merged["overall"]["actaim2"]["n"] == 16 and merged["categories"]["door"]["grasp"]["n"] == 8
     assert set(compare_methods(merged)["baselines"]) == {"grasp"}
     assert merged["num_clusters"] == 2 and "num_clusters" not in merge_results(a, {**b, "num_clusters": 3})
@@ -215,6 +220,38 @@ def test_merge_results_pools_the_episodes_of_repetitions_and_of_methods_run_apar
         merge_results(a, {"objects": {"door:1": other["objects"]["door:0"]}, "gt_threshold": 0.3})
     with pytest.raises(ValueError, match="at least one"):
         merge_results()
+
+
+def test_moving_stages_tells_a_push_on_the_approach_from_a_move_after_the_grasp():
+    pushed_shut = [[-0.35], [-0.4], [-0.4], [-0.4]]  # the initiation pose closed it
+    opened = [[0.0], [0.01], [0.02], [0.4]]  # the manipulating pose opened it
+    nudged = [[0.0], [-0.1], [-0.1], [-0.12]]  # the reaching pose moved it, not far enough
+    still = [[0.0], [0.02], [0.01], [0.03]]  # under MOVED: not counted
+    there_and_back = [[0.3], [0.3], [0.3], [-0.1]]  # the last pose undid the first and went on
+    two_joints = [[0.0, 0.1], [0.0, 0.1], [0.5, 0.1], [0.5, 0.1]]  # the largest final change counts
+    c = moving_stages([pushed_shut, opened, nudged, still, there_and_back, two_joints])
+    assert c == {"moved": [1, 1, 1, 2], "succeeded": [1, 0, 1, 1]}
+    assert moving_stages([]) == {"moved": [0] * 4, "succeeded": [0] * 4}
+    with pytest.raises(ValueError, match="stages, joints"):
+        moving_stages([pushed_shut, pushed_shut[:3]])
+
+
+def test_evaluate_methods_keeps_each_episodes_changes_after_every_key_pose():
+    calls = []
+
+    def push_then_pull(td):  # the one-joint env's change is the key pose's x: -0.1 after stage 0, then 0.45
+        stage = len(calls) % 4
+        calls.append(stage)
+        return td.set(keys.ACTION, torch.tensor([[-0.1 if stage == 0 else 0.45, *([0.0] * 7)]]))
+
+    res = _evaluate({"actaim2": {"policy": push_then_pull, "conditioned": True}}, seed=0)
+    m = res["objects"]["door:0"]["actaim2"]
+    assert len(m["stage_deltas"]) == 8 and all(len(e) == 4 for e in m["stage_deltas"])
+    assert m["stage_deltas"][0][0] == pytest.approx([-0.1]) and m["stage_deltas"][0][3] == pytest.approx([0.45])
+    assert m["moving_stage"] == {"moved": [0, 8, 0, 0], "succeeded": [0, 8, 0, 0]}
+    assert res["overall"]["actaim2"]["moving_stage"] == m["moving_stage"]
+    table = markdown_tables(res)
+    assert "Which key pose moved the part" in table and "| actaim2 | 0 (0) | 8 (8) | 0 (0) | 0 (0) |" in table
 
 
 def test_merge_results_keeps_the_objects_of_different_runs_apart():
