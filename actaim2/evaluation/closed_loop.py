@@ -479,6 +479,10 @@ def _summarised(per_object: dict, gt_threshold: float) -> dict:
     return {"objects": per_object, "categories": categories, "overall": overall, "gt_threshold": gt_threshold}
 
 
+#: Per-episode records besides ``deltas`` that :func:`merge_results` pools where every input has them.
+_POOLED_RECORDS = ("visual", "stage_deltas")
+
+
 def merge_results(*results: dict, runs: Sequence[str] | None = None) -> dict:
     """Pool the episodes of several :func:`evaluate_methods` results (JSON-loaded or not) into one.
 
@@ -514,8 +518,8 @@ def merge_results(*results: dict, runs: Sequence[str] | None = None) -> dict:
         raise ValueError(f"merge_results: the results were scored at different gt_thresholds {sorted(thresholds)}")
     threshold = thresholds.pop()
     pooled: dict = {}
-    seen: dict = {}  # the episodes' visual records, where every part pooled had them (evaluate_methods' visual=)
-    staged: dict = {}  # the episodes' per-stage changes, where every part pooled had them
+    # the episodes' other records (visual: evaluate_methods' visual=; stage_deltas), where every part pooled had them
+    extra: dict = {}
     for i, r in enumerate(results):
         for obj, ms in r["objects"].items():
             for name, m in ms.items():
@@ -523,12 +527,10 @@ def merge_results(*results: dict, runs: Sequence[str] | None = None) -> dict:
                     raise ValueError(f"merge_results: {name!r} on {obj} in result {i} has no episodes ('deltas')")
                 key = obj if runs is None else f"{obj}@{runs[i]}"
                 pooled.setdefault(key, {}).setdefault(name, []).extend(m["deltas"])
-                records = seen.setdefault(key, {}).setdefault(name, [])
-                if records is not None:
-                    seen[key][name] = records + list(m["visual"]) if "visual" in m else None
-                st = staged.setdefault(key, {}).setdefault(name, [])
-                if st is not None:
-                    staged[key][name] = st + list(m["stage_deltas"]) if "stage_deltas" in m else None
+                kept = extra.setdefault(key, {}).setdefault(name, dict.fromkeys(_POOLED_RECORDS, ()))
+                for k, records in kept.items():
+                    if records is not None:
+                        kept[k] = [*records, *m[k]] if k in m else None
     per_object = {}
     for obj, ms in pooled.items():
         per_object[obj] = {}
@@ -539,11 +541,10 @@ def merge_results(*results: dict, runs: Sequence[str] | None = None) -> dict:
                                  "the results are of different objects under one name")
             per_object[obj][name] = mode_metrics(deltas, gt_threshold=threshold)
             per_object[obj][name]["deltas"] = deltas
-            if seen[obj][name] is not None:
-                per_object[obj][name]["visual"] = seen[obj][name]
-            if staged[obj][name] is not None:
-                per_object[obj][name]["stage_deltas"] = staged[obj][name]
-                per_object[obj][name]["moving_stage"] = moving_stages(staged[obj][name], gt_threshold=threshold)
+            per_object[obj][name].update({k: v for k, v in extra[obj][name].items() if v is not None})
+            if "stage_deltas" in per_object[obj][name]:
+                per_object[obj][name]["moving_stage"] = moving_stages(per_object[obj][name]["stage_deltas"],
+                                                                      gt_threshold=threshold)
     sets = {obj: sorted(ms) for obj, ms in per_object.items()}
     if len({tuple(v) for v in sets.values()}) > 1:
         raise ValueError(f"merge_results: the objects were evaluated with different methods {sets}")
