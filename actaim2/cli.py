@@ -369,7 +369,8 @@ def _pipeline_config(args):
                  "action_predictor_view_size", "action_predictor_view_points", "balance", "balance_ways",
                  "mode_selector_coverage", "mode_selector_coverage_anchor", "mode_selector_obs_noise",
                  "mode_selector_decoder", "mode_selector_prior_latent", "min_share",
-                 "min_way_share", "move_gain", "surface_stages", "surface", "action_predictor_candidates",
+                 "min_way_share", "move_gain", "surface_stages", "surface", "move_along_approach",
+                 "action_predictor_candidates",
                  "action_predictor_combine", "selection_samples",
                  "action_predictor_workspace", "action_predictor_generated"):
         v = getattr(args, name, None)
@@ -377,6 +378,8 @@ def _pipeline_config(args):
             setattr(cfg, name, v)
     if getattr(args, "reach", None) is not None:
         cfg.reach = args.reach or None  # 0: no reach test
+    if getattr(args, "approach_distance", None) is not None:
+        cfg.approach_distance = args.approach_distance or None  # 0: the predictor's own initiation pose
     if getattr(args, "grasp_proposer", None) is not None:
         cfg.grasp_proposer = args.grasp_proposer
     if getattr(args, "quick", False):  # a smoke-sized run (tests, tutorials)
@@ -530,6 +533,51 @@ def run_surface_stages(run, *, summary: dict | None = None) -> tuple[int, ...]:
     return tuple(int(s) for s in summary.get("config", {}).get("surface_stages") or ())
 
 
+def run_approach_distance(run, *, summary: dict | None = None) -> float | None:
+    """The ``approach_distance`` a pipeline run's policies were evaluated with, from its ``summary.json`` (None
+    for a run without one, or from before the option); ``summary`` as :func:`run_surface_stages`."""
+    from .pipeline import run_summary
+
+    summary = run_summary(run) if summary is None else summary
+    value = summary.get("config", {}).get("approach_distance")
+    return None if value is None else float(value)
+
+
+def run_move_along_approach(run, *, summary: dict | None = None) -> bool:
+    """The ``move_along_approach`` a pipeline run's policies were evaluated with, from its ``summary.json``
+    (False for a run without one, or from before the option); ``summary`` as :func:`run_surface_stages`."""
+    from .pipeline import run_summary
+
+    summary = run_summary(run) if summary is None else summary
+    return bool(summary.get("config", {}).get("move_along_approach", False))
+
+
+#: The decoding options `evaluate policy` and `evaluate select-predictor` take from the run's summary where the
+#: command line does not give them.
+RUN_DECODING = ("surface_stages", "surface", "approach_distance", "move_along_approach")
+
+
+def run_decoding(args, run, *, summary: dict | None = None) -> dict:
+    """The policies' decoding options (:data:`actaim2.pipeline.DECODING_OPTIONS`): ``args``' own, and for each
+    of :data:`RUN_DECODING` it leaves unset (None), the run's (its ``summary.json``, read once and only then;
+    ``summary``: already read)."""
+    if summary is None:
+        summary = {}
+        if any(getattr(args, name) is None for name in RUN_DECODING):
+            from .pipeline import run_summary
+
+            summary = run_summary(run)
+    readers = {"surface_stages": run_surface_stages, "surface": run_surface,
+               "approach_distance": run_approach_distance, "move_along_approach": run_move_along_approach}
+    out = {"move_gain": args.move_gain}
+    for name in RUN_DECODING:
+        given = getattr(args, name)
+        out[name] = readers[name](run, summary=summary) if given is None else given
+    if not out["approach_distance"]:  # 0 on the command line: the predictor's own initiation pose
+        out["approach_distance"] = None
+    return out
+
+
 def run_surface(run, *, summary: dict | None = None) -> str:
     """The ``surface`` a pipeline run's policies were evaluated with, from its ``summary.json`` (``"cloud"``
     for a run without one, or from before the option); ``summary`` as :func:`run_surface_stages`."""
@@ -539,14 +587,35 @@ def run_surface(run, *, summary: dict | None = None) -> str:
     return str(summary.get("config", {}).get("surface") or "cloud")
 
 
+def _approach_distance(value: str) -> float:
+    """``--approach-distance``: metres, positive, or 0 / ``none`` (the predictor's own initiation pose)."""
+    if value.lower() == "none":
+        return 0.0
+    try:
+        d = float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--approach-distance takes metres (0.1) or none, got {value!r}") from None
+    if not 0 <= d < float("inf"):
+        raise argparse.ArgumentTypeError(f"--approach-distance must be a distance in metres (0 or none: the "
+                                         f"predictor's own initiation pose), got {value}")
+    return d
+
+
+_APPROACH_DISTANCE_HELP = ("the policies' initiation pose this far (metres) behind the reaching pose they estimate "
+                           "from O_init, along its approach axis, as the samplers place theirs (0 or none: the "
+                           "predictor's own initiation pose)")
+_MOVE_ALONG_APPROACH_HELP = ("the policies' last move from the grasp along the gripper's approach axis, its whole "
+                             "length (--no-move-along-approach: the predictor's position)")
+
+
 def cmd_evaluate_policy(args) -> int:
     _quiet_sapien()
     from .collectors.iterative import make_collection_env
     from .evaluation.closed_loop import evaluate_methods, markdown_tables
     from .pipeline import build_methods, run_summary
 
-    # read only when the run's objects, surface stages or surface are wanted, and then once
-    summary = run_summary(args.run) if not args.objects or args.surface_stages is None or args.surface is None \
+    # read only when the run's objects or one of its decoding options are wanted, and then once
+    summary = run_summary(args.run) if not args.objects or any(getattr(args, n) is None for n in RUN_DECODING) \
         else {}
     objects = args.objects
     if not objects:  # the run's training objects, from its summary
@@ -554,13 +623,9 @@ def cmd_evaluate_policy(args) -> int:
         if not objects:
             raise SystemExit(f"actaim2 evaluate policy: {Path(args.run) / 'summary.json'} not found (a run not "
                              "finished?): the run's objects are read from it, so name them with --objects")
-    surface_stages = run_surface_stages(args.run, summary=summary) if args.surface_stages is None else \
-        args.surface_stages
-    surface = run_surface(args.run, summary=summary) if args.surface is None else args.surface
     try:
         methods = build_methods(args.run, seed=args.seed, reach=args.reach or None,
-                                grasp_proposer=args.grasp_proposer, move_gain=args.move_gain,
-                                surface_stages=surface_stages, surface=surface)
+                                grasp_proposer=args.grasp_proposer, **run_decoding(args, args.run, summary=summary))
     except (FileNotFoundError, ValueError) as e:
         raise SystemExit(f"actaim2 evaluate policy: {e}") from None
     K = methods["actaim2"]["policy"].mode_selector.config.num_clusters
@@ -610,17 +675,13 @@ def visual_table(judged: dict) -> str:
 
 def cmd_evaluate_select_predictor(args) -> int:
     _quiet_sapien()
-    from .pipeline import install_action_predictor, run_summary, select_action_predictor
+    from .pipeline import install_action_predictor, select_action_predictor
 
     run = Path(args.run)
-    # the run's summary, read once, where its surface stages or surface are wanted
-    summary = run_summary(run) if args.surface_stages is None or args.surface is None else {}
-    surface_stages = run_surface_stages(run, summary=summary) if args.surface_stages is None else args.surface_stages
-    surface = run_surface(run, summary=summary) if args.surface is None else args.surface
     try:
         sel = select_action_predictor(run, args.candidates, objects=args.objects, conditioned=not args.no_mode,
                                       samples=args.samples, seed=args.seed, camera_size=args.camera_size,
-                                      move_gain=args.move_gain, surface_stages=surface_stages, surface=surface)
+                                      **run_decoding(args, run))
     except (FileNotFoundError, ValueError) as e:
         raise SystemExit(f"actaim2 evaluate select-predictor: {e}") from None
     if args.install:
@@ -776,6 +837,10 @@ def build_parser() -> argparse.ArgumentParser:
     ep.add_argument("--surface", choices=SURFACE_CHOICES, default=None,
                     help="which of the cloud's points: all (cloud) or those of its handle-like segments (handles, "
                          "all where it has none); default: the run's own, else cloud")
+    ep.add_argument("--approach-distance", type=_approach_distance, default=None,
+                    help=_APPROACH_DISTANCE_HELP + "; default: the run's own, else none")
+    ep.add_argument("--move-along-approach", action=argparse.BooleanOptionalAction, default=None,
+                    help=_MOVE_ALONG_APPROACH_HELP + "; default: the run's own, else not")
     ep.add_argument("--visual", action="store_true",
                     help="also judge every episode by the visual filter against the run's collected trajectories "
                          "(no labels; the result's 'visual')")
@@ -815,6 +880,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="as `evaluate policy --surface-stages` (default: the run's own)")
     es.add_argument("--surface", choices=SURFACE_CHOICES, default=None,
                     help="as `evaluate policy --surface` (default: the run's own)")
+    es.add_argument("--approach-distance", type=_approach_distance, default=None,
+                    help="as `evaluate policy --approach-distance` (default: the run's own)")
+    es.add_argument("--move-along-approach", action=argparse.BooleanOptionalAction, default=None,
+                    help="as `evaluate policy --move-along-approach` (default: the run's own)")
     es.add_argument("--install", action="store_true",
                     help="copy the chosen checkpoint to the run's action_predictor.pt (action_predictor_no_mode.pt "
                          "with --no-mode); refused where another file is there")
@@ -893,6 +962,10 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--surface", choices=SURFACE_CHOICES, default=None,
                     help="which of the cloud's points: all (cloud, the default) or those of its handle-like "
                          "segments (handles, all where it has none)")
+    pl.add_argument("--approach-distance", type=_approach_distance, default=None,
+                    help=_APPROACH_DISTANCE_HELP + "; default: none")
+    pl.add_argument("--move-along-approach", action=argparse.BooleanOptionalAction, default=None,
+                    help=_MOVE_ALONG_APPROACH_HELP + "; default: not")
     pl.add_argument("--min-share", type=float, default=None,
                     help="train the models only on the successes whose change is at least this share of the "
                          "largest of their visual way (0 to 1; default: every success the filter passed)")

@@ -112,6 +112,11 @@ class PipelineConfig:
     # which points those are (ActAIM2Policy's surface): "cloud", all of the cloud's; "handles", those of its
     # handle-like segments (handle_segments), all of them where it has none
     surface: str = "cloud"
+    # the evaluated policies' initiation pose this far (metres) behind the reaching pose they estimate from O_init,
+    # as the samplers place theirs (ActAIM2Policy's approach_distance; None: the predictor's own initiation pose)
+    approach_distance: float | None = None
+    # the evaluated policies' last move along the gripper's approach axis (ActAIM2Policy's move_along_approach)
+    move_along_approach: bool = False
     # both mode selectors' steps: at 600 the faucet's two ways, 30 times smaller changes than a cabinet's, were
     # reconstructed no closer than their spread and three of its clusters generated 1.1-4.3 spreads off its data
     # (0.5-1.9 at 1200); ActAIM2's ssr 0.82 against 0.85 at 1200 (144 episodes on the same data and predictor)
@@ -339,7 +344,7 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
         load_mode_selector,
         train_mode_selector,
     )
-    from .modules.policy import check_surface, check_surface_stages
+    from .modules.policy import check_approach_distance, check_surface, check_surface_stages
     from .modules.vqvae import (
         evaluate_vqvae_mode_selector,
         load_vqvae_mode_selector,
@@ -358,6 +363,7 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
     check_obs_noise(cfg.mode_selector_obs_noise, "mode_selector_obs_noise")
     check_mode_selector_decoder(cfg.mode_selector_decoder)
     check_surface(cfg.surface, check_surface_stages(cfg.surface_stages))
+    check_approach_distance(cfg.approach_distance)
     encoder = MultiViewEncoder(make_image_encoder("pixels"))
     if cfg.action_predictor_embedding_pool:  # a pool the embedding's grid cannot take, named now, not after collection
         try:
@@ -474,7 +480,7 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
     # 4. closed-loop evaluation against the baselines, on training and held-out instances
     t = time.perf_counter()
     methods = build_methods(out, encoder=encoder, seed=cfg.seed, reach=cfg.reach, grasp_proposer=cfg.grasp_proposer,
-                            move_gain=cfg.move_gain, surface_stages=cfg.surface_stages, surface=cfg.surface)
+                            **decoding_options(cfg))
 
     def env_fn(obj):
         return make_collection_env(obj, camera_size=cfg.camera_size, stepwise=True)
@@ -586,8 +592,7 @@ def _select_action_predictors(out: Path, cfg: PipelineConfig, n: int, paths: tup
             chosen = select_action_predictor(out, [candidate_path(path, i) for i in range(n)], objects=cfg.objects,
                                              conditioned=conditioned, samples=cfg.selection_samples, seed=cfg.seed,
                                              clusters=cfg.clusters,
-                                             camera_size=cfg.camera_size, move_gain=cfg.move_gain,
-                                             surface_stages=cfg.surface_stages, surface=cfg.surface,
+                                             camera_size=cfg.camera_size, **decoding_options(cfg),
                                              progress=cfg.progress)
             saved[name] = {k: v for k, v in chosen.items() if k not in ("visual", "episodes")}
             write_json_atomic(out / SELECTION_FILE, saved)
@@ -599,9 +604,20 @@ def _select_action_predictors(out: Path, cfg: PipelineConfig, n: int, paths: tup
 METHODS = ("actaim2", "vqvae", "ap_no_mode", "random", "grasp")
 
 
+#: The :class:`PipelineConfig` fields that set how the evaluated policies decode the predictor's key poses
+#: (:class:`~actaim2.modules.policy.ActAIM2Policy`'s keyword arguments of the same names).
+DECODING_OPTIONS = ("move_gain", "surface_stages", "surface", "approach_distance", "move_along_approach")
+
+
+def decoding_options(cfg) -> dict:
+    """``cfg``'s :data:`DECODING_OPTIONS`, for :func:`build_methods` and :func:`select_action_predictor`."""
+    return {name: getattr(cfg, name) for name in DECODING_OPTIONS}
+
+
 def build_methods(run_dir: str | Path, *, encoder=None, seed: int = 0, reach: float | None = REACH,
                   grasp_proposer: str = "antipodal", move_gain: float = 1.0,
-                  surface_stages: Sequence[int] = (), surface: str = "cloud") -> dict:
+                  surface_stages: Sequence[int] = (), surface: str = "cloud", approach_distance: float | None = None,
+                  move_along_approach: bool = False) -> dict:
     """ActAIM2 and its baselines (:data:`METHODS`) from a pipeline run's checkpoints, for
     :func:`~actaim2.evaluation.closed_loop.evaluate_methods`.
 
@@ -613,7 +629,9 @@ def build_methods(run_dir: str | Path, *, encoder=None, seed: int = 0, reach: fl
     policies stretch their last move by ``move_gain`` (see
     :class:`~actaim2.modules.policy.ActAIM2Policy`; 1.0: the predictors' poses as they are) and choose
     the positions of ``surface_stages`` among the points of O_init's cloud (``()``: anywhere), all of
-    them or (``surface="handles"``) those of its handle-like segments.
+    them or (``surface="handles"``) those of its handle-like segments; with ``approach_distance`` their
+    initiation pose goes that far behind the reach they estimate, and with ``move_along_approach`` their
+    last move goes along the gripper's approach axis.
     """
     from .collectors.iterative import make_grasp_sampler
     from .collectors.samplers import RandomSampler
@@ -635,7 +653,8 @@ def build_methods(run_dir: str | Path, *, encoder=None, seed: int = 0, reach: fl
     def bounds(env):
         return env.base_env.base_env.workspace_bounds(margin=0.05)
 
-    decoding = {"move_gain": move_gain, "surface_stages": tuple(surface_stages), "surface": surface}
+    decoding = {"move_gain": move_gain, "surface_stages": tuple(surface_stages), "surface": surface,
+                "approach_distance": approach_distance, "move_along_approach": move_along_approach}
     return {
         "actaim2": {"policy": ActAIM2Policy(ap, encoder, load_mode_selector(run_dir / "mode_selector.pt"),
                                             **decoding), "conditioned": True},
@@ -703,6 +722,7 @@ def select_action_predictor(run_dir: str | Path, candidates: Sequence[str | Path
                             conditioned: bool = True, samples: int = 1, seed: int = 0, clusters: int | None = None,
                             camera_size: int | None = None,
                             move_gain: float = 1.0, surface_stages: Sequence[int] = (), surface: str = "cloud",
+                            approach_distance: float | None = None, move_along_approach: bool = False,
                             progress: bool = True) -> dict:
     """Choose among trainings of the action predictor without labels: the one whose closed-loop episodes the
     visual success filter passes most often.
@@ -762,7 +782,8 @@ def select_action_predictor(run_dir: str | Path, candidates: Sequence[str | Path
                          f"clusters, not {clusters}")
     clusters = int(clusters or (mode_selector.config.num_clusters if conditioned
                                 else saved.get("config", {}).get("clusters", 8)))
-    decoding = {"move_gain": move_gain, "surface_stages": tuple(surface_stages), "surface": surface}
+    decoding = {"move_gain": move_gain, "surface_stages": tuple(surface_stages), "surface": surface,
+                "approach_distance": approach_distance, "move_along_approach": move_along_approach}
     names = [f"candidate{i}" for i in range(len(candidates))]
     # every candidate takes ActAIM2's draws, so all of them draw the same mode-selector latents: they differ by
     # their predictor only
@@ -829,6 +850,13 @@ def write_report(path: Path, summary: dict) -> None:
         lines += ["The three policies chose the positions of stages "
                   f"{', '.join(str(s) for s in cfg['surface_stages'])} among {among}, the "
                   "best by the action predictor's heatmaps (surface_stages, surface).", ""]
+    if cfg.get("approach_distance"):
+        lines += [f"The three policies placed their initiation pose {cfg['approach_distance']} m behind the reaching "
+                  "pose they estimated from O_init, along its approach axis, as the samplers place theirs "
+                  "(approach_distance).", ""]
+    if cfg.get("move_along_approach"):
+        lines += ["The three policies made their last move along the gripper's approach axis, its whole length "
+                  "(move_along_approach).", ""]
     for name, sel in (summary.get("action_predictor_selection") or {}).items():
         if sel.get("ensemble"):
             lines += [f"{name}: its {sel['ensemble']} trainings read as one, each output the mean of their "

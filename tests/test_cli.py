@@ -303,17 +303,68 @@ def test_cli_surface_stages_parse_to_stage_indices_and_refuse_others(capsys):
         assert "--surface-stages takes stage indices 0-3" in capsys.readouterr().err
 
 
-def test_evaluate_policy_reads_no_summary_when_told_the_objects_and_the_surface_stages(tmp_path):
+def test_evaluate_policy_reads_no_summary_when_told_the_objects_and_the_decoding(tmp_path):
     from actaim2.cli import main
 
     (tmp_path / "summary.json").write_text('{"config": {"surface_')  # cut short: reading it would fail
+    told = {"--surface-stages": "none", "--surface": "cloud", "--approach-distance": "none",
+            "--no-move-along-approach": None}
+
+    def argv(leave_out=None):
+        out = ["evaluate", "policy", "--run", str(tmp_path), "--objects", "faucet:1"]
+        for flag, value in told.items():
+            if flag != leave_out:
+                out += [flag] if value is None else [flag, value]
+        return out
+
     with pytest.raises(SystemExit, match="lacks"):  # it goes on to the checkpoints, which are not there
-        main(["evaluate", "policy", "--run", str(tmp_path), "--objects", "faucet:1", "--surface-stages", "none",
-              "--surface", "cloud"])
-    with pytest.raises(ValueError, match="not a pipeline summary"):  # wanting the surface stages, it reads it
-        main(["evaluate", "policy", "--run", str(tmp_path), "--objects", "faucet:1", "--surface", "cloud"])
-    with pytest.raises(ValueError, match="not a pipeline summary"):  # and wanting the surface
-        main(["evaluate", "policy", "--run", str(tmp_path), "--objects", "faucet:1", "--surface-stages", "none"])
+        main(argv())
+    for flag in told:  # wanting any one of the run's own, it reads the summary
+        with pytest.raises(ValueError, match="not a pipeline summary"):
+            main(argv(leave_out=flag))
+
+
+def test_cli_approach_distance_and_move_along_approach_default_to_the_runs_own(tmp_path, capsys):
+    import json
+    from types import SimpleNamespace
+
+    from actaim2.cli import _pipeline_config, build_parser, run_decoding
+    from actaim2.pipeline import DECODING_OPTIONS, PipelineConfig, decoding_options
+
+    parser = build_parser()
+    assert PipelineConfig().approach_distance is None and PipelineConfig().move_along_approach is False
+    cfg = _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--approach-distance", "0.1",
+                                              "--move-along-approach"]))
+    assert cfg.approach_distance == 0.1 and cfg.move_along_approach is True
+    assert set(decoding_options(cfg)) == set(DECODING_OPTIONS) and decoding_options(cfg)["approach_distance"] == 0.1
+    assert _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--approach-distance", "0"])) \
+        .approach_distance is None
+    args = parser.parse_args(["evaluate", "policy", "--run", str(tmp_path)])
+    assert args.approach_distance is None and args.move_along_approach is None  # the run's own
+    want = {"move_gain": 1.0, "surface_stages": (), "surface": "cloud", "approach_distance": None,
+            "move_along_approach": False}
+    assert run_decoding(args, tmp_path) == want  # no summary: the policies' defaults
+    (tmp_path / "summary.json").write_text(json.dumps({"config": {
+        "surface_stages": [1, 2], "surface": "handles", "approach_distance": 0.1, "move_along_approach": True}}))
+    assert run_decoding(args, tmp_path) == {"move_gain": 1.0, "surface_stages": (1, 2), "surface": "handles",
+                                            "approach_distance": 0.1, "move_along_approach": True}
+    told = parser.parse_args(["evaluate", "select-predictor", "--run", str(tmp_path), "--candidates", "a.pt",
+                              "--approach-distance", "none", "--no-move-along-approach"])
+    got = run_decoding(told, tmp_path)
+    assert got["approach_distance"] is None and got["move_along_approach"] is False and got["surface"] == "handles"
+    given = SimpleNamespace(move_gain=1.3, surface_stages=(), surface="cloud", approach_distance=0.05,
+                            move_along_approach=False)
+    (tmp_path / "summary.json").write_text("[")  # all told: the summary is not read
+    assert run_decoding(given, tmp_path) == {**want, "move_gain": 1.3, "approach_distance": 0.05}
+    for bad in ("-0.1", "inf", "far"):
+        with pytest.raises(SystemExit):
+            parser.parse_args(["evaluate", "policy", "--run", "x", "--approach-distance", bad])
+        assert "--approach-distance" in capsys.readouterr().err
+    from actaim2.pipeline import run_pipeline
+
+    with pytest.raises(ValueError, match="approach_distance must be a positive number"):  # before any collection
+        run_pipeline(tmp_path / "run", PipelineConfig(approach_distance=-0.1))
+    assert not (tmp_path / "run").exists()
 
 
 def test_cli_surface_names_the_policies_point_sets_and_takes_the_runs_own_by_default(tmp_path, capsys):
@@ -601,7 +652,7 @@ def test_cli_action_predictor_embedding_pool_round_trip_and_refusal_before_colle
     assert not (tmp_path / "run").exists()
 
 
-def test_the_report_says_which_points_the_policies_chose_their_surface_stages_among(tmp_path):
+def test_the_report_says_how_the_policies_decoded_their_key_poses(tmp_path):
     from actaim2.pipeline import write_report
 
     def report(config):
@@ -616,6 +667,12 @@ def test_the_report_says_which_points_the_policies_chose_their_surface_stages_am
     assert "stages 1, 2 among the points of O_init's fused cloud" in cloud and "handle" not in cloud
     assert "stages 1, 2 among the points of the handle-like segments of O_init's fused cloud" in report(
         {"surface_stages": [1, 2], "surface": "handles"})
+    # the initiation behind the reach and the move along the approach: said only when on
+    plain = report({"approach_distance": None, "move_along_approach": False})
+    assert "approach_distance" not in plain and "move_along_approach" not in plain
+    both = report({"approach_distance": 0.1, "move_along_approach": True})
+    assert "initiation pose 0.1 m behind the reaching pose" in both
+    assert "last move along the gripper's approach axis" in both
     # the mode selector's prior: said only when it left out y
     assert "global latent y" not in report({"mode_selector_prior_latent": True})
     assert "did not read the global latent y: p(x | c, O)" in report({"mode_selector_prior_latent": False})

@@ -37,6 +37,27 @@ no label, the observation's geometry only); a row where none is found keeps the 
 cloud. On a held-out door whose handle sits 9 cm higher than the training doors', one
 training's predictor, given the door's own opening embedding, put the grasp at the
 training doors' height, under the handle; among the handle's points it takes the handle.
+
+``approach_distance`` places the initiation pose as the collection's samplers place
+theirs (:func:`~actaim2.collectors.policies.approach_and_move`): that far behind the
+reaching pose, along its approach axis, with its rotation. The reaching pose is the one
+the predictor estimates from O_init for stage 1 with the episode's embedding, chosen
+among the points of ``surface`` where stage 1 is one of the ``surface_stages``. None,
+the default, executes the predictor's own initiation pose. Held out, the predictor's
+initiation and reaching poses often push the part before any grasp: on one run's second
+held-out six, 29 of ActAIM2's 34 successes were made by those two poses
+(:func:`~actaim2.evaluation.closed_loop.moving_stages`), as 28 of the random sampler's
+29 were; an initiation behind the reach comes at the part along the approach axis.
+
+``move_along_approach`` executes the last key pose's move from the one before along the
+approach axis of the last pose's rotation (the gripper's z-axis), its whole length, pulling
+or pushing as the move's projection on that axis says; ``move_gain`` then stretches it.
+
+The two together, with stages 1 and 2 on the handles, over three trainings of one run's predictor
+(ssr / modes found / normalised entropy, means): on its first held-out six 0.474 / 1.05 / 0.093
+against 0.440 / 1.44 / 0.258 as it is, on its second 0.208 / 0.83 / 0.078 against 0.222 / 0.50 / 0.
+More modes on the second six, fewer on the first: both are off by default (the README's "Which key
+pose moved the part, held out").
 """
 
 from __future__ import annotations
@@ -51,7 +72,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from .. import keys
-from ..envs.keypose import NUM_STAGES
+from ..envs.keypose import NUM_STAGES, quat_to_matrix
 from ..envs.transforms import ObservationViews
 from .action_predictor import ActionPredictor
 from .encoders import MultiViewEncoder
@@ -76,6 +97,12 @@ class ActAIM2Policy(TensorDictModuleBase):
             workspace (``()``, the default: anywhere). See the module docstring.
         surface: which of those points: ``"cloud"`` (default), all of them; ``"handles"``, those of the
             cloud's handle-like segments (:func:`handle_points`), all of them where there is none.
+        approach_distance: the initiation pose goes this far (metres) behind the reaching pose estimated
+            from O_init, along its approach axis, with its rotation (None, the default: the predictor's own
+            initiation pose). See the module docstring.
+        move_along_approach: the last key pose's move from the one before goes along the approach axis
+            of the last pose's rotation, its whole length, its sign the move's projection on that axis
+            (False, the default: the predictor's position).
 
     Keys: reads the camera keys, ``obs_init``, ``stage`` and ``cluster``; writes
     ``action`` ``[B, 8]``, ``obs_features``, ``generated_embedding`` and ``("policy",
@@ -84,11 +111,14 @@ class ActAIM2Policy(TensorDictModuleBase):
 
     def __init__(self, action_predictor: ActionPredictor, encoder: MultiViewEncoder, mode_selector=None, *,
                  sample: bool = True, num_points: int | None = None, move_gain: float = 1.0,
-                 surface_stages: Sequence[int] = (), surface: str = "cloud"):
+                 surface_stages: Sequence[int] = (), surface: str = "cloud", approach_distance: float | None = None,
+                 move_along_approach: bool = False):
         super().__init__()
         if not math.isfinite(move_gain) or move_gain <= 0:
             raise ValueError(f"move_gain must be a positive number, got {move_gain}")
         self.move_gain = float(move_gain)
+        self.approach_distance = check_approach_distance(approach_distance)
+        self.move_along_approach = bool(move_along_approach)
         self.surface_stages = check_surface_stages(surface_stages)
         self.surface = check_surface(surface, self.surface_stages)
         self.action_predictor = action_predictor
@@ -141,22 +171,58 @@ class ActAIM2Policy(TensorDictModuleBase):
         views = views[0] if len(views) == 1 else torch.where(first.reshape(-1, 1, 1, 1, 1), *views)
         inp = TensorDict({keys.ORTHO_VIEWS: views, keys.TASK_EMBEDDING: emb.reshape(views.shape[0], -1),
                           keys.STAGE: stage.clamp(0, 3)}, [views.shape[0]])
-        cands = mask = None
+        cloud = {}
+
+        def candidates(rows: torch.Tensor):  # O_init's points for the rows given, where their stage is on the surface
+            if not bool(rows.any()):
+                return None, None
+            if not cloud:
+                cloud["points"], _, cloud["mask"], _ = self.views_init.cloud(sub.clone(False))
+            mask = cloud["mask"] & rows.to(cloud["mask"].device)[:, None]
+            return cloud["points"], handle_points(cloud["points"], mask) if self.surface == "handles" else mask
+
         on_surface = torch.isin(stage.cpu(), torch.tensor(self.surface_stages, dtype=torch.long))
-        if bool(on_surface.any()):  # those stages' positions: points of the object as O_init saw it
-            cands, _, mask, _ = self.views_init.cloud(sub.clone(False))
-            mask = mask & on_surface.to(mask.device)[:, None]
-            if self.surface == "handles":
-                mask = handle_points(cands, mask)
+        cands, mask = candidates(on_surface)  # those stages' positions: points of the object as O_init saw it
         act = self.action_predictor.predict_keypose(inp, candidates=cands, candidate_mask=mask)
+        if self.approach_distance is not None and bool(first.any()):
+            act[:, :7] = torch.where(first.to(act.device)[:, None], self.behind_reach(inp, first, candidates), act[:, :7])
         prev = tensordict.get(keys.PREVIOUS_POSITION, None)
         last = (stage == NUM_STAGES - 1).to(act.device)
-        if self.move_gain != 1.0 and prev is not None and bool(last.any()):
-            act[:, :3] = torch.where(last[:, None], self.stretch(prev.reshape(-1, 3).to(act), act[:, :3]), act[:, :3])
+        if prev is not None and bool(last.any()) and (self.move_along_approach or self.move_gain != 1.0):
+            pos = act[:, :3]
+            if self.move_along_approach:
+                pos = self.along_approach(prev.reshape(-1, 3).to(act), pos, act[:, 3:7])
+            if self.move_gain != 1.0:
+                pos = self.stretch(prev.reshape(-1, 3).to(act), pos)
+            act[:, :3] = torch.where(last[:, None], pos, act[:, :3])
         out = act.reshape(*tensordict.batch_size, -1).to(tensordict.device or "cpu")
         tensordict.set(keys.ACTION, out)
         tensordict.set(keys.PREVIOUS_POSITION, out[..., :3].clone())
         return tensordict
+
+    def behind_reach(self, inp: TensorDictBase, first: torch.Tensor, candidates) -> torch.Tensor:
+        """Initiation positions and rotations ``[B, 7]``: ``approach_distance`` behind the stage-1 pose estimated
+        from ``inp``'s views (O_init's, in the ``first`` rows), with its rotation; ``candidates(rows)`` gives
+        O_init's points for stage 1 where it is one of the ``surface_stages``."""
+        reach_inp = inp.clone(False)
+        reach_inp.set(keys.STAGE, torch.ones_like(inp.get(keys.STAGE)))
+        cands, mask = candidates(first.cpu()) if 1 in self.surface_stages else (None, None)
+        reach = self.action_predictor.predict_keypose(reach_inp, candidates=cands, candidate_mask=mask)
+        views = self.action_predictor.views
+        lo, hi = views.center.to(reach) - views.half_size, views.center.to(reach) + views.half_size
+        q = reach[:, 3:7]
+        p0 = (reach[:, :3] - self.approach_distance * quat_to_matrix(q)[..., :, 2]).clamp(lo, hi)
+        return torch.cat([p0, q], -1)
+
+    def along_approach(self, start: torch.Tensor, end: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+        """``start`` moved ``|end - start|`` along the approach axis of ``q`` ``[B, 4]``, towards the side of
+        ``end`` (``[B, 3]``), kept inside the predictor's workspace cube."""
+        z = quat_to_matrix(q)[..., :, 2]
+        move = end - start
+        length = torch.sign((move * z).sum(-1, keepdim=True)) * move.norm(dim=-1, keepdim=True)
+        views = self.action_predictor.views
+        lo, hi = views.center.to(end) - views.half_size, views.center.to(end) + views.half_size
+        return (start + length * z).clamp(lo, hi)
 
     def stretch(self, start: torch.Tensor, end: torch.Tensor) -> torch.Tensor:
         """``start + move_gain * (end - start)`` ``[B, 3]``, kept inside the predictor's workspace cube."""
@@ -173,6 +239,16 @@ def check_surface_stages(stages: Sequence[int]) -> tuple[int, ...]:
     if bad:
         raise ValueError(f"surface_stages must be stage indices 0-{NUM_STAGES - 1}, got {bad}")
     return tuple(sorted({int(s) for s in stages}))
+
+
+def check_approach_distance(distance: float | None) -> float | None:
+    """``distance`` as a float, or None; a ValueError for one that is not a positive finite number of metres."""
+    if distance is None:
+        return None
+    if isinstance(distance, bool) or not isinstance(distance, numbers.Real) or not math.isfinite(distance) \
+            or distance <= 0:
+        raise ValueError(f"approach_distance must be a positive number of metres or None, got {distance!r}")
+    return float(distance)
 
 
 #: The point sets :class:`ActAIM2Policy` may choose its ``surface_stages``' positions among.

@@ -483,6 +483,90 @@ def test_surface_stages_put_those_stages_positions_on_o_inits_cloud_and_leave_th
             ActAIM2Policy(ap, enc, None, surface_stages=bad)
 
 
+def _tiny_predictor():
+    from actaim2.modules.action_predictor import ActionPredictor, ActionPredictorConfig
+    from actaim2.modules.encoders import MultiViewEncoder, PixelEncoder
+
+    torch.manual_seed(0)
+    enc = MultiViewEncoder(PixelEncoder(size=4))
+    ap = ActionPredictor(ActionPredictorConfig(image_size=16, patch_size=8, embedding_dim=3 * 64, dim=16,
+                                               view_layers=1, joint_layers=1, cond_layers=1))
+    return ap, enc
+
+
+def _seeing_o_init():
+    """:func:`_obs_in_cube` whose cameras now show O_init, so a stage-1 step reads the views stage 0 reads."""
+    obs = _obs_in_cube()
+    for k, v in obs.get(keys.OBS_INIT).items():
+        obs.set(k, v.clone())
+    return obs
+
+
+def test_approach_distance_puts_the_initiation_behind_the_reach_estimated_from_o_init():
+    from actaim2.envs.keypose import quat_to_matrix
+    from actaim2.modules.policy import ActAIM2Policy
+
+    ap, enc = _tiny_predictor()
+    plain = ActAIM2Policy(ap, enc, None, num_points=256, surface_stages=[1, 2])
+    behind = ActAIM2Policy(ap, enc, None, num_points=256, surface_stages=[1, 2], approach_distance=0.1)
+    obs, poses = _seeing_o_init(), {}
+    for stage in range(4):
+        td_plain, td_behind = obs.clone(), obs.clone()
+        for td in (td_plain, td_behind):
+            td.set(keys.STAGE, torch.full((2,), stage, dtype=torch.long))
+        poses[stage] = plain(td_plain)[keys.ACTION].clone(), behind(td_behind)[keys.ACTION].clone()
+    for stage in (1, 2, 3):  # only the initiation moves
+        assert torch.equal(*poses[stage])
+    (own, init), (reach, _) = poses[0], poses[1]
+    want = reach[:, :3] - 0.1 * quat_to_matrix(reach[:, 3:7])[..., :, 2]
+    views = ap.views
+    assert ((want > views.center - views.half_size) & (want < views.center + views.half_size)).all()  # unclamped
+    assert torch.allclose(init[:, :3], want, atol=1e-6)
+    assert torch.allclose((init[:, :3] - reach[:, :3]).norm(dim=-1), torch.full((2,), 0.1), atol=1e-6)
+    assert torch.equal(init[:, 3:7], reach[:, 3:7]) and torch.equal(init[:, 7], own[:, 7])  # its gripper kept
+    assert not torch.allclose(init[:, :3], own[:, :3])
+    for bad in (0.0, -0.1, float("nan"), float("inf"), True, "0.1"):
+        with pytest.raises(ValueError, match="approach_distance must be a positive number"):
+            ActAIM2Policy(ap, enc, None, approach_distance=bad)
+
+
+def test_move_along_approach_pulls_or_pushes_the_last_move_along_the_grippers_axis():
+    from actaim2.envs.keypose import quat_to_matrix
+    from actaim2.modules.policy import ActAIM2Policy
+
+    ap, enc = _tiny_predictor()
+    plain = ActAIM2Policy(ap, enc, None, num_points=256)
+    along = ActAIM2Policy(ap, enc, None, num_points=256, move_along_approach=True)
+    both = ActAIM2Policy(ap, enc, None, num_points=256, move_along_approach=True, move_gain=1.5)
+    obs = _obs_in_cube()
+    tds = [obs.clone() for _ in range(3)]
+    poses = []
+    for stage in range(4):
+        for td in tds:
+            td.set(keys.STAGE, torch.full((2,), stage, dtype=torch.long))
+        poses.append([policy(td)[keys.ACTION].clone() for policy, td in zip((plain, along, both), tds, strict=True)])
+    for a, b, c in poses[:3]:
+        assert torch.equal(a, b) and torch.equal(a, c)
+    grasp, (last, last_along, last_both) = poses[2][0][:, :3], poses[3]
+    z = quat_to_matrix(last[:, 3:7])[..., :, 2]
+    move = last[:, :3] - grasp
+    sign = torch.sign((move * z).sum(-1))
+    got = last_along[:, :3] - grasp
+    views = ap.views
+    lo, hi = views.center - views.half_size, views.center + views.half_size
+    assert torch.allclose(last_along[:, :3], (grasp + (sign * move.norm(dim=-1))[:, None] * z).clamp(lo, hi),
+                          atol=1e-6)
+    assert torch.equal(last_along[:, 3:], last[:, 3:])
+    assert torch.allclose(last_both[:, :3], (grasp + 1.5 * got).clamp(lo, hi), atol=1e-6)  # then stretched
+    # the geometry, by hand: the identity's approach axis is +z
+    start, q = torch.tensor([[0.7, 0.0, 0.6], [0.7, 0.0, 0.6]]), torch.tensor([[1.0, 0, 0, 0], [1.0, 0, 0, 0]])
+    end = start + torch.tensor([[0.03, 0.0, 0.04], [0.0, 0.06, -0.08]])  # a move up, then one down
+    assert torch.allclose(along.along_approach(start, end, q) - start, torch.tensor([[0, 0, 0.05], [0, 0, -0.1]]),
+                          atol=1e-6)
+    far = start + torch.tensor([[0.0, 0.0, 0.9], [0.0, 0.0, 0.9]])  # past the top of the workspace cube
+    assert torch.allclose(along.along_approach(start, far, q)[:, 2], (views.center + views.half_size)[2].expand(2))
+
+
 def test_handle_points_keep_the_handles_of_each_rows_cloud_and_all_of_a_cloud_without_one():
     from actaim2.modules.policy import handle_points
 
