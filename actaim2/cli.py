@@ -523,38 +523,42 @@ def cmd_evaluate_merge(args) -> int:
     return 0
 
 
+def _run_config(run, summary: dict | None) -> dict:
+    """The ``config`` of a pipeline run's ``summary.json`` (``summary``: that file already read), ``{}`` where
+    there is none."""
+    from .pipeline import run_summary
+
+    return (run_summary(run) if summary is None else summary).get("config", {})
+
+
 def run_surface_stages(run, *, summary: dict | None = None) -> tuple[int, ...]:
     """The ``surface_stages`` a pipeline run's policies were evaluated with, from its ``summary.json``
     (``()`` for a run without one, or from before the option); ``summary``: that file already read
     (:func:`~actaim2.pipeline.run_summary`), so it is not read again."""
-    from .pipeline import run_summary
-
-    summary = run_summary(run) if summary is None else summary
-    return tuple(int(s) for s in summary.get("config", {}).get("surface_stages") or ())
+    return tuple(int(s) for s in _run_config(run, summary).get("surface_stages") or ())
 
 
 def run_approach_distance(run, *, summary: dict | None = None) -> float | None:
     """The ``approach_distance`` a pipeline run's policies were evaluated with, from its ``summary.json`` (None
     for a run without one, or from before the option); ``summary`` as :func:`run_surface_stages`."""
-    from .pipeline import run_summary
-
-    summary = run_summary(run) if summary is None else summary
-    value = summary.get("config", {}).get("approach_distance")
+    value = _run_config(run, summary).get("approach_distance")
     return None if value is None else float(value)
 
 
 def run_move_along_approach(run, *, summary: dict | None = None) -> bool:
     """The ``move_along_approach`` a pipeline run's policies were evaluated with, from its ``summary.json``
     (False for a run without one, or from before the option); ``summary`` as :func:`run_surface_stages`."""
-    from .pipeline import run_summary
-
-    summary = run_summary(run) if summary is None else summary
-    return bool(summary.get("config", {}).get("move_along_approach", False))
+    return bool(_run_config(run, summary).get("move_along_approach", False))
 
 
 #: The decoding options `evaluate policy` and `evaluate select-predictor` take from the run's summary where the
 #: command line does not give them.
 RUN_DECODING = ("surface_stages", "surface", "approach_distance", "move_along_approach")
+
+
+def _wants_run_decoding(args) -> bool:
+    """Whether ``args`` leave one of :data:`RUN_DECODING` to the run's summary."""
+    return any(getattr(args, name) is None for name in RUN_DECODING)
 
 
 def run_decoding(args, run, *, summary: dict | None = None) -> dict:
@@ -563,7 +567,7 @@ def run_decoding(args, run, *, summary: dict | None = None) -> dict:
     ``summary``: already read)."""
     if summary is None:
         summary = {}
-        if any(getattr(args, name) is None for name in RUN_DECODING):
+        if _wants_run_decoding(args):
             from .pipeline import run_summary
 
             summary = run_summary(run)
@@ -581,10 +585,7 @@ def run_decoding(args, run, *, summary: dict | None = None) -> dict:
 def run_surface(run, *, summary: dict | None = None) -> str:
     """The ``surface`` a pipeline run's policies were evaluated with, from its ``summary.json`` (``"cloud"``
     for a run without one, or from before the option); ``summary`` as :func:`run_surface_stages`."""
-    from .pipeline import run_summary
-
-    summary = run_summary(run) if summary is None else summary
-    return str(summary.get("config", {}).get("surface") or "cloud")
+    return str(_run_config(run, summary).get("surface") or "cloud")
 
 
 def _approach_distance(value: str) -> float:
@@ -615,8 +616,7 @@ def cmd_evaluate_policy(args) -> int:
     from .pipeline import build_methods, run_summary
 
     # read only when the run's objects or one of its decoding options are wanted, and then once
-    summary = run_summary(args.run) if not args.objects or any(getattr(args, n) is None for n in RUN_DECODING) \
-        else {}
+    summary = run_summary(args.run) if not args.objects or _wants_run_decoding(args) else {}
     objects = args.objects
     if not objects:  # the run's training objects, from its summary
         objects = summary.get("objects")

@@ -189,11 +189,11 @@ class ActAIM2Policy(TensorDictModuleBase):
         prev = tensordict.get(keys.PREVIOUS_POSITION, None)
         last = (stage == NUM_STAGES - 1).to(act.device)
         if prev is not None and bool(last.any()) and (self.move_along_approach or self.move_gain != 1.0):
-            pos = act[:, :3]
+            start, pos = prev.reshape(-1, 3).to(act), act[:, :3]
             if self.move_along_approach:
-                pos = self.along_approach(prev.reshape(-1, 3).to(act), pos, act[:, 3:7])
+                pos = self.along_approach(start, pos, act[:, 3:7])
             if self.move_gain != 1.0:
-                pos = self.stretch(prev.reshape(-1, 3).to(act), pos)
+                pos = self.stretch(start, pos)
             act[:, :3] = torch.where(last[:, None], pos, act[:, :3])
         out = act.reshape(*tensordict.batch_size, -1).to(tensordict.device or "cpu")
         tensordict.set(keys.ACTION, out)
@@ -208,11 +208,9 @@ class ActAIM2Policy(TensorDictModuleBase):
         reach_inp.set(keys.STAGE, torch.ones_like(inp.get(keys.STAGE)))
         cands, mask = candidates(first.cpu()) if 1 in self.surface_stages else (None, None)
         reach = self.action_predictor.predict_keypose(reach_inp, candidates=cands, candidate_mask=mask)
-        views = self.action_predictor.views
-        lo, hi = views.center.to(reach) - views.half_size, views.center.to(reach) + views.half_size
         q = reach[:, 3:7]
-        p0 = (reach[:, :3] - self.approach_distance * quat_to_matrix(q)[..., :, 2]).clamp(lo, hi)
-        return torch.cat([p0, q], -1)
+        return torch.cat([self.in_workspace(reach[:, :3] - self.approach_distance * quat_to_matrix(q)[..., :, 2]), q],
+                         -1)
 
     def along_approach(self, start: torch.Tensor, end: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
         """``start`` moved ``|end - start|`` along the approach axis of ``q`` ``[B, 4]``, towards the side of
@@ -220,15 +218,17 @@ class ActAIM2Policy(TensorDictModuleBase):
         z = quat_to_matrix(q)[..., :, 2]
         move = end - start
         length = torch.sign((move * z).sum(-1, keepdim=True)) * move.norm(dim=-1, keepdim=True)
-        views = self.action_predictor.views
-        lo, hi = views.center.to(end) - views.half_size, views.center.to(end) + views.half_size
-        return (start + length * z).clamp(lo, hi)
+        return self.in_workspace(start + length * z)
 
     def stretch(self, start: torch.Tensor, end: torch.Tensor) -> torch.Tensor:
         """``start + move_gain * (end - start)`` ``[B, 3]``, kept inside the predictor's workspace cube."""
+        return self.in_workspace(start + self.move_gain * (end - start))
+
+    def in_workspace(self, positions: torch.Tensor) -> torch.Tensor:
+        """``positions`` ``[B, 3]`` clamped into the predictor's workspace cube."""
         views = self.action_predictor.views
-        lo, hi = views.center.to(end) - views.half_size, views.center.to(end) + views.half_size
-        return (start + self.move_gain * (end - start)).clamp(lo, hi)
+        center = views.center.to(positions)
+        return positions.clamp(center - views.half_size, center + views.half_size)
 
 
 def check_surface_stages(stages: Sequence[int]) -> tuple[int, ...]:
