@@ -614,6 +614,12 @@ def decoding_options(cfg) -> dict:
     return {name: getattr(cfg, name) for name in DECODING_OPTIONS}
 
 
+def _policy_decoding(move_gain, surface_stages, surface, approach_distance, move_along_approach) -> dict:
+    """:class:`~actaim2.modules.policy.ActAIM2Policy`'s keyword arguments for :data:`DECODING_OPTIONS`."""
+    return dict(zip(DECODING_OPTIONS, (move_gain, tuple(surface_stages), surface, approach_distance,
+                                       move_along_approach), strict=True))
+
+
 def build_methods(run_dir: str | Path, *, encoder=None, seed: int = 0, reach: float | None = REACH,
                   grasp_proposer: str = "antipodal", move_gain: float = 1.0,
                   surface_stages: Sequence[int] = (), surface: str = "cloud", approach_distance: float | None = None,
@@ -653,8 +659,7 @@ def build_methods(run_dir: str | Path, *, encoder=None, seed: int = 0, reach: fl
     def bounds(env):
         return env.base_env.base_env.workspace_bounds(margin=0.05)
 
-    decoding = {"move_gain": move_gain, "surface_stages": tuple(surface_stages), "surface": surface,
-                "approach_distance": approach_distance, "move_along_approach": move_along_approach}
+    decoding = _policy_decoding(move_gain, surface_stages, surface, approach_distance, move_along_approach)
     return {
         "actaim2": {"policy": ActAIM2Policy(ap, encoder, load_mode_selector(run_dir / "mode_selector.pt"),
                                             **decoding), "conditioned": True},
@@ -782,8 +787,7 @@ def select_action_predictor(run_dir: str | Path, candidates: Sequence[str | Path
                          f"clusters, not {clusters}")
     clusters = int(clusters or (mode_selector.config.num_clusters if conditioned
                                 else saved.get("config", {}).get("clusters", 8)))
-    decoding = {"move_gain": move_gain, "surface_stages": tuple(surface_stages), "surface": surface,
-                "approach_distance": approach_distance, "move_along_approach": move_along_approach}
+    decoding = _policy_decoding(move_gain, surface_stages, surface, approach_distance, move_along_approach)
     names = [f"candidate{i}" for i in range(len(candidates))]
     # every candidate takes ActAIM2's draws, so all of them draw the same mode-selector latents: they differ by
     # their predictor only
