@@ -32,6 +32,7 @@ GRASP_PROPOSERS = ("antipodal", "contact_graspnet")  # actaim2.collectors.iterat
 BALANCE_WAYS = ("visual", "embedding")  # actaim2.collectors.training_data.BALANCE_WAYS, without torch
 COVERAGE_ANCHORS = ("scene", "global", "both")  # actaim2.objectives.gmvae.COVERAGE_ANCHORS, without torch
 DECODERS = ("transformer", "spatial")  # actaim2.modules.mode_selector.DECODERS, without torch
+ENCODERS = ("pixels", "vgg19", "vgg19-random")  # actaim2.pipeline.ENCODERS, without torch
 METHODS = ("actaim2", "vqvae", "ap_no_mode", "random", "grasp")  # actaim2.pipeline.METHODS, without torch
 WORKSPACES = ("fixed", "data")  # actaim2.pipeline.WORKSPACES, without torch
 SURFACE_CHOICES = ("cloud", "handles")  # actaim2.modules.policy.SURFACES, without torch
@@ -368,7 +369,7 @@ def _pipeline_config(args):
                  "action_predictor_scale", "action_predictor_stretch", "action_predictor_embedding_pool",
                  "action_predictor_view_size", "action_predictor_view_points", "balance", "balance_ways",
                  "mode_selector_coverage", "mode_selector_coverage_anchor", "mode_selector_obs_noise",
-                 "mode_selector_decoder", "mode_selector_prior_latent", "min_share",
+                 "mode_selector_decoder", "mode_selector_prior_latent", "min_share", "encoder",
                  "min_way_share", "move_gain", "surface_stages", "surface", "move_along_approach",
                  "action_predictor_candidates",
                  "action_predictor_combine", "selection_samples",
@@ -635,11 +636,10 @@ def cmd_evaluate_policy(args) -> int:
     if args.visual:
         from .collectors.success import TaskEmbedder
         from .evaluation.visual import EpisodeChange
-        from .modules.encoders import MultiViewEncoder, make_image_encoder
-        from .pipeline import run_dataset
+        from .pipeline import run_dataset, run_encoder
 
-        encoder = MultiViewEncoder(make_image_encoder("pixels"))  # the collection's (run_dataset checks)
         try:
+            encoder = run_encoder(args.run)  # the collection's (run_dataset checks)
             dataset = run_dataset(args.run, encoder)
         except (FileNotFoundError, ValueError) as e:
             raise SystemExit(f"actaim2 evaluate policy --visual: {e}") from None
@@ -947,6 +947,10 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--mode-selector-obs-noise", type=_non_negative, default=None,
                     help="noise on the observation features while the mode selector trains, in their std "
                          "(default 0)")
+    pl.add_argument("--encoder", choices=ENCODERS, default=None,
+                    help="the frozen image encoder of the task embeddings and observation features (default "
+                         "pixels; vgg19 takes ImageNet weights found locally, see `actaim2 doctor`; with "
+                         "--categories add --mode-selector-decoder transformer --action-predictor-embedding-pool 0)")
     pl.add_argument("--mode-selector-decoder", choices=DECODERS, default=None,
                     help="both mode selectors' decoders: each its own over the flattened features (transformer, "
                          "the default) or convolutions over the pixel features' image grid (spatial, the "

@@ -102,6 +102,10 @@ class PipelineConfig:
     reach: float | None = REACH  # the random and grasp samplers' reach test, in collection and as baselines
     grasp_proposer: str = "antipodal"  # the grasp sampler's proposer, in collection and as a baseline
     samples: int = 1  # closed-loop episodes per cluster (K * samples per object and method)
+    # the frozen image encoder of the task embeddings and the models' observation features (ENCODERS): the
+    # filter scores with it and both mode selectors and the conditioned predictor read it. "vgg19" takes
+    # ImageNet weights found locally (actaim2.weights) and is random-init without them
+    encoder: str = "pixels"
     # the policies stretch their last key pose's move from the grasp by this (ActAIM2Policy's move_gain; 1.0: the
     # predictors' poses as they are). 1.3 raised ActAIM2's ssr on one demo's models (0.917 -> 0.958) and lowered it
     # on a large run's (0.938 -> 0.826: the stretched faucet turns went less far)
@@ -214,6 +218,7 @@ class PipelineConfig:
     progress: bool = True
 
     def __post_init__(self):
+        check_encoder(self.encoder)
         if int(self.action_predictor_candidates) < 1:
             raise ValueError(f"action_predictor_candidates must be 1 or more, got {self.action_predictor_candidates}")
         if not math.isfinite(float(self.action_predictor_scale)) or float(self.action_predictor_scale) < 0:
@@ -364,7 +369,11 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
     check_mode_selector_decoder(cfg.mode_selector_decoder)
     check_surface(cfg.surface, check_surface_stages(cfg.surface_stages))
     check_approach_distance(cfg.approach_distance)
-    encoder = MultiViewEncoder(make_image_encoder("pixels"))
+    encoder = MultiViewEncoder(make_image_encoder(check_encoder(cfg.encoder)))
+    if cfg.mode_selector_decoder == "spatial" and getattr(encoder.image_encoder, "grid", None) is None:
+        raise ValueError(f"mode_selector_decoder='spatial' reads the pixel encoder's image grid, and encoder "
+                         f"{cfg.encoder!r} has none: use mode_selector_decoder='transformer' (and "
+                         "action_predictor_embedding_pool=0) with it")
     if cfg.action_predictor_embedding_pool:  # a pool the embedding's grid cannot take, named now, not after collection
         try:
             embedding_grid(ActionPredictorConfig(embedding_dim=encoder.image_encoder.out_dim, embedding_views=1,
@@ -642,7 +651,6 @@ def build_methods(run_dir: str | Path, *, encoder=None, seed: int = 0, reach: fl
     from .collectors.iterative import make_grasp_sampler
     from .collectors.samplers import RandomSampler
     from .modules.action_predictor import load_action_predictor
-    from .modules.encoders import MultiViewEncoder, make_image_encoder
     from .modules.mode_selector import load_mode_selector
     from .modules.policy import ActAIM2Policy
     from .modules.vqvae import load_vqvae_mode_selector
@@ -652,7 +660,7 @@ def build_methods(run_dir: str | Path, *, encoder=None, seed: int = 0, reach: fl
     missing = [n for n in need if not (run_dir / n).exists()]
     if missing:
         raise FileNotFoundError(f"{run_dir} lacks {missing}: run `actaim2 pipeline --out {run_dir}` first")
-    encoder = encoder or MultiViewEncoder(make_image_encoder("pixels"))
+    encoder = encoder or run_encoder(run_dir)
     ap, ap0 = load_action_predictor(run_dir / "action_predictor.pt"), load_action_predictor(
         run_dir / "action_predictor_no_mode.pt")
 
@@ -669,6 +677,49 @@ def build_methods(run_dir: str | Path, *, encoder=None, seed: int = 0, reach: fl
         "random": {"sampler": lambda env: RandomSampler(bounds(env), seed=seed, reach=reach)},
         "grasp": {"sampler": lambda env: make_grasp_sampler(bounds(env), grasp_proposer, seed=seed, reach=reach)},
     }
+
+
+#: the image encoders a run can score and read its observations with (:func:`~actaim2.modules.encoders.make_image_encoder`)
+ENCODERS = ("pixels", "vgg19", "vgg19-random")
+
+
+def check_encoder(name: str) -> str:
+    """``name`` if it is one of :data:`ENCODERS`, else a ValueError naming them."""
+    if name not in ENCODERS:
+        raise ValueError(f"unknown encoder {name!r}; choose one of {ENCODERS}")
+    return name
+
+
+def encoder_of_source(source: str | None) -> str:
+    """The :data:`ENCODERS` name of an image encoder's ``source`` (what a dataset's ``meta.json`` keeps); None
+    (a dataset from before encoders were recorded) is the pixel encoder."""
+    if source is None or source.startswith("pixels"):
+        return "pixels"
+    if source.startswith("imagenet:"):
+        return "vgg19"
+    if source.startswith("random-init"):
+        return "vgg19-random"
+    raise ValueError(f"unknown image encoder {source!r}")
+
+
+def run_encoder(run_dir: str | Path):
+    """The :class:`~actaim2.modules.encoders.MultiViewEncoder` a run's models read: the one its collection scored
+    with (``data/meta.json``'s ``encoder``; the pixel encoder for a run without one). A ValueError says when this
+    machine cannot make it: a run scored with ImageNet VGG-19 weights where none are found locally."""
+    from .modules.encoders import MultiViewEncoder, make_image_encoder
+
+    meta = Path(run_dir) / "data" / "meta.json"
+    source = json.loads(meta.read_text()).get("encoder") if meta.exists() else None
+    try:
+        name = encoder_of_source(source)
+    except ValueError as e:
+        raise ValueError(f"{meta}: {e}") from None
+    encoder = MultiViewEncoder(make_image_encoder(name))
+    made = getattr(encoder.image_encoder, "source", None)
+    if encoder_of_source(made) != name:
+        raise ValueError(f"the run was scored with {source!r} and its models read those features, but here "
+                         f"{name!r} is {made!r}: put the weights where `actaim2 doctor` looks")
+    return encoder
 
 
 def run_summary(run_dir: str | Path) -> dict:
@@ -759,7 +810,6 @@ def select_action_predictor(run_dir: str | Path, candidates: Sequence[str | Path
     from .evaluation.closed_loop import evaluate_methods
     from .evaluation.visual import EpisodeChange
     from .modules.action_predictor import load_action_predictor
-    from .modules.encoders import MultiViewEncoder, make_image_encoder
     from .modules.mode_selector import load_mode_selector
     from .modules.policy import ActAIM2Policy
 
@@ -778,7 +828,7 @@ def select_action_predictor(run_dir: str | Path, candidates: Sequence[str | Path
             raise FileNotFoundError(f"select_action_predictor: {run_dir / 'summary.json'} not found: name the objects "
                                     "to score on")
         objects = saved["objects"]
-    encoder = MultiViewEncoder(make_image_encoder("pixels"))
+    encoder = run_encoder(run_dir)
     dataset = run_dataset(run_dir, encoder)
     camera_size = int(camera_size or dataset.meta.get("camera_size") or saved.get("config", {}).get("camera_size", 128))
     mode_selector = load_mode_selector(run_dir / "mode_selector.pt") if conditioned else None

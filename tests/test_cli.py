@@ -759,3 +759,56 @@ def test_action_predictor_combine_ensembles_each_predictors_trainings_and_refuse
     save_action_predictor(ActionPredictor(ActionPredictorConfig(**{**cfg.to_dict(), "dim": 32})), tmp_path / "wide.pt")
     with pytest.raises(SystemExit, match=r"configuration differs from the first's in \['dim'\]"):
         main(["train", "ensemble", "--out", str(tmp_path / "o.pt"), members[0], str(tmp_path / "wide.pt")])
+
+
+def test_pipeline_encoder_is_chosen_checked_and_read_back_from_the_runs_data(tmp_path, monkeypatch):
+    import json
+
+    from actaim2.cli import ENCODERS as CLI_ENCODERS
+    from actaim2.cli import _pipeline_config, build_parser
+    from actaim2.modules.encoders import make_image_encoder
+    from actaim2.pipeline import (
+        ENCODERS,
+        PipelineConfig,
+        encoder_of_source,
+        run_encoder,
+        run_pipeline,
+    )
+
+    assert CLI_ENCODERS == ENCODERS
+    parser = build_parser()
+    assert _pipeline_config(parser.parse_args(["pipeline", "--out", "x"])).encoder == "pixels" == PipelineConfig().encoder
+    assert _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--encoder", "vgg19-random"])).encoder \
+        == "vgg19-random"
+    with pytest.raises(SystemExit):
+        parser.parse_args(["pipeline", "--out", "x", "--encoder", "clip"])
+    with pytest.raises(ValueError, match="unknown encoder 'clip'"):
+        PipelineConfig(encoder="clip")
+    # the spatial decoders need the pixel grid: refused before any collection, with the way out named
+    with pytest.raises(ValueError, match="mode_selector_decoder='transformer'"):
+        run_pipeline(tmp_path / "run", PipelineConfig(encoder="vgg19-random", mode_selector_decoder="spatial"))
+    assert not (tmp_path / "run").exists()
+
+    # each encoder's source names it again; a dataset from before encoders were recorded is the pixels'
+    random_source = make_image_encoder("vgg19-random").source
+    assert encoder_of_source(make_image_encoder("pixels").source) == "pixels"
+    assert encoder_of_source(random_source) == "vgg19-random"
+    assert encoder_of_source("imagenet:/w/vgg19.pth") == "vgg19"
+    assert encoder_of_source(None) == "pixels"
+
+    run = tmp_path / "r"
+    (run / "data").mkdir(parents=True)
+    assert run_encoder(run).image_encoder.source.startswith("pixels")  # no meta.json
+    meta = run / "data" / "meta.json"
+    meta.write_text(json.dumps({"camera_size": 64, "encoder": random_source}))
+    assert run_encoder(run).image_encoder.source == random_source
+    meta.write_text(json.dumps({"encoder": "sift(128)"}))
+    with pytest.raises(ValueError, match="unknown image encoder 'sift"):
+        run_encoder(run)
+    # scored with ImageNet weights that this machine lacks: named, not read through a random network
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path / "torch"))
+    monkeypatch.setenv("ACTAIM2_WEIGHTS_DIR", str(tmp_path / "none"))
+    meta.write_text(json.dumps({"encoder": "imagenet:/elsewhere/vgg19-dcbb9e9d.pth"}))
+    with pytest.raises(ValueError, match="actaim2 doctor"):
+        run_encoder(run)
