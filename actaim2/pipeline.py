@@ -646,7 +646,8 @@ def build_methods(run_dir: str | Path, *, encoder=None, seed: int = 0, reach: fl
     the positions of ``surface_stages`` among the points of O_init's cloud (``()``: anywhere), all of
     them or (``surface="handles"``) those of its handle-like segments; with ``approach_distance`` their
     initiation pose goes that far behind the reach they estimate, and with ``move_along_approach`` their
-    last move goes along the gripper's approach axis.
+    last move goes along the gripper's approach axis. The policies read their observations with ``encoder``
+    (default: the run's own, :func:`run_encoder`).
     """
     from .collectors.iterative import make_grasp_sampler
     from .collectors.samplers import RandomSampler
