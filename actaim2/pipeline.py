@@ -54,6 +54,16 @@ def check_mode_selector_decoder(decoder: str) -> str:
     return decoder
 
 
+def check_decoder_grid(decoder: str, grid: tuple[int, int, int] | None, *, encoder: str | None = None) -> None:
+    """A ValueError where the ``"spatial"`` decoders would read features that are not an image grid (``grid``
+    None: not the pixel encoder's; ``encoder``: its name, for the message)."""
+    if decoder == "spatial" and grid is None:
+        of = f" and encoder {encoder!r} gives none" if encoder else ""
+        raise ValueError(f"mode_selector_decoder='spatial' needs features that are an image grid (the pixel "
+                         f"encoder's){of}: use mode_selector_decoder='transformer' (and "
+                         "action_predictor_embedding_pool=0) with another encoder")
+
+
 def mode_selector_configs(cfg: PipelineConfig, views: int, obs_dim: int, embedding_dim: int, *,
                           grid: tuple[int, int, int] | None = None):
     """The CGMVAE's and the VQ-VAE's configs for a run: ``(ModeSelectorConfig, VQVAEConfig)``.
@@ -68,9 +78,8 @@ def mode_selector_configs(cfg: PipelineConfig, views: int, obs_dim: int, embeddi
     from .modules.vqvae import VQVAEConfig
 
     check_mode_selector_decoder(cfg.mode_selector_decoder)
+    check_decoder_grid(cfg.mode_selector_decoder, grid)
     spatial = cfg.mode_selector_decoder == "spatial"
-    if spatial and grid is None:
-        raise ValueError("mode_selector_decoder='spatial' needs features that are an image grid (the pixel encoder's)")
     sizes = dict(num_views=views, obs_dim=obs_dim, embedding_dim=embedding_dim, num_clusters=cfg.clusters,
                  spatial_grid=grid if spatial else None)
     return (ModeSelectorConfig(**sizes, decoder="spatial" if spatial else "transformer",
@@ -370,10 +379,7 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None) -> dict:
     check_surface(cfg.surface, check_surface_stages(cfg.surface_stages))
     check_approach_distance(cfg.approach_distance)
     encoder = MultiViewEncoder(make_image_encoder(check_encoder(cfg.encoder)))
-    if cfg.mode_selector_decoder == "spatial" and getattr(encoder.image_encoder, "grid", None) is None:
-        raise ValueError(f"mode_selector_decoder='spatial' reads the pixel encoder's image grid, and encoder "
-                         f"{cfg.encoder!r} has none: use mode_selector_decoder='transformer' (and "
-                         "action_predictor_embedding_pool=0) with it")
+    check_decoder_grid(cfg.mode_selector_decoder, getattr(encoder.image_encoder, "grid", None), encoder=cfg.encoder)
     if cfg.action_predictor_embedding_pool:  # a pool the embedding's grid cannot take, named now, not after collection
         try:
             embedding_grid(ActionPredictorConfig(embedding_dim=encoder.image_encoder.out_dim, embedding_views=1,
