@@ -8,6 +8,7 @@ Commands:
     actaim2 success-filter evaluate [--objects ...] [--trajectories N] [--json]
     actaim2 collect --objects ... --per-object N --out DIR   ActAIM2's Algorithm 1 (resumable)
     actaim2 dataset stats DIR [--json]       per sampler / object: attempts, pass rate, modes found
+    actaim2 dataset verify DIR [--checksums] [--quarantine]   damaged records, named and set aside
     actaim2 dataset synthetic-modes --out DIR
     actaim2 objects list [--json]            every procedural instance and its joints
     actaim2 objects render CATEGORY INDEX --out DIR
@@ -27,21 +28,12 @@ from pathlib import Path
 
 from .robot import REACH
 
-PART_MEASURE_CHOICES = ("blend", "displacement", "motion", "score")  # actaim2.collectors.success.PART_MEASURES
 GRASP_PROPOSERS = ("antipodal", "contact_graspnet")  # actaim2.collectors.iterative.GRASP_PROPOSERS, without torch
-BALANCE_WAYS = ("visual", "embedding")  # actaim2.collectors.training_data.BALANCE_WAYS, without torch
-COVERAGE_ANCHORS = ("scene", "global", "both")  # actaim2.objectives.gmvae.COVERAGE_ANCHORS, without torch
 DECODERS = ("transformer", "spatial")  # actaim2.modules.mode_selector.DECODERS, without torch
 ENCODERS = ("pixels", "vgg19", "vgg19-random")  # actaim2.pipeline.ENCODERS, without torch
 METHODS = ("actaim2", "vqvae", "ap_no_mode", "random", "grasp")  # actaim2.pipeline.METHODS, without torch
-WORKSPACES = ("fixed", "data")  # actaim2.pipeline.WORKSPACES, without torch
-SURFACE_CHOICES = ("cloud", "handles")  # actaim2.modules.policy.SURFACES, without torch
-ACTION_PREDICTOR_COMBINES = ("select", "ensemble")  # actaim2.pipeline.ACTION_PREDICTOR_COMBINES, without torch
-PART_MEASURE_HELP = ("what the part rule compares: a blend (default) of the task embedding's size (score) and how "
-                     "far the surface seen before moved in 3D (displacement), either alone, or how far the scene "
-                     "moved along the cameras' rays (motion)")
-PART_RATIO_HELP = ("the part rule's share of a part's largest change (default: the measure's, 0.7 for the "
-                   "blend and the displacement, 0.6 for the others)")
+PART_RATIO = 0.7  # actaim2.collectors.success.PART_RATIO, without torch
+PART_RATIO_HELP = "the part rule's share of a part's largest change that counts as success (default 0.7)"
 CATEGORY_NAMES = ("faucet", "table", "storage_furniture", "door", "refrigerator", "switch")
 
 
@@ -171,31 +163,8 @@ def cmd_train_mode_selector(args) -> int:
     _, history = _train_or_exit(train_mode_selector, data, config=cfg, checkpoint=args.out, log_dir=args.log_dir,
                                 train=TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                                                   device=args.device, seed=args.seed),
-                                coverage_weight=args.coverage_weight, coverage=args.coverage,
-                                coverage_anchor=args.coverage_anchor, obs_noise=args.obs_noise)
+                                coverage_weight=args.coverage_weight)
     print(json.dumps({"checkpoint": args.out, "final": history[-1] if history else None}))
-    return 0
-
-
-def cmd_train_ensemble(args) -> int:
-    from .modules.action_predictor import (
-        ActionPredictor,
-        load_action_predictor,
-        save_action_predictor,
-    )
-
-    out = Path(args.out)
-    if out.exists():
-        raise SystemExit(f"actaim2 train ensemble: {out} exists: move it away or name another --out")
-    missing = [c for c in args.checkpoints if not Path(c).is_file()]
-    if missing:
-        raise SystemExit(f"actaim2 train ensemble: no checkpoint at {', '.join(missing)}")
-    try:
-        model = ActionPredictor.ensemble([load_action_predictor(c) for c in args.checkpoints])
-    except (ValueError, KeyError, RuntimeError) as e:
-        raise SystemExit(f"actaim2 train ensemble: {e}") from None
-    save_action_predictor(model, out)
-    print(json.dumps({"out": str(out), "members": model.members}))
     return 0
 
 
@@ -237,7 +206,7 @@ def cmd_train_action_predictor(args) -> int:
         cfg.workspace_center, cfg.workspace_half_size = [cx, cy, cz], half
     data.set(keys.TASK_EMBEDDING, data.get(keys.TASK_EMBEDDING).flatten(1))
     _, history = _train_or_exit(train_action_predictor, data, config=cfg, checkpoint=args.out, log_dir=args.log_dir,
-                                shift=args.shift, scale=args.scale, stretch=args.stretch,
+                                shift=args.shift,
                                 train=TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                                                   device=args.device, amp=args.amp, seed=args.seed))
     print(json.dumps({"checkpoint": args.out, "final": history[-1] if history else None}))
@@ -277,8 +246,7 @@ def cmd_success_filter_evaluate(args) -> int:
     rep = evaluate_success_filter(args.objects, calib, trajectories=args.trajectories,
                                   calib_trajectories=args.calibration_trajectories, embedder=embedder,
                                   camera_size=args.camera_size, seed=args.seed, gt_threshold=args.gt_threshold,
-                                  part_ratio=args.part_ratio, part_directional=args.part_directional,
-                                  part_measure=args.part_measure,
+                                  part_ratio=args.part_ratio,
                                   scripted_fraction=args.scripted_fraction,
                                   max_amount=args.max_amount)
     scores = rep.pop("_scores")
@@ -308,10 +276,14 @@ def cmd_collect(args) -> int:
                            num_envs=args.num_envs,
                            camera_size=args.camera_size, num_cameras=args.cameras, num_points=args.points,
                            success_rule=args.success_rule, part_ratio=args.part_ratio,
-                           part_directional=args.part_directional, part_measure=args.part_measure,
                            threshold=args.threshold, seed=args.seed)
+    from .collectors.dataset import DatasetError
+
     embedder = TaskEmbedder(MultiViewEncoder(make_image_encoder(args.encoder)))
-    summary = IterativeCollector(args.objects, args.out, cfg, embedder=embedder, progress=not args.no_progress).run()
+    try:
+        summary = IterativeCollector(args.objects, args.out, cfg, embedder=embedder, progress=not args.no_progress).run()
+    except DatasetError as e:
+        raise SystemExit(f"actaim2 collect: {e}") from None
     print(json.dumps(summary, indent=None if args.json else 2))
     return 0
 
@@ -356,38 +328,99 @@ def cmd_dataset_stats(args) -> int:
               f"{len(checks)} objects" + (f" ({empty} with no success at all)" if empty else ""))
     for cat, c in st.get("grasp_vs_random", {}).items():
         print(f"{cat}: gt success grasp {c['grasp']:.3f}, random {c['random']:.3f}")
+    if st["damaged"]:
+        print(f"{len(st['damaged'])} damaged records skipped (`actaim2 dataset verify {args.dir}` lists them)")
     return 0
 
 
+def cmd_dataset_verify(args) -> int:
+    from .collectors.dataset import DatasetError, verify_dataset
+
+    try:
+        rep = verify_dataset(args.dir, checksums=args.checksums, quarantine=args.quarantine)
+    except DatasetError as e:
+        raise SystemExit(f"actaim2 dataset verify: {e}") from None
+    if args.json:
+        print(json.dumps(rep))
+    else:
+        for rid, why in rep["damaged"].items():
+            print(f"{rid}: {why}" + (" (moved to quarantine/)" if rid in rep["quarantined"] else ""))
+        for problem in rep["problems"]:
+            print(problem)
+        print(f"{rep['records']} sound records, {len(rep['damaged'])} damaged"
+              + (f", {len(rep['quarantined'])} moved to {Path(args.dir) / 'quarantine'}" if rep["quarantined"] else ""))
+    return 0 if rep["ok"] else 1
+
+
+#: The PipelineConfig fields `actaim2 pipeline` (and `demo`) take as options of their own; --set FIELD=VALUE
+#: sets any field.
+_PIPELINE_OPTIONS = ("objects", "heldout", "per_object", "workers", "clusters", "samples", "camera_size", "encoder",
+                     "seed", "mode_selector_steps", "action_predictor_steps")
+
+
+def _conforms(value, annotation) -> bool:
+    """Whether ``value`` (parsed from JSON) is of the type ``annotation`` names (a PipelineConfig field's)."""
+    import types
+    import typing
+
+    if isinstance(annotation, types.UnionType) or typing.get_origin(annotation) is typing.Union:
+        return any(_conforms(value, a) for a in typing.get_args(annotation))
+    if annotation is type(None):
+        return value is None
+    if annotation is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if annotation is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    return isinstance(value, typing.get_origin(annotation) or annotation)
+
+
+def _set_fields(items: list[str]) -> dict:
+    """``--set FIELD=VALUE`` items as PipelineConfig overrides: VALUE is JSON (``2``, ``0.8``, ``null``,
+    ``["faucet:1"]``) or a bare string (``spatial``), checked against the field's type."""
+    import dataclasses
+    import typing
+
+    from .pipeline import PipelineConfig
+
+    types_ = typing.get_type_hints(PipelineConfig)
+    names = [f.name for f in dataclasses.fields(PipelineConfig)]
+    out = {}
+    for item in items:
+        name, sep, raw = item.partition("=")
+        name = name.strip().replace("-", "_")
+        if not sep or name not in names:
+            raise SystemExit(f"actaim2: --set takes FIELD=VALUE with FIELD a PipelineConfig field ({', '.join(names)}), "
+                             f"got {item!r}")
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        if not _conforms(value, types_[name]):
+            raise SystemExit(f"actaim2: --set {name}: {raw!r} is not a {types_[name]}")
+        out[name] = value
+    return out
+
+
 def _pipeline_config(args):
+    """The PipelineConfig of `actaim2 pipeline` / `demo`: the preset (``--large``, ``--categories N``, the demo's
+    defaults), then ``--set`` items, then the named options; ``--quick`` shrinks it to a smoke test."""
+    import dataclasses
+
     from .pipeline import PipelineConfig
 
     cfg = PipelineConfig.large() if getattr(args, "large", False) else \
         PipelineConfig.categories(args.categories) if getattr(args, "categories", None) else PipelineConfig()
-    for name in ("objects", "heldout", "per_object", "round_size", "max_rounds", "workers", "clusters", "samples",
-                 "camera_size", "mode_selector_steps", "action_predictor_steps", "action_predictor_shift",
-                 "action_predictor_scale", "action_predictor_stretch", "action_predictor_embedding_pool",
-                 "action_predictor_view_size", "action_predictor_view_points", "balance", "balance_ways",
-                 "mode_selector_coverage", "mode_selector_coverage_anchor", "mode_selector_obs_noise",
-                 "mode_selector_decoder", "mode_selector_prior_latent", "min_share", "encoder",
-                 "min_way_share", "move_gain", "surface_stages", "surface", "move_along_approach",
-                 "action_predictor_candidates",
-                 "action_predictor_combine", "selection_samples",
-                 "action_predictor_workspace", "action_predictor_generated"):
-        v = getattr(args, name, None)
-        if v is not None:
-            setattr(cfg, name, v)
-    if getattr(args, "reach", None) is not None:
-        cfg.reach = args.reach or None  # 0: no reach test
-    if getattr(args, "approach_distance", None) is not None:
-        cfg.approach_distance = args.approach_distance or None  # 0: the predictor's own initiation pose
-    if getattr(args, "grasp_proposer", None) is not None:
-        cfg.grasp_proposer = args.grasp_proposer
+    overrides = _set_fields(getattr(args, "set", None) or [])
+    overrides.update({name: getattr(args, name) for name in _PIPELINE_OPTIONS if getattr(args, name, None) is not None})
     if getattr(args, "quick", False):  # a smoke-sized run (tests, tutorials)
-        cfg.per_object, cfg.round_size, cfg.max_rounds, cfg.clusters, cfg.samples = 3, 3, 2, 2, 1
-        cfg.mode_selector_steps, cfg.action_predictor_steps, cfg.action_predictor_dim = 40, 10, 32
-        cfg.camera_size, cfg.workers = 64, 1
-    return cfg
+        overrides.update(per_object=3, round_size=3, max_rounds=2, clusters=2, samples=1, mode_selector_steps=40,
+                         action_predictor_steps=10, action_predictor_dim=32, camera_size=64, workers=1)
+    if "reach" in overrides and not overrides["reach"]:
+        overrides["reach"] = None  # 0: no reach test
+    try:
+        return dataclasses.replace(cfg, **overrides)
+    except (TypeError, ValueError) as e:
+        raise SystemExit(f"actaim2: {e}") from None
 
 
 def cmd_pipeline(args) -> int:
@@ -409,29 +442,6 @@ def _add_comparison(res: dict, budget: int | None = None, resample_objects: bool
     names = list(res["overall"])
     if "actaim2" in names and len(names) > 1:
         res["comparison"] = compare_methods(res, "actaim2", budget=budget, resample_objects=resample_objects)
-
-
-def _move_gain(value: str) -> float:
-    """``--move-gain``: a positive factor."""
-    try:
-        g = float(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--move-gain takes a number, got {value!r}") from None
-    if not g > 0 or g == float("inf"):
-        raise argparse.ArgumentTypeError(f"--move-gain must be a positive number, got {value}")
-    return g
-
-
-def _surface_stages(value: str) -> tuple[int, ...]:
-    """``--surface-stages``: comma-separated stage indices (``1,2``), or ``none``."""
-    from .modules.policy import check_surface_stages
-
-    if value.strip().lower() in ("", "none"):
-        return ()
-    try:
-        return check_surface_stages([int(v) for v in value.split(",")])
-    except ValueError as e:
-        raise argparse.ArgumentTypeError(f"--surface-stages takes stage indices 0-3 such as 1,2 or none: {e}") from None
 
 
 def _whole_number(minimum: int, unit: str):
@@ -456,40 +466,6 @@ _RESAMPLE_OBJECTS_HELP = ("the bootstrap draws the objects too, with replacement
 _budget = _whole_number(1, "episode")
 #: ``--action-predictor-shift`` and ``train action-predictor --shift``: voxels, 0 or more
 _shift = _whole_number(0, "voxel")
-
-
-def _non_negative(value: str) -> float:
-    """A finite number >= 0 (the mode selector's ``--obs-noise``)."""
-    try:
-        v = float(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"takes a number, got {value!r}") from None
-    if not 0 <= v < float("inf"):
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {value}")
-    return v
-
-
-def _stretch(value: str) -> tuple[float, float, float]:
-    """``--stretch`` / ``--action-predictor-stretch``: one fraction (the vertical) or ``X,Y,Z``, each a finite
-    number >= 0, as ``(x, y, z)`` (:func:`~actaim2.training.stretch_fractions`)."""
-    from .training import stretch_fractions
-
-    try:
-        return stretch_fractions([float(p) for p in value.split(",")], "the stretch")
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"takes one number (the vertical) or three as X,Y,Z, each finite and "
-                                         f">= 0, got {value!r}") from None
-
-
-def _view_size(value: str) -> int:
-    """``--action-predictor-view-size``: a whole number of pixels, a positive multiple of 8."""
-    from .pipeline import check_view_size
-
-    n = _whole_number(8, "pixel")(value)
-    try:
-        return check_view_size(n)
-    except ValueError as e:
-        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def _evaluation_result(path: str, split: str) -> dict:
@@ -524,109 +500,21 @@ def cmd_evaluate_merge(args) -> int:
     return 0
 
 
-def _run_config(run, summary: dict | None) -> dict:
-    """The ``config`` of a pipeline run's ``summary.json`` (``summary``: that file already read), ``{}`` where
-    there is none."""
-    from .pipeline import run_summary
-
-    return (run_summary(run) if summary is None else summary).get("config", {})
-
-
-def run_surface_stages(run, *, summary: dict | None = None) -> tuple[int, ...]:
-    """The ``surface_stages`` a pipeline run's policies were evaluated with, from its ``summary.json``
-    (``()`` for a run without one, or from before the option); ``summary``: that file already read
-    (:func:`~actaim2.pipeline.run_summary`), so it is not read again."""
-    return tuple(int(s) for s in _run_config(run, summary).get("surface_stages") or ())
-
-
-def run_approach_distance(run, *, summary: dict | None = None) -> float | None:
-    """The ``approach_distance`` a pipeline run's policies were evaluated with, from its ``summary.json`` (None
-    for a run without one, or from before the option); ``summary`` as :func:`run_surface_stages`."""
-    value = _run_config(run, summary).get("approach_distance")
-    return None if value is None else float(value)
-
-
-def run_move_along_approach(run, *, summary: dict | None = None) -> bool:
-    """The ``move_along_approach`` a pipeline run's policies were evaluated with, from its ``summary.json``
-    (False for a run without one, or from before the option); ``summary`` as :func:`run_surface_stages`."""
-    return bool(_run_config(run, summary).get("move_along_approach", False))
-
-
-#: The decoding options `evaluate policy` and `evaluate select-predictor` take from the run's summary where the
-#: command line does not give them.
-RUN_DECODING = ("surface_stages", "surface", "approach_distance", "move_along_approach")
-
-
-def _wants_run_decoding(args) -> bool:
-    """Whether ``args`` leave one of :data:`RUN_DECODING` to the run's summary."""
-    return any(getattr(args, name) is None for name in RUN_DECODING)
-
-
-def run_decoding(args, run, *, summary: dict | None = None) -> dict:
-    """The policies' decoding options (:data:`actaim2.pipeline.DECODING_OPTIONS`): ``args``' own, and for each
-    of :data:`RUN_DECODING` it leaves unset (None), the run's (its ``summary.json``, read once and only then;
-    ``summary``: already read)."""
-    if summary is None:
-        summary = {}
-        if _wants_run_decoding(args):
-            from .pipeline import run_summary
-
-            summary = run_summary(run)
-    readers = {"surface_stages": run_surface_stages, "surface": run_surface,
-               "approach_distance": run_approach_distance, "move_along_approach": run_move_along_approach}
-    out = {"move_gain": args.move_gain}
-    for name in RUN_DECODING:
-        given = getattr(args, name)
-        out[name] = readers[name](run, summary=summary) if given is None else given
-    if not out["approach_distance"]:  # 0 on the command line: the predictor's own initiation pose
-        out["approach_distance"] = None
-    return out
-
-
-def run_surface(run, *, summary: dict | None = None) -> str:
-    """The ``surface`` a pipeline run's policies were evaluated with, from its ``summary.json`` (``"cloud"``
-    for a run without one, or from before the option); ``summary`` as :func:`run_surface_stages`."""
-    return str(_run_config(run, summary).get("surface") or "cloud")
-
-
-def _approach_distance(value: str) -> float:
-    """``--approach-distance``: metres, positive, or 0 / ``none`` (the predictor's own initiation pose)."""
-    if value.lower() == "none":
-        return 0.0
-    try:
-        d = float(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--approach-distance takes metres (0.1) or none, got {value!r}") from None
-    if not 0 <= d < float("inf"):
-        raise argparse.ArgumentTypeError(f"--approach-distance must be a distance in metres (0 or none: the "
-                                         f"predictor's own initiation pose), got {value}")
-    return d
-
-
-_APPROACH_DISTANCE_HELP = ("the policies' initiation pose this far (metres) behind the reaching pose they estimate "
-                           "from O_init, along its approach axis, as the samplers place theirs (0 or none: the "
-                           "predictor's own initiation pose)")
-_MOVE_ALONG_APPROACH_HELP = ("the policies' last move from the grasp along the gripper's approach axis, its whole "
-                             "length (--no-move-along-approach: the predictor's position)")
-
-
 def cmd_evaluate_policy(args) -> int:
     _quiet_sapien()
     from .collectors.iterative import make_collection_env
     from .evaluation.closed_loop import evaluate_methods, markdown_tables
     from .pipeline import build_methods, run_summary
 
-    # read only when the run's objects or one of its decoding options are wanted, and then once
-    summary = run_summary(args.run) if not args.objects or _wants_run_decoding(args) else {}
     objects = args.objects
     if not objects:  # the run's training objects, from its summary
-        objects = summary.get("objects")
+        objects = run_summary(args.run).get("objects")
         if not objects:
             raise SystemExit(f"actaim2 evaluate policy: {Path(args.run) / 'summary.json'} not found (a run not "
                              "finished?): the run's objects are read from it, so name them with --objects")
     try:
         methods = build_methods(args.run, seed=args.seed, reach=args.reach or None,
-                                grasp_proposer=args.grasp_proposer, **run_decoding(args, args.run, summary=summary))
+                                grasp_proposer=args.grasp_proposer)
     except (FileNotFoundError, ValueError) as e:
         raise SystemExit(f"actaim2 evaluate policy: {e}") from None
     K = methods["actaim2"]["policy"].mode_selector.config.num_clusters
@@ -680,8 +568,7 @@ def cmd_evaluate_select_predictor(args) -> int:
     run = Path(args.run)
     try:
         sel = select_action_predictor(run, args.candidates, objects=args.objects, conditioned=not args.no_mode,
-                                      samples=args.samples, seed=args.seed, camera_size=args.camera_size,
-                                      **run_decoding(args, run))
+                                      samples=args.samples, seed=args.seed, camera_size=args.camera_size)
     except (FileNotFoundError, ValueError) as e:
         raise SystemExit(f"actaim2 evaluate select-predictor: {e}") from None
     if args.install:
@@ -751,13 +638,6 @@ def build_parser() -> argparse.ArgumentParser:
     tm.add_argument("--log-dir", default=None, help="CSV logs (torchrl CSVLogger)")
     tm.add_argument("--coverage-weight", type=float, default=1.0,
                     help="weight of the term that makes every cluster generate one of each scene's modes (0: none)")
-    tm.add_argument("--coverage", choices=["balanced", "nearest"], default="balanced",
-                    help="share the modes out evenly over the clusters, or pull each to its nearest")
-    tm.add_argument("--coverage-anchor", choices=COVERAGE_ANCHORS, default="scene",
-                    help="whose cost matches a scene's embeddings to the clusters: the scene's own prior, the "
-                         "clusters' observation-free anchors, shared by every object (global), or both")
-    tm.add_argument("--obs-noise", type=_non_negative, default=0.0,
-                    help="noise on the observation features while training, in their std (default 0: none)")
     tm.add_argument("--decoder", choices=DECODERS, default="transformer",
                     help="a transformer over the flattened features, or convolutions over the pixel features' "
                          "image grid (spatial: the features must be a PixelEncoder's)")
@@ -778,25 +658,12 @@ def build_parser() -> argparse.ArgumentParser:
     ta.add_argument("--shift", type=_shift, default=0, metavar="VOXELS",
                     help="train on samples moved, views and key pose together, by up to this many voxels along "
                          "each axis (RandomViewShift; default 0: as they are)")
-    ta.add_argument("--scale", type=_non_negative, default=0.0, metavar="FRACTION",
-                    help="train on samples scaled, views and key pose together, about the workspace centre by a "
-                         "factor from 1/(1+FRACTION) to 1+FRACTION, before any shift (RandomViewScale; default 0)")
-    ta.add_argument("--stretch", type=_stretch, default=0.0, metavar="FRACTION",
-                    help="train on samples stretched, views and key pose together, about the floor under the "
-                         "workspace centre: one FRACTION, the vertical by a factor from 1/(1+FRACTION) to "
-                         "1+FRACTION; or X,Y,Z, one per axis (RandomViewStretch; default 0)")
     ta.add_argument("--embedding-pool", type=_whole_number(0, "cell"), default=0, metavar="CELLS",
                     help="read each camera's part of the task embedding area-averaged to CELLS x CELLS (its pixel "
                          "grid's side a multiple of CELLS; default 0: whole)")
     ta.add_argument("--seed", type=int, default=0)
     ta.add_argument("--log-dir", default=None)
     ta.set_defaults(func=cmd_train_action_predictor)
-
-    te = trs.add_parser("ensemble", help="read several trainings of the action predictor as one (the mean of "
-                                         "their probabilities)")
-    te.add_argument("checkpoints", nargs="+", help="the trainings: one configuration, one dataset")
-    te.add_argument("--out", required=True, help="where the ensemble is written (not over an existing file)")
-    te.set_defaults(func=cmd_train_ensemble)
 
     ev = sub.add_parser("evaluate", help="evaluate a model")
     evs = ev.add_subparsers(dest="evaluate_command", required=True)
@@ -828,19 +695,6 @@ def build_parser() -> argparse.ArgumentParser:
                          "of clusters, one episode per cluster; shown where the objects had more)")
     ep.add_argument("--resample-objects", action="store_true",
                     help=_RESAMPLE_OBJECTS_HELP)
-    ep.add_argument("--move-gain", type=_move_gain, default=1.0,
-                    help="the policies stretch their last key pose's move from the grasp by this factor "
-                         "(default 1: the predictors' poses as they are)")
-    ep.add_argument("--surface-stages", type=_surface_stages, default=None,
-                    help="the stages whose position the policies choose among the points of O_init's cloud "
-                         "(comma-separated 0-3, or none; default: the run's own, from its summary, else none)")
-    ep.add_argument("--surface", choices=SURFACE_CHOICES, default=None,
-                    help="which of the cloud's points: all (cloud) or those of its handle-like segments (handles, "
-                         "all where it has none); default: the run's own, else cloud")
-    ep.add_argument("--approach-distance", type=_approach_distance, default=None,
-                    help=_APPROACH_DISTANCE_HELP + "; default: the run's own, else none")
-    ep.add_argument("--move-along-approach", action=argparse.BooleanOptionalAction, default=None,
-                    help=_MOVE_ALONG_APPROACH_HELP + "; default: the run's own, else not")
     ep.add_argument("--visual", action="store_true",
                     help="also judge every episode by the visual filter against the run's collected trajectories "
                          "(no labels; the result's 'visual')")
@@ -875,130 +729,44 @@ def build_parser() -> argparse.ArgumentParser:
     es.add_argument("--camera-size", type=int, default=None, help="default: the run's dataset's")
     es.add_argument("--no-mode", action="store_true",
                     help="the candidates are predictors trained with no mode conditioning (the baseline)")
-    es.add_argument("--move-gain", type=_move_gain, default=1.0)
-    es.add_argument("--surface-stages", type=_surface_stages, default=None,
-                    help="as `evaluate policy --surface-stages` (default: the run's own)")
-    es.add_argument("--surface", choices=SURFACE_CHOICES, default=None,
-                    help="as `evaluate policy --surface` (default: the run's own)")
-    es.add_argument("--approach-distance", type=_approach_distance, default=None,
-                    help="as `evaluate policy --approach-distance` (default: the run's own)")
-    es.add_argument("--move-along-approach", action=argparse.BooleanOptionalAction, default=None,
-                    help="as `evaluate policy --move-along-approach` (default: the run's own)")
     es.add_argument("--install", action="store_true",
                     help="copy the chosen checkpoint to the run's action_predictor.pt (action_predictor_no_mode.pt "
                          "with --no-mode); refused where another file is there")
     es.add_argument("--json", action="store_true")
     es.set_defaults(func=cmd_evaluate_select_predictor)
 
-    pl = sub.add_parser("pipeline", help="collect, train, evaluate and write a report (resumes --out)")
+    pl = sub.add_parser("pipeline", help="collect, train, evaluate and write a report (resumes --out)",
+                        description="Collect, train ActAIM2's models and the baselines', evaluate them in closed loop "
+                                    "and write OUT/report.md. The options start from a preset (the demo's sizes, "
+                                    "--large or --categories), then --set, then the named options.")
     pl.add_argument("--out", required=True)
-    pl.add_argument("--objects", nargs="+", default=None)
-    pl.add_argument("--heldout", nargs="*", default=None)
+    pl.add_argument("--objects", nargs="+", default=None, help="training objects (object specs, category:index)")
+    pl.add_argument("--heldout", nargs="*", default=None, help="objects evaluated only")
     pl.add_argument("--per-object", type=int, default=None, help="successful trajectories wanted per object")
-    pl.add_argument("--round-size", type=int, default=None)
-    pl.add_argument("--max-rounds", type=int, default=None)
-    pl.add_argument("--workers", type=int, default=None)
-    pl.add_argument("--mode-selector-steps", type=int, default=None, help="training steps of each mode selector")
-    pl.add_argument("--action-predictor-steps", type=int, default=None, help="training steps of each action predictor")
-    pl.add_argument("--action-predictor-shift", type=_shift, default=None, metavar="VOXELS",
-                    help="both action predictors train on samples moved, views and key pose together, by up to "
-                         "this many voxels along each axis (RandomViewShift; default 0: as collected)")
-    pl.add_argument("--action-predictor-scale", type=_non_negative, default=None, metavar="FRACTION",
-                    help="both action predictors train on samples scaled, views and key pose together, about the "
-                         "workspace centre by a factor from 1/(1+FRACTION) to 1+FRACTION (RandomViewScale; "
-                         "default 0: as collected)")
-    pl.add_argument("--action-predictor-stretch", type=_stretch, default=None, metavar="FRACTION",
-                    help="both action predictors train on samples stretched, views and key pose together, about "
-                         "the floor under the workspace centre: one FRACTION, the vertical by a factor from "
-                         "1/(1+FRACTION) to 1+FRACTION; or X,Y,Z, one per axis (RandomViewStretch; default 0)")
-    pl.add_argument("--action-predictor-embedding-pool", type=_whole_number(0, "cell"), default=None, metavar="CELLS",
-                    help="the action predictors read each camera's part of the task embedding area-averaged to "
-                         "CELLS x CELLS (a divisor of the pixel encoder's grid side; default 0: whole)")
-    pl.add_argument("--action-predictor-view-size", type=_view_size, default=None, metavar="PIXELS",
-                    help="the action predictors' orthographic views, pixels a side over the 1 m workspace cube "
-                         "(a multiple of 8; default 64: 1.56 cm pixels)")
-    pl.add_argument("--action-predictor-view-points", type=_whole_number(1, "point"), default=None, metavar="POINTS",
-                    help="points of the fused cloud rendered into those views (default 8192; a 96 px view "
-                         "wants about 16384 to leave few holes)")
-    pl.add_argument("--action-predictor-workspace", choices=WORKSPACES, default=None,
-                    help="where the action predictors' 1 m workspace cube stands: 'fixed' (default), at the default "
-                         "centre, or 'data', moved as little as fits the training data's key poses")
-    pl.add_argument("--action-predictor-generated", action=argparse.BooleanOptionalAction, default=None,
-                    help="train the conditioned action predictor on the mode selector's generated embeddings as well "
-                         "as the real ones (default: real ones only)")
-    pl.add_argument("--clusters", type=int, default=None)
-    pl.add_argument("--samples", type=int, default=None)
-    pl.add_argument("--camera-size", type=int, default=None)
-    pl.add_argument("--reach", type=float, default=None,
-                    help=f"the random and grasp samplers' reach test, in collection and as baselines "
-                         f"(metres; default {REACH}; 0: none)")
-    pl.add_argument("--grasp-proposer", choices=GRASP_PROPOSERS, default=None,
-                    help="the grasp sampler's proposer, in collection and as a baseline (default antipodal)")
-    pl.add_argument("--balance", action=argparse.BooleanOptionalAction, default=None,
-                    help="train the models with each visual mode of an object drawn alike (default: on)")
-    pl.add_argument("--balance-ways", choices=BALANCE_WAYS, default=None,
-                    help="how --balance tells an object's ways apart: the filter's own part-and-direction groups "
-                         "(default), or groups of the task embeddings, as many as the filter saw ways")
-    pl.add_argument("--mode-selector-coverage", type=float, default=None,
-                    help="weight of the mode selector's coverage term (default 1; 0: the plain ELBO)")
-    pl.add_argument("--mode-selector-coverage-anchor", choices=COVERAGE_ANCHORS, default=None,
-                    help="whose cost matches each object's embeddings to the clusters in that term: the object's "
-                         "own prior (default scene), the clusters' observation-free anchors (global), or both")
-    pl.add_argument("--mode-selector-obs-noise", type=_non_negative, default=None,
-                    help="noise on the observation features while the mode selector trains, in their std "
-                         "(default 0)")
+    pl.add_argument("--workers", type=int, default=None, help="collector worker processes")
+    pl.add_argument("--clusters", type=int, default=None, help="K of the mode selectors and the collection's GMM")
+    pl.add_argument("--samples", type=int, default=None, help="closed-loop episodes per cluster")
+    pl.add_argument("--camera-size", type=int, default=None, help="pixels a side of the five cameras")
     pl.add_argument("--encoder", choices=ENCODERS, default=None,
                     help="the frozen image encoder of the task embeddings and observation features (default "
                          "pixels; vgg19 takes ImageNet weights found locally, see `actaim2 doctor`; with "
-                         "--categories add --mode-selector-decoder transformer --action-predictor-embedding-pool 0)")
-    pl.add_argument("--mode-selector-decoder", choices=DECODERS, default=None,
-                    help="both mode selectors' decoders: each its own over the flattened features (transformer, "
-                         "the default) or convolutions over the pixel features' image grid (spatial, the "
-                         "--categories default)")
-    pl.add_argument("--mode-selector-prior-latent", action=argparse.BooleanOptionalAction, default=None,
-                    help="the CGMVAE's cluster prior reads the global latent y, p(x | y, c, O) (default: on, the "
-                         "paper's); --no-mode-selector-prior-latent: p(x | c, O)")
-    pl.add_argument("--move-gain", type=_move_gain, default=None,
-                    help="the evaluated policies stretch their last key pose's move by this factor (default 1)")
-    pl.add_argument("--surface-stages", type=_surface_stages, default=None,
-                    help="the stages whose position the evaluated policies choose among the points of O_init's "
-                         "cloud (comma-separated 0-3, or none; default: the configuration's)")
-    pl.add_argument("--surface", choices=SURFACE_CHOICES, default=None,
-                    help="which of the cloud's points: all (cloud, the default) or those of its handle-like "
-                         "segments (handles, all where it has none)")
-    pl.add_argument("--approach-distance", type=_approach_distance, default=None,
-                    help=_APPROACH_DISTANCE_HELP + "; default: none")
-    pl.add_argument("--move-along-approach", action=argparse.BooleanOptionalAction, default=None,
-                    help=_MOVE_ALONG_APPROACH_HELP + "; default: not")
-    pl.add_argument("--min-share", type=float, default=None,
-                    help="train the models only on the successes whose change is at least this share of the "
-                         "largest of their visual way (0 to 1; default: every success the filter passed)")
-    pl.add_argument("--min-way-share", type=float, default=None,
-                    help="leave out of the models' data the visual ways whose largest change is under this share of "
-                         "their object's largest, the ways that only nudged it (0 to 1; default: every way)")
-    pl.add_argument("--action-predictor-candidates", type=_whole_number(1, "training"), default=None, metavar="N",
-                    help="train each action predictor N times (seeds seed to seed + N - 1) and keep the training whose "
-                         "closed-loop episodes on the training objects the visual filter passes most often "
-                         "(default 1; --action-predictor-combine ensemble: keep them all, read as one)")
-    pl.add_argument("--action-predictor-combine", choices=ACTION_PREDICTOR_COMBINES, default=None,
-                    help="what becomes of those trainings: the visual filter's choice (select, the default) or all "
-                         "of them read as one predictor, the mean of their probabilities (ensemble)")
-    pl.add_argument("--selection-samples", type=_whole_number(1, "episode"), default=None,
-                    help="episodes per cluster of that choice (default 1)")
+                         "--categories add --set mode_selector_decoder=transformer --set "
+                         "action_predictor_embedding_pool=0)")
+    pl.add_argument("--seed", type=int, default=None, help="collection, training and evaluation seed (default 0)")
+    pl.add_argument("--mode-selector-steps", type=int, default=None, help="training steps of each mode selector")
+    pl.add_argument("--action-predictor-steps", type=int, default=None, help="training steps of each action predictor")
+    pl.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="set any other PipelineConfig field, VALUE as JSON or a bare string (repeatable; e.g. "
+                         "--set action_predictor_shift=2 --set min_share=0.8 --set reach=null)")
     size = pl.add_mutually_exclusive_group()
     size.add_argument("--quick", action="store_true", help="smoke-test sizes (about two minutes)")
     size.add_argument("--large", action="store_true",
-                      help="the sizes that measure ActAIM2 against its baselines (PipelineConfig.large: 64 "
-                           "successes per object, 3000 action-predictor steps, 6 episodes per cluster, models trained "
-                           "on --min-share 0.8; about an "
-                           "hour on 2 cores); the other options still override them")
-    size.add_argument("--categories", type=int, nargs="?", const=1, default=None, choices=(1, 2, 4), metavar="N",
-                      help="all six categories, N training instances (1, the default, 2 or 4) and one held-out "
-                           "instance of each (PipelineConfig.categories: 32 successes per object, 2000 "
-                           "action-predictor steps, 3 episodes per cluster, --min-share 0.8, "
-                           "--action-predictor-shift 2, the spatial decoders, three trainings of each "
-                           "action predictor and the visual filter's choice; on 2 cores about 75 minutes with "
-                           "one instance, 100 with two; four collect for about an hour)")
+                      help="the demo's objects at the sizes that measure ActAIM2 against its baselines "
+                           "(PipelineConfig.large; about an hour on 2 cores)")
+    size.add_argument("--categories", type=int, nargs="?", const=1, default=None, choices=(1, 2), metavar="N",
+                      help="all six categories, N training instances (1, the default, or 2) and one held-out "
+                           "instance of each (PipelineConfig.categories; on 2 cores about 75 minutes with one "
+                           "instance, 100 with two)")
     pl.add_argument("--json", action="store_true")
     pl.set_defaults(func=cmd_pipeline)
 
@@ -1014,10 +782,7 @@ def build_parser() -> argparse.ArgumentParser:
     se.add_argument("--camera-size", type=int, default=64)
     se.add_argument("--gt-threshold", type=float, default=0.3, help="|dq| / range that counts as success")
     se.add_argument("--seed", type=int, default=0)
-    se.add_argument("--part-ratio", type=float, default=None, help=PART_RATIO_HELP)
-    se.add_argument("--part-directional", action=argparse.BooleanOptionalAction, default=True,
-                    help="the part rule judges moves towards the cameras and away from them apart")
-    se.add_argument("--part-measure", choices=PART_MEASURE_CHOICES, default="blend", help=PART_MEASURE_HELP)
+    se.add_argument("--part-ratio", type=float, default=PART_RATIO, help=PART_RATIO_HELP)
     se.add_argument("--scripted-fraction", type=float, default=0.75,
                     help="share of trajectories that move a known handle (the rest: random key poses)")
     se.add_argument("--max-amount", type=float, default=0.7,
@@ -1053,10 +818,7 @@ def build_parser() -> argparse.ArgumentParser:
     co.add_argument("--points", type=int, default=16384)
     co.add_argument("--success-rule", choices=["part", "threshold"], default="part",
                     help="the filter, calibrated without labels: per moving part (default) or one threshold per object")
-    co.add_argument("--part-ratio", type=float, default=None, help=PART_RATIO_HELP)
-    co.add_argument("--part-directional", action=argparse.BooleanOptionalAction, default=True,
-                    help="the part rule judges moves towards the cameras and away from them apart")
-    co.add_argument("--part-measure", choices=PART_MEASURE_CHOICES, default="blend", help=PART_MEASURE_HELP)
+    co.add_argument("--part-ratio", type=float, default=PART_RATIO, help=PART_RATIO_HELP)
     co.add_argument("--threshold", type=float, default=None,
                     help="fixed success threshold (default: calibrated; overrides --success-rule)")
     co.add_argument("--encoder", default="pixels", choices=["pixels", "vgg19", "vgg19-random"])
@@ -1072,6 +834,13 @@ def build_parser() -> argparse.ArgumentParser:
     dst.add_argument("--gt-threshold", type=float, default=0.3)
     dst.add_argument("--json", action="store_true")
     dst.set_defaults(func=cmd_dataset_stats)
+    dv = dss.add_parser("verify", help="list every damaged record and why (exit status 1 when there is one)")
+    dv.add_argument("dir")
+    dv.add_argument("--checksums", action="store_true", help="also check each file's checksum (reads every byte)")
+    dv.add_argument("--quarantine", action="store_true",
+                    help="move the damaged records into DIR/quarantine/, so that the rest reads clean")
+    dv.add_argument("--json", action="store_true")
+    dv.set_defaults(func=cmd_dataset_verify)
     sm = dss.add_parser("synthetic-modes", help="write a synthetic conditional mixture (for trying the mode selector)")
     sm.add_argument("--out", required=True)
     sm.add_argument("--n", type=int, default=2000)

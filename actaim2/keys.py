@@ -74,7 +74,6 @@ OBS_FEATURES = "obs_features"              # [B, V, D_o] frozen-encoder features
 TASK_EMBEDDING = "task_embedding"          # [B, V, D_e] z = E(O_init) - E(O_final), per view
 GENERATED_EMBEDDING = "generated_embedding"  # [B, V, D_e] the mode selector's decoded embedding
 CLUSTER = "cluster"                        # [B] long, the chosen / assigned cluster
-PREVIOUS_POSITION = ("policy", "previous_position")  # [B, 3] the position of the key pose a policy wrote last step
 MODE_SELECTOR = "mode_selector"            # (MODE_SELECTOR, k): latents and q(c | x, y, O) of the CGMVAE
 SAMPLE_WEIGHT = "sample_weight"            # [N] float, a training sample's relative chance of being drawn (training.fit)
 ACTION_PREDICTOR = "action_predictor"      # (ACTION_PREDICTOR, k): heatmap / rotation / gripper logits

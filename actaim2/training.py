@@ -12,10 +12,9 @@ Metrics go to a torchrl logger (CSV by default).
 
 from __future__ import annotations
 
-import math
 import os
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -40,12 +39,7 @@ class TrainConfig:
     seed: int = 0
     device: str = "auto"
     amp: bool = False  # bfloat16 autocast on CUDA
-    # "constant", or "cosine": the learning rate falls from ``lr`` to 0 along a half cosine over ``steps``
-    lr_schedule: str = "constant"
-    # > 0: keep an exponential moving average of the weights (this decay per step) and end with it in the model
-    ema: float = 0.0
     progress: bool = True
-    extra: dict = field(default_factory=dict)
 
 
 def resolve_device(device: str) -> torch.device:
@@ -121,33 +115,19 @@ class ResumeRefused(ValueError):
 
 
 def check_resumed(checkpoint, what: str, saved: dict, given: dict) -> None:
-    """:class:`ResumeRefused` naming each field of ``given`` that the checkpoint's ``saved`` holds with another
-    value (``what``: which of its configs, e.g. ``"model config"``); fields only one of them holds are not
-    compared, so a checkpoint from before a field existed resumes."""
+    """:class:`ResumeRefused` naming each field whose value differs between the checkpoint's ``saved`` and
+    ``given`` (``what``: which of its configs, e.g. ``"model config"``); a field only one of them holds
+    differs too."""
     saved, given = _plain(saved), _plain(given)
-    differ = sorted(k for k in set(saved) & set(given) if saved[k] != given[k])
+    differ = sorted(k for k in set(saved) | set(given) if k not in saved or k not in given or saved[k] != given[k])
+
+    def value(config: dict, k: str) -> str:
+        return repr(config[k]) if k in config else "unset"
+
     if differ:
         raise ResumeRefused(f"{checkpoint}: the checkpoint was trained with another {what} "
-                         f"({'; '.join(f'{k}={saved[k]!r}, not {given[k]!r}' for k in differ)}); "
-                         "resume it with its own options, or delete it to train anew")
-
-
-def stretch_fractions(value: float | Sequence[float], what: str = "stretch") -> tuple[float, float, float]:
-    """``(x, y, z)`` largest relative stretches from one number (the vertical alone) or three, each a finite
-    number ``>= 0``; anything else is refused, naming ``what``. The one reading of the action predictor's
-    ``stretch`` option (:class:`~actaim2.envs.transforms.RandomViewStretch`, ``train_action_predictor``,
-    ``PipelineConfig.action_predictor_stretch`` and the CLI), kept here, where a config can read it without
-    importing the simulator."""
-    def number(v) -> bool:
-        return isinstance(v, (int, float)) and not isinstance(v, bool)
-
-    vals = [value] if number(value) else list(value) if isinstance(value, Sequence) and not isinstance(value, str) \
-        else None
-    if vals is not None and len(vals) == 1:
-        vals = [0.0, 0.0, vals[0]]
-    if vals is None or len(vals) != 3 or not all(number(v) and math.isfinite(v) and v >= 0 for v in vals):
-        raise ValueError(f"{what} must be one number or three (x, y, z), each finite and >= 0, got {value!r}")
-    return tuple(float(v) for v in vals)
+                            f"({'; '.join(f'{k}={value(saved, k)}, not {value(given, k)}' for k in differ)}); "
+                            "resume it with its own options, or delete it to train anew")
 
 
 def fit(model: torch.nn.Module, loss_module: torch.nn.Module, data: TensorDictBase, *, config: TrainConfig,
@@ -162,22 +142,16 @@ def fit(model: torch.nn.Module, loss_module: torch.nn.Module, data: TensorDictBa
         data: a TensorDict ``[N]`` of training samples (kept on its device; batches move). With a
             ``sample_weight`` entry ``[N]``, minibatches draw sample i with probability proportional to
             its weight (with replacement); without, uniformly.
-        config: a :class:`TrainConfig`. With ``lr_schedule="cosine"`` the learning rate at step ``t`` is
-            ``lr * (1 + cos(pi * t / steps)) / 2``; with ``ema`` > 0 the model ends with the moving
-            average of its weights (each step ``avg += (1 - ema) * (w - avg)``, from the initial
-            weights), which the checkpoint holds alongside. Both are stored with the checkpoint,
-            and resuming under others is refused as below. Extending a finished run (more
-            ``steps``) goes on from its last weights, the average under ``ema``, along the longer
-            schedule.
+        config: a :class:`TrainConfig`. Extending a finished run (more ``steps``) goes on from its last
+            weights.
         checkpoint: path of the checkpoint; an existing one is resumed from.
         logger: a torchrl logger (``log_scalar``), or None.
         on_step: called with the step number before each step (schedules).
         model_config: stored in the checkpoint so that the model can be rebuilt.
         loss_config: the loss's options (plain values: numbers, strings, lists), stored in the checkpoint.
-            Resuming a checkpoint whose ``model_config`` or ``loss_config`` holds another value for a
-            field given here is a ValueError naming each such field: a run cut off and resumed under other
-            options would be neither the one run nor the other. A checkpoint written without one is
-            resumed as it is.
+            Resuming a checkpoint whose ``model_config`` or ``loss_config`` differs from the one given here
+            is a :class:`ResumeRefused` (a ValueError) naming each field that differs: a run cut off and
+            resumed under other options would be neither the one run nor the other.
         transform: applied to each minibatch before the loss (an augmentation such as
             :class:`~actaim2.envs.transforms.RandomViewShift`; it keeps its own generator). A transform
             that is a ``torch.nn.Module`` has its ``state_dict`` (RandomViewShift's: its generator's
@@ -186,10 +160,6 @@ def fit(model: torch.nn.Module, loss_module: torch.nn.Module, data: TensorDictBa
     Returns:
         The logged history: one dict of floats every ``log_every`` steps.
     """
-    if config.lr_schedule not in ("constant", "cosine"):
-        raise ValueError(f"TrainConfig.lr_schedule must be 'constant' or 'cosine', got {config.lr_schedule!r}")
-    if not 0.0 <= config.ema < 1.0:
-        raise ValueError(f"TrainConfig.ema must be in [0, 1) (a decay per step; 0: off), got {config.ema!r}")
     rank, world = distributed()
     device = resolve_device(config.device)
     model.to(device)
@@ -199,21 +169,17 @@ def fit(model: torch.nn.Module, loss_module: torch.nn.Module, data: TensorDictBa
     step = 0
     history: list[dict] = []
     saved_draws = None  # the checkpoint's minibatch generator state
-    ema = None  # the moving average of the model's floating-point weights, when config.ema > 0
-    train_options = {"lr_schedule": config.lr_schedule, "ema": float(config.ema)}
     if checkpoint is not None and Path(checkpoint).exists():
         state = torch.load(checkpoint, map_location=device, weights_only=False)
-        for what, entry, given in (("model config", "config", model_config), ("loss config", "loss_config", loss_config),
-                                   ("training schedule", "train_options", train_options)):
-            check_resumed(checkpoint, what, state.get(entry) or {}, given or {})
+        for what, entry, given in (("model config", "config", model_config), ("loss config", "loss_config", loss_config)):
+            check_resumed(checkpoint, what, state[entry], given or {})
         model.load_state_dict(state["model"])
         optim.load_state_dict(state["optim"])
         step = int(state["step"])
-        history = list(state.get("history", []))
+        history = list(state["history"])
         if isinstance(transform, torch.nn.Module) and "transform" in state:
             transform.load_state_dict(state["transform"])
-        saved_draws = state.get("generator")
-        ema = state.get("ema")
+        saved_draws = state["generator"]
         del state
     train_module = _AsDict(loss_module)
     if world > 1:
@@ -241,21 +207,13 @@ def fit(model: torch.nn.Module, loss_module: torch.nn.Module, data: TensorDictBa
             save_checkpoint(checkpoint, {"model": model.state_dict(), "optim": optim.state_dict(), "step": step,
                                          "history": history, "config": model_config or {},
                                          "loss_config": _plain(loss_config or {}),
-                                         "train_options": train_options, "ema": ema,
                                          "generator": gen.get_state(),
                                          **({"transform": transform.state_dict()}
                                             if isinstance(transform, torch.nn.Module) else {})})
 
-    if config.ema and ema is None:
-        ema = {k: v.detach().clone() for k, v in model.state_dict().items() if v.is_floating_point()}
-    finished = step >= config.steps  # a checkpoint resumed after its last step already holds the average
-
     while step < config.steps:
         if on_step is not None:
             on_step(step)
-        if config.lr_schedule == "cosine":  # a function of the step alone: a resumed run follows it exactly
-            for group in optim.param_groups:
-                group["lr"] = config.lr * 0.5 * (1.0 + math.cos(math.pi * step / config.steps))
         if weights is None:
             idx = torch.randint(0, n, (min(config.batch_size, n),), generator=gen)
         else:
@@ -274,11 +232,6 @@ def fit(model: torch.nn.Module, loss_module: torch.nn.Module, data: TensorDictBa
         if config.grad_clip:
             torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
         optim.step()
-        if ema is not None:
-            with torch.no_grad():
-                weights_now = model.state_dict()
-                for k, v in ema.items():
-                    v.lerp_(weights_now[k].to(v.dtype), 1.0 - config.ema)
         step += 1
         bar.update(1)
         if step % config.log_every == 0 or step == config.steps:
@@ -291,8 +244,6 @@ def fit(model: torch.nn.Module, loss_module: torch.nn.Module, data: TensorDictBa
                         logger.log_scalar(k, v, step=step)
         if step % config.checkpoint_every == 0 and step < config.steps:
             _save()
-    if ema is not None and not finished:  # the run ends with the averaged weights in the model
-        model.load_state_dict({**model.state_dict(), **ema})
     _save()
     bar.close()
     return history

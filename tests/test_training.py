@@ -70,6 +70,9 @@ def test_fit_refuses_to_resume_under_other_loss_options_and_names_them(tmp_path)
     with pytest.raises(ValueError, match=r"run.pt: the checkpoint was trained with another loss config "
                                          r"\(shift=0, not 2\)"):
         fit(_Seen(), _Seen(), _data(), config=longer, checkpoint=ckpt, loss_config={"sigma": 1.5, "shift": 2})
+    with pytest.raises(ValueError, match=r"another loss config \(scale=unset, not 0.1\)"):  # a field only one holds
+        fit(_Seen(), _Seen(), _data(), config=longer, checkpoint=ckpt, loss_config={"sigma": 1.5, "shift": 0,
+                                                                                   "scale": 0.1})
     resumed = _Seen()  # under the same options the run goes on from step 3
     fit(resumed, resumed, _data(), config=longer, checkpoint=ckpt, loss_config={"sigma": 1.5, "shift": 0})
     assert len(resumed.seen) == 8 and torch.load(ckpt, weights_only=False)["step"] == 5
@@ -93,12 +96,10 @@ def _regression_data():
     return TensorDict({"x": x, "y": x @ torch.tensor([[1.0], [-2.0], [0.5]])}, [32])
 
 
-@pytest.mark.parametrize("options", [{"ema": 0.9}, {"lr_schedule": "cosine"}, {"ema": 0.8, "lr_schedule": "cosine"}])
-def test_a_training_cut_off_under_a_schedule_or_an_average_resumes_to_the_uninterrupted_model(tmp_path, options):
-    """The cosine rate is a function of the step and the moving average is checkpointed: a run killed
-    at step 4 and resumed ends with the same weights as one never stopped."""
-    cfg = TrainConfig(steps=6, batch_size=8, lr=0.05, seed=0, progress=False, device="cpu", checkpoint_every=2,
-                      **options)
+def test_a_training_cut_off_resumes_to_the_uninterrupted_model(tmp_path):
+    """The checkpoint holds the weights, the optimiser and the minibatch draws: a run killed at step 4 and
+    resumed ends with the same weights as one never stopped."""
+    cfg = TrainConfig(steps=6, batch_size=8, lr=0.05, seed=0, progress=False, device="cpu", checkpoint_every=2)
     whole = _Regress()
     fit(whole, whole, _regression_data(), config=cfg, checkpoint=tmp_path / "whole.pt")
 
@@ -116,43 +117,3 @@ def test_a_training_cut_off_under_a_schedule_or_an_average_resumes_to_the_uninte
     assert all(torch.allclose(a[k], b[k], atol=0, rtol=0) for k in a)
     final = torch.load(tmp_path / "cut.pt", weights_only=False)
     assert final["step"] == 6 and all(torch.equal(final["model"][k], a[k]) for k in a)
-    plain = _Regress()  # and the options change the result
-    fit(plain, plain, _regression_data(), config=TrainConfig(steps=6, batch_size=8, lr=0.05, seed=0, progress=False,
-                                                             device="cpu"))
-    assert not torch.equal(plain.lin.weight, whole.lin.weight)
-
-
-def test_the_moving_average_is_what_the_model_ends_with():
-    """With ``ema`` the model ends with the average of its weights along the run, not the last step's."""
-    data = _regression_data()
-    cfg = TrainConfig(steps=40, batch_size=8, lr=0.05, seed=0, progress=False, device="cpu")
-    seen = []
-    last = _Regress()
-    fit(last, last, data, config=cfg, on_step=lambda s: seen.append(last.lin.weight.detach().clone()))
-    seen.append(last.lin.weight.detach().clone())
-    expected = seen[0].clone()
-    for w in seen[1:]:
-        expected = expected.lerp(w, 1 - 0.7)
-    averaged = _Regress()
-    fit(averaged, averaged, data, config=TrainConfig(steps=40, batch_size=8, lr=0.05, seed=0, progress=False,
-                                                     device="cpu", ema=0.7))
-    assert torch.allclose(averaged.lin.weight, expected, atol=1e-6)
-    assert not torch.allclose(averaged.lin.weight, last.lin.weight, atol=1e-4)
-
-
-def test_fit_rejects_an_unknown_schedule_or_decay_and_refuses_to_resume_under_another():
-    m = _Regress()
-    for bad, match in (({"lr_schedule": "linear"}, "lr_schedule must be 'constant' or 'cosine'"),
-                       ({"ema": 1.0}, r"ema must be in \[0, 1\)"), ({"ema": -0.1}, r"ema must be in \[0, 1\)")):
-        with pytest.raises(ValueError, match=match):
-            fit(m, m, _regression_data(), config=TrainConfig(steps=2, progress=False, device="cpu", **bad))
-
-
-def test_fit_refuses_to_resume_a_checkpoint_under_another_schedule(tmp_path):
-    ckpt = tmp_path / "run.pt"
-    m = _Regress()
-    fit(m, m, _regression_data(), config=TrainConfig(steps=2, batch_size=8, progress=False, device="cpu", ema=0.9),
-        checkpoint=ckpt)
-    with pytest.raises(ValueError, match=r"another training schedule \(ema=0.9, not 0.0\)"):
-        fit(m, m, _regression_data(), config=TrainConfig(steps=4, batch_size=8, progress=False, device="cpu"),
-            checkpoint=ckpt)

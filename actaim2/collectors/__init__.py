@@ -1,7 +1,7 @@
 """Data collection: samplers (torchrl policies that write key poses), the success filter, collection loops."""
 
 from .contact_graspnet import ContactGraspNetProposer
-from .dataset import DatasetError, TrajectoryDataset
+from .dataset import DatasetError, TrajectoryDataset, verify_dataset
 from .iterative import CollectionConfig, IterativeCollector, dataset_stats
 from .policies import UniformKeyPosePolicy, random_unit_quaternions, use_file_system_sharing
 from .samplers import (
@@ -30,6 +30,7 @@ __all__ = [
     "IterativeCollector",
     "TrajectoryDataset",
     "dataset_stats",
+    "verify_dataset",
     "AntipodalGraspProposer",
     "ChangeMask",
     "ContactGraspNetProposer",

@@ -51,12 +51,10 @@ from .samplers import (
     RandomSampler,
 )
 from .success import (
-    PART_MEASURES,
+    PART_RATIO,
     ChangeMask,
     TaskEmbedder,
-    available_measure,
     change_size,
-    part_ratio,
     partwise_success,
     unsupervised_threshold,
 )
@@ -77,10 +75,7 @@ class CollectionConfig:
             opposite mode (:class:`~actaim2.collectors.GMMAdaptiveSampler`; 0 is the paper's sampler).
         reach: the random and grasp samplers reject key poses farther than this (metres) from the
             arm's shoulder (default :data:`~actaim2.robot.REACH`, the Panda's reach; None:
-            no reach test, the paper's samplers). A key pose out of reach still drives the arm as
-            far as its inverse kinematics allows, and that sweep moves parts too: without the
-            test the random sampler's successes are mostly such sweeps (see
-            :class:`~actaim2.collectors.RandomSampler`).
+            no reach test, the paper's samplers; why: docs/experiments/collection.md).
         grasp_proposer: the grasp sampler's proposer (:func:`make_grasp_proposer`):
             ``"antipodal"`` (default, :class:`~actaim2.collectors.AntipodalGraspProposer`) or
             ``"contact_graspnet"`` (:class:`~actaim2.collectors.ContactGraspNetProposer`, the
@@ -94,30 +89,20 @@ class CollectionConfig:
             launched on this machine with ``launcher="mp"``).
         num_envs: parallel envs in one process, on ManiSkill's GPU simulation (needs CUDA;
             with ``workers=1``). Not exercised on a CPU-only machine.
-        camera_size, num_cameras: the task's cameras. At 64 px a 3 cm handle covers
-            about two pixels per camera and the grasp heuristic rarely finds it; 128 px
-            costs no more time on the CPU (a capture's cost is per camera) but 4x the disk.
+        camera_size, num_cameras: the task's cameras (why 128 px: docs/experiments/collection.md).
         num_points: points of the fused cloud the samplers see.
         success_rule: how the filter decides, without labels:
             ``"part"`` (default) groups an object's trajectories by where they changed
-            the scene and passes those whose score reaches ``part_ratio`` of their
+            the scene and which way, and passes those whose change
+            (:func:`~actaim2.collectors.success.change_size`) reaches ``part_ratio`` of their
             group's largest (:func:`~actaim2.collectors.success.partwise_success`);
-            ``"threshold"`` compares every score with a calibrated threshold (see
-            ``threshold_scope``). A given ``threshold`` overrides both.
-        part_ratio: the ``"part"`` rule's share of a group's largest change (None: the measure's
-            default, :data:`~actaim2.collectors.success.PART_RATIOS`: 0.7 for the blend).
-        part_directional: the ``"part"`` rule compares a move towards the cameras and
-            one away from them each with its own direction's largest (``change_depth``).
-        part_measure: what the ``"part"`` rule compares (:func:`~actaim2.collectors.success.change_size`):
-            ``"blend"`` (default) of the task embedding's size (``"score"``) and how far the surface
-            seen before moved in 3D (``"displacement"``), either alone, or ``"motion"`` (along the
-            cameras' rays). Records without a displacement (a dataset older than it, or without the
-            cameras or the images) fall back to the motion for ``"displacement"``, else to the score.
+            ``"threshold"``, the paper's rule, compares every score with a calibrated threshold
+            (see ``threshold_scope``). A given ``threshold`` overrides both.
+        part_ratio: the ``"part"`` rule's share of a group's largest change
+            (:data:`~actaim2.collectors.success.PART_RATIO`).
         threshold: a fixed success threshold; None calibrates one without labels.
         threshold_scope: ``"object"`` calibrates each object on its own scores once it has
-            ``min_calibration`` of them (the scores' scale follows the moving part's size:
-            a switch's flip scores a hundredth of a door's swing), ``"global"`` one
-            threshold on every score.
+            ``min_calibration`` of them, ``"global"`` one threshold on every score.
         min_calibration: scores needed before the first calibration (at the end of a
             collection, 4 are enough when there is no threshold yet). The part rule judges
             an object once it has ``min(min_calibration, round_size)`` trajectories, so
@@ -142,9 +127,7 @@ class CollectionConfig:
     num_cameras: int = 5
     num_points: int = 16384
     success_rule: str = "part"
-    part_ratio: float | None = None
-    part_directional: bool = True
-    part_measure: str = "blend"
+    part_ratio: float = PART_RATIO
     threshold: float | None = None
     threshold_scope: str = "object"
     min_calibration: int = 16
@@ -202,7 +185,7 @@ def unpack_mask(text: str) -> np.ndarray:
 
 def change_record(scored, change: ChangeMask) -> dict:
     """What the part rule reads of one trajectory, as a record's info keeps it: its ``score``, packed change
-    mask, depth change, motion and displacement, and the :class:`ChangeMask` settings that measured them.
+    mask, depth change and displacement; with the motion and the :class:`ChangeMask` settings that measured them.
 
     ``scored`` is one trajectory's tensordict after :class:`TaskEmbedder` and ``change`` (no batch
     dimension). The collection writes it into every record's info; the closed-loop evaluation scores its
@@ -367,14 +350,9 @@ class IterativeCollector:
             raise ValueError(f"threshold_scope must be 'object' or 'global', not {self.config.threshold_scope!r}")
         if self.config.success_rule not in SUCCESS_RULES:
             raise ValueError(f"success_rule must be one of {SUCCESS_RULES}, not {self.config.success_rule!r}")
-        if self.config.part_measure not in PART_MEASURES:
-            raise ValueError(f"part_measure must be one of {PART_MEASURES}, not {self.config.part_measure!r}")
-        self._ratio = part_ratio(self.config.part_measure, self.config.part_ratio)
         self.change = ChangeMask()
-        # the same, for records saved without the cameras (no displacement)
-        self._change_without_cameras = ChangeMask(displacement=False)
-        # record id -> (flat change mask, depth change, motion, displacement)
-        self._masks: dict[str, tuple[np.ndarray, float | None, float | None, float | None]] = {}
+        # record id -> (flat change mask, depth change, displacement)
+        self._masks: dict[str, tuple[np.ndarray, float, float]] = {}
         # the part rule's verdicts, record ids that passed (state.json keeps them; a new record waits for a calibration)
         self.passed: set[str] = set(st.get("passed", [])) if self._part_rule else set()
 
@@ -438,46 +416,24 @@ class IterativeCollector:
                 if len(own) < (1 if final else min(self.config.min_calibration, self.config.round_size)):
                     continue
                 changes = [self._change(r) for r in own]
-                depth, motion, disp = ([c[k] for c in changes] for k in (1, 2, 3))
-                directional = self.config.part_directional and all(d is not None for d in depth)
-                measure, ratio = available_measure(self.config.part_measure, motion, disp), self._ratio
-                if measure != self.config.part_measure:
-                    ratio = part_ratio(measure, self.config.part_ratio)
-                size = change_size([r["score"] for r in own], motion, displacement=disp, measure=measure)
-                ok, part = partwise_success(size, np.stack([c[0] for c in changes]), ratio=ratio,
-                                            depth_change=depth if directional else None)
+                size = change_size([r["score"] for r in own], [c[2] for c in changes])
+                ok, part = partwise_success(size, np.stack([c[0] for c in changes]), ratio=self.config.part_ratio,
+                                            depth_change=[c[1] for c in changes])
                 for r, p, g in zip(own, ok, part, strict=True):
                     (self.passed.add if p else self.passed.discard)(r["id"])
                     parts[r["id"]] = int(g)
                 calibrated = True
-            state.update({"passed": sorted(self.passed), "parts": parts, "part_ratio": self._ratio,
-                          "part_directional": self.config.part_directional, "part_measure": self.config.part_measure})
+            state.update({"passed": sorted(self.passed), "parts": parts, "part_ratio": self.config.part_ratio})
         if calibrated:
             self.dataset.save_state(state)
 
-    def _change(self, info: dict) -> tuple[np.ndarray, float | None, float | None, float | None]:
-        """A record's flat change mask, depth change, motion and displacement: from its info, else (a dataset
-        older than the part rule, than one of these, or than the :class:`ChangeMask` settings in use) from its
-        images. What its images cannot give (no images, or no cameras for the displacement) is None."""
+    def _change(self, info: dict) -> tuple[np.ndarray, float, float]:
+        """A record's flat change mask, depth change and displacement, as its info keeps them
+        (:func:`change_record`)."""
         rid = info["id"]
         if rid not in self._masks:
-            mask = unpack_mask(info["change"]) if "change" in info else None
-            depth, motion, disp = info.get("change_depth"), info.get("change_motion"), info.get("change_displacement")
-            stale = (info.get("change_neighbours", 1) != self.change.min_neighbours
-                     or info.get("change_quantile", self.change.displacement_quantile) != self.change.displacement_quantile)
-            if mask is None or depth is None or motion is None or disp is None or stale:
-                td = self.dataset.load(rid)
-                if all(td.get(k, None) is not None for k in self.change.image_keys):
-                    cameras = all(td.get(k, None) is not None for k in self.change.camera_keys)
-                    change = self.change if cameras else self._change_without_cameras
-                    td = change(td.select(*change.in_keys).unsqueeze(0))
-                    mask = td.get(keys.CHANGE_MASK)[0].numpy().ravel()
-                    depth, motion = float(td.get(keys.CHANGE_DEPTH)[0]), float(td.get(keys.CHANGE_MOTION)[0])
-                    disp = float(td.get(keys.CHANGE_DISPLACEMENT)[0]) if cameras else None
-                elif mask is None:
-                    raise KeyError(f"record {rid} has neither a change mask nor O_init / O_final images")
-            self._masks[rid] = (mask, None if depth is None else float(depth),
-                                None if motion is None else float(motion), None if disp is None else float(disp))
+            self._masks[rid] = (unpack_mask(info["change"]), float(info["change_depth"]),
+                                float(info["change_displacement"]))
         return self._masks[rid]
 
     def _configure_round(self, policy: MixedSampler, obj: str, rnd: int) -> dict:
@@ -543,7 +499,17 @@ class IterativeCollector:
             collector.update_policy_weights_()
 
     def run(self) -> dict:
-        """Collect until every object is done; returns a summary (also stored in ``state.json``)."""
+        """Collect until every object is done; returns a summary (also stored in ``state.json``).
+
+        The collection holds the dataset's writer lock while it runs
+        (:meth:`~actaim2.collectors.dataset.TrajectoryDataset.writer`): a second collection on the same folder
+        is refused at once with a :class:`~actaim2.collectors.dataset.DatasetError` naming it. Damaged records
+        are skipped (one warning each, ``actaim2 dataset verify`` lists them) and collected again under new ids.
+        """
+        with self.dataset.writer():
+            return self._run()
+
+    def _run(self) -> dict:
         cfg = self.config
         if cfg.threshold is not None:  # readers of the dataset (training sets, stats) use the threshold in force
             self.dataset.save_state({**self.dataset.state, "threshold": cfg.threshold, "thresholds": {},
@@ -697,7 +663,8 @@ def dataset_stats(dataset: TrajectoryDataset | str | Path, *, gt_threshold: floa
     success); ``grasp_vs_random`` compares the two exploration samplers' ground-truth success rates
     per category. ``filter_gt_agreement`` is the share of
     trajectories on which the visual filter's verdict matches ground truth (the
-    filter's accuracy; ``filter`` holds it over the whole dataset).
+    filter's accuracy; ``filter`` holds it over the whole dataset). ``damaged``: the records skipped as
+    damaged, ``{id: reason}`` (:meth:`~actaim2.collectors.dataset.TrajectoryDataset.verify`).
     ``all_reached_rate`` is the share of trajectories whose four key poses the arm
     all reached, and ``gt_success_rate_all_reached`` the ground-truth success rate
     among them: a key pose out of reach still drives the arm as far as its inverse
@@ -734,12 +701,11 @@ def dataset_stats(dataset: TrajectoryDataset | str | Path, *, gt_threshold: floa
         g, r = (by.get(s, {}).get("gt_success_rate") for s in ("grasp", "random"))
         if g is not None and r is not None:
             grasp_vs_random[cat] = {"grasp": g, "random": r, "grasp_higher": g > r}
-    part_rule = ({k: st.get(f"part_{k}") for k in ("ratio", "directional", "measure")}
-                 if st.get("success_rule") == "part" else None)
+    part_rule = {"ratio": st.get("part_ratio")} if st.get("success_rule") == "part" else None
     return {"n": len(recs), "success_rule": st.get("success_rule", "threshold"), "part_rule": part_rule,
             "filter": _group_stats(recs, thr, gt_threshold),
             "threshold": st.get("threshold"), "thresholds": st.get("thresholds", {}),
             "gt_threshold": gt_threshold,
             "by_sampler": {s: _group_stats(rs, thr, gt_threshold) for s, rs in sorted(by_sampler.items())},
             "by_category_sampler": dict(categories), "grasp_vs_random": grasp_vs_random, "objects": objects,
-            "rounds": dict(Counter(r["round"] for r in recs))}
+            "rounds": dict(Counter(r["round"] for r in recs)), "damaged": dict(ds.damaged)}

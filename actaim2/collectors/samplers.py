@@ -69,9 +69,7 @@ class RandomSampler(TensorDictModuleBase):
         occlusion_prefix: where the cameras for the inside test are (None: no inside test).
         reach: reject draws with a key pose farther than this (metres) from the arm's
             ``shoulder`` (None, the default and the paper's sampler: no reach test; the
-            collection loop passes :data:`~actaim2.robot.REACH`). A key pose out of
-            reach still drives the arm as far as its inverse kinematics allows, and that sweep
-            moves parts too, so without the test a sampler's successes include them.
+            collection loop passes :data:`~actaim2.robot.REACH`; why: docs/experiments/collection.md).
         shoulder: world position of the arm's shoulder (default: :data:`~actaim2.robot.SHOULDER`, a Panda
             at the origin).
 
@@ -420,19 +418,16 @@ class GraspHeuristicSampler(RandomSampler):
     moves straight, with a random sideways part of up to 0.3 of the move; one
     off-centre (a door's, see :class:`HandleSegment`) is turned by an angle drawn
     in ``door_turn`` about the face's far edge, moving along the chord of that
-    arc, so a grasped door handle is not dragged off its circle; with
-    ``follow_door`` the hand turns with the door, by the same angle about the
-    hinge's axis (the last key pose's rotation, which the primitive slerps along
-    the move). A fully random
-    direction mostly drags a grasped handle against its joint, which tears the
-    grasp off; the faces are the heuristic's own observation, not ground truth.
-    ``along_normal=0`` gives the paper's p2.
+    arc, so a grasped door handle is not dragged off its circle, and the hand
+    turns with the door, by the same angle about the hinge's axis (the last key
+    pose's rotation, which the primitive slerps along the move). The faces are
+    the heuristic's own observation, not ground truth. ``along_normal=0`` gives
+    the paper's p2 (why: docs/experiments/collection.md).
 
     A part on a top is gripped from either side, as the proposer's grasp, or,
     with probability ``top_roll``, turned a quarter about the approach, one
-    finger above the part and one below it. The cloud shows only a part's upper
-    side, so its antipodal pairs all close sideways; a lever that hinges up and
-    down is lifted only by a finger under it.
+    finger above the part and one below it (a lever that hinges up is lifted
+    only by a finger under it).
 
     Args:
         bounds: as :class:`RandomSampler`.
@@ -454,10 +449,6 @@ class GraspHeuristicSampler(RandomSampler):
         door_turn: ``(min, max)`` angle (radians) an off-centre handle is turned about its
             likely hinge; the move's length follows from the handle's distance to the hinge.
         max_door_move: longest such move (metres).
-        follow_door: the hand turns with a door it turns (False: it keeps the grasp's rotation, and
-            twists against the handle as the door swings). On storage_furniture:3's half-open
-            double door, 120 draws each with ``along_normal=1`` (three seeds): 21 moves opened a
-            door by 0.3 of its range or more and 56 closed one, against 11 and 38 without.
         top_roll: share of the grasps of a part on a top turned a quarter about the approach,
             fingers above and below the part (0: always the proposer's grasp).
         **kwargs: :class:`RandomSampler`'s options.
@@ -467,7 +458,7 @@ class GraspHeuristicSampler(RandomSampler):
                  viewpoint=(0.0, 0.0, 0.6), move_distance: tuple[float, float] = (0.15, 0.3),
                  top_tilt: float = 0.5, side_reach: tuple[float, float] = (0.48, 0.95),
                  door_turn: tuple[float, float] = (0.6, 1.0), max_door_move: float = 0.45,
-                 top_roll: float = 0.5, follow_door: bool = True, **kwargs):
+                 top_roll: float = 0.5, **kwargs):
         super().__init__(bounds, move_distance=move_distance, **kwargs)
         self.proposer = proposer or AntipodalGraspProposer(seed=0 if self.generator is None else
                                                            int(torch.randint(0, 2**31, (1,), generator=self.generator)))
@@ -481,7 +472,6 @@ class GraspHeuristicSampler(RandomSampler):
         if not 0.0 <= top_roll <= 1.0:
             raise ValueError(f"top_roll must lie in [0, 1], got {top_roll}")
         self.top_roll = float(top_roll)
-        self.follow_door = bool(follow_door)
 
     def reseed(self, seed: int) -> None:
         super().reseed(seed)
@@ -527,6 +517,7 @@ class GraspHeuristicSampler(RandomSampler):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         from ..envs.keypose import look_rotation, slerp
+        from ..envs.objects.loader import _axis_angle
 
         super().forward(tensordict)  # the random draw: kept where no grasp is found, p2 reused otherwise
         cloud, mask = tensordict.get(keys.POINTS), tensordict.get(keys.POINT_MASK)
@@ -577,11 +568,9 @@ class GraspHeuristicSampler(RandomSampler):
                     d = (sign * math.cos(turn / 2) * n + math.sin(turn / 2) * h
                          + 0.1 * float(2 * torch.rand((), generator=gen) - 1) * along_axis)
                     move = d / d.norm() * length
-                    if self.follow_door:  # the hand turns with the door (slerped along the move)
-                        from ..envs.objects.loader import _axis_angle
-
-                        R = torch.as_tensor(_axis_angle(along_axis.cpu().numpy(), sign * turn)).to(a)
-                        q_end = look_rotation(R @ a, R @ f)
+                    # the hand turns with the door (slerped along the move)
+                    R = torch.as_tensor(_axis_angle(along_axis.cpu().numpy(), sign * turn)).to(a)
+                    q_end = look_rotation(R @ a, R @ f)
                 else:  # a centred handle (a drawer's): pull or push along the normal, a little sideways
                     sign = 1.0 if float(torch.rand((), generator=gen)) < 0.5 else -1.0
                     d = sign * n + 0.3 * float(torch.rand((), generator=gen)) * side
@@ -642,8 +631,7 @@ class GMMAdaptiveSampler(TensorDictModuleBase):
         reverse_share: share of draws whose move is reversed (0 keeps the paper's sampler).
         std_floor: the least standard deviation of an action dimension (metres for
             positions): a mixture fitted on a few successes is not narrower than this,
-            and a lone success is drawn with this spread. A spread much over a few
-            millimetres misses a 3 cm handle.
+            and a lone success is drawn with this spread.
         seed: for the mixtures and the draws.
 
     Examples:

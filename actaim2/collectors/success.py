@@ -10,10 +10,8 @@ score its size. Two rules turn scores into verdicts, neither with labels:
 - :func:`partwise_success`: per moving part. :class:`ChangeMask` says where each
   trajectory changed the scene and how far it moved; the trajectories of one
   object are grouped by where they changed, and each is judged against the
-  largest move of its group.
-  This is what the collection loop uses (``success_rule="part"``): a single
-  threshold cannot serve a cabinet whose small drawers move a few pixels and whose
-  door sweeps half the image.
+  largest move of its group. This is what the collection loop uses
+  (``success_rule="part"``; why: docs/experiments/success-filter.md).
 
 A ground-truth calibration exists for validation only.
 """
@@ -84,30 +82,20 @@ class ChangeMask(TensorDictModuleBase):
     positive when the scene moved away from the cameras (a drawer pushed in),
     negative when it came towards them (a drawer pulled out).
 
-    ``change_motion`` ``[B]`` (metres) measures how far the scene moved: the mean
-    of the smaller half of the depth changes ``|d1 - d0|`` over the pixels whose
-    depth moved the way of ``change_depth``, all views together (0 where none
-    did; a part nudged the other way is left out). A pixel that stays on a
-    moving surface changes depth by that surface's move along its ray, so the
-    small changes grow in proportion to the move; the large ones are pixels whose
-    ray now meets another surface (an edge that uncovered the wall behind it) and
-    measure the gap between surfaces, not the move. Counting changed pixels or
-    encoding the images saturates instead: a drawer pulled a tenth of its range
-    already changes most of the pixels a full pull does.
+    ``change_motion`` ``[B]`` (metres) is how far the scene moved along the cameras'
+    rays: the mean of the smaller half of the depth changes ``|d1 - d0|`` over the
+    pixels whose depth moved the way of ``change_depth``, all views together (0
+    where none did). The collection records it; the part rule does not read it.
 
-    ``change_displacement`` ``[B]`` (metres, with ``displacement=True``, the
-    default) measures the move in 3D, from the cameras' intrinsics and poses:
-    the pixels of O_init whose depth moved are back-projected to points, and for
-    each the distance to the nearest point of O_final's fused cloud (all views)
-    is taken; the displacement is their ``displacement_quantile`` (0.95). A
-    surface that moved away leaves its old points a move's length from anything:
-    its new self, or a surface it uncovered. Unlike a depth change along a
-    camera ray it does not depend on the angle of the ray, and the high quantile
-    reads the far end of the part (a door's edge, not its hinge), so it grows
-    with the move of a drawer's front and with the angle of a door alike. It
-    needs ``obs_init``'s ``intrinsics`` and ``cam2world``; the cameras are
-    fixed, so O_final's are the same. :func:`partwise_success` compares a
-    part's moves by a blend of it and the task embedding's score (:func:`change_size`).
+    ``change_displacement`` ``[B]`` (metres) measures the move in 3D, from the
+    cameras' intrinsics and poses: the pixels of O_init whose depth moved are
+    back-projected to points, and for each the distance to the nearest point of
+    O_final's fused cloud (all views) is taken; the displacement is their
+    ``displacement_quantile`` (0.95), which reads the far end of a part (a door's
+    edge, not its hinge). It needs ``obs_init``'s ``intrinsics`` and
+    ``cam2world``; the cameras are fixed, so O_final's are the same.
+    :func:`partwise_success` compares a part's moves by a blend of it and the task
+    embedding's score (:func:`change_size`).
 
     Args:
         grid: cells per side of each view's mask.
@@ -115,8 +103,6 @@ class ChangeMask(TensorDictModuleBase):
         colour_tol: colour change that counts, in 0-255 units.
         min_neighbours: depth-changed pixels of a 3 x 3 neighbourhood, itself included, for a
             depth change to count (1: every pixel counts).
-        displacement: also compute ``change_displacement`` (needs the cameras' ``intrinsics``
-            and ``cam2world`` under ``obs_init``).
         displacement_quantile: the quantile of the moved points' distances that
             ``change_displacement`` reports.
 
@@ -143,7 +129,7 @@ class ChangeMask(TensorDictModuleBase):
     """
 
     def __init__(self, grid: int = 16, *, depth_tol: float = 0.004, colour_tol: float = 20.0, min_neighbours: int = 3,
-                 displacement: bool = True, displacement_quantile: float = 0.95):
+                 displacement_quantile: float = 0.95):
         super().__init__()
         if not 1 <= int(min_neighbours) <= 9:
             raise ValueError(f"min_neighbours counts pixels of a 3 x 3 neighbourhood: 1 to 9, got {min_neighbours}")
@@ -156,11 +142,8 @@ class ChangeMask(TensorDictModuleBase):
         self.image_keys = [(keys.OBS_INIT, keys.RGB), (keys.OBS_INIT, keys.DEPTH),
                            (keys.OBS_FINAL, keys.RGB), (keys.OBS_FINAL, keys.DEPTH)]
         self.camera_keys = [(keys.OBS_INIT, keys.INTRINSICS), (keys.OBS_INIT, keys.CAM2WORLD)]
-        self.with_displacement = bool(displacement)
-        self.in_keys = self.image_keys + (self.camera_keys if self.with_displacement else [])
-        self.out_keys = [keys.CHANGE_MASK, keys.CHANGE_DEPTH, keys.CHANGE_MOTION]
-        if self.with_displacement:
-            self.out_keys += [keys.CHANGE_DISPLACEMENT]
+        self.in_keys = self.image_keys + self.camera_keys
+        self.out_keys = [keys.CHANGE_MASK, keys.CHANGE_DEPTH, keys.CHANGE_MOTION, keys.CHANGE_DISPLACEMENT]
 
     def _depth_moved(self, depth0: torch.Tensor, depth1: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(d1 - d0, moved)`` ``[..., H, W]``: the depth change, and where it counts (both images have depth)."""
@@ -246,31 +229,22 @@ class ChangeMask(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         missing = [k for k in self.in_keys if tensordict.get(k, None) is None]
         if missing:
-            cams = " and the cameras' intrinsics and cam2world (or displacement=False)" if self.with_displacement else ""
-            raise KeyError(f"ChangeMask needs {missing} (robot-hidden O_init and O_final{cams})")
+            raise KeyError(f"ChangeMask needs {missing} (robot-hidden O_init and O_final, and the cameras' "
+                           "intrinsics and cam2world)")
         rgb0, d0, rgb1, d1 = (tensordict.get(k) for k in self.image_keys)
         diff, moved = self._depth_moved(d0, d1)  # once, for every output
         tensordict.set(keys.CHANGE_MASK, self._cells(moved, rgb0, rgb1))
         net = self._net(diff, moved)
         tensordict.set(keys.CHANGE_DEPTH, net)
         tensordict.set(keys.CHANGE_MOTION, self._motion(diff, moved, net))
-        if self.with_displacement:
-            intrinsics, cam2world = (tensordict.get(k) for k in self.camera_keys)
-            tensordict.set(keys.CHANGE_DISPLACEMENT, self._displacement(d0, d1, intrinsics, cam2world, moved))
+        intrinsics, cam2world = (tensordict.get(k) for k in self.camera_keys)
+        tensordict.set(keys.CHANGE_DISPLACEMENT, self._displacement(d0, d1, intrinsics, cam2world, moved))
         return tensordict
 
 
-#: What the part rule can compare (:func:`change_size`).
-PART_MEASURES = ("blend", "displacement", "motion", "score")
-
-#: The part rule's default ``ratio`` for each measure (:func:`part_ratio`). A move of 30 % of a range is
-#: 0.6 of a move from the middle to a limit; the blend's and the displacement's is 0.7 because a group's
-#: largest move often falls short of its limit (0.6 of it then passes moves under 30 %) and both grow a
-#: little slower than the move near the limit. It was chosen on instances 4 and 5 of each category
-#: (204 trajectories), which the default evaluation does not score, and on three demo collections
-#: (208 trajectories of storage_furniture:2, :3 and faucet:1): the blend's accuracy was 0.902 and
-#: 0.922 there at 0.6 and 0.7 on the first, 0.861-0.986 at 0.7 on the others.
-PART_RATIOS = {"blend": 0.7, "displacement": 0.7, "motion": 0.6, "score": 0.6}
+#: The part rule's default ``ratio``: the share of its group's largest change a change must reach
+#: (why: docs/experiments/success-filter.md).
+PART_RATIO = 0.7
 
 
 def change_groups(masks, *, overlap: float = 0.5) -> np.ndarray:
@@ -298,7 +272,7 @@ def change_groups(masks, *, overlap: float = 0.5) -> np.ndarray:
     return np.array([first[lab] for lab in raw], dtype=np.int64)
 
 
-def partwise_success(scores, masks, *, ratio: float = PART_RATIOS["blend"], overlap: float = 0.5,
+def partwise_success(scores, masks, *, ratio: float = PART_RATIO, overlap: float = 0.5,
                      floor: float = 1e-5, depth_change=None) -> tuple[np.ndarray, np.ndarray]:
     """Success per moving part, without labels: ``(passed [N] bool, part [N] int)`` for one object's trajectories.
 
@@ -307,18 +281,14 @@ def partwise_success(scores, masks, *, ratio: float = PART_RATIOS["blend"], over
     largest change a part shows is close to a move to one of its limits. The
     trajectories whose score is above the noise ``floor`` are grouped by where
     they changed the scene (:func:`change_groups`), and one passes when its score
-    reaches ``ratio`` times the largest score of its group. 30 % of the range is
-    60 % of a move to the limit, so the score should grow in proportion to the
-    move: the task embedding's ``success_score`` saturates, passing partial
-    moves, and the collection loop compares a blend of it with
-    :class:`ChangeMask`'s ``change_displacement``, which grows with the move
-    (:func:`change_size`). The default ``ratio`` is the blend's
-    (:data:`PART_RATIOS`). ``part`` is the group (-1: nothing changed).
+    reaches ``ratio`` times the largest score of its group. The collection loop
+    passes :func:`change_size` as the scores, which grows with the move.
+    ``part`` is the group (-1: nothing changed).
 
     With ``depth_change`` (``[N]``, :class:`ChangeMask`'s ``change_depth``) each
     group is split by the direction of the move, towards the cameras or away,
-    and each direction is compared with its own largest change: a part pulled out
-    changes more of the image than one pushed in by as much.
+    and each direction is compared with its own largest change (the collection
+    loop does).
 
     The rule needs an object's trajectories together, and it trusts that each
     group's largest change is a real move: a part that was only ever nudged has
@@ -381,63 +351,22 @@ def group_shares(sizes, parts, depth_change=None) -> np.ndarray:
     return share
 
 
-def available_measure(measure: str, motion=None, displacement=None) -> str:
-    """The part measure :func:`change_size` can compute from what was recorded: ``measure``, or ``"motion"``
-    when a ``"displacement"`` is missing (None), else ``"score"`` when what it needs is."""
-    if measure not in PART_MEASURES:
-        raise ValueError(f"unknown part measure {measure!r}; choose one of {PART_MEASURES}")
-    disp_missing = displacement is None or any(d is None for d in displacement)
-    if measure == "displacement" and disp_missing:
-        measure = "motion"
-    if ((measure == "motion" and (motion is None or any(m is None for m in motion)))
-            or (measure == "blend" and disp_missing)):
-        measure = "score"
-    return measure
+def change_size(scores, displacement, *, weight: float = 0.4) -> np.ndarray:
+    """How much each trajectory changed the scene, as the collection's part rule compares it: ``[N]``.
 
+    ``score ** (1 - weight) * displacement ** weight``: a blend of the task embedding's size
+    (``success_score``) and :class:`ChangeMask`'s ``change_displacement``, how far the surface seen
+    before moved in 3D (why: docs/experiments/success-filter.md).
 
-def part_ratio(measure: str, ratio: float | None = None) -> float:
-    """``ratio``, or the part rule's default for ``measure`` (:data:`PART_RATIOS`) when it is None."""
-    if measure not in PART_MEASURES:
-        raise ValueError(f"unknown part measure {measure!r}; choose one of {PART_MEASURES}")
-    return PART_RATIOS[measure] if ratio is None else float(ratio)
-
-
-def change_size(scores, motion=None, *, displacement=None, measure: str = "blend",
-                weight: float = 0.4) -> np.ndarray:
-    """How much each trajectory changed the scene, as :func:`partwise_success` compares it: ``[N]``.
-
-    - ``"score"``: the task embedding's size (``success_score``). A part that
-      moved far changes more of the image, but the score saturates: a drawer
-      pulled a tenth of its range changes most of what a full pull changes.
-    - ``"displacement"``: how far the surface seen before moved, in 3D
-      (:class:`ChangeMask`'s ``change_displacement``, given as ``displacement``).
-      It grows with the move of a drawer and the angle of a door alike, but not
-      with a faucet's lever: turned to its limit, the lever comes back near the
-      spout and the surfaces it left, so a full turn can read less than a half.
-    - ``"blend"`` (default): ``score ** (1 - weight) * displacement ** weight``,
-      which keeps the score's ranking where the displacement saturates (the
-      lever) and the displacement's where the score does (a drawer's pulls).
-    - ``"motion"``: how far the scene moved along the cameras' rays
-      (:class:`ChangeMask`'s ``change_motion``, given as ``motion``); it jumps where
-      a ray leaves a part for the surface behind it.
-
-    Measured by the part rule's accuracy (``actaim2 success-filter evaluate`` and
-    collected demo datasets), the blend does best across both; the displacement
-    alone does best where no faucet lever moves.
+    Examples:
+        >>> change_size([0.2, 0.0], [0.1, 0.3]).round(4).tolist()
+        [0.1516, 0.0]
     """
-    if measure not in PART_MEASURES:
-        raise ValueError(f"unknown part measure {measure!r}; choose one of {PART_MEASURES}")
     s = np.clip(np.asarray(scores, dtype=np.float64).reshape(-1), 0.0, None)
-    if measure == "score":
-        return s
-    name = "motion" if measure == "motion" else "displacement"
-    given = motion if measure == "motion" else displacement
-    if given is None:
-        raise ValueError(f"change_size: the {measure!r} measure needs {name}")
-    m = np.clip(np.asarray(given, dtype=np.float64).reshape(-1), 0.0, None)
-    if len(m) != len(s):
-        raise ValueError(f"change_size: {len(s)} scores but {len(m)} {name} values")
-    return s ** (1.0 - weight) * m ** weight if measure == "blend" else m
+    d = np.clip(np.asarray(displacement, dtype=np.float64).reshape(-1), 0.0, None)
+    if len(d) != len(s):
+        raise ValueError(f"change_size: {len(s)} scores but {len(d)} displacements")
+    return s ** (1.0 - weight) * d ** weight
 
 
 def unsupervised_threshold(scores, *, seed: int = 0, floor: float = 0.01) -> float:

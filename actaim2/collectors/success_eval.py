@@ -28,11 +28,11 @@ from ..envs.keypose_env import KeyPoseEnv
 from ..envs.scripted import interaction_catalog, scripted_keyposes
 from .policies import UniformKeyPosePolicy
 from .success import (
+    PART_RATIO,
     ChangeMask,
     TaskEmbedder,
     change_size,
     classification_report,
-    part_ratio,
     partwise_success,
     prediction_report,
     supervised_threshold,
@@ -83,15 +83,15 @@ def collect_scored(objects, per_object: int, *, embedder: TaskEmbedder, scripted
     scripted move too small to script (a handle close to its joint's axis, moved by
     a small amount) is replaced by a random one.
 
-    Returns ``{"object", "kind", "score", "mask", "depth", "motion", "displacement", "label", "change"}``
-    lists (``mask``, ``depth``, ``motion``, ``displacement``:
-    :class:`~actaim2.collectors.success.ChangeMask`'s flat mask, depth change, motion and
-    displacement; ``change`` is the largest ``|Δq| / range``, validation only) and
+    Returns ``{"object", "kind", "score", "mask", "depth", "displacement", "label", "change"}``
+    lists (``mask``, ``depth``, ``displacement``: :class:`~actaim2.collectors.success.ChangeMask`'s
+    flat mask, depth change and displacement; ``change`` is the largest ``|Δq| / range``, validation
+    only) and
     ``"interactions"``: per object, how many catalog entries there were and how many worked.
     """
     rng = np.random.default_rng(seed)
     masker = ChangeMask()
-    out = {"object": [], "kind": [], "score": [], "mask": [], "depth": [], "motion": [], "displacement": [],
+    out = {"object": [], "kind": [], "score": [], "mask": [], "depth": [], "displacement": [],
            "label": [], "change": [], "interactions": {}}
     bar = tqdm(total=len(objects) * per_object, desc="success-filter trajectories", disable=not progress)
     for obj in objects:
@@ -125,7 +125,6 @@ def collect_scored(objects, per_object: int, *, embedder: TaskEmbedder, scripted
                 out["score"].append(float(scored.get(keys.SUCCESS_SCORE)[0]))
                 out["mask"].append(scored.get(keys.CHANGE_MASK)[0].reshape(-1).tolist())
                 out["depth"].append(float(scored.get(keys.CHANGE_DEPTH)[0]))
-                out["motion"].append(float(scored.get(keys.CHANGE_MOTION)[0]))
                 out["displacement"].append(float(scored.get(keys.CHANGE_DISPLACEMENT)[0]))
                 out["change"].append(change)
                 out["label"].append(change >= gt_threshold)
@@ -138,14 +137,12 @@ def collect_scored(objects, per_object: int, *, embedder: TaskEmbedder, scripted
 
 def evaluate_success_filter(eval_objects, calib_objects, *, trajectories: int, calib_trajectories: int,
                             embedder: TaskEmbedder | None = None, camera_size: int = 64, seed: int = 0,
-                            gt_threshold: float = 0.3, part_ratio: float | None = None, part_directional: bool = True,
-                            part_measure: str = "blend", scripted_fraction: float = 0.75,
+                            gt_threshold: float = 0.3, part_ratio: float = PART_RATIO, scripted_fraction: float = 0.75,
                             max_amount: float = 0.7, progress: bool = True) -> dict:
     """Calibrate the threshold without labels on ``calib_objects``, score it on ``eval_objects``.
 
-    The top-level figures are the threshold's; ``part_rule`` holds the part rule's
-    on the same ``eval_objects`` trajectories (overall, per object and per kind; ``part_ratio`` None: the
-    measure's default, :data:`~actaim2.collectors.success.PART_RATIOS`).
+    The top-level figures are the threshold's; ``part_rule`` holds the part rule's, at ``part_ratio``,
+    on the same ``eval_objects`` trajectories (overall, per object and per kind).
     """
     embedder = embedder or TaskEmbedder()
     per_eval = max(1, -(-trajectories // len(eval_objects)))
@@ -170,27 +167,23 @@ def evaluate_success_filter(eval_objects, calib_objects, *, trajectories: int, c
                                              [y for y, kk in zip(ev["label"], ev["kind"], strict=True) if kk == k], t)
                     for k in sorted(set(ev["kind"]))},
     })
-    rep["part_rule"] = part_rule_report(ev, ratio=part_ratio, directional=part_directional, measure=part_measure)
+    rep["part_rule"] = part_rule_report(ev, ratio=part_ratio)
     rep["_scores"] = {"eval": ev, "calibration": calib}
     return rep
 
 
-def part_rule_report(scored: dict, *, ratio: float | None = None, directional: bool = True,
-                     measure: str = "blend") -> dict:
-    """The part rule's verdicts on :func:`collect_scored`'s trajectories, object by object, against their labels
-    (``directional``: each direction of a part's move against its own largest change; ``measure``: what is
-    compared, see :func:`~actaim2.collectors.success.change_size`; ``ratio`` None: the measure's default)."""
-    ratio = part_ratio(measure, ratio)
+def part_rule_report(scored: dict, *, ratio: float = PART_RATIO) -> dict:
+    """The part rule's verdicts on :func:`collect_scored`'s trajectories, object by object, against their labels,
+    as the collection judges them (:func:`~actaim2.collectors.success.change_size`, each direction of a part's
+    move against its own largest change)."""
     obj, masks = np.asarray(scored["object"]), np.asarray(scored["mask"], dtype=bool)
-    depth = np.asarray(scored["depth"]) if directional else None
-    size = change_size(scored["score"], scored.get("motion"), displacement=scored.get("displacement"), measure=measure)
+    depth = np.asarray(scored["depth"])
+    size = change_size(scored["score"], scored["displacement"])
     label, kind = np.asarray(scored["label"], dtype=bool), np.asarray(scored["kind"])
     passed = np.zeros(len(size), dtype=bool)
     for o in dict.fromkeys(scored["object"]):
         m = obj == o
-        passed[m] = partwise_success(size[m], masks[m], ratio=ratio, depth_change=None if depth is None else depth[m])[0]
-    return {**prediction_report(passed, label), "ratio": ratio, "directional": directional, "measure": measure,
+        passed[m] = partwise_success(size[m], masks[m], ratio=ratio, depth_change=depth[m])[0]
+    return {**prediction_report(passed, label), "ratio": ratio,
             "by_object": {o: prediction_report(passed[obj == o], label[obj == o]) for o in dict.fromkeys(scored["object"])},
             "by_kind": {k: prediction_report(passed[kind == k], label[kind == k]) for k in sorted(set(scored["kind"]))}}
-
-

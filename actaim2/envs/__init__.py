@@ -36,17 +36,10 @@ from .maniskill_env import ManiSkillEnv, stack_cameras  # noqa: E402
 __all__ += ["ManiSkillEnv", "stack_cameras"]
 
 from .geometry import OrthoViews, backproject_depth, fuse_point_cloud  # noqa: E402
-from .transforms import (  # noqa: E402
-    FusedPointCloud,
-    ObservationViews,
-    OrthographicViews,
-    RandomViewScale,
-    RandomViewShift,
-    RandomViewStretch,
-)
+from .transforms import FusedPointCloud, ObservationViews, OrthographicViews, RandomViewShift  # noqa: E402
 
-__all__ += ["FusedPointCloud", "ObservationViews", "OrthoViews", "OrthographicViews", "RandomViewScale",
-            "RandomViewShift", "RandomViewStretch", "backproject_depth", "fuse_point_cloud"]
+__all__ += ["FusedPointCloud", "ObservationViews", "OrthoViews", "OrthographicViews", "RandomViewShift",
+            "backproject_depth", "fuse_point_cloud"]
 
 from .keypose import STAGES, InvalidKeyPoseError, KeyPoses  # noqa: E402
 from .keypose_env import KeyPoseEnv  # noqa: E402

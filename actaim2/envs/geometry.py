@@ -191,31 +191,6 @@ VIEW_FRAMES: dict[str, tuple[tuple[float, float, float], ...]] = {
 }
 
 
-def _fill_holes(feats: torch.Tensor, occ: torch.Tensor, *, where: torch.Tensor, min_neighbours: int = 5):
-    """Fill each empty pixel of ``where`` with at least ``min_neighbours`` of its 8 neighbours occupied: it
-    takes the nearest of them (least depth, ``feats[:, :, 3]``; the first in row order on a tie). ``feats``
-    ``[B, V, F, S, S]``, ``occ`` and ``where`` ``[B, V, S, S]``."""
-    b, v, r, c = (~occ & where).nonzero(as_tuple=True)  # the few pixels that may be holes
-    if not len(b):
-        return feats, occ
-    S = occ.shape[-1]
-    off = torch.tensor([(dr, dc) for dr in (-1, 0, 1) for dc in (-1, 0, 1) if (dr, dc) != (0, 0)], device=occ.device)
-    rr, cc = r[:, None] + off[:, 0], c[:, None] + off[:, 1]  # [N, 8] neighbours
-    inside = (rr >= 0) & (rr < S) & (cc >= 0) & (cc < S)
-    rr, cc = rr.clamp(0, S - 1), cc.clamp(0, S - 1)
-    bb, vv = b[:, None].expand_as(rr), v[:, None].expand_as(rr)
-    there = occ[bb, vv, rr, cc] & inside
-    depth = torch.where(there, feats[bb, vv, 3, rr, cc], torch.full_like(rr, 3, dtype=feats.dtype))
-    k = depth.argmin(1)  # the nearest occupied neighbour (argmin takes the first of equal ones)
-    hole = there.sum(1) >= min_neighbours
-    b, v, r, c, k = b[hole], v[hole], r[hole], c[hole], k[hole]
-    out = feats.clone()
-    out[b, v, :, r, c] = feats[b, v, :, r + off[k, 0], c + off[k, 1]]
-    filled = occ.clone()
-    filled[b, v, r, c] = True
-    return out, filled
-
-
 def _zbuffer(col: torch.Tensor, row: torch.Tensor, depth: torch.Tensor, inside: torch.Tensor, ids: torch.Tensor,
              S: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Z-buffered splatting into ``B x V`` images of ``S x S``: each of the ``[B, V, P]`` entries (pixel
@@ -390,83 +365,6 @@ class OrthoViews:
                          views[:, :, 7:9], occf[:, :, None]], 2)
         return out
 
-    def scale_views(self, views: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
-        """Rendered views ``[B, V, 10, S, S]`` of a cloud, as they would be of the same cloud scaled by
-        ``scale`` ``[B]`` about the workspace centre.
-
-        Each view is rendered again from its own pixels: every occupied pixel's point (its coordinate
-        channels) is scaled about the cube's centre and splatted back into the view, the nearest point
-        of each pixel kept, as :meth:`render` does; orthographic projection along the view's axis
-        keeps the points' order in depth, so what each view showed stays in front. Each pixel held one
-        point, anywhere inside it, so the scaled points may leave pixels empty among occupied ones
-        (above 1 they spread apart): an empty pixel with at least 5 of its 8 neighbours occupied, whose
-        unscaled view had a point under its centre, takes the nearest of their points, twice over. That
-        closes the holes the scaling opened, up to 2 pixels wide, and keeps those the view had and the
-        outlines (but for their inner corners). On fused clouds of the collected scenes, scaled by 0.87
-        and 1.15, the occupied pixels number within 3 % of what :meth:`render` gives for the scaled
-        cloud. Near the faces nothing comes in from outside the cube (those points were never
-        rendered), points scaled out of it are dropped, and a pixel whose point was hidden behind
-        another in the unscaled view stays hidden.
-        """
-        B, V, C, S, _ = self._check_views(views, "scale_views")
-        if scale.shape != (B,):
-            raise ValueError(f"scale_views: scale must be [B] = [{B}], got {tuple(scale.shape)}")
-        if not bool((scale > 0).all()):
-            raise ValueError(f"scale_views: scale factors must be > 0, got {scale.min().item():g}")
-        return self.stretch_views(views, scale[:, None].expand(B, 3), self.center)
-
-    def stretch_views(self, views: torch.Tensor, factors: torch.Tensor, about: torch.Tensor | Sequence[float]
-                      ) -> torch.Tensor:
-        """Rendered views ``[B, V, 10, S, S]`` of a cloud, as they would be of the same cloud stretched along
-        each world axis by its own factor, ``factors`` ``[B, 3]`` (x, y, z), about the world point ``about``
-        ``[3]``: a point ``p`` goes to ``about + (p - about) * factors``.
-
-        :meth:`scale_views` is the case of one factor for all three axes about the cube's centre, and what
-        it says of re-rendering holds here: every occupied pixel's point is moved and splatted back into its
-        own view (the views look along the world's axes, so each keeps its points' order in depth), and a
-        hole the stretch opened among occupied pixels takes its nearest neighbour's point, twice over. A
-        stretch of the vertical alone about the floor shows the same object taller or lower, its handle
-        higher or lower with it, as instances of a category differ.
-        """
-        B, V, C, S, _ = self._check_views(views, "stretch_views")
-        if factors.shape != (B, 3):
-            raise ValueError(f"stretch_views: factors must be [B, 3] = [{B}, 3], got {tuple(factors.shape)}")
-        f = factors.to(views)
-        if not bool((f > 0).all()):
-            raise ValueError(f"stretch_views: stretch factors must be > 0, got {f.min().item():g}")
-        about = torch.as_tensor(about, dtype=views.dtype, device=views.device).reshape(3)
-        o = (about - self.center.to(views)) / self.half_size  # the fixed point, in the coordinate channels' units
-        flat = views.reshape(B, V, C, S * S)
-        # [B, V, 3, S*S]: (p - c) / half_size, stretched about o
-        coords = o[None, None, :, None] + (flat[:, :, 4:7] - o[None, None, :, None]) * f[:, None, :, None]
-        frames = self.frames.to(views)
-        local = torch.einsum("vij,bvjp->bvip", frames, coords) / 2 + 0.5  # [B, V, 3, P] in [0, 1]
-        col, row, depth = (local[:, :, 0] * S).floor().long(), (local[:, :, 1] * S).floor().long(), local[:, :, 2]
-        inside = ((flat[:, :, 9] > 0.5) & (coords.abs() <= 1).all(2) & (col >= 0) & (col < S) & (row >= 0)
-                  & (row < S) & (depth >= 0) & (depth <= 1))
-        winner, _ = _zbuffer(col, row, depth, inside, torch.arange(B * V * S * S, device=views.device), S)
-        occ = winner >= 0
-        feats = torch.cat([flat[:, :, 0:3], depth[:, :, None], coords], 2).transpose(2, 3).reshape(-1, 7)
-        picked = feats[winner.clamp_min(0)] * occ[:, None].to(views)  # [B*V*S*S, 7]
-        picked = picked.reshape(B, V, S, S, 7).permute(0, 1, 4, 2, 3)
-        occ = occ.reshape(B, V, S, S)
-        # the unstretched pixel under each pixel's centre: a hole the stretch opened had a point there (a hole
-        # the view had already stays one). A view's columns and rows run along world axes (its frame's rows
-        # are signed unit axes), each stretched by that axis's factor about o's pixel along it.
-        axis = frames[:, :2].abs().argmax(-1)  # [V, 2]: the world axis of the columns, of the rows
-        fixed = torch.einsum("vkj,j->vk", frames[:, :2], o) * (S / 2)  # [V, 2]: o, in pixels from the image centre
-        centre = torch.arange(S, device=views.device, dtype=views.dtype) + 0.5 - S / 2
-        fa = f[:, axis]  # [B, V, 2]
-        src = (fixed[None, :, :, None] + (centre - fixed[None, :, :, None]) / fa[..., None] + S / 2).floor().long()
-        ok = (src >= 0) & (src < S)  # [B, V, 2, S]
-        src = src.clamp(0, S - 1)
-        idx = (src[:, :, 1, :, None] * S + src[:, :, 0, None, :]).reshape(B, V, S * S)
-        under = flat[:, :, 9].gather(-1, idx)
-        fillable = (under > 0.5).reshape(B, V, S, S) & (ok[:, :, 1, :, None] & ok[:, :, 0, None, :])
-        for _ in range(2):  # such a hole among occupied pixels takes its nearest neighbour's point (twice: 2 px holes)
-            picked, occ = _fill_holes(picked, occ, where=fillable)
-        return torch.cat([picked[:, :, 0:4], picked[:, :, 4:7], views[:, :, 7:9], occ[:, :, None].to(views)], 2)
-
     def grid_points(self, resolution: int) -> torch.Tensor:
         """``[R^3, 3]`` centres of a regular grid over the workspace cube."""
         lin = (torch.arange(resolution, dtype=torch.float32) + 0.5) / resolution * 2 - 1
@@ -474,14 +372,12 @@ class OrthoViews:
         return g * self.half_size + self.center
 
     def heatmaps_to_point(self, heatmaps: torch.Tensor, *, resolution: int | None = None,
-                          eps: float = 1e-12, refine: int = 2, candidates: torch.Tensor | None = None,
-                          candidate_mask: torch.Tensor | None = None) -> torch.Tensor:
+                          eps: float = 1e-12, refine: int = 2) -> torch.Tensor:
         """The 3D point whose projections score best on per-view heatmaps.
 
         Each candidate of a grid over the workspace is scored by the sum over
         views of the log heatmap value at its projection; the best candidate is
-        refined on a finer grid around it. Given ``candidates`` (say the points
-        of an observed cloud), a row picks the best of its own instead, as it is.
+        refined on a finer grid around it.
 
         Args:
             heatmaps: ``[B, V, S, S]`` non-negative (probabilities or softmaxed logits).
@@ -489,9 +385,6 @@ class OrthoViews:
             refine: half-width (pixels) of a local soft-argmax window in each view
                 around the best candidate's projection; the sub-pixel pixels are then
                 triangulated (0 disables it).
-            candidates: ``[B, P, 3]`` world points to choose among, or None (the grid).
-            candidate_mask: ``[B, P]`` bool, which candidates count (default: those inside the
-                workspace cube). A row with none left takes the grid's point.
 
         Returns:
             ``[B, 3]`` world points.
@@ -506,19 +399,6 @@ class OrthoViews:
             lin = pix[..., 1] * S + pix[..., 0]
             return logh.gather(2, lin).sum(1)
 
-        if candidates is not None:
-            if candidates.dim() != 3 or candidates.shape[0] != B or candidates.shape[-1] != 3:
-                raise ValueError(f"heatmaps_to_point: candidates must be [B={B}, P, 3], got {tuple(candidates.shape)}")
-            cands = candidates.to(heatmaps)
-            inside = ((cands - self.center.to(cands)).abs() <= self.half_size).all(-1)
-            ok = inside if candidate_mask is None else inside & candidate_mask.to(inside.device).bool()
-            best = score(cands).masked_fill(~ok, float("-inf")).argmax(1)
-            picked = cands.gather(1, best[:, None, None].expand(-1, 1, 3)).squeeze(1)
-            has = ok.any(1)
-            if bool(has.all()):
-                return picked
-            free = self.heatmaps_to_point(heatmaps, resolution=resolution, eps=eps, refine=refine)
-            return torch.where(has[:, None], picked, free)
         grid = self.grid_points(res).to(heatmaps)
         best = grid[score(grid.expand(B, -1, -1)).argmax(1)]  # [B, 3]
         step = 2 * self.half_size / res

@@ -32,11 +32,8 @@ JOINT_FRICTION = {"revolute": 0.15, "prismatic": 0.15}
 JOINT_DAMPING = {"revolute": 1.0, "prismatic": 5.0}
 
 #: Density (kg/m^3) that gives an object's links their mass and inertia where its URDF has no
-#: ``<inertial>`` (the procedural objects; an asset's own inertials are kept). SAPIEN's default, 1000
-#: (water), made the procedural parts solid: refrigerator:1's upper door weighed 21.5 kg and door:1's
-#: panel 27, and the gripper's hold slipped on nearly every pull of a door that heavy. At 300 (a hollow
-#: door's; those two weigh 6.5 and 8.2 kg), the scripted interactions work for 94 of the 48 procedural
-#: objects' modes, against 82 (refrigerators 22 of 24 against 13, doors 10 against 7).
+#: ``<inertial>`` (the procedural objects; an asset's own inertials are kept): a hollow door's, not
+#: SAPIEN's default 1000 (why: docs/experiments/collection.md).
 OBJECT_DENSITY = 300.0
 
 

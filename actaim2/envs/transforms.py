@@ -8,7 +8,6 @@ from :mod:`actaim2.keys`.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 import torch
@@ -18,7 +17,6 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from .. import keys
-from ..training import stretch_fractions
 from .geometry import VIEW_CHANNELS, VIEW_FRAMES, OrthoViews, fuse_point_cloud
 
 
@@ -208,15 +206,34 @@ class ObservationViews(TensorDictModuleBase):
         return tensordict
 
 
-class _RandomSampleAugment(TensorDictModuleBase):
-    """Shared by the key-pose sample augmentations: a generator of their own whose state is part of the
-    module's ``state_dict``, the keys (:data:`~actaim2.keys.ORTHO_VIEWS` ``[B, V, 10, S, S]`` and
-    :data:`~actaim2.keys.ACTION` ``[B, 8]``, read and written) and their checks; a subclass's
-    ``_augment(views, action)`` returns both changed."""
+class RandomViewShift(TensorDictModuleBase):
+    """Training-time augmentation of key-pose samples: the scene and its key pose moved together.
 
-    def __init__(self, views: OrthoViews, seed: int):
+    Each sample's orthographic views are shifted as if its point cloud had moved by a random whole
+    number of voxels along each world axis, at most ``max_shift`` each way
+    (:meth:`~actaim2.envs.geometry.OrthoViews.shift_views`), and its key pose's position by the same
+    move; the rotation and the gripper are left as they are. A sample whose moved position would leave
+    the workspace cube (less one voxel) is left unmoved. RVT trains on moves like these so that its
+    heatmaps follow what the views show rather than where in the cube it usually is
+    (why: docs/experiments/view-augmentation.md).
+
+    Args:
+        views: the action predictor's :class:`~actaim2.envs.geometry.OrthoViews`.
+        max_shift: voxels each way along each axis (0: samples pass unchanged).
+        seed: of the module's own generator (the draws do not touch torch's global one). The
+            generator's state is part of the module's ``state_dict``, so a training run resumed from
+            a checkpoint (:func:`~actaim2.training.fit`) goes on with the draws it would have made.
+
+    Keys: reads and writes :data:`~actaim2.keys.ORTHO_VIEWS` ``[B, V, 10, S, S]`` and
+    :data:`~actaim2.keys.ACTION` ``[B, 8]`` (one batch dimension).
+    """
+
+    def __init__(self, views: OrthoViews, *, max_shift: int = 4, seed: int = 0):
+        if int(max_shift) != max_shift or max_shift < 0:
+            raise ValueError(f"RandomViewShift: max_shift must be a whole number of voxels >= 0, got {max_shift}")
         super().__init__()
         self.views = views
+        self.max_shift = int(max_shift)
         self.generator = torch.Generator().manual_seed(seed)
         self.in_keys = [keys.ORTHO_VIEWS, keys.ACTION]
         self.out_keys = [keys.ORTHO_VIEWS, keys.ACTION]
@@ -227,69 +244,14 @@ class _RandomSampleAugment(TensorDictModuleBase):
     def set_extra_state(self, state: dict) -> None:
         self.generator.set_state(state["generator"])
 
-    def _off(self) -> bool:
-        raise NotImplementedError
-
-    def _augment(self, views: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        raise NotImplementedError
-
-    def _stretch_poses(self, action: torch.Tensor, factors: torch.Tensor, about: torch.Tensor
-                       ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Each key pose's position moved to ``about + (p - about) * factors`` (``factors`` ``[B, 3]``), unless
-        that would leave the workspace cube (less one voxel): such a sample keeps its pose and gets factors of 1.
-        Returns the key poses and the factors the views are to be stretched by."""
-        ov = self.views
-        c = ov.center.to(action)
-        moved = about + (action[:, :3] - about) * factors.to(action)
-        keep = ((moved - c).abs() <= ov.half_size - ov.pixel_size).all(-1)
-        factors = torch.where(keep.cpu()[:, None], factors, torch.ones_like(factors))
-        return torch.cat([torch.where(keep[:, None], moved, action[:, :3]), action[:, 3:]], -1), factors
-
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         _require(tensordict, self.in_keys, type(self).__name__)
-        if self._off():
+        if self.max_shift == 0:
             return tensordict
         views, action = tensordict.get(keys.ORTHO_VIEWS), tensordict.get(keys.ACTION)
         if views.dim() != 5 or action.dim() != 2:
             raise ValueError(f"{type(self).__name__} needs one batch dimension: views {tuple(views.shape)}, "
                              f"action {tuple(action.shape)}")
-        views, action = self._augment(views, action)
-        tensordict.set(keys.ORTHO_VIEWS, views)
-        tensordict.set(keys.ACTION, action)
-        return tensordict
-
-
-class RandomViewShift(_RandomSampleAugment):
-    """Training-time augmentation of key-pose samples: the scene and its key pose moved together.
-
-    Each sample's orthographic views are shifted as if its point cloud had moved by a random whole
-    number of voxels along each world axis, at most ``max_shift`` each way
-    (:meth:`~actaim2.envs.geometry.OrthoViews.shift_views`), and its key pose's position by the same
-    move; the rotation and the gripper are left as they are. A sample whose moved position would leave
-    the workspace cube (less one voxel) is left unmoved. RVT trains on moves like these so that its
-    heatmaps follow what the views show rather than where in the cube it usually is.
-
-    Args:
-        views: the action predictor's :class:`~actaim2.envs.geometry.OrthoViews`.
-        max_shift: voxels each way along each axis (0: samples pass unchanged).
-        seed: of the module's own generator (the draws do not touch torch's global one). The
-            generator's state is part of the module's ``state_dict``, so a training run resumed from
-            a checkpoint (:func:`~actaim2.training.fit`) goes on with the draws it would have made.
-
-    Keys: reads and writes :data:`~actaim2.keys.ORTHO_VIEWS` ``[B, V, 10, S, S]`` and
-    :data:`~actaim2.keys.ACTION` ``[B, 8]``.
-    """
-
-    def __init__(self, views: OrthoViews, *, max_shift: int = 4, seed: int = 0):
-        if int(max_shift) != max_shift or max_shift < 0:
-            raise ValueError(f"RandomViewShift: max_shift must be a whole number of voxels >= 0, got {max_shift}")
-        super().__init__(views, seed)
-        self.max_shift = int(max_shift)
-
-    def _off(self) -> bool:
-        return self.max_shift == 0
-
-    def _augment(self, views, action):
         B = views.shape[0]
         shift = torch.randint(-self.max_shift, self.max_shift + 1, (B, 3), generator=self.generator).float()
         ov = self.views
@@ -297,94 +259,6 @@ class RandomViewShift(_RandomSampleAugment):
         keep = ((moved - ov.center.to(action)).abs() <= ov.half_size - ov.pixel_size).all(-1, keepdim=True)
         shift = shift * keep.to(shift)
         action = torch.cat([torch.where(keep, moved, action[:, :3]), action[:, 3:]], -1)
-        return ov.shift_views(views, shift.to(views.device)), action
-
-
-class RandomViewScale(_RandomSampleAugment):
-    """Training-time augmentation of key-pose samples: the scene and its key pose scaled together.
-
-    Each sample's orthographic views are rescaled as if its point cloud had been scaled about the
-    workspace centre by a random factor between ``1 / (1 + max_scale)`` and ``1 + max_scale``
-    (log-uniform, so shrinking and growing are drawn alike; :meth:`~actaim2.envs.geometry.OrthoViews.scale_views`),
-    and its key pose's position by the same factor about the same centre; the rotation and the gripper
-    are left as they are. A sample whose scaled position would leave the workspace cube (less one
-    voxel) is left unscaled. Where :class:`RandomViewShift` teaches the heatmaps to follow what the
-    views show wherever it is, this shows them parts and objects of other sizes than the few
-    instances collected on.
-
-    Args:
-        views: the action predictor's :class:`~actaim2.envs.geometry.OrthoViews`.
-        max_scale: the largest relative change, ``>= 0`` (0: samples pass unchanged; 0.1: factors
-            from 1/1.1 to 1.1).
-        seed: of the module's own generator (the draws do not touch torch's global one); its state is
-            part of the module's ``state_dict``, as :class:`RandomViewShift`'s is.
-
-    Keys: reads and writes :data:`~actaim2.keys.ORTHO_VIEWS` ``[B, V, 10, S, S]`` and
-    :data:`~actaim2.keys.ACTION` ``[B, 8]``.
-    """
-
-    def __init__(self, views: OrthoViews, *, max_scale: float = 0.1, seed: int = 0):
-        if not math.isfinite(max_scale) or max_scale < 0:
-            raise ValueError(f"RandomViewScale: max_scale must be a finite number >= 0, got {max_scale}")
-        super().__init__(views, seed)
-        self.max_scale = float(max_scale)
-
-    def _off(self) -> bool:
-        return self.max_scale == 0
-
-    def _augment(self, views, action):
-        B = views.shape[0]
-        span = math.log1p(self.max_scale)
-        scale = ((torch.rand(B, generator=self.generator) * 2 - 1) * span).exp()
-        ov = self.views
-        action, factors = self._stretch_poses(action, scale[:, None].expand(B, 3), ov.center.to(action))
-        return ov.scale_views(views, factors[:, 0].to(views.device)), action
-
-
-class RandomViewStretch(_RandomSampleAugment):
-    """Training-time augmentation of key-pose samples: the scene and its key pose stretched together,
-    each world axis by a factor of its own.
-
-    Each sample's orthographic views are re-rendered as if its point cloud had been stretched about the
-    point ``about`` (by default the floor under the workspace's centre) by a factor along each axis drawn
-    log-uniformly between ``1 / (1 + m)`` and ``1 + m``, ``m`` that axis's entry of ``max_stretch``
-    (:meth:`~actaim2.envs.geometry.OrthoViews.stretch_views`), and its key pose's position by the same
-    stretch; the rotation and the gripper are left as they are. A sample whose stretched position would
-    leave the workspace cube (less one voxel) is left unstretched. Where :class:`RandomViewScale` keeps an
-    object's proportions, this changes them as the instances of a category do: ``max_stretch=(0, 0, 0.4)``
-    shows a fridge whose handle is at 0.7 m with it anywhere from 0.5 m to 0.98 m, so that the heatmaps
-    have to find the handle rather than learn the height the few collected instances had it at.
-
-    Args:
-        views: the action predictor's :class:`~actaim2.envs.geometry.OrthoViews`.
-        max_stretch: the largest relative change along x, y and z, each ``>= 0`` (all 0: samples pass
-            unchanged); one number stretches the vertical alone.
-        about: the world point that stays put (default: ``(centre x, centre y, 0)``, the floor under the
-            cube's centre).
-        seed: of the module's own generator (the draws do not touch torch's global one); its state is
-            part of the module's ``state_dict``, as :class:`RandomViewShift`'s is.
-
-    Keys: reads and writes :data:`~actaim2.keys.ORTHO_VIEWS` ``[B, V, 10, S, S]`` and
-    :data:`~actaim2.keys.ACTION` ``[B, 8]``.
-    """
-
-    def __init__(self, views: OrthoViews, *, max_stretch: float | Sequence[float] = (0.0, 0.0, 0.4),
-                 about: Sequence[float] | None = None, seed: int = 0):
-        m = stretch_fractions(max_stretch, "RandomViewStretch: max_stretch")
-        super().__init__(views, seed)
-        self.max_stretch = m
-        c = views.center.tolist()
-        self.about = [float(v) for v in (about if about is not None else (c[0], c[1], 0.0))]
-        if len(self.about) != 3 or not all(math.isfinite(v) for v in self.about):
-            raise ValueError(f"RandomViewStretch: about must be 3 finite numbers (a world point), got {about}")
-
-    def _off(self) -> bool:
-        return not any(self.max_stretch)
-
-    def _augment(self, views, action):
-        B = views.shape[0]
-        span = torch.tensor([math.log1p(m) for m in self.max_stretch])
-        factors = ((torch.rand(B, 3, generator=self.generator) * 2 - 1) * span).exp()
-        action, factors = self._stretch_poses(action, factors, torch.tensor(self.about).to(action))
-        return self.views.stretch_views(views, factors.to(views.device), self.about), action
-
+        tensordict.set(keys.ORTHO_VIEWS, ov.shift_views(views, shift.to(views.device)))
+        tensordict.set(keys.ACTION, action)
+        return tensordict

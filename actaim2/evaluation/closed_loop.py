@@ -20,11 +20,7 @@ Scores (ground truth, read after the episode for scoring only):
   choosing them, for ``b`` = 1 to all (:func:`discovery_curve`): how fast a method finds
   the modes, where ``modes_found`` says only how many all its episodes found. Given
   enough episodes a random sampler finds every mode it can reach at all; the curve
-  tells a method that finds them in a few episodes from one that needs many;
-- ``moving_stage``: which key pose moved the part (:func:`moving_stages`, from each
-  episode's ``stage_deltas``, the joints' changes after every key pose): an approach
-  that pushes a drawer shut on the way to the handle counts at stage 0 or 1, a
-  manipulation after the grasp at stage 3.
+  tells a method that finds them in a few episodes from one that needs many.
 """
 
 from __future__ import annotations
@@ -46,8 +42,7 @@ from ..envs.keypose import NUM_STAGES
 
 
 def run_episode(env, *, policy=None, trajectory: torch.Tensor | None = None, cluster: int | None = None,
-                frames: list | None = None, on_finish: Callable | None = None,
-                stages: list | None = None) -> list[float]:
+                frames: list | None = None, on_finish: Callable | None = None) -> list[float]:
     """One stepwise episode; returns the joints' changes (share of range, validation only).
 
     Either ``policy`` (a stepwise policy writing one key pose per step, e.g.
@@ -56,8 +51,6 @@ def run_episode(env, *, policy=None, trajectory: torch.Tensor | None = None, clu
     ``frames`` collects the first camera's RGB after reset and each key pose.
     ``on_finish`` is called with the last step's ``"next"`` tensordict (O_init and O_final,
     robot hidden; e.g. :class:`~actaim2.evaluation.visual.EpisodeChange`).
-    ``stages`` collects the joints' changes after each key pose (one list per stage, validation only):
-    which key pose moved the part (:func:`moving_stages`).
     """
     td = env.reset()
     if cluster is not None:
@@ -74,8 +67,6 @@ def run_episode(env, *, policy=None, trajectory: torch.Tensor | None = None, clu
         out = env.step(td)
         if frames is not None:
             frames.append(out.get(("next", keys.RGB))[0, 0].cpu().numpy())
-        if stages is not None:
-            stages.append(_joint_changes(out.get("next")))
         td = step_mdp(out)
     nxt = out.get("next")
     if on_finish is not None:
@@ -87,47 +78,6 @@ def _joint_changes(nxt: TensorDictBase) -> list[float]:
     """The object's joints' changes since reset (share of each range) in a step's ``"next"`` tensordict."""
     mask = nxt.get(keys.GT_DOF_MASK).reshape(-1).bool()
     return [float(d) for d in nxt.get(keys.GT_DELTA).reshape(-1)[mask]]
-
-
-#: Joint change (share of range) from which :func:`moving_stages` counts an episode as having moved its part.
-MOVED = 0.05
-
-
-def moving_stages(stage_deltas, *, gt_threshold: float = 0.3, moved: float = MOVED) -> dict:
-    """Which key pose moved the part, over episodes' per-stage joint changes (validation only).
-
-    Args:
-        stage_deltas: ``[episodes][stages][joints]``, each stage's changes since reset
-            (:func:`run_episode`'s ``stages``).
-        gt_threshold: the success threshold of :func:`gt_mode`.
-        moved: an episode counts when its largest final change reaches this share of the range.
-
-    Returns:
-        ``{"moved": [count per stage], "succeeded": [count per stage]}``: each counted episode
-        (``succeeded``: each success) under the stage whose key pose made most of its largest
-        joint's final change, in that change's direction. An initiation or reaching pose that pushes
-        a drawer shut before the grasp shows as a count at stage 0 or 1.
-    """
-    rows = [np.asarray(e, dtype=float) for e in stage_deltas]
-    stages = {r.shape[0] for r in rows}
-    if len(stages) > 1 or any(r.ndim != 2 for r in rows):
-        raise ValueError(f"moving_stages: every episode needs [stages, joints] changes, got shapes "
-                         f"{sorted({r.shape for r in rows})}")
-    n = stages.pop() if rows else NUM_STAGES
-    out = {"moved": [0] * n, "succeeded": [0] * n}
-    for r in rows:
-        if r.shape[1] == 0:
-            continue
-        final = r[-1]
-        j = int(np.abs(final).argmax())
-        if abs(final[j]) < moved:
-            continue
-        steps = np.diff(np.concatenate([[0.0], r[:, j]])) * np.sign(final[j])
-        k = int(steps.argmax())
-        out["moved"][k] += 1
-        if gt_mode(list(final), gt_threshold):
-            out["succeeded"][k] += 1
-    return out
 
 
 def wilson_interval(successes: int, n: int, *, z: float = 1.96) -> list[float]:
@@ -206,12 +156,8 @@ def _summary(rows: list[dict]) -> dict:
     out = {k: round(float(np.mean([r[k] for r in rows])), 4) for k in _MEANS}
     n, won = sum(r["n"] for r in rows), sum(r["successes"] for r in rows)
     out.update(n=n, successes=won, ssr_ci=wilson_interval(won, n))
-    if all("discovery" in r for r in rows):  # results saved before the curve was kept have none
-        b = min(len(r["discovery"]) for r in rows)
-        out["discovery"] = [round(float(v), 4) for v in np.mean([r["discovery"][:b] for r in rows], axis=0)]
-    if rows and all("moving_stage" in r for r in rows):  # pooled counts; results saved before had none
-        out["moving_stage"] = {k: [int(v) for v in np.sum([r["moving_stage"][k] for r in rows], axis=0)]
-                               for k in ("moved", "succeeded")}
+    b = min(len(r["discovery"]) for r in rows)
+    out["discovery"] = [round(float(v), 4) for v in np.mean([r["discovery"][:b] for r in rows], axis=0)]
     return out
 
 
@@ -399,9 +345,7 @@ def evaluate_methods(objects, methods: dict[str, dict], *, env_fn: Callable, num
         ``{"objects": {obj: {method: metrics}}, "categories": {cat: {method: means}},
         "overall": {method: means}, "gt_threshold", "num_clusters", "frames": {method: {cluster:
         [frames]}}}``; each object's metrics keep its episodes' normalised joint changes under
-        ``deltas`` (``[episodes, joints]``, cluster by cluster), their changes after each key pose
-        under ``stage_deltas`` (``[episodes, stages, joints]``) and :func:`moving_stages` of those
-        under ``moving_stage`` (pooled over the objects in the means).
+        ``deltas`` (``[episodes, joints]``, cluster by cluster).
     """
     per_object: dict = {}
     frames: dict = defaultdict(dict)
@@ -416,7 +360,7 @@ def evaluate_methods(objects, methods: dict[str, dict], *, env_fn: Callable, num
                 with torch.random.fork_rng():
                     torch.manual_seed(episode_seed(seed, obj, m.get("draws", name)))
                     seen = [] if visual is not None else None
-                    deltas, per_stage = _episodes(
+                    deltas = _episodes(
                         env, m, sampler, frames[name], num_clusters=num_clusters, samples=samples,
                         record=obj == video_object and bool(m.get("conditioned")), bar=bar,
                         on_finish=None if visual is None else (lambda nxt, seen=seen: seen.append(visual(nxt))))
@@ -426,8 +370,6 @@ def evaluate_methods(objects, methods: dict[str, dict], *, env_fn: Callable, num
                 # the episodes themselves, for comparisons with intervals (compare_methods); unrounded, so
                 # that a change just short of the threshold stays a failure there too
                 per_object[obj][name]["deltas"] = deltas
-                per_object[obj][name]["stage_deltas"] = per_stage
-                per_object[obj][name]["moving_stage"] = moving_stages(per_stage, gt_threshold=gt_threshold)
         finally:
             env.close()
     bar.close()
@@ -444,27 +386,24 @@ def episode_seed(seed: int, obj: str, method: str) -> int:
 
 
 def _episodes(env, m: dict, sampler, frames: dict, *, num_clusters: int, samples: int, record: bool,
-              bar, on_finish: Callable | None = None) -> tuple[list[list[float]], list[list[list[float]]]]:
-    """One method's episodes on one object, cluster by cluster: their joint changes and each one's
-    changes after every key pose; with ``record`` the first episode of each cluster keeps its frames in
-    ``frames[cluster]``; ``on_finish`` as :func:`run_episode`'s."""
-    deltas, per_stage = [], []
+              bar, on_finish: Callable | None = None) -> list[list[float]]:
+    """One method's episodes on one object, cluster by cluster: their joint changes; with ``record`` the
+    first episode of each cluster keeps its frames in ``frames[cluster]``; ``on_finish`` as
+    :func:`run_episode`'s."""
+    deltas = []
     for k in range(num_clusters):
         for s in range(samples):
             fr = [] if record and s == 0 else None
-            st: list = []
             if sampler is not None:
-                d = run_episode(env, trajectory=lambda td, smp=sampler: smp(td).get(keys.ACTION), on_finish=on_finish,
-                                stages=st)
+                d = run_episode(env, trajectory=lambda td, smp=sampler: smp(td).get(keys.ACTION), on_finish=on_finish)
             else:
                 d = run_episode(env, policy=m["policy"], cluster=k if m.get("conditioned") else 0, frames=fr,
-                                on_finish=on_finish, stages=st)
+                                on_finish=on_finish)
             if fr is not None:
                 frames[k] = fr
             deltas.append(d)
-            per_stage.append(st)
             bar.update(1)
-    return deltas, per_stage
+    return deltas
 
 
 def _summarised(per_object: dict, gt_threshold: float) -> dict:
@@ -479,10 +418,6 @@ def _summarised(per_object: dict, gt_threshold: float) -> dict:
     return {"objects": per_object, "categories": categories, "overall": overall, "gt_threshold": gt_threshold}
 
 
-#: Per-episode records besides ``deltas`` that :func:`merge_results` pools where every input has them.
-_POOLED_RECORDS = ("visual", "stage_deltas")
-
-
 def merge_results(*results: dict, runs: Sequence[str] | None = None) -> dict:
     """Pool the episodes of several :func:`evaluate_methods` results (JSON-loaded or not) into one.
 
@@ -490,8 +425,7 @@ def merge_results(*results: dict, runs: Sequence[str] | None = None) -> dict:
     result that ran that method on it: repetitions with another ``seed``, or methods evaluated
     apart (``actaim2 evaluate policy --methods ...``). A ``comparison`` in the inputs is
     dropped (run :func:`compare_methods` on the merge). The episodes' ``visual`` records
-    (``evaluate_methods``' ``visual=``) and their ``stage_deltas`` pool with them where every pooled
-    result has them.
+    (``evaluate_methods``' ``visual=``) pool with them where every pooled result has them.
 
     ``runs`` names the run (the collection and models) behind each result. Results of one run
     pool as above; those of different runs stay apart, each object once per run, named
@@ -518,8 +452,7 @@ def merge_results(*results: dict, runs: Sequence[str] | None = None) -> dict:
         raise ValueError(f"merge_results: the results were scored at different gt_thresholds {sorted(thresholds)}")
     threshold = thresholds.pop()
     pooled: dict = {}
-    # the episodes' other records (visual: evaluate_methods' visual=; stage_deltas), where every part pooled had them
-    extra: dict = {}
+    visual: dict = {}  # the episodes' visual records (evaluate_methods' visual=); None once a part pooled has none
     for i, r in enumerate(results):
         for obj, ms in r["objects"].items():
             for name, m in ms.items():
@@ -527,10 +460,9 @@ def merge_results(*results: dict, runs: Sequence[str] | None = None) -> dict:
                     raise ValueError(f"merge_results: {name!r} on {obj} in result {i} has no episodes ('deltas')")
                 key = obj if runs is None else f"{obj}@{runs[i]}"
                 pooled.setdefault(key, {}).setdefault(name, []).extend(m["deltas"])
-                kept = extra.setdefault(key, {}).setdefault(name, dict.fromkeys(_POOLED_RECORDS, ()))
-                for k, records in kept.items():
-                    if records is not None:
-                        kept[k] = [*records, *m[k]] if k in m else None
+                records = visual.setdefault(key, {}).setdefault(name, [])
+                if records is not None:
+                    visual[key][name] = [*records, *m["visual"]] if "visual" in m else None
     per_object = {}
     for obj, ms in pooled.items():
         per_object[obj] = {}
@@ -541,10 +473,8 @@ def merge_results(*results: dict, runs: Sequence[str] | None = None) -> dict:
                                  "the results are of different objects under one name")
             per_object[obj][name] = mode_metrics(deltas, gt_threshold=threshold)
             per_object[obj][name]["deltas"] = deltas
-            per_object[obj][name].update({k: v for k, v in extra[obj][name].items() if v is not None})
-            if "stage_deltas" in per_object[obj][name]:
-                per_object[obj][name]["moving_stage"] = moving_stages(per_object[obj][name]["stage_deltas"],
-                                                                      gt_threshold=threshold)
+            if visual[obj][name] is not None:
+                per_object[obj][name]["visual"] = visual[obj][name]
     sets = {obj: sorted(ms) for obj, ms in per_object.items()}
     if len({tuple(v) for v in sets.values()}) > 1:
         raise ValueError(f"merge_results: the objects were evaluated with different methods {sets}")
@@ -577,29 +507,9 @@ def markdown_tables(result: dict, *, budget: int | None = None) -> str:
             lines.append(f"| {name} | {r['ssr']:.3f}{ci} | {r.get('n', '')} | {r['modes_found']:.2f} | "
                          f"{r['modes_total']:.2f} | {r['normalized_entropy']:.3f} |{cell}")
         lines.append("")
-    lines += moving_stage_table(result["overall"])
     if result.get("comparison"):
         lines += comparison_table(result["comparison"])
     return "\n".join(lines)
-
-
-def moving_stage_table(means: dict) -> list[str]:
-    """The markdown lines of which key pose moved the part (:func:`moving_stages`), one row per method of
-    ``means`` (a result's ``overall``) that has the counts; none where no method has them."""
-    rows = {name: r["moving_stage"] for name, r in means.items() if "moving_stage" in r}
-    if not rows:
-        return []
-    n = len(next(iter(rows.values()))["moved"])
-    head = " | ".join(f"stage {k}" for k in range(n))
-    lines = ["### Which key pose moved the part", "",
-             f"Episodes that moved a joint by at least {MOVED} of its range, by the key pose that made most of that "
-             "change (successes in brackets; ground truth, validation only). Moves made before the grasp (stages 0 "
-             "and 1) are the approach pushing the part.", "",
-             f"| method | {head} |", "|---|" + "---|" * n]
-    for name, c in rows.items():
-        cells = " | ".join(f"{m} ({w})" for m, w in zip(c["moved"], c["succeeded"], strict=True))
-        lines.append(f"| {name} | {cells} |")
-    return lines + [""]
 
 
 def comparison_table(comparison: dict) -> list[str]:

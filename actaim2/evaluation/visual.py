@@ -71,8 +71,8 @@ def _entropy(counts: Counter, total_modes: int) -> float:
     return float(max(0.0, -(p * np.log(p)).sum() / math.log(total_modes)))
 
 
-def visual_metrics(result: dict, *, reference: dict[str, list[dict]] | None = None, measure: str = "blend",
-                   ratio: float | None = None, directional: bool = True, gt_threshold: float | None = None) -> dict:
+def visual_metrics(result: dict, *, reference: dict[str, list[dict]] | None = None, ratio: float | None = None,
+                   gt_threshold: float | None = None) -> dict:
     """Each method's episodes judged by the visual filter, per object and over all (no labels read).
 
     Args:
@@ -82,12 +82,12 @@ def visual_metrics(result: dict, *, reference: dict[str, list[dict]] | None = No
         reference: ``{object: [record infos]}``, the object's collected trajectories
             (:meth:`~actaim2.collectors.dataset.TrajectoryDataset.infos`); their changes join the
             groups the episodes are judged in. None: the episodes alone.
-        measure, ratio, directional: the part rule's (the collection's defaults; a dataset's
+        ratio: the part rule's (default :data:`~actaim2.collectors.success.PART_RATIO`; a dataset's
             ``state.json`` says which it used).
         gt_threshold: for the ``validation`` entries only (default: the result's).
 
     Returns:
-        ``{"objects": {obj: {method: m}}, "overall": {method: means of m}, "measure", "ratio"}``, with ``m``:
+        ``{"objects": {obj: {method: m}}, "overall": {method: means of m}, "ratio"}``, with ``m``:
 
         - ``ssr``: the share of the method's episodes the filter passes;
         - ``modes``: the visual modes (a moving part and a direction, a group of the rule) its
@@ -100,14 +100,15 @@ def visual_metrics(result: dict, *, reference: dict[str, list[dict]] | None = No
     reference = reference or {}
     gt_threshold = result.get("gt_threshold", 0.3) if gt_threshold is None else gt_threshold
     out: dict = {"objects": {}, "overall": {}}
-    used_measure, used_ratio = measure, rule.part_ratio(measure, ratio)
+    ratio = rule.PART_RATIO if ratio is None else ratio
     for obj, methods in result["objects"].items():
         missing = [name for name, m in methods.items() if "visual" not in m]
         if missing:
             raise KeyError(f"visual_metrics: {obj}'s episodes of {missing} have no visual records "
                            "(run evaluate_methods with visual=EpisodeChange(...))")
         rows = [r for r in reference.get(obj, []) if r is not None]
-        old = [r.get("id", i) for i, r in enumerate(rows) if not {"score", "change", "change_depth"} <= set(r)]
+        old = [r.get("id", i) for i, r in enumerate(rows)
+               if not {"score", "change", "change_depth", "change_displacement"} <= set(r)]
         if old:
             raise ValueError(f"visual_metrics: {obj}'s reference records {old[:5]} have no change measures (a dataset "
                              "from before the part rule): collect it again, or leave reference out")
@@ -121,15 +122,11 @@ def visual_metrics(result: dict, *, reference: dict[str, list[dict]] | None = No
         passed, mode = np.zeros(len(rows), dtype=bool), np.full(len(rows), -1, dtype=np.int64)
         if live:
             depth = [r["change_depth"] for r in live]
-            motion, disp = [r.get("change_motion") for r in live], [r.get("change_displacement") for r in live]
-            used_measure = rule.available_measure(measure, motion, disp)
-            used_ratio = rule.part_ratio(used_measure, ratio if used_measure == measure else None)
-            size = rule.change_size([r["score"] for r in live], motion, displacement=disp, measure=used_measure)
+            size = rule.change_size([r["score"] for r in live], [r["change_displacement"] for r in live])
             masks = np.stack([unpack_mask(r["change"]) for r in live])
-            ok, part = rule.partwise_success(size, masks, ratio=used_ratio, depth_change=depth if directional else None)
+            ok, part = rule.partwise_success(size, masks, ratio=ratio, depth_change=depth)
             passed[done] = ok
-            way = (np.asarray(depth) > 0) if directional else np.zeros(len(live), dtype=bool)
-            mode[done] = np.where(part >= 0, 2 * part + way, -1)
+            mode[done] = np.where(part >= 0, 2 * part + (np.asarray(depth) > 0), -1)
         total = len(_modes(passed, mode))
         out["objects"][obj] = {}
         for name, m in methods.items():
@@ -155,6 +152,6 @@ def visual_metrics(result: dict, *, reference: dict[str, list[dict]] | None = No
             "n": sum(m["n"] for m in ms),
             "validation": {"agreement": round(float(np.mean(agree)), 4) if agree else None,
                            "gt_ssr": round(float(np.mean([m["validation"]["gt_ssr"] for m in ms])), 4)}}
-    out.update(measure=used_measure, ratio=used_ratio)
+    out["ratio"] = ratio
     return out
 

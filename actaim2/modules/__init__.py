@@ -3,9 +3,7 @@
 from .action_predictor import (
     ActionPredictor,
     ActionPredictorConfig,
-    MeanOfNetworks,
     load_action_predictor,
-    save_action_predictor,
     train_action_predictor,
 )
 from .contact_graspnet import ContactGraspNet
@@ -37,7 +35,6 @@ __all__ = [
     "ActionPredictor",
     "ActionPredictorConfig",
     "ContactGraspNet",
-    "MeanOfNetworks",
     "ModeSelector",
     "ModeSelectorConfig",
     "MultiViewEncoder",
@@ -51,7 +48,6 @@ __all__ = [
     "load_mode_selector",
     "load_vqvae_mode_selector",
     "make_image_encoder",
-    "save_action_predictor",
     "scene_labels",
     "train_action_predictor",
     "train_mode_selector",

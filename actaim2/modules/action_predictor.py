@@ -11,21 +11,17 @@ layers). Outputs: a translation heatmap per view at full resolution
 and gripper open / closed logits. :func:`decode` turns them into a key pose; trained by
 :func:`train_action_predictor`, it picks the rotation among the training data's
 (:meth:`ActionPredictor.set_rotation_vocabulary`) rather than axis by axis.
-:meth:`ActionPredictor.ensemble` reads several trainings as one predictor (:class:`MeanOfNetworks`, the mean
-of their probabilities), which :func:`save_action_predictor` and :func:`load_action_predictor` keep whole.
 """
 
 from __future__ import annotations
 
 import math
 import os
-from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModule, TensorDictSequential
+from tensordict.nn import TensorDictModule
 from torch import nn
 
 from .. import keys
@@ -48,18 +44,16 @@ class ActionPredictorConfig:
     """Sizes of the multi-view transformer. ``paper()`` gives the paper's size.
 
     ``embedding_norm``: the task embedding enters as its direction, each of its ``embedding_views``
-    equal parts divided by its root mean square, plus the log of that size (:func:`condition_input`).
-    ``view_points``: the fused cloud behind the views; a larger ``image_size`` needs more to leave no holes
-    (8192 points fill a 64 px view of a switch all but 174 pixels, a 96 px one all but 1632; 16384, 350).
-    Raw, a faucet's embeddings differ between its two ways by about a thirtieth of a cabinet's. A demo's
-    predictor fed them raw turned its initiation pose for one of the faucet's ways away from eight of
-    that way's nine trajectories (to the ninth one's roll and yaw), and conditioned on the way's real
-    embeddings it succeeded in none of 18 episodes; normalised, in all 56 of the faucet's.
+    equal parts divided by its root mean square, plus the log of that size (:func:`condition_input`);
+    False: it enters raw (why: docs/experiments/action-predictor.md).
+    ``view_points``: the fused cloud behind the views; a larger ``image_size`` needs more to leave no holes.
 
     ``embedding_pool``: each of the ``embedding_views`` parts of the task embedding is read as the pixel
     encoder's grid (channels x side x side, :func:`~actaim2.modules.encoders.pixel_grid`) and area-averaged
     to ``embedding_pool`` x ``embedding_pool`` cells before it enters (:func:`pool_embedding`); 0, the
-    default, takes it whole. See the README's "Pooling the task embedding for the action predictors".
+    default, takes it whole (why: docs/experiments/action-predictor.md).
+
+    ``workspace_center`` / ``workspace_half_size``: the views' cube (world, metres).
     """
 
     image_size: int = 64
@@ -94,50 +88,11 @@ class ActionPredictorConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> ActionPredictorConfig:
-        """The inverse of :meth:`to_dict`, for a checkpoint's config; one saved before ``embedding_norm``
-        existed was trained on raw embeddings and gets ``embedding_norm=False``."""
-        return cls(**{"embedding_norm": False, **d, "views": tuple(d["views"])})
+        """The inverse of :meth:`to_dict`, for a checkpoint's config."""
+        return cls(**{**d, "views": tuple(d["views"])})
 
     def ortho_views(self) -> OrthoViews:
         return OrthoViews(torch.tensor(self.workspace_center), self.workspace_half_size, self.image_size, tuple(self.views))
-
-
-def fit_workspace_center(positions: torch.Tensor, *, center: Sequence[float] = (0.7, 0.0, 0.6),
-                         half_size: float = 0.5, margin: float = 0.03, quantile: float = 0.005) -> list[float]:
-    """The centre nearest ``center`` of a cube of ``half_size`` that holds the key poses' positions.
-
-    Per axis, the positions' ``quantile`` to ``1 - quantile`` range widened by ``margin`` (metres) must
-    lie in the cube; of the centres that do that, the one nearest ``center`` is kept, so the views move
-    no more than the data ask. An axis whose range is wider than the cube gets the range's middle.
-    The heatmaps cannot point outside the cube: a key pose beyond it is learned, and executed, at the
-    cube's face. In the six categories' data 10 % of the manipulating poses lay outside the default
-    cube (door openings pulled to x = 0.14 m, its face at 0.2); the cube fitted to them left 3 of 1260
-    key poses out instead of 39, but its predictors did no better in closed loop (the README's "Fitting
-    the workspace cube to the key poses").
-
-    Args:
-        positions: ``[N, 3]`` world positions (the training data's key poses).
-        center: the centre to stay nearest (the default cube's).
-        half_size: the cube's half side, unchanged (it sets the views' resolution).
-        margin: room kept between the range and the cube's faces.
-        quantile: share of the positions left out at each end of each axis (outliers).
-
-    Examples:
-        >>> fit_workspace_center(torch.tensor([[0.14, 0.0, 0.5], [0.8, 0.2, 0.7]]), quantile=0.0)
-        [0.61, 0.0, 0.6]
-    """
-    p = torch.as_tensor(positions, dtype=torch.float64)
-    if p.ndim != 2 or p.shape[-1] != 3 or len(p) == 0 or not bool(torch.isfinite(p).all()):
-        raise ValueError(f"fit_workspace_center needs finite positions [N, 3], N >= 1; got shape {tuple(p.shape)}")
-    if not 0.0 <= quantile < 0.5 or margin < 0 or half_size <= 0:
-        raise ValueError(f"fit_workspace_center: need 0 <= quantile < 0.5, margin >= 0 and half_size > 0, got "
-                         f"{quantile}, {margin}, {half_size}")
-    lo = torch.quantile(p, quantile, dim=0) - margin
-    hi = torch.quantile(p, 1.0 - quantile, dim=0) + margin
-    first, last = hi - half_size, lo + half_size  # the centres whose cube holds [lo, hi]
-    c = torch.as_tensor(center, dtype=torch.float64)
-    fitted = torch.where(first <= last, torch.minimum(torch.maximum(c, first), last), (lo + hi) / 2)
-    return [round(float(v), 4) for v in fitted]
 
 
 def condition_input(embedding: torch.Tensor, views: int, *, eps: float = 1e-6) -> torch.Tensor:
@@ -241,32 +196,6 @@ class MultiViewTransformer(nn.Module):
         return heat, self.rot(h).reshape(B, 3, cfg.rotation_bins), self.grip(h)
 
 
-class MeanOfNetworks(nn.Module):
-    """Several :class:`MultiViewTransformer` trainings read as one network (an ensemble).
-
-    Each output is the log of the members' mean probabilities: per view over the heatmap's
-    pixels, per Euler axis over the rotation bins, and over the gripper's two states. So
-    :meth:`ActionPredictor.decode` reads it as it reads one network's logits.
-    """
-
-    def __init__(self, nets: Sequence[MultiViewTransformer]):
-        super().__init__()
-        if not nets:
-            raise ValueError("MeanOfNetworks needs at least one network")
-        self.nets = nn.ModuleList(nets)
-
-    def forward(self, views: torch.Tensor, embedding: torch.Tensor, stage: torch.Tensor):
-        outs = [net(views, embedding, stage) for net in self.nets]
-        log_n = math.log(len(outs))
-
-        def mean(parts, dims):  # log of the mean probability over the last `dims` dimensions
-            flat = torch.stack([p.flatten(-dims).log_softmax(-1) for p in parts])
-            return (flat.logsumexp(0) - log_n).reshape(parts[0].shape)
-
-        heat, rot, grip = zip(*outs, strict=True)
-        return mean(heat, 2), mean(rot, 1), mean(grip, 1)
-
-
 class ActionPredictor(nn.Module):
     """The action predictor as a TensorDictModule plus decoding to key poses.
 
@@ -284,14 +213,10 @@ class ActionPredictor(nn.Module):
         torch.Size([2, 8])
     """
 
-    def __init__(self, config: ActionPredictorConfig | None = None, *, members: int = 1):
+    def __init__(self, config: ActionPredictorConfig | None = None):
         super().__init__()
         self.config = cfg = config or ActionPredictorConfig()
-        if int(members) < 1:
-            raise ValueError(f"ActionPredictor: members must be 1 or more, got {members}")
-        network = MultiViewTransformer(cfg) if members == 1 else \
-            MeanOfNetworks([MultiViewTransformer(cfg) for _ in range(members)])
-        self.net = TensorDictModule(network, in_keys=[keys.ORTHO_VIEWS, keys.TASK_EMBEDDING, keys.STAGE],
+        self.net = TensorDictModule(MultiViewTransformer(cfg), in_keys=[keys.ORTHO_VIEWS, keys.TASK_EMBEDDING, keys.STAGE],
                                     out_keys=[(AP, "heatmap_logits"), (AP, "rotation_logits"), (AP, "gripper_logits")])
         keys.assert_no_validation_keys(self.net.in_keys, owner="ActionPredictor")
         self.views = cfg.ortho_views()
@@ -302,45 +227,12 @@ class ActionPredictor(nn.Module):
         self.register_buffer("rotation_vocabulary", torch.zeros(0, 4))
         self.register_buffer("rotation_vocabulary_stage", torch.zeros(0, dtype=torch.long))
 
-    @property
-    def members(self) -> int:
-        """How many trainings this predictor reads as one (1 for a single training)."""
-        return len(_networks(self))
-
-    @classmethod
-    def ensemble(cls, predictors: Sequence[ActionPredictor]) -> ActionPredictor:
-        """One predictor that reads several trainings of one configuration as one (:class:`MeanOfNetworks`).
-
-        The trainings must share their configuration and their rotation vocabulary (trainings on one
-        dataset do); an ensemble among them counts as its members. A ValueError names what differs.
-        """
-        if not predictors:
-            raise ValueError("ActionPredictor.ensemble needs at least one predictor")
-        first = predictors[0]
-        for i, p in enumerate(predictors[1:], 1):
-            if p.config.to_dict() != first.config.to_dict():
-                diff = sorted(k for k, v in p.config.to_dict().items() if first.config.to_dict().get(k) != v)
-                raise ValueError(f"ActionPredictor.ensemble: predictor {i}'s configuration differs from the first's "
-                                 f"in {diff}")
-            same = p.rotation_vocabulary.shape == first.rotation_vocabulary.shape and \
-                torch.equal(p.rotation_vocabulary.cpu(), first.rotation_vocabulary.cpu()) and \
-                torch.equal(p.rotation_vocabulary_stage.cpu(), first.rotation_vocabulary_stage.cpu())
-            if not same:
-                raise ValueError(f"ActionPredictor.ensemble: predictor {i}'s rotation vocabulary differs from the "
-                                 "first's (trained on other data?)")
-        nets = [n for p in predictors for n in _networks(p)]
-        out = cls(first.config, members=len(nets))
-        for mine, theirs in zip(_networks(out), nets, strict=True):
-            mine.load_state_dict(theirs.state_dict())
-        out.rotation_vocabulary = first.rotation_vocabulary.detach().clone()
-        out.rotation_vocabulary_stage = first.rotation_vocabulary_stage.detach().clone()
-        return out.to(first.bin_centres.device).eval()
-
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
-        # the vocabulary's size is the training data's; a checkpoint from before it existed has none
+        # the vocabulary's size is the training data's: take the saved one's before loading it
         for name in ("rotation_vocabulary", "rotation_vocabulary_stage"):
-            value = state_dict.setdefault(prefix + name, getattr(self, name).detach().clone())
-            setattr(self, name, torch.empty_like(value, device=getattr(self, name).device))
+            value = state_dict.get(prefix + name)
+            if value is not None:
+                setattr(self, name, torch.empty_like(value, device=getattr(self, name).device))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     @torch.no_grad()
@@ -349,12 +241,10 @@ class ActionPredictor(nn.Module):
 
         The network scores each Euler axis's bins apart. Where a scene has several ways to
         hold the hand (two doors, a parallel gripper's two rolls), the three best bins may
-        come from different ones: the hand then turns to a rotation none of the data had. On
-        one double-door cabinet such mixtures were 2.4-2.7 rad from every training rotation,
-        and two clusters generated for closing one door closed the other; given the
-        training rotations instead, they closed the door they were meant to. So
+        come from different ones: the hand then turns to a rotation none of the data had. So
         :meth:`decode_rotation` takes, of the stage's training rotations (the first of each
-        distinct bin triple), the one whose three bins score best together.
+        distinct bin triple), the one whose three bins score best together
+        (why: docs/experiments/action-predictor.md).
         """
         missing = [k for k in (keys.STAGE, keys.ACTION) if data.get(k, None) is None]
         if missing:
@@ -401,18 +291,14 @@ class ActionPredictor(nn.Module):
         return matrix_to_quat(euler_xyz_to_matrix(e.double())).to(bins.device).float()
 
     @torch.no_grad()
-    def decode(self, tensordict: TensorDictBase, *, candidates: torch.Tensor | None = None,
-               candidate_mask: torch.Tensor | None = None) -> torch.Tensor:
-        """Network outputs in ``tensordict`` -> flat key poses ``[B, 8]``.
-
-        ``candidates`` ``[B, P, 3]`` (with ``candidate_mask`` ``[B, P]``): the positions to choose
-        among, each row the best of its own by the heatmaps (see
-        :meth:`~actaim2.envs.geometry.OrthoViews.heatmaps_to_point`); None: any point of the workspace.
-        """
+    def decode(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """Network outputs in ``tensordict`` -> flat key poses ``[B, 8]``: the position whose projections score
+        best on the heatmaps (:meth:`~actaim2.envs.geometry.OrthoViews.heatmaps_to_point`), the rotation bins'
+        best and the gripper's."""
         heat = tensordict.get((AP, "heatmap_logits"))
         B = heat.shape[0]
         prob = heat.flatten(2).softmax(-1).reshape_as(heat)
-        point = self.views.heatmaps_to_point(prob.float(), candidates=candidates, candidate_mask=candidate_mask)
+        point = self.views.heatmaps_to_point(prob.float())
         q = self.decode_rotation(tensordict.get((AP, "rotation_logits")), tensordict.get(keys.STAGE))
         grip = tensordict.get((AP, "gripper_logits")).argmax(-1).float()
         out = torch.cat([point, q.to(point), grip[:, None]], -1)
@@ -420,11 +306,9 @@ class ActionPredictor(nn.Module):
         return out
 
     @torch.no_grad()
-    def predict_keypose(self, tensordict: TensorDictBase, *, candidates: torch.Tensor | None = None,
-                        candidate_mask: torch.Tensor | None = None) -> torch.Tensor:
-        """One key pose ``[B, 8]`` for the stage in ``tensordict`` (``candidates``: see :meth:`decode`)."""
-        return self.decode(self(tensordict.select(*self.net.in_keys).clone(False)), candidates=candidates,
-                           candidate_mask=candidate_mask)
+    def predict_keypose(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """One key pose ``[B, 8]`` for the stage in ``tensordict`` (:meth:`decode` of the network's outputs)."""
+        return self.decode(self(tensordict.select(*self.net.in_keys).clone(False)))
 
     @torch.no_grad()
     def predict_trajectory(self, views: torch.Tensor, embedding: torch.Tensor) -> torch.Tensor:
@@ -436,18 +320,6 @@ class ActionPredictor(nn.Module):
         return self.predict_keypose(td).reshape(B, NUM_STAGES, KEYPOSE_DIM)
 
 
-def _networks(predictor: ActionPredictor) -> list[MultiViewTransformer]:
-    """The trained networks ``predictor`` reads: its ensemble's members, or its one network."""
-    net = predictor.net.module
-    return list(net.nets) if isinstance(net, MeanOfNetworks) else [net]
-
-
-def saved_members(state: dict) -> int:
-    """How many trainings a saved predictor's ``state`` holds (:func:`save_action_predictor`'s ``members``; 1 for
-    a training's checkpoint)."""
-    return int(state.get("members", 1))
-
-
 def _first_of_each(rows: torch.Tensor) -> torch.Tensor:
     """Indices (ascending) of the first occurrence of each distinct row of ``rows`` ``[N, k]``."""
     uniq, inverse = torch.unique(rows, dim=0, return_inverse=True)
@@ -456,20 +328,11 @@ def _first_of_each(rows: torch.Tensor) -> torch.Tensor:
 
 
 def load_action_predictor(checkpoint: str | os.PathLike, map_location="cpu") -> ActionPredictor:
-    """The predictor saved at ``checkpoint`` (a training's checkpoint or :func:`save_action_predictor`'s file,
-    an ensemble included), in eval mode."""
+    """The predictor trained into ``checkpoint`` (:func:`train_action_predictor`'s), in eval mode."""
     state = torch.load(checkpoint, map_location=map_location, weights_only=False)
-    model = ActionPredictor(ActionPredictorConfig.from_dict(state["config"]), members=saved_members(state))
+    model = ActionPredictor(ActionPredictorConfig.from_dict(state["config"]))
     model.load_state_dict(state["model"])
     return model.eval()
-
-
-def save_action_predictor(model: ActionPredictor, path: str | os.PathLike) -> Path:
-    """Write ``model`` (an ensemble included) to ``path`` atomically, for :func:`load_action_predictor`."""
-    from ..training import save_checkpoint
-
-    save_checkpoint(path, {"model": model.state_dict(), "config": model.config.to_dict(), "members": model.members})
-    return Path(path)
 
 
 def synthetic_keypose_data(n: int, *, config: ActionPredictorConfig, scenes: int = 4, seed: int = 0) -> TensorDict:
@@ -514,20 +377,14 @@ def synthetic_keypose_data(n: int, *, config: ActionPredictorConfig, scenes: int
 
 
 def train_action_predictor(data: TensorDictBase, *, config: ActionPredictorConfig, train=None, checkpoint=None,
-                           log_dir=None, sigma: float = 1.5, shift: int = 0, scale: float = 0.0,
-                           stretch: float | Sequence[float] = 0.0):
+                           log_dir=None, sigma: float = 1.5, shift: int = 0):
     """Fit an :class:`ActionPredictor` on ``data`` (``ortho_views``, ``task_embedding``, ``stage``, ``action``).
 
     ``shift``: each minibatch's samples move, views and key pose together, by up to this many voxels
     along each axis (:class:`~actaim2.envs.transforms.RandomViewShift`, seeded from ``train.seed``;
-    0, the default: as they are). ``scale``: each minibatch's samples are scaled, views and key pose
-    together, about the workspace centre by a factor from ``1 / (1 + scale)`` to ``1 + scale``
-    (:class:`~actaim2.envs.transforms.RandomViewScale`; 0, the default: as they are), before any shift.
-    ``stretch``: the largest relative stretch along x, y and z (one number: z alone) of each minibatch's
-    samples, views and key pose together, about the floor under the cube's centre
-    (:class:`~actaim2.envs.transforms.RandomViewStretch`; 0, the default: as they are), before the scale.
-    Resuming a ``checkpoint`` written under another ``sigma``, ``shift``, ``scale`` or ``stretch`` is
-    refused, naming them.
+    0, the default: as they are). A ``checkpoint`` that exists is resumed with its own model config;
+    resuming it under another ``sigma`` or ``shift`` is refused, naming them
+    (:class:`~actaim2.training.ResumeRefused`).
 
     Returns ``(model, history)``.
     """
@@ -535,35 +392,19 @@ def train_action_predictor(data: TensorDictBase, *, config: ActionPredictorConfi
     from ..training import TrainConfig, fit, make_logger
 
     if checkpoint is not None and os.path.exists(checkpoint):
-        state = torch.load(checkpoint, map_location="cpu", weights_only=False)
-        if saved_members(state) > 1:
-            raise ValueError(f"train_action_predictor: {checkpoint} is an ensemble of {saved_members(state)} trainings "
-                             "(ActionPredictor.ensemble), not a training to resume: name another checkpoint")
-        saved = state.get("config")
-        if saved:
-            config = ActionPredictorConfig.from_dict(saved)
+        config = ActionPredictorConfig.from_dict(torch.load(checkpoint, map_location="cpu", weights_only=False)["config"])
     train = train or TrainConfig()
     torch.manual_seed(train.seed)  # the initialisation, as the minibatches, follows train.seed
     model = ActionPredictor(config)
     model.set_rotation_vocabulary(data)
     loss = ActionPredictorLoss(model, sigma=sigma)
     sel = data.select(keys.ORTHO_VIEWS, keys.TASK_EMBEDDING, keys.STAGE, keys.ACTION, keys.SAMPLE_WEIGHT, strict=False)
-    from ..envs.transforms import RandomViewScale, RandomViewShift, RandomViewStretch
-    from ..training import stretch_fractions
+    from ..envs.transforms import RandomViewShift
 
-    stretch = stretch_fractions(stretch, "train_action_predictor: stretch")
-    steps = []  # stretched about the floor first, then scaled about the cube's centre, then moved
-    if any(stretch):  # a generator of its own too
-        steps.append(RandomViewStretch(model.views, max_stretch=stretch, seed=train.seed + 104729))
-    if scale:  # its own generator's seed, apart from the shift's (the same seed would draw the same bits)
-        steps.append(RandomViewScale(model.views, max_scale=scale, seed=train.seed + 7919))
-    if shift:
-        steps.append(RandomViewShift(model.views, max_shift=shift, seed=train.seed))
-    augment = None if not steps else steps[0] if len(steps) == 1 else TensorDictSequential(*steps)
+    augment = RandomViewShift(model.views, max_shift=shift, seed=train.seed) if shift else None
     history = fit(model, loss, sel, config=train, checkpoint=checkpoint,
                   logger=make_logger(log_dir, "action_predictor"), model_config=config.to_dict(), transform=augment,
-                  loss_config={"sigma": float(sigma), "shift": int(shift), "scale": float(scale),
-                               "stretch": list(stretch)})
+                  loss_config={"sigma": float(sigma), "shift": int(shift)})
     return model, history
 
 

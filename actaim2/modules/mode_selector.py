@@ -10,18 +10,10 @@ frozen image encoder, ``[V, D_o]``) and a task embedding ``eps`` (``[V, D_e]``):
 
 The networks see standardised inputs (``f`` and ``eps`` minus their training means, over their
 mean std, :meth:`ModeSelector.set_statistics`) and the decoder outputs a standardised
-embedding, so that ``sigma_eps`` is in units of the embeddings' spread. In the demo's data the
-raw features are about eight times larger per element than a cabinet's embedding, and a
-faucet's embedding six times smaller than a cabinet's: unstandardised, the networks did not
-tell the faucet's changes apart (relative reconstruction error 0.7-0.9, every faucet
-trajectory in one cluster, against 0.12-0.19 and its two ways in two clusters).
-
-With ``embedding_direction`` (the default) the embedding the networks see is each view's direction
-and the log of its size, each standardised (:class:`DirectionStandardise`), as the action predictor
-reads it. One standardisation for all left a switch's flips, a hundredth the size of a
-refrigerator door's swing, closer together than the posterior's noise: on the six categories' data
-every switch trajectory was reconstructed as the same flip and every cluster generated it. Seen as
-directions, each was reconstructed as its own flip and the clusters' draws generated all four.
+embedding, so that ``sigma_eps`` is in units of the embeddings' spread. With ``embedding_direction``
+(the default) the embedding the networks see is each view's direction and the log of its size, each
+standardised (:class:`DirectionStandardise`), as the action predictor reads it.
+(why: docs/experiments/mode-selector.md)
 
 Inference: ``q(x | eps, O)`` and ``q(y | eps, O)`` are residual MLPs (Gaussian);
 ``q(c | x, y, O)`` follows from Bayes' rule, ``q(c) ∝ pi_c N(x; mu_c, sigma_c)``.
@@ -90,14 +82,6 @@ class ModeSelectorConfig:
         spatial_grid: ``(channels, height, width)`` of a view's features and embedding, channels first
             (``"spatial"`` only; their product must be ``obs_dim`` and ``embedding_dim``).
         spatial_channels: width of the spatial decoder's convolutions.
-        prior_observation: the cluster prior p(x | y, c, O) reads the observation (True, the paper's), or
-            p(x | y, c) does not (False): then a cluster is one region of x for every object, and the decoder
-            alone says what it does to the object in view.
-        prior_latent: the cluster prior reads the global latent y (True, the paper's p(x | y, c, O)), or
-            p(x | c, O) does not (False). Training gives the prior the posterior's y, drawn from q(y | eps, O),
-            which reads the embedding; generation has no embedding and takes y from N(0, I). Without y the
-            prior that the ELBO fits is the one that generates. One of ``prior_latent`` and
-            ``prior_observation`` must be True.
     """
 
     num_views: int = 5
@@ -116,12 +100,8 @@ class ModeSelectorConfig:
     decoder: str = "transformer"
     spatial_grid: tuple[int, int, int] | None = None
     spatial_channels: int = 32
-    prior_observation: bool = True
-    prior_latent: bool = True
 
     def __post_init__(self):
-        if not (self.prior_latent or self.prior_observation):
-            raise ValueError("the cluster prior needs an input: prior_latent and prior_observation cannot both be False")
         if self.decoder not in DECODERS:
             raise ValueError(f"unknown decoder {self.decoder!r}; choose one of {DECODERS}")
         self.spatial_grid = check_spatial_grid(self.spatial_grid, self.obs_dim, self.embedding_dim,
@@ -132,9 +112,8 @@ class ModeSelectorConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> ModeSelectorConfig:
-        """The inverse of :meth:`to_dict`, for a checkpoint's config; one saved before
-        ``embedding_direction`` existed was trained on standardised embeddings and gets False."""
-        return cls(**{"embedding_direction": False, **d})
+        """The inverse of :meth:`to_dict`, for a checkpoint's config."""
+        return cls(**d)
 
     @property
     def token_dim(self) -> int:
@@ -178,8 +157,7 @@ class PosteriorX(nn.Module):
 
 
 class ClusterPrior(nn.Module):
-    """p(x | y, c, O) for every cluster: per-cluster mean and scale networks (residual MLPs), reading y and O
-    as the config's ``prior_latent`` and ``prior_observation`` say.
+    """p(x | y, c, O) for every cluster: per-cluster mean and scale networks (residual MLPs) on ``[y, f_v]``.
 
     Returns ``loc`` and ``scale`` of shape ``[..., K, V, D_x]``.
     """
@@ -187,7 +165,7 @@ class ClusterPrior(nn.Module):
     def __init__(self, cfg: ModeSelectorConfig):
         super().__init__()
         self.cfg = cfg
-        in_dim = (cfg.y_dim if cfg.prior_latent else 0) + (cfg.obs_dim if cfg.prior_observation else 0)
+        in_dim = cfg.y_dim + cfg.obs_dim
         self.view_embed = nn.Parameter(torch.zeros(cfg.num_views, in_dim))
         self.mean = ResidualMLP(in_dim, cfg.num_clusters * cfg.x_dim, cfg.hidden, cfg.mlp_depth)
         self.scale = ResidualMLP(in_dim, cfg.num_clusters * cfg.x_dim, cfg.hidden, cfg.mlp_depth)
@@ -211,17 +189,9 @@ class ClusterPrior(nn.Module):
         frac = ((stds - self.min_scale) / (self.max_scale - self.min_scale)).clamp(0.02, 0.98)
         self.scale_bias = nn.Parameter(torch.logit(frac))
 
-    def anchors(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """Every cluster's prior with the networks' dependence on y and O left out: ``loc`` (the
-        cluster's offset) and ``scale`` (its bias through the bound), each ``[K, V, D_x]``. These are
-        shared by every observation, so a cluster means the same region of x for every object."""
-        scale = self.min_scale + (self.max_scale - self.min_scale) * torch.sigmoid(self.scale_bias)
-        return self.cluster_offset, scale
-
     def forward(self, y: torch.Tensor, obs: torch.Tensor):
         K, D = self.cfg.num_clusters, self.cfg.x_dim
-        parts = [y.unsqueeze(-2).expand(*obs.shape[:-1], y.shape[-1])] if self.cfg.prior_latent else []
-        h = torch.cat(parts + ([obs] if self.cfg.prior_observation else []), -1) + self.view_embed
+        h = torch.cat([y.unsqueeze(-2).expand(*obs.shape[:-1], y.shape[-1]), obs], -1) + self.view_embed
         loc = self.mean(h).unflatten(-1, (K, D)).movedim(-2, -3) + self.cluster_offset  # [..., K, V, D]
         # bounded scales: a cluster cannot widen to cover every mode (the usual GMVAE collapse)
         scale = self.min_scale + (self.max_scale - self.min_scale) * torch.sigmoid(
@@ -303,11 +273,7 @@ class Unstandardise(nn.Module):
 class DirectionStandardise(nn.Module):
     """``[..., V, D]`` -> ``[..., V, D + 1]``: each view's direction (the view over its root mean square)
     and the log of that size, each standardised with statistics set from data by :meth:`set_statistics`.
-
-    A switch's flips change its embedding a hundredth as much as a cabinet's drawers change theirs; in
-    one standardisation for all, the switch's modes lie closer together than the posterior's noise and
-    the decoder's error, and the mode selector generates one of them only. Their directions differ as
-    much as the drawers' do.
+    (why: docs/experiments/mode-selector.md)
 
     Examples:
         >>> norm = DirectionStandardise((1, 2))
@@ -438,20 +404,6 @@ class ModeSelector(nn.Module):
         self.obs_norm.module.set_statistics(data.get(keys.OBS_FEATURES).float())
         self.embedding_norm.module.set_statistics(data.get(keys.TASK_EMBEDDING).float())
 
-    def cluster_anchors(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """The observation-independent part of every cluster's prior, ``loc`` and ``scale``
-        ``[K, V, D_x]`` (:meth:`ClusterPrior.anchors`)."""
-        return self.prior.module.anchors()
-
-    @property
-    def observation_std(self) -> torch.Tensor:
-        """The scale that standardises observation features (one number, :meth:`set_statistics`)."""
-        return self.obs_norm.module.scale
-
-    def standardise_observation(self, obs_features: torch.Tensor) -> torch.Tensor:
-        """Observation features ``[..., V, D_o]`` as the networks see them."""
-        return self.obs_norm.module(obs_features)
-
     @property
     def embedding_std(self) -> torch.Tensor:
         """The scale that standardises task embeddings (with ``embedding_direction``: their directions)."""
@@ -516,10 +468,8 @@ def synthetic_modes(n: int, *, num_modes: int = 3, num_views: int = 5, obs_dim: 
 
 def scene_labels(obs: torch.Tensor, *, tolerance: float = 0.01) -> torch.Tensor:
     """Scene label ``[B]`` of observations ``[B, ...]``: the connected components of the pairs closer than
-    ``tolerance`` times the observations' mean norm, each labelled by its first member.
-
-    An object at its reset is rendered alike every time, up to noise (in the demo's data two renders of
-    one object differ by at most 0.07, two objects by at least 44), so its trajectories share a scene.
+    ``tolerance`` times the observations' mean norm, each labelled by its first member. An object at its
+    reset is rendered alike every time, up to noise, so its trajectories share a scene.
 
     Examples:
         >>> a, b = torch.ones(8), -torch.ones(8)
@@ -557,8 +507,7 @@ def init_clusters(model: ModeSelector, data: TensorDictBase, *, seed: int = 0, m
 
 def train_mode_selector(data: TensorDictBase, *, config: ModeSelectorConfig | None = None, train=None,
                         checkpoint=None, log_dir=None, warmup_fraction: float = 0.3,
-                        temperature: tuple[float, float, float] = (1.0, 0.5, 2e-3), coverage_weight: float = 1.0,
-                        coverage: str = "balanced", coverage_anchor: str = "scene", obs_noise: float = 0.0):
+                        temperature: tuple[float, float, float] = (1.0, 0.5, 2e-3), coverage_weight: float = 1.0):
     """Fit a :class:`ModeSelector` on ``data`` (``obs_features``, ``task_embedding``).
 
     Training has two phases, as VaDE: a warm-up (``warmup_fraction`` of the
@@ -566,9 +515,7 @@ def train_mode_selector(data: TensorDictBase, *, config: ModeSelectorConfig | No
     mixture fitted to the posterior means of x then initialises the per-cluster
     priors, and the full ELBO (Gumbel-softmax clusters, annealed temperature)
     trains the rest, with the coverage term that ties every cluster's generation,
-    for each observation seen several times, to one of its embeddings. Without
-    the warm-up, q(c | x, y, O) saturates onto one cluster at initialisation and
-    never leaves it.
+    for each observation seen several times, to one of its embeddings.
 
     Args:
         data: TensorDict ``[N]``.
@@ -580,10 +527,8 @@ def train_mode_selector(data: TensorDictBase, *, config: ModeSelectorConfig | No
         log_dir: where the CSV logger writes (None: no logging).
         warmup_fraction: share of the steps spent warming up.
         temperature: Gumbel-softmax ``(initial, minimum, anneal rate per step)``.
-        coverage_weight, coverage, coverage_anchor: the loss's term that makes every cluster generate one
-            of each scene's modes, and whose cost matches them (:class:`~actaim2.objectives.ModeSelectorLoss`;
-            weight 0 leaves the plain ELBO).
-        obs_noise: noise on the observation features while training, in their std (the loss's ``obs_noise``).
+        coverage_weight: weight of the loss's term that makes every cluster generate one of each scene's
+            modes (:class:`~actaim2.objectives.ModeSelectorLoss`; 0 leaves the plain ELBO).
 
     Returns:
         ``(model, history)``.
@@ -610,21 +555,18 @@ def train_mode_selector(data: TensorDictBase, *, config: ModeSelectorConfig | No
                 check_resumed(checkpoint, "model config", saved["config"], config.to_dict())
             config = ModeSelectorConfig.from_dict(saved["config"])
         resumed_step = int(saved.get("step", 0))
-    # the initialisation and the model's own draws (latents, Gumbel-softmax, obs_noise) follow train.seed, as
-    # the minibatches do: unseeded, two trainings of six4's mode selector under one seed differed (its
-    # direction_agreement 0.74 and 0.69)
+    # the initialisation and the model's own draws (latents, Gumbel-softmax) follow train.seed, as the minibatches do
     torch.manual_seed(train.seed)
     model = ModeSelector(config)
     model.set_statistics(data)
     loss = ModeSelectorLoss(model, temperature=temperature[0], min_temperature=temperature[1], anneal_rate=temperature[2],
-                            coverage_weight=coverage_weight, coverage=coverage, coverage_anchor=coverage_anchor, obs_noise=obs_noise)
+                            coverage_weight=coverage_weight)
     logger = make_logger(log_dir, "mode_selector")
     subset = data.select(keys.OBS_FEATURES, keys.TASK_EMBEDDING, keys.SAMPLE_WEIGHT, strict=False)
     warm = int(round(warmup_fraction * train.steps))
     # a run cut off and resumed under other loss options is refused (fit names the fields)
     options = dict(warmup_fraction=float(warmup_fraction), temperature=[float(t) for t in temperature],
-                   coverage_weight=float(coverage_weight), coverage=coverage, coverage_anchor=coverage_anchor,
-                   obs_noise=float(obs_noise))
+                   coverage_weight=float(coverage_weight))
     history: list[dict] = []
     if warm > 0 and resumed_step < warm:
         loss.warmup = True
@@ -650,9 +592,6 @@ def load_mode_selector(checkpoint, map_location="cpu") -> ModeSelector:
     """Rebuild a trained :class:`ModeSelector` from a checkpoint written by :func:`train_mode_selector`."""
     state = torch.load(checkpoint, map_location=map_location, weights_only=False)
     model = ModeSelector(ModeSelectorConfig.from_dict(state["config"]))
-    if not any(k.startswith("obs_norm.") for k in state["model"]):
-        raise ValueError(f"{checkpoint}: a mode-selector checkpoint from before input standardisation "
-                         "(no obs_norm statistics); delete it and train again")
     model.load_state_dict(state["model"])
     return model.eval()
 
@@ -667,10 +606,7 @@ def evaluate_mode_selector(model: ModeSelector, data: TensorDictBase, *, mode_ke
     more, each cluster's generated embedding (at the prior's mean) is measured against the scene's real
     ones: its distance to the nearest, over the median distance between the real ones (in the
     standardised embedding space). ``generation_offset`` is the median of those ratios over scenes and
-    clusters, ``generation_offset_max`` the largest. No label is read. In a demo run trained without
-    the coverage term (``generation_offset`` 0.58, max 4.3), storage_furniture:3's clusters at
-    0.47-0.59 succeeded in 0-50 % of their closed-loop episodes, and three of its four at 0.07-0.11
-    in all of them; trained with it, the same data gave 0.28 (max 0.90).
+    clusters, ``generation_offset_max`` the largest. No label is read. (why: docs/experiments/mode-selector.md)
     """
     model.eval()
     with set_interaction_type(InteractionType.DETERMINISTIC):
@@ -701,61 +637,16 @@ def evaluate_mode_selector(model: ModeSelector, data: TensorDictBase, *, mode_ke
         res["generation_offset"] = float(r.median())
         res["generation_offset_max"] = float(r.max())
     if data.get(mode_key, None) is not None:
-        res.update(cluster_label_scores(model, data, clusters, mode_key=mode_key, scene_tolerance=scene_tolerance))
+        res.update(cluster_label_scores(data, clusters, mode_key=mode_key))
     return res
 
 
-def cluster_label_scores(model, data: TensorDictBase, clusters: torch.Tensor, *, mode_key=(keys.VALIDATION, "mode"),
-                         scene_tolerance: float = 0.01) -> dict:
+def cluster_label_scores(data: TensorDictBase, clusters: torch.Tensor, *,
+                         mode_key=(keys.VALIDATION, "mode")) -> dict:
     """Validation only: ``nmi`` and ``ari`` of a mode selector's ``clusters`` ``[N]`` of ``data`` against its
-    ground-truth modes under ``mode_key``, and ``direction_agreement`` where
-    :func:`cluster_direction_agreement` gives one. The CGMVAE's and the VQ-VAE's evaluations share it."""
+    ground-truth modes under ``mode_key``. The CGMVAE's and the VQ-VAE's evaluations share it."""
     from sklearn.metrics import adjusted_rand_score, normalized_mutual_info_score
 
     modes = data.get(mode_key).reshape(-1).cpu().numpy()
     c = clusters.reshape(-1).cpu().numpy()
-    res = {"nmi": float(normalized_mutual_info_score(modes, c)), "ari": float(adjusted_rand_score(modes, c))}
-    agreement = cluster_direction_agreement(model, data, mode_key=mode_key, scene_tolerance=scene_tolerance)
-    if agreement is not None:
-        res["direction_agreement"] = agreement
-    return res
-
-
-@torch.no_grad()
-def cluster_direction_agreement(model, data: TensorDictBase, *, mode_key=(keys.VALIDATION, "mode"),
-                                scene_tolerance: float = 0.01) -> float | None:
-    """Validation only: does a cluster generate the same direction of motion on every object?
-
-    For every scene (:func:`scene_labels` of the standardised observations) whose data hold successes
-    in both directions (ground-truth labels ``2 j`` for +, ``2 j + 1`` for -), each cluster's generated
-    embedding (``model.generate_all``, at its mean) takes the direction of the nearest real embedding of
-    that scene. A cluster's agreement is the share of those scenes on which it takes its most common
-    direction; the result is the mean over clusters: 1 when every cluster means one direction everywhere,
-    about 0.5 when each object orders its clusters its own way. Works with any model with
-    ``generate_all`` (the VQ-VAE too). None when fewer than two scenes hold both directions.
-
-    On the six4 run's data (ten objects with both directions, where clusters taking theirs at random
-    would agree 0.62 on average) the CGMVAE trained with each object's own prior in its coverage term
-    agreed 0.75 and 0.82 (two seeds), with the clusters' global anchors 0.78 and 0.78, and the VQ-VAE
-    0.84. It did not rank the CGMVAEs as the held-out objects did in closed loop (see the README).
-    """
-    modes = data.get(mode_key).reshape(-1)
-    obs = data.get(keys.OBS_FEATURES).float()
-    mean, scale = standardisation(obs)
-    label = scene_labels((obs - mean) / scale, tolerance=scene_tolerance)
-    eps = data.get(keys.TASK_EMBEDDING).float().flatten(1)
-    votes = []
-    for i in torch.unique(label):
-        m = modes[label == i]
-        if not (((m >= 0) & (m % 2 == 0)).any() and ((m >= 0) & (m % 2 == 1)).any()):
-            continue
-        gen = model.generate_all(obs[i : i + 1], sample=False)[0].flatten(1).float()
-        near = m[torch.cdist(gen, eps[label == i]).argmin(1)]
-        votes.append(torch.where(near < 0, 0, torch.where(near % 2 == 0, 1, -1)))
-    if len(votes) < 2:
-        return None
-    v = torch.stack(votes)  # [S, K]: +1, -1, or 0 (nearest to a failure)
-    plus, minus = (v > 0).sum(0), (v < 0).sum(0)
-    n = plus + minus
-    keep = n > 0
-    return float((torch.maximum(plus, minus)[keep] / n[keep]).mean()) if bool(keep.any()) else None
+    return {"nmi": float(normalized_mutual_info_score(modes, c)), "ari": float(adjusted_rand_score(modes, c))}

@@ -3,11 +3,9 @@
 The encoder maps (z, O) to a latent, which snaps to the nearest of K codebook
 vectors (straight-through gradients); the decoder maps (code, O) back to z. The
 model works on standardised embeddings (``embedding_mean`` and
-``embedding_scale``, set from the training data): raw task embeddings vary by
-about 0.02 a dimension against the observation features' 1, and on that scale
-the encoder saw the observation alone and put every sample on one code. With
-``embedding_direction`` (the default, as the CGMVAE's) it works on each view's direction and
-log size instead (:class:`~actaim2.modules.mode_selector.DirectionStandardise`).
+``embedding_scale``, set from the training data), or with ``embedding_direction``
+(the default, as the CGMVAE's) on each view's direction and log size
+(:class:`~actaim2.modules.mode_selector.DirectionStandardise`). (why: docs/experiments/mode-selector.md)
 A cluster is a codebook entry: :meth:`VQVAEModeSelector.generate` decodes
 code k with the observation. It has the :class:`~actaim2.modules.mode_selector.ModeSelector`'s
 interface (``generate``, ``generate_all``, ``assign``), so a policy takes either.
@@ -60,8 +58,8 @@ class VQVAEConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> VQVAEConfig:
-        """The inverse of :meth:`to_dict`; a checkpoint from before ``embedding_direction`` gets False."""
-        return cls(**{"embedding_direction": False, **d})
+        """The inverse of :meth:`to_dict`, for a checkpoint's config."""
+        return cls(**d)
 
     @property
     def token_dim(self) -> int:
@@ -237,9 +235,6 @@ def train_vqvae_mode_selector(data: TensorDictBase, *, config: VQVAEConfig | Non
 def load_vqvae_mode_selector(checkpoint: str | os.PathLike, map_location="cpu") -> VQVAEModeSelector:
     state = torch.load(checkpoint, map_location=map_location, weights_only=False)
     model = VQVAEModeSelector(VQVAEConfig.from_dict(state["config"]))
-    if "embedding_mean" not in state["model"]:
-        raise ValueError(f"{checkpoint}: a VQ-VAE checkpoint from before embedding standardisation "
-                         "(no embedding_mean); delete it and train again")
     model.load_state_dict(state["model"])
     return model.eval()
 
@@ -248,11 +243,11 @@ def evaluate_vqvae_mode_selector(model: VQVAEModeSelector, data: TensorDictBase,
                                  mode_key=(keys.VALIDATION, "mode")) -> dict:
     """The VQ-VAE's clusters against the ground-truth modes (validation only), as
     :func:`~actaim2.modules.mode_selector.evaluate_mode_selector` scores the CGMVAE's: ``n``,
-    ``clusters_used``, ``nmi``, ``ari`` and, where the data allow it, ``direction_agreement``."""
+    ``clusters_used``, ``nmi`` and ``ari``."""
     from .mode_selector import cluster_label_scores
 
     if data.get(mode_key, None) is None:
         raise KeyError(f"evaluate_vqvae_mode_selector needs the validation labels {mode_key!r}")
     c = model.assign(data)
     return {"n": int(len(c)), "clusters_used": int(c.unique().numel()),
-            **cluster_label_scores(model, data, c, mode_key=mode_key)}
+            **cluster_label_scores(data, c, mode_key=mode_key)}

@@ -39,24 +39,6 @@ def balanced_plan(cost: torch.Tensor, *, epsilon: float = 0.05, iterations: int 
     return (logk + u[:, None] + v[None, :]).exp()
 
 
-#: Whose cost decides the coverage term's balanced match (:class:`ModeSelectorLoss`).
-COVERAGE_ANCHORS = ("scene", "global", "both")
-
-
-def check_coverage_anchor(anchor: str) -> str:
-    """``anchor`` if it is one of :data:`COVERAGE_ANCHORS`; a ValueError naming them otherwise."""
-    if anchor not in COVERAGE_ANCHORS:
-        raise ValueError(f"coverage_anchor is one of {COVERAGE_ANCHORS}, got {anchor!r}")
-    return anchor
-
-
-def check_obs_noise(value: float, name: str = "obs_noise") -> float:
-    """``value`` (the mode selector's ``obs_noise``, or ``name``) if it is a finite number >= 0, else ValueError."""
-    if not (math.isfinite(value) and value >= 0):
-        raise ValueError(f"{name} must be a number >= 0, got {value}")
-    return float(value)
-
-
 def gaussian_kl(loc_q, scale_q, loc_p, scale_p) -> torch.Tensor:
     """KL(N(loc_q, scale_q^2) || N(loc_p, scale_p^2)), elementwise."""
     return (torch.log(scale_p / scale_q) + (scale_q**2 + (loc_q - loc_p) ** 2) / (2 * scale_p**2) - 0.5)
@@ -72,36 +54,17 @@ class ModeSelectorLoss(LossModule):
     the batch, ``loss_cluster_balance`` (see ``balance_weight``), ``loss_coverage`` (see
     ``coverage_weight``), plus ``temperature`` and ``cluster_entropy`` (diagnostics, not losses).
 
-    The ELBO trains a cluster's prior p(x | c, O) only on the observations whose
-    embeddings it is assigned, so for another observation that cluster generates
-    whatever the networks extrapolate. In a demo run, four of the eight clusters
-    generated embeddings for storage_furniture:3 about as far from any of its real
-    ones as those lie from each other; their episodes succeeded 0-50 % of the time,
-    against 100 % for three of the four clusters next to a real embedding.
-    ``loss_coverage`` ties generation to the data, scene by scene: the samples of
-    a batch whose observations coincide (``scene_tolerance``) form a scene; the
-    cost of cluster c for sample j is -log p(x_j | c, O) under the generation's
-    prior (y at its mean), with x_j the posterior mean of the sample's latent (a
-    target: only the prior learns from it, the encoder and decoder do not). With
-    ``coverage="balanced"`` (default) the clusters and the scene's samples are
-    matched by entropic optimal transport with uniform marginals
-    (:func:`balanced_plan`), so that every cluster generates one of the scene's
-    modes and the modes share the clusters out evenly (minibatches drawn by
-    ``sample_weight`` make a rare mode as frequent as a common one);
-    ``"nearest"`` pulls each cluster to its nearest sample and each sample to its
-    nearest cluster (Chamfer), which lets the common modes take most clusters.
-    A scene of one sample (or of one sample drawn several times) is left out: it
-    would pull every cluster onto its one embedding.
-
-    ``coverage_anchor`` says whose cost decides the balanced match. ``"scene"``: the
-    scene's own prior, as above, so each object may match its modes to the clusters in
-    an order of its own, a cluster opening one object and closing another; on an object
-    it never saw, the networks would then blend those orders. ``"global"``: the clusters' anchors
-    (:meth:`~actaim2.modules.mode_selector.ModeSelector.cluster_anchors`, the prior
-    without its dependence on y and O), the same for every scene. A sample then goes to
-    the clusters whose region of x it lies in, on every object, and only the prior's
-    loss (the scene's ``-log p(x_j | c, O)``, weighted by that match) trains the networks.
-    ``"both"``: the sum of the two costs.
+    The ELBO trains a cluster's prior p(x | c, O) only on the observations whose embeddings it is
+    assigned, so for another observation that cluster generates whatever the networks extrapolate.
+    ``loss_coverage`` ties generation to the data, scene by scene: the samples of a batch whose
+    observations coincide (``scene_tolerance``) form a scene; the cost of cluster c for sample j is
+    -log p(x_j | c, O) under the generation's prior (y at its mean), with x_j the posterior mean of the
+    sample's latent (a target: only the prior learns from it, the encoder and decoder do not). The
+    clusters and the scene's samples are matched by entropic optimal transport with uniform marginals
+    (:func:`balanced_plan`), so that every cluster generates one of the scene's modes and the modes share
+    the clusters out evenly (minibatches drawn by ``sample_weight`` make a rare mode as frequent as a
+    common one). A scene of one sample (or of one sample drawn several times) is left out: it would pull
+    every cluster onto its one embedding. (why: docs/experiments/mode-selector.md)
 
     Args:
         model: the mode selector.
@@ -114,28 +77,12 @@ class ModeSelectorLoss(LossModule):
         coverage_weight: weight of ``loss_coverage`` (0 disables it).
         scene_tolerance: two observations are one scene when their standardised features lie
             closer than this share of their typical norm (renders of one scene differ by noise).
-        coverage_anchor: ``"scene"``, ``"global"`` or ``"both"``: whose cost decides the balanced match
-            (see above).
-        obs_noise: Gaussian noise added to the observation features, in units of their std
-            (:attr:`~actaim2.modules.mode_selector.ModeSelector.observation_std`), a fresh draw for every
-            sample of every batch (0: none). The training data hold only as many observations as objects,
-            so the networks' dependence on O is learnt from a handful of points; the noise fills the space
-            between them. Scenes are told apart before the noise is added.
     """
 
     def __init__(self, model: ModeSelector, *, temperature: float = 1.0, min_temperature: float = 0.5,
                  anneal_rate: float = 1e-3, kl_c_weight: float = 1.0, balance_weight: float = 1.0,
-                 coverage_weight: float = 1.0, scene_tolerance: float = 0.01, coverage: str = "balanced",
-                 coverage_anchor: str = "scene", obs_noise: float = 0.0):
+                 coverage_weight: float = 1.0, scene_tolerance: float = 0.01):
         super().__init__()
-        self.obs_noise = check_obs_noise(obs_noise)
-        if coverage not in ("balanced", "nearest"):
-            raise ValueError(f"coverage is 'balanced' or 'nearest', got {coverage!r}")
-        check_coverage_anchor(coverage_anchor)
-        if coverage_anchor != "scene" and coverage != "balanced":
-            raise ValueError(f"coverage_anchor={coverage_anchor!r} decides a balanced match: it needs "
-                             "coverage='balanced'")
-        self.coverage, self.coverage_anchor = coverage, coverage_anchor
         if coverage_weight < 0 or scene_tolerance < 0:
             raise ValueError(f"coverage_weight and scene_tolerance must be >= 0, got {coverage_weight}, {scene_tolerance}")
         self.coverage_weight, self.scene_tolerance = float(coverage_weight), float(scene_tolerance)
@@ -153,12 +100,12 @@ class ModeSelectorLoss(LossModule):
         at ``scene_tolerance``)."""
         return scene_labels(obs, tolerance=self.scene_tolerance)
 
-    def _coverage(self, td: TensorDictBase, label: torch.Tensor) -> torch.Tensor:
+    def _coverage(self, td: TensorDictBase) -> torch.Tensor:
         MS = keys.MODE_SELECTOR
         obs = td.get((MS, "obs_standardised"))
+        label = self.scenes(obs)
         x = td.get((MS, "x_loc")).detach().flatten(1)  # the posterior means: targets, not trained here
-        # a scene needs two different samples: minibatches drawn with replacement repeat one (told
-        # apart by their embeddings: with obs_noise a repeated sample's x differs)
+        # a scene needs two different samples: minibatches drawn with replacement repeat one
         eps = td.get(keys.TASK_EMBEDDING).flatten(1)
         ids = [i for i in torch.unique(label) if len(torch.unique(eps[label == i], dim=0)) > 1]
         if not ids:
@@ -167,18 +114,11 @@ class ModeSelectorLoss(LossModule):
         y = torch.zeros(len(rep), self.model.config.y_dim, device=obs.device)  # the generation's y at its mean
         prior = self.model.prior(TensorDict({(MS, "y"): y, (MS, "obs_standardised"): obs[rep]}, [len(rep)]))
         loc, scale = (prior.get((MS, k)).flatten(2) for k in ("prior_loc", "prior_scale"))  # [S, K, V * D_x]
-        if self.coverage_anchor != "scene":
-            a_loc, a_scale = (t.detach().flatten(1) for t in self.model.cluster_anchors())  # [K, V * D_x]
         total = torch.zeros((), device=obs.device)
         for s, i in enumerate(ids):
             real = x[label == i]  # [n, V * D_x]
             nll = -gaussian_log_prob(real[None], loc[s][:, None], scale[s][:, None]).sum(-1)  # [K, n]: -log p(x_j | c)
-            if self.coverage == "nearest":
-                total = total + nll.amin(1).mean() + nll.amin(0).mean()
-                continue
-            cost = nll.detach() if self.coverage_anchor != "global" else torch.zeros_like(nll)
-            if self.coverage_anchor != "scene":
-                cost = cost - gaussian_log_prob(real[None], a_loc[:, None], a_scale[:, None]).sum(-1)
+            cost = nll.detach()
             total = total + 2 * (balanced_plan(cost - cost.min()) * nll).sum()
         return total / len(ids)
 
@@ -197,12 +137,7 @@ class ModeSelectorLoss(LossModule):
         missing = [k for k in self.in_keys if tensordict.get(k, None) is None]
         if missing:
             raise KeyError(f"ModeSelectorLoss needs {missing} in the tensordict")
-        inp = tensordict.select(*self.in_keys).clone(False)
-        obs = inp.get(keys.OBS_FEATURES)
-        label = self.scenes(self.model.standardise_observation(obs)) if self.coverage_weight else None
-        if self.obs_noise:
-            inp.set(keys.OBS_FEATURES, obs + self.obs_noise * self.model.observation_std * torch.randn_like(obs))
-        td = self.model(inp)
+        td = self.model(tensordict.select(*self.in_keys).clone(False))
         # the likelihood of the embedding as the networks see it (standardised): sigma_eps in its std
         eps, rec = td.get((MS, "embedding_standardised")), td.get((MS, "generated_standardised"))
         sigma = self.model.config.embedding_scale
@@ -233,7 +168,7 @@ class ModeSelectorLoss(LossModule):
             "loss_kl_y": kl_y.mean(),
             "loss_kl_c": self.kl_c_weight * kl_c.mean(),
             "loss_cluster_balance": self.balance_weight * (math.log(logits.shape[-1]) - entropy),
-            "loss_coverage": self.coverage_weight * self._coverage(td, label) if self.coverage_weight else
+            "loss_coverage": self.coverage_weight * self._coverage(td) if self.coverage_weight else
             torch.zeros((), device=nll.device),
             "temperature": self.temperature.detach().clone(),
             "cluster_entropy": entropy.detach(),

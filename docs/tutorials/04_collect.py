@@ -105,8 +105,8 @@ masks = np.stack([c[keys.CHANGE_MASK][0].numpy() for c in changes])
 depth = [float(c[keys.CHANGE_DEPTH][0]) for c in changes]
 disp = [float(c[keys.CHANGE_DISPLACEMENT][0]) for c in changes]
 assert all((m == rec[keys.CHANGE_MASK].numpy()).all() for m, rec in zip(masks, records, strict=True))
-size = change_size([r["score"] for r in infos], displacement=disp)  # the loop's default blend
-passed, part = partwise_success(size, masks, depth_change=depth)  # (ratio: the displacement's 0.7)
+size = change_size([r["score"] for r in infos], disp)  # the blend the loop uses
+passed, part = partwise_success(size, masks, depth_change=depth)  # (ratio: PART_RATIO, 0.7)
 print("changed cells:", masks.reshape(len(infos), -1).sum(1).tolist())
 print("depth change (> 0: away from the cameras):", [f"{d:+.1e}" for d in depth])
 print("displacement (metres):", [f"{d:.3f}" for d in disp])

@@ -180,7 +180,8 @@ def test_part_rule_judges_each_moving_part_against_its_own_largest_change(tmp_pa
     cfg = CollectionConfig(min_calibration=4)
     col = IterativeCollector(["cabinet:0"], tmp_path / "d", cfg, progress=False)
     for i, (mask, score, delta) in enumerate(rows):
-        col.dataset.append(_rec(i), {**_info(i, obj="cabinet:0", score=score, delta=delta), "change": pack_mask(mask)})
+        col.dataset.append(_rec(i), {**_info(i, obj="cabinet:0", score=score, delta=delta), "change": pack_mask(mask),
+                                     "change_depth": -0.01, "change_displacement": score})
     col.calibrate()
     expected = ["0000000", "0000001", "0000003", "0000004"]
     assert [r["id"] for r in col.successes("cabinet:0")] == expected
@@ -192,8 +193,7 @@ def test_part_rule_judges_each_moving_part_against_its_own_largest_change(tmp_pa
             .successes("cabinet:0")] == expected
     st = dataset_stats(ds)
     assert st["success_rule"] == "part" and st["filter"]["filter_gt_agreement"] == 1.0
-    # (the records have masks but no images: the rule fell back from the blend to the score)
-    assert st["part_rule"] == {"ratio": 0.7, "directional": True, "measure": "blend"}
+    assert st["part_rule"] == {"ratio": 0.7}
     assert ds.state["parts"]["0000000"] == ds.state["parts"]["0000002"] != ds.state["parts"]["0000003"]
     assert ds.state["parts"]["0000006"] == -1  # nothing changed
     # the threshold rule on the same data, for comparison
@@ -213,18 +213,12 @@ def test_part_rule_judges_each_direction_on_its_own(tmp_path):
     drawer[0, 0] = True
     # (score, change_depth, delta): two pulls (towards the cameras), three pushes; a pull changes more of the image
     rows = [(0.2, -0.01, 0.5), (0.09, -0.004, 0.15), (0.1, 0.01, -0.5), (0.095, 0.009, -0.45), (0.04, 0.002, -0.1)]
-    verdicts = {}
-    for directional in (True, False):
-        root = tmp_path / str(directional)
-        col = IterativeCollector(["cabinet:0"], root, CollectionConfig(min_calibration=4, part_directional=directional),
-                                 progress=False)
-        for i, (score, depth, delta) in enumerate(rows):
-            col.dataset.append(_rec(i), {**_info(i, obj="cabinet:0", score=score, delta=(delta,)),
-                                         "change": pack_mask(drawer), "change_depth": depth})
-        col.calibrate()
-        verdicts[directional] = [r["id"][-1] for r in col.successes("cabinet:0")]
-        assert TrajectoryDataset(root, create=False).state["part_directional"] is directional
-    assert verdicts == {True: ["0", "2", "3"], False: ["0"]}
+    col = IterativeCollector(["cabinet:0"], tmp_path / "d", CollectionConfig(min_calibration=4), progress=False)
+    for i, (score, depth, delta) in enumerate(rows):
+        col.dataset.append(_rec(i), {**_info(i, obj="cabinet:0", score=score, delta=(delta,)),
+                                     "change": pack_mask(drawer), "change_depth": depth, "change_displacement": score})
+    col.calibrate()
+    assert [r["id"][-1] for r in col.successes("cabinet:0")] == ["0", "2", "3"]  # the full pushes pass too
 
 
 def test_part_rule_compares_how_far_a_part_moved_not_its_embedding_score(tmp_path):
@@ -235,76 +229,29 @@ def test_part_rule_compares_how_far_a_part_moved_not_its_embedding_score(tmp_pat
     # (score, change_motion, change_displacement, delta), all pulls: the score saturates (a fifth of the
     # range scores 0.8 of a full pull), the motion and the displacement follow the pull
     rows = [(0.2, 0.1, 0.3, 0.5), (0.16, 0.04, 0.1, 0.2), (0.18, 0.08, 0.25, 0.4), (0.05, 0.01, 0.02, 0.05)]
-    verdicts = {}
-    for measure in ("blend", "displacement", "motion", "score"):
-        root = tmp_path / measure
-        col = IterativeCollector(["cabinet:0"], root, CollectionConfig(min_calibration=4, part_measure=measure),
-                                 progress=False)
-        for i, (score, motion, disp, delta) in enumerate(rows):
-            col.dataset.append(_rec(i), {**_info(i, obj="cabinet:0", score=score, delta=(delta,)),
-                                         "change": pack_mask(drawer), "change_depth": -0.01,
-                                         "change_motion": motion, "change_displacement": disp,
-                                         "change_neighbours": 3, "change_quantile": 0.95})
-        col.calibrate()
-        verdicts[measure] = [r["id"][-1] for r in col.successes("cabinet:0")]
-        assert TrajectoryDataset(root, create=False).state["part_measure"] == measure
-    assert verdicts == {"blend": ["0", "2"], "displacement": ["0", "2"], "motion": ["0", "2"], "score": ["0", "1", "2"]}
-    with pytest.raises(ValueError, match="part_measure"):
-        IterativeCollector(["cabinet:0"], tmp_path / "x", CollectionConfig(part_measure="pixels"), progress=False)
-
-
-def test_part_rule_computes_change_masks_of_records_that_lack_them(tmp_path):
-    """A dataset collected before the part rule: the masks come from each record's O_init / O_final."""
-    from actaim2.collectors.iterative import CollectionConfig, IterativeCollector, unpack_mask
-
-    col = IterativeCollector(["door:0"], tmp_path / "d", CollectionConfig(min_calibration=2), progress=False)
-    rgb = torch.zeros(2, 16, 16, 3, dtype=torch.uint8)
-    depth = torch.ones(2, 16, 16, 1)
-    for i, (rows, to, score) in enumerate([(8, 0.8, 0.2), (2, 0.95, 0.01)]):  # a pull by 20 cm, one by 5 cm
-        moved = depth.clone()
-        moved[0, :rows] = to
-        rec = TensorDict({keys.OBS_INIT: {keys.RGB: rgb, keys.DEPTH: depth},
-                          keys.OBS_FINAL: {keys.RGB: rgb, keys.DEPTH: moved}}, [])
-        col.dataset.append(rec, _info(i, score=score, delta=(0.5 if i == 0 else 0.05,)))
+    col = IterativeCollector(["cabinet:0"], tmp_path / "d", CollectionConfig(min_calibration=4), progress=False)
+    for i, (score, motion, disp, delta) in enumerate(rows):
+        col.dataset.append(_rec(i), {**_info(i, obj="cabinet:0", score=score, delta=(delta,)),
+                                     "change": pack_mask(drawer), "change_depth": -0.01,
+                                     "change_motion": motion, "change_displacement": disp})
     col.calibrate()
-    assert [r["id"] for r in col.successes("door:0")] == ["0000000"]
+    # the score alone would pass the fifth-of-a-range pull ("1") too
+    assert [r["id"][-1] for r in col.successes("cabinet:0")] == ["0", "2"]
+
+
+def test_change_masks_pack_into_a_record_s_info():
+    from actaim2.collectors.iterative import pack_mask, unpack_mask
+
     assert unpack_mask("10:ffc0").tolist() == [True] * 10
-
-
-def test_part_rule_recomputes_changes_recorded_with_other_change_mask_settings(tmp_path):
-    """Stored changes made with other ChangeMask settings (older records keep no ``change_neighbours``) are
-    recomputed from the record's images; those made with the settings in use are read as stored."""
-    from actaim2.collectors.iterative import CollectionConfig, IterativeCollector, pack_mask
-
-    rgb = torch.zeros(2, 16, 16, 3, dtype=torch.uint8)
-    depth = torch.ones(2, 16, 16, 1)
-    verdicts = {}
-    for name, extra in (("old", {}), ("current", {"change_neighbours": 3, "change_quantile": 0.95})):
-        col = IterativeCollector(["door:0"], tmp_path / name, CollectionConfig(min_calibration=2), progress=False)
-        for i, (rows, to, score) in enumerate([(8, 0.8, 0.2), (2, 0.95, 0.01)]):  # a pull by 20 cm, one by 5 cm
-            moved = depth.clone()
-            moved[0, :rows] = to
-            rec = TensorDict({keys.OBS_INIT: {keys.RGB: rgb, keys.DEPTH: depth},
-                              keys.OBS_FINAL: {keys.RGB: rgb, keys.DEPTH: moved}}, [])
-            # the stored change says the opposite of the images: only the second record moved
-            stored = torch.zeros(2, 4, 4, dtype=torch.bool)
-            stored[0, 0, 0] = i == 1
-            col.dataset.append(rec, {**_info(i, score=score, delta=(0.5 if i == 0 else 0.05,)), **extra,
-                                     "change": pack_mask(stored), "change_depth": -0.01 * i, "change_motion": 0.1 * i,
-                                     **({"change_displacement": 0.1 * i} if extra else {})})
-        col.calibrate()
-        verdicts[name] = [r["id"] for r in col.successes("door:0")]
-    assert verdicts == {"old": ["0000000"], "current": ["0000001"]}
+    mask = torch.zeros(2, 4, 4, dtype=torch.bool)
+    mask[1, 2, :3] = True
+    assert unpack_mask(pack_mask(mask)).tolist() == mask.reshape(-1).tolist()
 
 
 def test_balanced_training_data_weighs_each_visual_mode_of_an_object_alike(tmp_path):
     """Weights from what the filter saw (the part group and the way it moved), not from ground truth:
     three pulls of a drawer, one push of it, one swing of a door."""
-    from actaim2.collectors.training_data import (
-        mode_selector_data,
-        mode_selector_objects,
-        visual_mode_weights,
-    )
+    from actaim2.collectors.training_data import mode_selector_data, visual_mode_weights
 
     ds = TrajectoryDataset(tmp_path / "d", meta={"camera_size": 64})
     rows = [("cabinet:0", 0, -0.01), ("cabinet:0", 0, -0.02), ("cabinet:0", 0, -0.01), ("cabinet:0", 0, 0.01),
@@ -313,62 +260,26 @@ def test_balanced_training_data_weighs_each_visual_mode_of_an_object_alike(tmp_p
     for i, (obj, _, way) in enumerate(rows):
         rec = TensorDict({keys.OBS_FEATURES: torch.randn(3, 4), keys.TASK_EMBEDDING: torch.randn(3, 5)}, [])
         ids.append(ds.append(rec, {**_info(i, obj=obj, delta=(0.5,)), "change_depth": way}))
+    with pytest.raises(ValueError, match="no calibrated success filter"):
+        mode_selector_data(ds)
     ds.save_state({"success_rule": "part", "passed": ids, "parts": {r: p for r, (_, p, _) in zip(ids, rows, strict=True)}})
     recs = ds.infos()
-    v = {"ways": "visual"}
-    assert visual_mode_weights(ds, recs, min_count=1, **v).tolist() == pytest.approx([1 / 3, 1 / 3, 1 / 3, 1.0, 1.0, 1.0])
+    assert visual_mode_weights(ds, recs, min_count=1).tolist() == pytest.approx([1 / 3, 1 / 3, 1 / 3, 1.0, 1.0, 1.0])
     # by default a lone way weighs as one of two (it may be the filter's mistake)
-    assert visual_mode_weights(ds, recs, **v).tolist() == pytest.approx([1 / 3, 1 / 3, 1 / 3, 0.5, 0.5, 0.5])
-    assert visual_mode_weights(ds, recs, min_count=3, **v).tolist() == pytest.approx([1 / 3] * 6)
-    td = mode_selector_data(ds, balance=True, **v)
+    assert visual_mode_weights(ds, recs).tolist() == pytest.approx([1 / 3, 1 / 3, 1 / 3, 0.5, 0.5, 0.5])
+    assert visual_mode_weights(ds, recs, min_count=3).tolist() == pytest.approx([1 / 3] * 6)
+    td = mode_selector_data(ds)
     assert td.get(keys.SAMPLE_WEIGHT).tolist() == pytest.approx([1 / 3, 1 / 3, 1 / 3, 0.5, 0.5, 0.5])
-    assert keys.SAMPLE_WEIGHT not in mode_selector_data(ds).keys()
-    names = mode_selector_objects(ds)  # what the samples' object index counts
-    assert names == ["cabinet:0", "door:0"]
+    names = ["cabinet:0", "door:0"]  # the samples' object index counts the sorted names
     assert [names[i] for i in td.get((keys.VALIDATION, "object")).tolist()] == [obj for obj, _, _ in rows]
     with pytest.raises(ValueError, match="min_count must be at least 1"):
         visual_mode_weights(ds, recs, min_count=0)
-    with pytest.raises(ValueError, match="ways is one of"):
-        visual_mode_weights(ds, recs, ways="parts")
     # the same object judged without parts (a threshold): the way alone splits it
     ds.save_state({"success_rule": "threshold", "threshold": 0.0})
-    assert visual_mode_weights(ds, recs, min_count=1, **v).tolist() == pytest.approx([0.25, 0.25, 0.25, 1.0, 0.25, 1.0])
-
-
-def test_embedding_ways_regroup_the_filters_ways_by_task_embedding(tmp_path):
-    """Three ways of a cabinet, each a tight group of task embeddings; the filter saw three ways too but put
-    one of the second way's moves with the first's. Counted by the embeddings' groups, each way weighs 1,
-    where the filter's groups (the default) give the second way 1.25 and the first 0.75."""
-    from actaim2.collectors.training_data import (
-        embedding_ways,
-        mode_selector_data,
-        visual_mode_weights,
-    )
-
-    g = torch.Generator().manual_seed(0)
-    centres = torch.randn(3, 3, 5, generator=g)
-    truth = [0, 0, 0, 1, 1, 1, 2, 2]
-    seen = [(0, -0.01), (0, -0.01), (0, -0.01), (0, -0.01), (1, -0.01), (1, -0.01), (0, 0.01), (0, 0.01)]
-    ds = TrajectoryDataset(tmp_path / "d", meta={"camera_size": 64})
-    ids = []
-    for i, (t, (_, way)) in enumerate(zip(truth, seen, strict=True)):
-        z = centres[t] * (1 + 0.5 * i / len(truth)) + 0.01 * torch.randn(3, 5, generator=g)  # sizes differ
-        rec = TensorDict({keys.OBS_FEATURES: torch.randn(3, 4, generator=g), keys.TASK_EMBEDDING: z}, [])
-        ids.append(ds.append(rec, {**_info(i, obj="cabinet:0", delta=(0.5,)), "change_depth": way}))
-    ds.save_state({"success_rule": "part", "passed": ids, "parts": {r: p for r, (p, _) in zip(ids, seen, strict=True)}})
-    recs = ds.infos()
-    groups = [w[1] for w in embedding_ways(ds, recs)]
-    assert len(set(groups)) == 3 and all((groups[i] == groups[j]) == (truth[i] == truth[j])
-                                         for i in range(8) for j in range(8))
-
-    def mass(w):
-        return [round(sum(float(w[i]) for i in range(8) if truth[i] == t), 4) for t in range(3)]
-
-    assert mass(visual_mode_weights(ds, recs)) == mass(visual_mode_weights(ds, recs, ways="visual")) == [0.75, 1.25, 1.0]
-    assert mass(visual_mode_weights(ds, recs, ways="embedding")) == pytest.approx([1.0, 1.0, 1.0])
-    assert mode_selector_data(ds, balance=True, ways="embedding").get(keys.SAMPLE_WEIGHT).tolist() == \
-        pytest.approx(visual_mode_weights(ds, recs, ways="embedding").tolist())
-    assert embedding_ways(ds, []) == []
+    assert visual_mode_weights(ds, recs, min_count=1).tolist() == pytest.approx([0.25, 0.25, 0.25, 1.0, 0.25, 1.0])
+    ds.save_state({"success_rule": "part", "passed": []})
+    with pytest.raises(ValueError, match="no trajectory passed the success filter"):
+        mode_selector_data(ds)
 
 
 def test_training_data_can_keep_each_visual_ways_largest_changes(tmp_path):
@@ -389,75 +300,15 @@ def test_training_data_can_keep_each_visual_ways_largest_changes(tmp_path):
         rec = TensorDict({keys.OBS_FEATURES: torch.randn(3, 4), keys.TASK_EMBEDDING: torch.randn(3, 5)}, [])
         ids.append(ds.append(rec, {**_info(i, score=size, delta=(0.5,)), "change_depth": way,
                                    "change_displacement": size}))
-    ds.save_state({"success_rule": "part", "passed": ids, "parts": dict(zip(ids, [r[0] for r in rows], strict=True)),
-                   "part_directional": True, "part_measure": "blend"})
+    ds.save_state({"success_rule": "part", "passed": ids, "parts": dict(zip(ids, [r[0] for r in rows], strict=True))})
     recs = ds.infos()
     assert change_shares(ds, recs).tolist() == pytest.approx([1.0, 0.9, 0.75, 1.0, 1.0])
     assert [r["id"] for r in successful_records(ds, min_share=0.8)] == [ids[0], ids[1], ids[3], ids[4]]
     assert len(successful_records(ds)) == len(successful_records(ds, min_share=0.0)) == 5
-    td = mode_selector_data(ds, balance=True, min_share=0.8, ways="visual")  # the weights count what is kept
+    td = mode_selector_data(ds, min_share=0.8)  # the weights count what is kept
     assert td.get(keys.SAMPLE_WEIGHT).tolist() == pytest.approx([0.5, 0.5, 0.5, 0.5])
     with pytest.raises(ValueError, match="min_share is a share"):
         successful_records(ds, min_share=1.5)
-    # judged without the part rule's directions, the push is a small move of the door
-    ds.save_state({**ds.state, "part_directional": False})
-    assert change_shares(ds, recs).tolist() == pytest.approx([1.0, 0.9, 0.75, 0.25, 1.0])
     # judged by a threshold: one way per object, its scores compared
     ds.save_state({"success_rule": "threshold", "threshold": 0.0})
     assert change_shares(ds, recs).tolist() == pytest.approx([1.0, 0.9, 0.75, 0.25, 0.5])
-
-
-def test_training_data_can_leave_out_the_ways_that_only_nudged_their_object(tmp_path):
-    """``min_way_share``: a way whose largest change is a small share of its object's largest only nudged the
-    object, and the part rule passes it whole (each change is compared with its own way's largest)."""
-    from actaim2.collectors.training_data import mode_selector_data, successful_records, way_shares
-
-    ds = TrajectoryDataset(tmp_path / "d", meta={"camera_size": 64})
-    # a cabinet's door pulled twice (a full and a 0.75 move) and its drawer twice nudged, a twentieth as much;
-    # a faucet's only way, whose changes are all small: shares are taken within an object
-    rows = [("cabinet:0", 0, 0.2), ("cabinet:0", 0, 0.15), ("cabinet:0", 1, 0.01), ("cabinet:0", 1, 0.008),
-            ("faucet:0", 0, 0.01)]
-    ids = []
-    for i, (obj, _, size) in enumerate(rows):
-        rec = TensorDict({keys.OBS_FEATURES: torch.randn(3, 4), keys.TASK_EMBEDDING: torch.randn(3, 5)}, [])
-        ids.append(ds.append(rec, {**_info(i, obj=obj, score=size, delta=(0.5,)), "change_depth": -0.01,
-                                   "change_displacement": size}))
-    ds.save_state({"success_rule": "part", "passed": ids, "parts": dict(zip(ids, [r[1] for r in rows], strict=True)),
-                   "part_directional": True, "part_measure": "blend"})
-    recs = ds.infos()
-    assert way_shares(ds, recs).tolist() == pytest.approx([1.0, 1.0, 0.05, 0.05, 1.0])
-    assert way_shares(ds, []).tolist() == []
-    kept = successful_records(ds, min_way_share=0.1)
-    assert [r["id"] for r in kept] == [ids[0], ids[1], ids[4]]
-    assert len(successful_records(ds)) == len(successful_records(ds, min_way_share=0.0)) == 5
-    # min_share then applies to the ways kept: the 0.75 pull goes, the nudges' own largest do not come back
-    assert [r["id"] for r in successful_records(ds, min_share=0.8, min_way_share=0.1)] == [ids[0], ids[4]]
-    td = mode_selector_data(ds, balance=True, min_way_share=0.1)  # the weights count what is kept
-    assert td.get(keys.SAMPLE_WEIGHT).tolist() == pytest.approx([0.5, 0.5, 0.5])
-    with pytest.raises(ValueError, match="min_way_share is a share of its object's largest change"):
-        successful_records(ds, min_way_share=1.5)
-
-
-def test_keypose_positions_are_those_of_the_kept_trajectories_key_poses(tmp_path):
-    """``keypose_positions``: the positions of the key poses the action predictor would train on (the
-    ``min_share`` cut applied), read from the records without rendering a view."""
-    from actaim2.collectors.training_data import keypose_positions
-
-    ds = TrajectoryDataset(tmp_path / "d", meta={"camera_size": 64})
-    ids = []
-    for i, size in enumerate((0.2, 0.1)):  # a full pull and a half one of the same way
-        rec = TensorDict({keys.ACTION: torch.arange(32.0).reshape(4, 8) + 100 * i}, [])
-        ids.append(ds.append(rec, {**_info(i, score=size, delta=(0.5,)), "change_depth": -0.02,
-                                   "change_displacement": size}))
-    with pytest.raises(ValueError, match="no calibrated success filter"):
-        keypose_positions(ds)
-    ds.save_state({"success_rule": "part", "passed": ids, "parts": {ids[0]: 0, ids[1]: 0},
-                   "part_directional": True, "part_measure": "blend"})
-    both = keypose_positions(ds)
-    assert both.shape == (8, 3)
-    assert both[:4].tolist() == [[0.0, 1.0, 2.0], [8.0, 9.0, 10.0], [16.0, 17.0, 18.0], [24.0, 25.0, 26.0]]
-    assert both[4:].tolist() == (both[:4] + 100).tolist()
-    assert keypose_positions(ds, min_share=0.8).tolist() == both[:4].tolist()
-    ds.save_state({**ds.state, "passed": []})
-    with pytest.raises(ValueError, match="no trajectory passed the success filter"):
-        keypose_positions(ds)

@@ -358,21 +358,17 @@ def test_an_off_centre_handle_gets_the_far_edge_as_hinge_and_moves_along_its_arc
     assert ((r1 - r0).abs() < 0.5 * (straight - r0)).all()
 
 
-@pytest.mark.parametrize("follow", [True, False])
-def test_the_hand_turns_with_a_door_it_turns(follow):
+def test_the_hand_turns_with_a_door_it_turns():
     from actaim2.collectors import GraspHeuristicSampler
     from actaim2.envs.keypose import quat_to_matrix
 
     pts = door_with_handle()[None].expand(16, -1, -1)
     td = TensorDict({keys.POINTS: pts, keys.POINT_MASK: torch.ones(pts.shape[:2], dtype=torch.bool)}, [16])
     bounds = torch.tensor([[0.3, -0.5, 0.2], [1.0, 0.5, 1.0]])
-    kp = KeyPoses.from_action(GraspHeuristicSampler(bounds, seed=0, along_normal=1.0, follow_door=follow)(td)[keys.ACTION])
+    kp = KeyPoses.from_action(GraspHeuristicSampler(bounds, seed=0, along_normal=1.0)(td)[keys.ACTION])
     R = quat_to_matrix(kp.quaternion)
     assert torch.allclose(R[:, 0], R[:, 1], atol=1e-5) and torch.allclose(R[:, 1], R[:, 2], atol=1e-5)
     rel = R[:, 3] @ R[:, 1].transpose(-1, -2)  # the hand's turn from the grasp to the last key pose
-    if not follow:
-        assert torch.allclose(rel, torch.eye(3).expand_as(rel), atol=1e-5)
-        return
     assert (rel[:, 2, 2] > 0.999).all()  # about the vertical: the hinge's axis
     hinge = torch.tensor([0.66, -0.3])
     r0, r1 = kp.position[:, 1, :2] - hinge, kp.position[:, 3, :2] - hinge

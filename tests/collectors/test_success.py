@@ -202,33 +202,21 @@ def test_change_displacement_follows_a_pull_and_a_swing():
     del td[keys.OBS_INIT][keys.INTRINSICS]
     with pytest.raises(KeyError, match="intrinsics"):
         cm(td.clone())
-    assert keys.CHANGE_DISPLACEMENT not in ChangeMask(displacement=False)(td.clone()).keys()
     with pytest.raises(ValueError, match="quantile"):
         ChangeMask(displacement_quantile=1.5)
 
 
-def test_change_size_picks_a_measure_or_blends_the_score_and_the_motion():
-    from actaim2.collectors.success import PART_MEASURES, PART_RATIOS, change_size, part_ratio
+def test_change_size_blends_the_score_and_the_displacement():
+    from actaim2.collectors.success import change_size
 
-    score, motion, disp = [0.2, 0.16, 0.0], [0.1, 0.04, 0.05], [0.1, 0.04, 0.2]
-    assert change_size(score, measure="score").tolist() == score
-    assert change_size(score, motion, measure="motion").tolist() == motion
-    assert change_size(score, displacement=disp, measure="displacement").tolist() == disp
-    with pytest.raises(ValueError, match="needs displacement"):
-        change_size(score, motion)
-    assert set(PART_RATIOS) == set(PART_MEASURES)
-    assert part_ratio("blend") == part_ratio("displacement") == 0.7 and part_ratio("motion") == 0.6
-    assert part_ratio("motion", 0.5) == 0.5
-    with pytest.raises(ValueError, match="part measure"):
-        part_ratio("pixels")
-    blend = change_size(score, displacement=disp)  # the default
+    score, disp = [0.2, 0.16, 0.0], [0.1, 0.04, 0.2]
+    blend = change_size(score, disp)
     assert blend == pytest.approx([0.2 ** 0.6 * 0.1 ** 0.4, 0.16 ** 0.6 * 0.04 ** 0.4, 0.0])
     # between the two: the saturated score of the partial move counts for less than alone
     assert 0.04 / 0.1 < blend[1] / blend[0] < 0.16 / 0.2
-    with pytest.raises(ValueError, match="part measure"):
-        change_size(score, motion, measure="pixels")
-    with pytest.raises(ValueError, match="3 scores but 2 motion values"):
-        change_size(score, motion[:2], measure="motion")
+    assert change_size([0.2], [-0.1]).tolist() == [0.0]  # a negative displacement counts as none
+    with pytest.raises(ValueError, match="3 scores but 2 displacements"):
+        change_size(score, disp[:2])
 
 
 def test_change_groups_put_a_part_s_small_and_large_moves_together():
@@ -255,7 +243,7 @@ def test_partwise_success_scales_with_each_part_not_with_the_object():
     masks = np.stack([door if p else drawer for p in part])
     passed, groups = partwise_success(scores, masks, ratio=0.6)
     assert (passed == (frac >= 0.6)).all()
-    assert (partwise_success(scores, masks)[0] == (frac >= 0.7)).all()  # the default: the blend's ratio
+    assert (partwise_success(scores, masks)[0] == (frac >= 0.7)).all()  # the default ratio, PART_RATIO
     assert len(set(groups[:20])) == 1 and len(set(groups[20:])) == 1 and groups[0] != groups[20]
     # no change at all, or a score at the noise floor, never passes
     passed, groups = partwise_success([0.0, 1e-7], np.stack([np.zeros(64, bool), drawer]))
@@ -330,7 +318,7 @@ def test_success_filter_evaluate_reports_both_rules(capsys):
     for r in (rep, rep["part_rule"], rep["part_rule"]["by_object"]["storage_furniture:6"]):
         assert {"accuracy", "balanced_accuracy", "precision", "recall", "n", "positives"} <= set(r)
         assert 0.0 <= r["accuracy"] <= 1.0
-    assert rep["part_rule"]["n"] == 6 and rep["part_rule"]["ratio"] == 0.7 and rep["part_rule"]["measure"] == "blend"
+    assert rep["part_rule"]["n"] == 6 and rep["part_rule"]["ratio"] == 0.7
     # the cabinet's two doors open and close; its drawer's bar slips (measured): only what works is scripted
     tried = rep["scripted_interactions"]["storage_furniture:6"]
     assert tried["catalog"] == 6 and 1 <= tried["workable"] < 6, tried
@@ -338,7 +326,7 @@ def test_success_filter_evaluate_reports_both_rules(capsys):
 
 def test_group_shares_and_the_part_rule_agree():
     """:func:`partwise_success` passes what :func:`group_shares` puts at or above its ratio."""
-    from actaim2.collectors.success import available_measure, group_shares
+    from actaim2.collectors.success import group_shares
 
     rng = np.random.default_rng(0)
     sizes, parts, depth = rng.random(40), rng.integers(-1, 3, 40), rng.normal(size=40)
@@ -358,9 +346,3 @@ def test_group_shares_and_the_part_rule_agree():
     assert (part[parts < 0] == -1).all() and passed.tolist() == (group_shares(sizes, part, depth) >= 0.7).tolist()
     with pytest.raises(ValueError, match="40 sizes but 3 parts"):
         group_shares(sizes, parts[:3])
-    assert available_measure("blend", displacement=[0.1, None]) == "score"
-    assert available_measure("displacement", motion=[0.1], displacement=[None]) == "motion"
-    assert available_measure("displacement", motion=[None], displacement=[None]) == "score"
-    assert available_measure("blend", displacement=[0.1]) == "blend"
-    with pytest.raises(ValueError, match="unknown part measure"):
-        available_measure("size")

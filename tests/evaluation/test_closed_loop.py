@@ -8,7 +8,6 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import wall_with_bar
 from tensordict import TensorDict
 
 from actaim2 import keys
@@ -20,7 +19,6 @@ from actaim2.evaluation.closed_loop import (
     markdown_tables,
     merge_results,
     mode_metrics,
-    moving_stages,
     resampled_metrics,
     wilson_interval,
 )
@@ -202,11 +200,7 @@ def test_merge_results_pools_the_episodes_of_repetitions_and_of_methods_run_apar
     merged = merge_results(json.loads(json.dumps(a)), b, other)  # JSON-loaded or not
     m = merged["objects"]["door:0"]["actaim2"]
     assert m["deltas"] == a["objects"]["door:0"]["actaim2"]["deltas"] + b["objects"]["door:0"]["actaim2"]["deltas"]
-    staged = a["objects"]["door:0"]["actaim2"]["stage_deltas"] + b["objects"]["door:0"]["actaim2"]["stage_deltas"]
-    assert m["stage_deltas"] == staged and m["moving_stage"] == moving_stages(staged)
-    assert m == {**mode_metrics(m["deltas"]), "deltas": m["deltas"], "stage_deltas": staged,
-                 "moving_stage": m["moving_stage"]} and m["n"] == 16
-    assert "stage_deltas" not in merge_results(a, _result({"actaim2": [[0.5]] * 8}))["objects"]["door:0"]["actaim2"]
+    assert m == {**mode_metrics(m["deltas"]), "deltas": m["deltas"]} and m["n"] == 16
     assert merged["overall"]["actaim2"]["n"] == 16 and merged["categories"]["door"]["grasp"]["n"] == 8
     assert set(compare_methods(merged)["baselines"]) == {"grasp"}
     assert merged["num_clusters"] == 2 and "num_clusters" not in merge_results(a, {**b, "num_clusters": 3})
@@ -220,38 +214,6 @@ def test_merge_results_pools_the_episodes_of_repetitions_and_of_methods_run_apar
         merge_results(a, {"objects": {"door:1": other["objects"]["door:0"]}, "gt_threshold": 0.3})
     with pytest.raises(ValueError, match="at least one"):
         merge_results()
-
-
-def test_moving_stages_tells_a_push_on_the_approach_from_a_move_after_the_grasp():
-    pushed_shut = [[-0.35], [-0.4], [-0.4], [-0.4]]  # the initiation pose closed it
-    opened = [[0.0], [0.01], [0.02], [0.4]]  # the manipulating pose opened it
-    nudged = [[0.0], [-0.1], [-0.1], [-0.12]]  # the reaching pose moved it, not far enough
-    still = [[0.0], [0.02], [0.01], [0.03]]  # under MOVED: not counted
-    there_and_back = [[0.3], [0.3], [0.3], [-0.1]]  # the last pose undid the first and went on
-    two_joints = [[0.0, 0.1], [0.0, 0.1], [0.5, 0.1], [0.5, 0.1]]  # the largest final change counts
-    c = moving_stages([pushed_shut, opened, nudged, still, there_and_back, two_joints])
-    assert c == {"moved": [1, 1, 1, 2], "succeeded": [1, 0, 1, 1]}
-    assert moving_stages([]) == {"moved": [0] * 4, "succeeded": [0] * 4}
-    with pytest.raises(ValueError, match="stages, joints"):
-        moving_stages([pushed_shut, pushed_shut[:3]])
-
-
-def test_evaluate_methods_keeps_each_episodes_changes_after_every_key_pose():
-    calls = []
-
-    def push_then_pull(td):  # the one-joint env's change is the key pose's x: -0.1 after stage 0, then 0.45
-        stage = len(calls) % 4
-        calls.append(stage)
-        return td.set(keys.ACTION, torch.tensor([[-0.1 if stage == 0 else 0.45, *([0.0] * 7)]]))
-
-    res = _evaluate({"actaim2": {"policy": push_then_pull, "conditioned": True}}, seed=0)
-    m = res["objects"]["door:0"]["actaim2"]
-    assert len(m["stage_deltas"]) == 8 and all(len(e) == 4 for e in m["stage_deltas"])
-    assert m["stage_deltas"][0][0] == pytest.approx([-0.1]) and m["stage_deltas"][0][3] == pytest.approx([0.45])
-    assert m["moving_stage"] == {"moved": [0, 8, 0, 0], "succeeded": [0, 8, 0, 0]}
-    assert res["overall"]["actaim2"]["moving_stage"] == m["moving_stage"]
-    table = markdown_tables(res)
-    assert "Which key pose moved the part" in table and "| actaim2 | 0 (0) | 8 (8) | 0 (0) | 0 (0) |" in table
 
 
 def test_merge_results_keeps_the_objects_of_different_runs_apart():
@@ -377,17 +339,6 @@ def _obs(B=2, V=3, S=16):
     return td
 
 
-def _obs_in_cube():
-    """:func:`_obs` with an O_init whose surface lies in the workspace cube (metres)."""
-    obs = _obs()
-    init = obs.get(keys.OBS_INIT)
-    init.set(keys.DEPTH, 0.6 + 0.2 * torch.rand(2, 3, 16, 16, 1))
-    c2w = torch.eye(4).expand(2, 3, 4, 4).clone()
-    c2w[..., 0, 3] = 0.7
-    init.set(keys.CAM2WORLD, c2w)
-    return obs
-
-
 def test_policy_keeps_one_embedding_per_episode_and_writes_a_keypose():
     from actaim2.modules.action_predictor import ActionPredictor, ActionPredictorConfig
     from actaim2.modules.encoders import MultiViewEncoder, PixelEncoder
@@ -407,223 +358,20 @@ def test_policy_keeps_one_embedding_per_episode_and_writes_a_keypose():
     assert torch.equal(policy(td)[keys.GENERATED_EMBEDDING], first)  # sampled once, kept for the episode
     td.set(keys.STAGE, torch.zeros(2, dtype=torch.long))
     assert not torch.equal(policy(td)[keys.GENERATED_EMBEDDING], first)  # a new episode draws anew
-    blind = ActAIM2Policy(ap, enc, None, num_points=256)(_obs())
+    blind_policy = ActAIM2Policy(ap, enc, None, num_points=256)
+    obs = _obs()
+    blind = blind_policy(obs.clone())
     assert (blind[keys.GENERATED_EMBEDDING] == 0).all()
+    # the key pose is the predictor's, decoded as it is: at stage 0 from O_init's views, after from the cameras now
+    obs.set(keys.RGB, torch.randint(0, 255, obs.get(keys.RGB).shape, dtype=torch.uint8))
+    for stage, render in ((0, blind_policy.views_init), (2, blind_policy.views_now)):
+        td = obs.clone().set(keys.STAGE, torch.full((2,), stage, dtype=torch.long))
+        want = ap.predict_keypose(TensorDict({
+            keys.ORTHO_VIEWS: render(td.clone()).get(keys.ORTHO_VIEWS), keys.TASK_EMBEDDING: torch.zeros(2, V * D),
+            keys.STAGE: torch.full((2,), stage, dtype=torch.long)}, [2]))
+        assert torch.equal(blind_policy(td)[keys.ACTION], want)
     with pytest.raises(KeyError, match="stepwise KeyPoseEnv"):
         policy(TensorDict({}, [1]))
-
-
-def test_move_gain_stretches_only_the_last_move_from_the_key_pose_before():
-    from torchrl.envs.utils import step_mdp
-
-    from actaim2.modules.action_predictor import ActionPredictor, ActionPredictorConfig
-    from actaim2.modules.encoders import MultiViewEncoder, PixelEncoder
-    from actaim2.modules.policy import ActAIM2Policy
-
-    torch.manual_seed(0)
-    enc = MultiViewEncoder(PixelEncoder(size=4))
-    ap = ActionPredictor(ActionPredictorConfig(image_size=16, patch_size=8, embedding_dim=3 * 64, dim=16,
-                                               view_layers=1, joint_layers=1, cond_layers=1))
-    plain, stretched = (ActAIM2Policy(ap, enc, None, num_points=256, move_gain=g) for g in (1.0, 1.5))
-    td_plain, td_gain = _obs(), _obs()
-    actions = []
-    for stage in range(4):
-        for td in (td_plain, td_gain):
-            td.set(keys.STAGE, torch.full((2,), stage, dtype=torch.long))
-        a, b = plain(td_plain)[keys.ACTION].clone(), stretched(td_gain)[keys.ACTION].clone()
-        actions.append((a, b))
-        assert torch.equal(td_gain[keys.PREVIOUS_POSITION], b[:, :3])
-        # a torchrl step carries it to the next step's root, as it does the embedding
-        nxt = td_gain.clone()
-        nxt.set("next", td_gain.exclude(keys.PREVIOUS_POSITION, keys.GENERATED_EMBEDDING, keys.ACTION).clone())
-        assert torch.equal(step_mdp(nxt)[keys.PREVIOUS_POSITION], b[:, :3])
-    for a, b in actions[:3]:  # the key poses before the last are the predictor's
-        assert torch.equal(a, b)
-    (grasp, _), (last, last_gain) = actions[2], actions[3]
-    views = ap.views
-    want = (grasp[:, :3] + 1.5 * (last[:, :3] - grasp[:, :3])).clamp(views.center - views.half_size,
-                                                                      views.center + views.half_size)
-    assert (last[:, :3] - grasp[:, :3]).norm(dim=-1).min() > 1e-3  # there is a move to stretch
-    assert torch.allclose(last_gain[:, :3], want) and torch.equal(last_gain[:, 3:], last[:, 3:])
-    for bad in (0.0, -1.0, float("nan")):
-        with pytest.raises(ValueError, match="move_gain must be a positive number"):
-            ActAIM2Policy(ap, enc, None, move_gain=bad)
-
-
-def test_surface_stages_put_those_stages_positions_on_o_inits_cloud_and_leave_the_others():
-    from actaim2.modules.action_predictor import ActionPredictor, ActionPredictorConfig
-    from actaim2.modules.encoders import MultiViewEncoder, PixelEncoder
-    from actaim2.modules.policy import ActAIM2Policy
-
-    torch.manual_seed(0)
-    enc = MultiViewEncoder(PixelEncoder(size=4))
-    ap = ActionPredictor(ActionPredictorConfig(image_size=16, patch_size=8, embedding_dim=3 * 64, dim=16,
-                                               view_layers=1, joint_layers=1, cond_layers=1))
-    plain = ActAIM2Policy(ap, enc, None, num_points=256)
-    surface = ActAIM2Policy(ap, enc, None, num_points=256, surface_stages=[2, 1])
-    assert surface.surface_stages == (1, 2)
-    obs = _obs_in_cube()
-    pts, _, mask, _ = surface.views_init.cloud(obs.clone())
-    assert mask.sum(1).min() > 100
-    for stage in range(4):
-        td_plain, td_surface = obs.clone(), obs.clone()
-        for td in (td_plain, td_surface):
-            td.set(keys.STAGE, torch.full((2,), stage, dtype=torch.long))
-        a, b = plain(td_plain)[keys.ACTION], surface(td_surface)[keys.ACTION]
-        assert torch.equal(a[:, 3:], b[:, 3:])  # rotation and gripper as they were
-        if stage in (1, 2):
-            for row in range(2):  # the position is one of the row's own O_init points
-                on = (pts[row][mask[row]] - b[row, :3]).norm(dim=-1).min()
-                assert on < 1e-6
-            assert not torch.equal(a[:, :3], b[:, :3])
-        else:
-            assert torch.equal(a, b)
-    for bad in ([4], [-1], [1.5], "12", 2, [True]):
-        with pytest.raises(ValueError, match="surface_stages must be"):
-            ActAIM2Policy(ap, enc, None, surface_stages=bad)
-
-
-def _tiny_predictor():
-    from actaim2.modules.action_predictor import ActionPredictor, ActionPredictorConfig
-    from actaim2.modules.encoders import MultiViewEncoder, PixelEncoder
-
-    torch.manual_seed(0)
-    enc = MultiViewEncoder(PixelEncoder(size=4))
-    ap = ActionPredictor(ActionPredictorConfig(image_size=16, patch_size=8, embedding_dim=3 * 64, dim=16,
-                                               view_layers=1, joint_layers=1, cond_layers=1))
-    return ap, enc
-
-
-def _seeing_o_init():
-    """:func:`_obs_in_cube` whose cameras now show O_init, so a stage-1 step reads the views stage 0 reads."""
-    obs = _obs_in_cube()
-    for k, v in obs.get(keys.OBS_INIT).items():
-        obs.set(k, v.clone())
-    return obs
-
-
-def test_approach_distance_puts_the_initiation_behind_the_reach_estimated_from_o_init():
-    from actaim2.envs.keypose import quat_to_matrix
-    from actaim2.modules.policy import ActAIM2Policy
-
-    ap, enc = _tiny_predictor()
-    plain = ActAIM2Policy(ap, enc, None, num_points=256, surface_stages=[1, 2])
-    behind = ActAIM2Policy(ap, enc, None, num_points=256, surface_stages=[1, 2], approach_distance=0.1)
-    obs, poses = _seeing_o_init(), {}
-    for stage in range(4):
-        td_plain, td_behind = obs.clone(), obs.clone()
-        for td in (td_plain, td_behind):
-            td.set(keys.STAGE, torch.full((2,), stage, dtype=torch.long))
-        poses[stage] = plain(td_plain)[keys.ACTION].clone(), behind(td_behind)[keys.ACTION].clone()
-    for stage in (1, 2, 3):  # only the initiation moves
-        assert torch.equal(*poses[stage])
-    (own, init), (reach, _) = poses[0], poses[1]
-    want = reach[:, :3] - 0.1 * quat_to_matrix(reach[:, 3:7])[..., :, 2]
-    views = ap.views
-    assert ((want > views.center - views.half_size) & (want < views.center + views.half_size)).all()  # unclamped
-    assert torch.allclose(init[:, :3], want, atol=1e-6)
-    assert torch.allclose((init[:, :3] - reach[:, :3]).norm(dim=-1), torch.full((2,), 0.1), atol=1e-6)
-    assert torch.equal(init[:, 3:7], reach[:, 3:7]) and torch.equal(init[:, 7], own[:, 7])  # its gripper kept
-    assert not torch.allclose(init[:, :3], own[:, :3])
-    for bad in (0.0, -0.1, float("nan"), float("inf"), True, "0.1"):
-        with pytest.raises(ValueError, match="approach_distance must be a positive number"):
-            ActAIM2Policy(ap, enc, None, approach_distance=bad)
-
-
-def test_move_along_approach_pulls_or_pushes_the_last_move_along_the_grippers_axis():
-    from actaim2.envs.keypose import quat_to_matrix
-    from actaim2.modules.policy import ActAIM2Policy
-
-    ap, enc = _tiny_predictor()
-    plain = ActAIM2Policy(ap, enc, None, num_points=256)
-    along = ActAIM2Policy(ap, enc, None, num_points=256, move_along_approach=True)
-    both = ActAIM2Policy(ap, enc, None, num_points=256, move_along_approach=True, move_gain=1.5)
-    obs = _obs_in_cube()
-    tds = [obs.clone() for _ in range(3)]
-    poses = []
-    for stage in range(4):
-        for td in tds:
-            td.set(keys.STAGE, torch.full((2,), stage, dtype=torch.long))
-        poses.append([policy(td)[keys.ACTION].clone() for policy, td in zip((plain, along, both), tds, strict=True)])
-    for a, b, c in poses[:3]:
-        assert torch.equal(a, b) and torch.equal(a, c)
-    grasp, (last, last_along, last_both) = poses[2][0][:, :3], poses[3]
-    z = quat_to_matrix(last[:, 3:7])[..., :, 2]
-    move = last[:, :3] - grasp
-    sign = torch.sign((move * z).sum(-1))
-    got = last_along[:, :3] - grasp
-    views = ap.views
-    lo, hi = views.center - views.half_size, views.center + views.half_size
-    assert torch.allclose(last_along[:, :3], (grasp + (sign * move.norm(dim=-1))[:, None] * z).clamp(lo, hi),
-                          atol=1e-6)
-    assert torch.equal(last_along[:, 3:], last[:, 3:])
-    assert torch.allclose(last_both[:, :3], (grasp + 1.5 * got).clamp(lo, hi), atol=1e-6)  # then stretched
-    # the geometry, by hand: the identity's approach axis is +z
-    start, q = torch.tensor([[0.7, 0.0, 0.6], [0.7, 0.0, 0.6]]), torch.tensor([[1.0, 0, 0, 0], [1.0, 0, 0, 0]])
-    end = start + torch.tensor([[0.03, 0.0, 0.04], [0.0, 0.06, -0.08]])  # a move up, then one down
-    assert torch.allclose(along.along_approach(start, end, q) - start, torch.tensor([[0, 0, 0.05], [0, 0, -0.1]]),
-                          atol=1e-6)
-    far = start + torch.tensor([[0.0, 0.0, 0.9], [0.0, 0.0, 0.9]])  # past the top of the workspace cube
-    assert torch.allclose(along.along_approach(start, far, q)[:, 2], (views.center + views.half_size)[2].expand(2))
-
-
-def test_handle_points_keep_the_handles_of_each_rows_cloud_and_all_of_a_cloud_without_one():
-    from actaim2.modules.policy import handle_points
-
-    pts = wall_with_bar()  # [3600, 3]: the wall's 3000 points, then the bar's 600
-    points = torch.stack([pts, pts, pts])
-    mask = torch.ones(3, len(pts), dtype=torch.bool)
-    mask[1, 3000:] = False  # the wall alone: no handle
-    mask[2] = False  # no point at all
-    out = handle_points(points, mask)
-    kept = torch.nonzero(out[0]).reshape(-1)
-    assert len(kept) > 500 and (kept >= 3000).float().mean() > 0.95  # the bar's points, not the wall's
-    assert not bool((out[0] & ~mask[0]).any())  # only points the mask had
-    assert torch.equal(out[1], mask[1]) and torch.equal(out[2], mask[2])  # kept as they were
-    assert torch.equal(handle_points(points, mask), out)  # one cloud, one answer
-    for bad_points, bad_mask in ((pts, mask[0]), (points[..., :2], mask), (points, mask[:, :10])):
-        with pytest.raises(ValueError, match="handle_points: points must be"):
-            handle_points(bad_points, bad_mask)
-
-
-def test_surface_handles_chooses_those_stages_positions_among_the_handle_points(monkeypatch):
-    import actaim2.modules.policy as policy_module
-    from actaim2.modules.action_predictor import ActionPredictor, ActionPredictorConfig
-    from actaim2.modules.encoders import MultiViewEncoder, PixelEncoder
-    from actaim2.modules.policy import ActAIM2Policy
-
-    torch.manual_seed(0)
-    enc = MultiViewEncoder(PixelEncoder(size=4))
-    ap = ActionPredictor(ActionPredictorConfig(image_size=16, patch_size=8, embedding_dim=3 * 64, dim=16,
-                                               view_layers=1, joint_layers=1, cond_layers=1))
-    obs = _obs_in_cube()
-    chosen = {}
-
-    def one_point(points, mask):  # stands in for the segmentation: each row's last point of its mask
-        out = torch.zeros_like(mask)
-        for b in range(len(mask)):
-            i = int(torch.nonzero(mask[b]).reshape(-1)[-1])
-            out[b, i] = True
-            chosen[b] = points[b, i]
-        return out
-
-    monkeypatch.setattr(policy_module, "handle_points", one_point)
-    handles = ActAIM2Policy(ap, enc, None, num_points=256, surface_stages=[1], surface="handles")
-    cloud = ActAIM2Policy(ap, enc, None, num_points=256, surface_stages=[1])
-    for stage in (0, 1):
-        td_h, td_c = obs.clone(), obs.clone()
-        for td in (td_h, td_c):
-            td.set(keys.STAGE, torch.full((2,), stage, dtype=torch.long))
-        a, b = handles(td_h)[keys.ACTION], cloud(td_c)[keys.ACTION]
-        if stage == 1:
-            for row in range(2):
-                assert torch.allclose(a[row, :3], chosen[row])
-        else:
-            assert torch.equal(a, b) and not chosen  # a stage off the surface does not segment
-    with pytest.raises(ValueError, match="surface must be one of"):
-        ActAIM2Policy(ap, enc, None, surface="handle", surface_stages=[1])
-    with pytest.raises(ValueError, match="there are none: name them"):  # it would change nothing
-        ActAIM2Policy(ap, enc, None, surface="handles")
 
 
 def test_the_policy_renders_its_views_from_as_many_points_as_its_predictor_was_trained_on():
@@ -645,15 +393,13 @@ def test_the_policy_renders_its_views_from_as_many_points_as_its_predictor_was_t
 def test_pipeline_quick_run_writes_the_report(tmp_path):
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "actaim2.cli", "pipeline", "--out", str(out), "--quick", "--objects",
-           "storage_furniture:2", "--heldout", "--move-gain", "1.3", "--action-predictor-view-size", "32",
-           "--action-predictor-view-points", "4096", "--action-predictor-candidates", "2",
-           "--action-predictor-workspace", "data", "--action-predictor-generated", "--json"]
+           "storage_furniture:2", "--heldout", "--set", "action_predictor_view_size=32",
+           "--set", "action_predictor_view_points=4096", "--set", "action_predictor_candidates=2", "--json"]
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
     assert res.returncode == 0, res.stderr[-3000:]
     report = (out / "report.md").read_text()
     for method in ("actaim2", "vqvae", "ap_no_mode", "random", "grasp"):
         assert f"| {method} |" in report
-    assert "stretched their last key pose's move from the grasp by 1.3" in report
     for fig in ("tsne.png", "heatmaps.png", "methods.png", "clusters.gif"):
         assert (out / fig).stat().st_size > 1000
     summary = json.loads((out / "summary.json").read_text())
@@ -673,22 +419,10 @@ def test_pipeline_quick_run_writes_the_report(tmp_path):
         assert (out / name).read_bytes() == Path(chosen["chosen_path"]).read_bytes()
         assert all(c["visual"]["n"] == 2 and 0 <= c["visual"]["ssr"] <= 1 for c in chosen["candidates"])
     assert "action_predictor: of 2 trainings" in report
-    assert summary["config"]["action_predictor_generated"] is True  # trained on real and generated embeddings
-    assert "on the mode selector's generations for each sample's cluster" in report
-    # the views' cube fitted to the collected key poses, and both predictors trained and run in it
-    from actaim2.collectors.dataset import TrajectoryDataset
-    from actaim2.collectors.training_data import keypose_positions
-    from actaim2.modules.action_predictor import fit_workspace_center
-
-    fitted = fit_workspace_center(keypose_positions(TrajectoryDataset(out / "data", create=False)))
-    assert summary["action_predictor_workspace"] == {"center": fitted, "half_size": 0.5}
-    for name in ("action_predictor.pt", "action_predictor_no_mode.pt"):
-        assert torch.load(out / name, weights_only=False)["config"]["workspace_center"] == fitted
-    assert f"centre {fitted}, half side 0.5 m (fitted to the training data's key poses)" in report
     # the same choice again from the command line (the same draws), and installing it changes nothing
     sel = subprocess.run([sys.executable, "-m", "actaim2.cli", "evaluate", "select-predictor", "--run", str(out),
                           "--candidates", *(str(out / f"action_predictor.candidate{i}.pt") for i in range(2)),
-                          "--camera-size", "64", "--move-gain", "1.3", "--install", "--json"], capture_output=True,
+                          "--camera-size", "64", "--install", "--json"], capture_output=True,
                          text=True, timeout=900)
     assert sel.returncode == 0, sel.stderr[-3000:]
     again = json.loads(sel.stdout.strip().splitlines()[-1])
@@ -708,12 +442,3 @@ def test_pipeline_quick_run_writes_the_report(tmp_path):
     assert set(got["visual"]["overall"]) == {"actaim2", "grasp"}
     assert all(v["n"] == 2 and 0 <= v["ssr"] <= 1 for v in got["visual"]["overall"].values())
     assert summary["evaluation"]["train"]["comparison"]["method"] == "actaim2" and "against each baseline" in report
-    # the key-pose error benchmark on this run, with the views as rendered and without their colour
-    err = subprocess.run([sys.executable, str(Path(__file__).resolve().parents[2] / "benchmarks" / "keypose_error.py"),
-                          "--run", str(out), "--min-share", "0", "--colour", "as_is", "none", "--json"],
-                         capture_output=True, text=True, timeout=600)
-    assert err.returncode == 0, err.stderr[-3000:]
-    got = json.loads(err.stdout.strip().splitlines()[-1])
-    assert set(got["by_colour"]) == {"as_is", "none"} and got["samples"] > 0
-    assert got["by_colour"]["as_is"] == got["median_error_cm"]["storage_furniture:2"]  # one object: the same medians
-    assert all(v >= 0 for row in got["by_colour"].values() for v in row.values())

@@ -55,8 +55,9 @@ def test_visual_metrics_count_two_directions_of_a_part_as_two_modes_and_spread_e
     result = _result({"a": [(_rec(DRAWER, 1.0, depth=-0.01), 0.5), (_rec(DRAWER, 0.5, depth=0.01), -0.4)]})
     out = visual_metrics(result)["objects"]["storage_furniture:0"]["a"]
     assert out["modes"] == out["modes_total"] == 2 and out["entropy"] == pytest.approx(1.0) and out["ssr"] == 1.0
-    one_way = visual_metrics(result, directional=False)["objects"]["storage_furniture:0"]["a"]
-    assert one_way["modes"] == 1 and one_way["ssr"] == 0.5  # the push, half the pull, falls short of it
+    # a push half the size of the pull still passes: each direction is judged against its own largest move
+    stricter = visual_metrics(result, ratio=0.9)["objects"]["storage_furniture:0"]["a"]
+    assert stricter["ssr"] == 1.0 and visual_metrics(result, ratio=0.9)["ratio"] == 0.9
 
 
 def test_visual_metrics_need_every_methods_visual_records():
@@ -137,9 +138,8 @@ def test_install_action_predictor_copies_the_choice_and_refuses_to_overwrite_ano
     with pytest.raises(FileExistsError, match="move it away"):
         install_action_predictor(a, target)
     assert target.read_bytes() == b"second training" and not list(run.glob(".*.tmp"))
-    for bad in ({"action_predictor_candidates": 0}, {"selection_samples": 0}):
-        with pytest.raises(ValueError, match=next(iter(bad))):
-            PipelineConfig(**bad)
+    with pytest.raises(ValueError, match="action_predictor_candidates"):
+        PipelineConfig(action_predictor_candidates=0)
 
 
 def test_visual_metrics_refuse_reference_records_without_change_measures():

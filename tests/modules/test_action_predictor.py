@@ -13,13 +13,12 @@ from actaim2.modules.action_predictor import (
     evaluate_action_predictor,
     load_action_predictor,
     pool_embedding,
-    save_action_predictor,
     synthetic_keypose_data,
     train_action_predictor,
 )
 from actaim2.objectives import ActionPredictorLoss
 from actaim2.objectives.action_predictor import gaussian_heatmaps
-from actaim2.training import TrainConfig
+from actaim2.training import ResumeRefused, TrainConfig
 
 CFG = dict(image_size=48, patch_size=8, dim=64, view_layers=1, joint_layers=2, cond_layers=1, embedding_dim=16,
            workspace_center=[0.6, 0.0, 0.5], workspace_half_size=0.4)
@@ -73,50 +72,13 @@ def test_rotation_vocabulary_keeps_decoded_rotations_among_the_training_ones(tmp
     assert quat_angle(plain, held[:1]).item() > 0.3 and quat_angle(plain, held[1:]).item() > 0.3
     assert torch.allclose(model.decode_rotation(logits, torch.tensor([1])), held[1:], atol=1e-6)
     assert torch.allclose(model.decode_rotation(logits, torch.tensor([3])), plain)  # a stage it never saw
-    # saved and loaded with its size; a checkpoint from before the vocabulary decodes bin by bin
+    # saved and loaded with its size
     path = tmp_path / "ap.pt"
     torch.save({"config": cfg.to_dict(), "model": model.state_dict()}, path)
     assert torch.equal(load_action_predictor(path).rotation_vocabulary, model.rotation_vocabulary)
-    old = {k: v for k, v in model.state_dict().items() if not k.startswith("rotation_")}
-    torch.save({"config": cfg.to_dict(), "model": old}, path)
-    assert torch.allclose(load_action_predictor(path).decode_rotation(logits, torch.tensor([1])), plain)
+    assert torch.allclose(load_action_predictor(path).decode_rotation(logits, torch.tensor([1])), held[1:], atol=1e-6)
     with pytest.raises(KeyError, match="action"):
         model.set_rotation_vocabulary(data.exclude(keys.ACTION))
-
-
-def test_an_ensemble_reads_its_members_mean_probabilities_and_saves_and_loads_whole(tmp_path):
-    cfg = ActionPredictorConfig(**CFG)
-    data = synthetic_keypose_data(6, config=cfg, scenes=2)
-    members = []
-    for seed in (0, 1):
-        torch.manual_seed(seed)
-        m = ActionPredictor(cfg).eval()
-        m.set_rotation_vocabulary(data)
-        members.append(m)
-    one = ActionPredictor.ensemble(members[:1])
-    assert one.members == 1 and torch.equal(one.predict_keypose(data), members[0].predict_keypose(data))
-    pair = ActionPredictor.ensemble(members)
-    assert pair.members == 2 and torch.equal(pair.rotation_vocabulary, members[0].rotation_vocabulary)
-    outs = [m(data.clone()) for m in (*members, pair)]
-    heat = [o[keys.ACTION_PREDICTOR, "heatmap_logits"].flatten(2).softmax(-1) for o in outs]
-    assert torch.allclose(heat[2], (heat[0] + heat[1]) / 2, atol=1e-6)  # per view, over its pixels
-    for name in ("rotation_logits", "gripper_logits"):
-        p = [o[keys.ACTION_PREDICTOR, name].softmax(-1) for o in outs]
-        assert torch.allclose(p[2], (p[0] + p[1]) / 2, atol=1e-6)
-    assert not torch.equal(pair.predict_keypose(data), members[0].predict_keypose(data))
-    path = save_action_predictor(pair, tmp_path / "pair.pt")
-    back = load_action_predictor(path)
-    assert back.members == 2 and torch.equal(back.predict_keypose(data), pair.predict_keypose(data))
-    assert ActionPredictor.ensemble([pair, members[0]]).members == 3  # an ensemble counts as its members
-    with pytest.raises(ValueError, match="is an ensemble of 2 trainings .* not a training to resume"):
-        train_action_predictor(data, config=cfg, train=TrainConfig(steps=1, batch_size=2), checkpoint=path)
-    other = ActionPredictor(ActionPredictorConfig(**{**CFG, "dim": 32}))
-    with pytest.raises(ValueError, match=r"predictor 1's configuration differs from the first's in \['dim'\]"):
-        ActionPredictor.ensemble([members[0], other])
-    with pytest.raises(ValueError, match="predictor 1's rotation vocabulary differs"):
-        ActionPredictor.ensemble([members[0], ActionPredictor(cfg)])
-    with pytest.raises(ValueError, match="at least one"):
-        ActionPredictor.ensemble([])
 
 
 def test_gaussian_targets_peak_at_the_pixel():
@@ -156,19 +118,13 @@ def test_overfits_a_small_synthetic_dataset(tmp_path):
     assert (tmp_path / "heat.png").stat().st_size > 1000 and path.endswith("heat.png")
 
 
-def test_condition_input_keeps_the_embeddings_direction_and_size_apart(tmp_path):
+def test_condition_input_keeps_the_embeddings_direction_and_size_apart():
     e = torch.randn(3, 16)
     big, small = condition_input(e, 2), condition_input(1e-3 * e, 2)
     assert torch.allclose(big[:, :16], small[:, :16], atol=1e-5)  # the direction, part by part
     assert torch.allclose(big[:, 16:] - small[:, 16:], torch.full((3, 2), 3 * math.log(10)), atol=1e-4)
     with pytest.raises(ValueError, match="embedding_views"):
         ActionPredictor(ActionPredictorConfig(**{**CFG, "embedding_views": 3}))
-    # a checkpoint from before the normalisation had raw embeddings: it loads as it was trained
-    old = ActionPredictor(ActionPredictorConfig(**CFG, embedding_norm=False))
-    cfg = old.config.to_dict()
-    del cfg["embedding_norm"], cfg["embedding_views"]
-    torch.save({"model": old.state_dict(), "config": cfg}, tmp_path / "old.pt")
-    assert load_action_predictor(tmp_path / "old.pt").config.embedding_norm is False
 
 
 def test_a_pooled_embedding_is_read_cell_by_cell(tmp_path):
@@ -241,20 +197,7 @@ def test_cli_train_action_predictor_and_bad_dataset(tmp_path, capsys):
     shifted = tmp_path / "ap_shift.pt"
     assert main(["train", "action-predictor", "--dataset", str(tmp_path / "d"), "--out", str(shifted), "--steps", "2",
                  "--workspace", "0.6", "0", "0.5", "0.4", "--shift", "2"]) == 0
-    assert shifted.exists()
-    scaled = tmp_path / "ap_scale.pt"
-    assert main(["train", "action-predictor", "--dataset", str(tmp_path / "d"), "--out", str(scaled), "--steps", "2",
-                 "--workspace", "0.6", "0", "0.5", "0.4", "--scale", "0.1", "--shift", "1"]) == 0
-    assert torch.load(scaled, weights_only=False)["loss_config"]["scale"] == pytest.approx(0.1)
-    stretched = tmp_path / "ap_stretch.pt"  # one number: the vertical; three: one per axis
-    assert main(["train", "action-predictor", "--dataset", str(tmp_path / "d"), "--out", str(stretched), "--steps",
-                 "2", "--workspace", "0.6", "0", "0.5", "0.4", "--stretch", "0.3"]) == 0
-    assert torch.load(stretched, weights_only=False)["loss_config"]["stretch"] == pytest.approx([0, 0, 0.3])
-    for bad in ("-0.1", "0.1,0.2", "a"):
-        with pytest.raises(SystemExit):
-            main(["train", "action-predictor", "--dataset", str(tmp_path / "d"), "--out", str(stretched),
-                  "--stretch", bad])
-        assert "--stretch" in capsys.readouterr().err
+    assert torch.load(shifted, weights_only=False)["loss_config"] == {"sigma": 1.5, "shift": 2}
     pooled = tmp_path / "ap_pool.pt"  # the synthetic 16-feature embedding is a 4 x 2 x 2 grid
     assert main(["train", "action-predictor", "--dataset", str(tmp_path / "d"), "--out", str(pooled), "--steps", "2",
                  "--workspace", "0.6", "0", "0.5", "0.4", "--embedding-pool", "1"]) == 0
@@ -291,18 +234,16 @@ def test_training_with_shift_moves_minibatches_not_the_dataset(tmp_path, monkeyp
     assert any(not torch.isin(t[:, 0], targets[:, 0]).all() for t in seen)  # and some have moved
 
 
-@pytest.mark.parametrize("scale, stretch", [(0.0, 0.0), (0.15, 0.0), (0.15, 0.3)])
-def test_a_resumed_shifted_training_ends_where_an_uninterrupted_one_does(tmp_path, scale, stretch):
-    """The checkpoint holds the minibatch draws' and the augmentations' generators (RandomViewShift's,
-    and RandomViewScale's and RandomViewStretch's before it): three steps, a stop and three more give the
-    same model as six steps at once."""
+def test_a_resumed_shifted_training_ends_where_an_uninterrupted_one_does(tmp_path):
+    """The checkpoint holds the minibatch draws' and RandomViewShift's generators: three steps, a stop and three
+    more give the same model as six steps at once."""
     torch.manual_seed(0)
     cfg = ActionPredictorConfig(**CFG)
     data = synthetic_keypose_data(16, config=cfg, scenes=2)
 
-    def train(steps, path, scale=scale, stretch=stretch):
+    def train(steps, path, shift=2):
         torch.manual_seed(1)  # the same initial weights
-        return train_action_predictor(data, config=cfg, shift=2, scale=scale, stretch=stretch, checkpoint=path,
+        return train_action_predictor(data, config=cfg, shift=shift, checkpoint=path,
                                       train=TrainConfig(steps=steps, batch_size=4, progress=False,
                                                         checkpoint_every=100))[0]
 
@@ -313,10 +254,8 @@ def test_a_resumed_shifted_training_ends_where_an_uninterrupted_one_does(tmp_pat
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     saved = torch.load(tmp_path / "parts.pt", weights_only=False)
     assert saved["step"] == 6 and {"generator", "transform"} <= saved.keys()
-    with pytest.raises(ValueError, match="scale"):  # resumed under another scale: refused, naming it
-        train(8, tmp_path / "parts.pt", scale=0.3)
-    with pytest.raises(ValueError, match="stretch"):  # and under another stretch
-        train(8, tmp_path / "parts.pt", stretch=0.2)
+    with pytest.raises(ResumeRefused, match=r"another loss config \(shift=2, not 3\)"):  # resumed under another shift
+        train(8, tmp_path / "parts.pt", shift=3)
 
 
 def test_training_follows_its_seed_whatever_the_global_generator_holds():
@@ -331,31 +270,3 @@ def test_training_follows_its_seed_whatever_the_global_generator_holds():
 
     assert torch.equal(trained(0, 1), trained(0, 2))
     assert not torch.equal(trained(0, 1), trained(1, 1))
-
-
-def test_fit_workspace_center_moves_the_cube_as_little_as_the_key_poses_ask():
-    """The default cube stays where the data fit in it; an axis whose poses pass a face moves just enough to
-    hold them, with the margin; a range wider than the cube is centred; the quantiles drop outliers."""
-    from actaim2.modules.action_predictor import fit_workspace_center
-
-    inside = torch.tensor([[0.5, -0.2, 0.4], [0.9, 0.3, 0.8]])
-    assert fit_workspace_center(inside) == [0.7, 0.0, 0.6]  # nothing to move
-    # door openings pulled to x = 0.14 (the default cube's face at 0.2) and one pose low at z = 0.05
-    doors = torch.tensor([[0.14, 0.0, 0.6], [0.85, 0.1, 0.6], [0.6, 0.0, 0.05]])
-    c = fit_workspace_center(doors, quantile=0.0)
-    assert c == pytest.approx([0.61, 0.0, 0.52])
-    lo, hi = torch.tensor(c) - 0.5, torch.tensor(c) + 0.5
-    assert bool(((doors >= lo + 0.03 - 1e-6) & (doors <= hi - 0.03 + 1e-6)).all())
-    # wider than the cube along y: the range's middle, whatever the default
-    wide = torch.tensor([[0.7, -0.7, 0.6], [0.7, 0.5, 0.6]])
-    assert fit_workspace_center(wide, quantile=0.0)[1] == pytest.approx(-0.1)
-    # one far outlier among 400 poses is left out by the quantile, not followed
-    many = torch.cat([torch.rand(399, 3) * 0.4 + torch.tensor([0.5, -0.2, 0.4]), torch.tensor([[0.7, 0.0, 5.0]])])
-    assert fit_workspace_center(many) == pytest.approx([0.7, 0.0, 0.6])
-    assert fit_workspace_center(many, quantile=0.0)[2] > 2.0
-    for bad, match in ((torch.zeros(0, 3), "finite positions"), (torch.zeros(4, 2), "finite positions"),
-                       (torch.tensor([[float("nan"), 0.0, 0.0]]), "finite positions")):
-        with pytest.raises(ValueError, match=match):
-            fit_workspace_center(bad)
-    with pytest.raises(ValueError, match="quantile < 0.5"):
-        fit_workspace_center(inside, quantile=0.5)

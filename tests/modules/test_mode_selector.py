@@ -143,18 +143,9 @@ def test_standardise_round_trip_and_statistics_errors():
         norm.set_statistics(torch.randn(4, 2, 8))
 
 
-def test_checkpoint_without_statistics_is_refused(tmp_path):
-    model = ModeSelector(ModeSelectorConfig(**SMALL))
-    state = {k: v for k, v in model.state_dict().items() if "norm." not in k}
-    torch.save({"model": state, "config": ModeSelectorConfig(**SMALL).to_dict()}, tmp_path / "old.pt")
-    with pytest.raises(ValueError, match="before input standardisation"):
-        load_mode_selector(tmp_path / "old.pt")
-
-
 @pytest.mark.slow
 def test_a_small_scenes_modes_are_reconstructed_and_told_apart():
-    # without standardised inputs the small scene's changes drown in the features (relative
-    # reconstruction error about 0.8 on a demo faucet, all of its modes in one cluster)
+    # without standardised inputs the small scene's changes would drown in the features
     torch.manual_seed(0)
     data = _two_scenes()
     model, _ = train_mode_selector(data, config=ModeSelectorConfig(**SMALL, num_clusters=4),
@@ -188,8 +179,8 @@ def test_scenes_group_renders_of_one_observation_and_lone_samples_add_no_coverag
     assert float(loss(lone)["loss_coverage"]) == 0.0
     assert float(ModeSelectorLoss(loss.model, coverage_weight=0.0)(_two_scenes())["loss_coverage"]) == 0.0
     assert float(loss(_two_scenes())["loss_coverage"]) > 0.0
-    with pytest.raises(ValueError, match="coverage"):
-        ModeSelectorLoss(loss.model, coverage="everywhere")
+    with pytest.raises(ValueError, match="coverage_weight and scene_tolerance must be >= 0"):
+        ModeSelectorLoss(loss.model, coverage_weight=-1.0)
 
 
 @pytest.mark.slow
@@ -229,7 +220,7 @@ def test_coverage_makes_every_cluster_generate_one_of_the_scenes_modes():
     assert report[1.0]["generation_offset_max"] < 0.5 < 1.0 < report[0.0]["generation_offset_max"], report
 
 
-def test_direction_standardise_round_trip_and_old_checkpoints_keep_the_plain_standardisation(tmp_path):
+def test_direction_standardise_round_trip_in_both_mode_selectors():
     from actaim2.modules.mode_selector import DirectionStandardise
 
     data = _two_scenes(small=0.05)
@@ -246,26 +237,14 @@ def test_direction_standardise_round_trip_and_old_checkpoints_keep_the_plain_sta
     model = ModeSelector(ModeSelectorConfig(**SMALL))
     model.set_statistics(data)
     assert model.generate(data.get(keys.OBS_FEATURES)[:4], 1).shape == (4, 3, 8)
-    # a checkpoint from before the option was trained on the plain standardisation
-    old = ModeSelectorConfig(**SMALL, embedding_direction=False).to_dict()
-    del old["embedding_direction"]
-    plain = ModeSelector(ModeSelectorConfig(**SMALL, embedding_direction=False))
-    plain.set_statistics(data)
-    torch.save({"model": plain.state_dict(), "config": old}, tmp_path / "old.pt")
-    assert load_mode_selector(tmp_path / "old.pt").config.embedding_direction is False
     # the VQ-VAE baseline too
-    from actaim2.modules.vqvae import VQVAEConfig, VQVAEModeSelector, load_vqvae_mode_selector
+    from actaim2.modules.vqvae import VQVAEConfig, VQVAEModeSelector
 
     vq_cfg = dict(num_views=3, obs_dim=8, embedding_dim=8, num_clusters=2, hidden=16)
     vq = VQVAEModeSelector(VQVAEConfig(**vq_cfg))
     vq.set_embedding_statistics(eps)
     assert torch.allclose(vq.unstandardise(vq.standardise(eps)), eps, rtol=1e-4, atol=1e-6)
     assert vq.generate(data.get(keys.OBS_FEATURES)[:4], 1).shape == (4, 3, 8)
-    old_vq = VQVAEModeSelector(VQVAEConfig(**vq_cfg, embedding_direction=False))
-    saved = VQVAEConfig(**vq_cfg, embedding_direction=False).to_dict()
-    del saved["embedding_direction"]
-    torch.save({"model": old_vq.state_dict(), "config": saved}, tmp_path / "old_vq.pt")
-    assert load_vqvae_mode_selector(tmp_path / "old_vq.pt").config.embedding_direction is False
 
 
 @pytest.mark.slow
@@ -290,134 +269,20 @@ def test_direction_mode_selector_tells_apart_the_modes_of_a_scene_whose_changes_
     assert set(nearest.tolist()) == {0, 1}, nearest
 
 
-def _shared_modes(scenes: int = 5, n_per_mode: int = 12, *, seed: int = 0) -> tuple[TensorDict, torch.Tensor]:
-    """Scenes whose two modes are the same two changes, give or take a scene's own part: mode 0 moves
-    along +u, mode 1 along -u (as opening and closing look alike on two drawers). Returns the data and u."""
-    g = torch.Generator().manual_seed(seed)
-    obs_all = 40.0 * torch.randn(scenes, 3, 8, generator=g)
-    u = torch.randn(3, 8, generator=g)
-    u = u / u.norm()
-    own = torch.randn(scenes, 3, 8, generator=g)
-    own = 0.4 * own / own.flatten(1).norm(dim=-1)[:, None, None]
-    obs, eps, scene, mode = [], [], [], []
-    for s in range(scenes):
-        for m, sign in enumerate((1.0, -1.0)):
-            obs.append(obs_all[s].expand(n_per_mode, 3, 8))
-            eps.append(sign * u + own[s] + 0.05 * torch.randn(n_per_mode, 3, 8, generator=g))
-            scene += [s] * n_per_mode
-            mode += [m] * n_per_mode
-    td = TensorDict({keys.OBS_FEATURES: torch.cat(obs), keys.TASK_EMBEDDING: torch.cat(eps),
-                     (keys.VALIDATION, "object"): torch.tensor(scene), (keys.VALIDATION, "mode"): torch.tensor(mode)},
-                    [2 * scenes * n_per_mode])
-    return td, u
-
-
-def test_coverage_anchor_and_obs_noise_are_checked_and_change_only_their_terms():
-    data = _two_scenes()
-    model = ModeSelector(ModeSelectorConfig(**SMALL))
-    model.set_statistics(data)
-    with pytest.raises(ValueError, match="coverage_anchor"):
-        ModeSelectorLoss(model, coverage_anchor="everyone")
-    with pytest.raises(ValueError, match="balanced"):
-        ModeSelectorLoss(model, coverage="nearest", coverage_anchor="global")
-    with pytest.raises(ValueError, match="obs_noise"):
-        ModeSelectorLoss(model, obs_noise=-1.0)
-    # the anchors are the prior without its networks: with their last layers zeroed, the prior itself
-    torch.nn.init.zeros_(model.prior.module.mean.out[-1].weight)
-    torch.nn.init.zeros_(model.prior.module.mean.out[-1].bias)
-    torch.nn.init.zeros_(model.prior.module.scale.out[-1].weight)
-    torch.nn.init.zeros_(model.prior.module.scale.out[-1].bias)
-    loc, scale = model.cluster_anchors()
-    assert loc.shape == scale.shape == (8, 3, SMALL["x_dim"])
-    out = {}
-    for anchor in ("scene", "global"):
-        torch.manual_seed(0)
-        out[anchor] = ModeSelectorLoss(model, coverage_anchor=anchor)(data)
-    # the same prior: the same match, the same loss
-    assert torch.allclose(out["scene"]["loss_coverage"], out["global"]["loss_coverage"])
-    # once the prior depends on O, the anchors decide the match and the scene's own prior does not
-    torch.nn.init.normal_(model.prior.module.mean.out[-1].weight, std=1.0)
-    for anchor in ("scene", "global"):
-        torch.manual_seed(0)
-        out[anchor] = ModeSelectorLoss(model, coverage_anchor=anchor)(data)
-    torch.manual_seed(0)
-    out["both"] = ModeSelectorLoss(model, coverage_anchor="both")(data)
-    assert not torch.allclose(out["scene"]["loss_coverage"], out["global"]["loss_coverage"])
-    for k in ("loss_reconstruction", "loss_kl_x", "loss_kl_y"):
-        assert torch.allclose(out["scene"][k], out["global"][k]), k
-        assert torch.allclose(out["scene"][k], out["both"][k]), k
-    # the noise leaves the scenes as they were: the coverage term still sees both of them
-    torch.manual_seed(0)
-    noisy = ModeSelectorLoss(model, obs_noise=1.0)(data)
-    assert float(noisy["loss_coverage"]) > 0.0
-    assert not torch.allclose(noisy["loss_reconstruction"], out["scene"]["loss_reconstruction"])
-
-
-@pytest.mark.slow
-def test_global_anchor_gives_a_cluster_one_meaning_on_every_scene_and_a_new_one():
-    # (on data this clean the scene's own prior keeps one order too: this checks that the global anchors
-    # keep it, up to a scene never seen; the fast test above checks that they decide the match)
-    data, u = _shared_modes(scenes=5)
-    scene = data.get((keys.VALIDATION, "object"))
-    train, new = data[scene < 4], data[scene == 4]
-    torch.manual_seed(0)
-    model, _ = train_mode_selector(train, config=ModeSelectorConfig(**SMALL, num_clusters=4),
-                                   train=TrainConfig(steps=800, batch_size=32, lr=1e-3, progress=False),
-                                   coverage_anchor="global")
-    signs = []
-    for part in (train[train.get((keys.VALIDATION, "object")) == s] for s in range(4)):
-        with torch.no_grad():
-            gen = model.generate_all(part.get(keys.OBS_FEATURES)[:1], sample=False)[0]
-        signs.append(torch.sign((gen * u).flatten(1).sum(-1)))
-    # each cluster generates the same mode on every training scene, and both modes have clusters
-    assert all(torch.equal(s, signs[0]) for s in signs), signs
-    assert set(signs[0].tolist()) == {-1.0, 1.0}, signs
-    # on the scene it never saw, each cluster generates its mode too
-    with torch.no_grad():
-        gen = model.generate_all(new.get(keys.OBS_FEATURES)[:1], sample=False)[0]
-    assert torch.equal(torch.sign((gen * u).flatten(1).sum(-1)), signs[0]), (gen * u).flatten(1).sum(-1)
-
-
-def test_cluster_direction_agreement_tells_one_meaning_everywhere_from_an_order_per_scene():
-    from actaim2.modules.mode_selector import cluster_direction_agreement
-
-    data, _ = _shared_modes(scenes=3)
-    scene, mode = data.get((keys.VALIDATION, "object")), data.get((keys.VALIDATION, "mode"))
-    obs, eps = data.get(keys.OBS_FEATURES), data.get(keys.TASK_EMBEDDING)
-
-    class Fixed:
-        """Cluster k generates the mean embedding of mode order[s][k] on scene s."""
-
-        def __init__(self, order):
-            self.order = order
-
-        def generate_all(self, o, sample=False):
-            s = int(scene[(obs == o[0]).flatten(1).all(1)][0])
-            return torch.stack([eps[(scene == s) & (mode == m)].mean(0) for m in self.order[s]])[None]
-
-    assert cluster_direction_agreement(Fixed([[0, 1, 0, 1]] * 3), data) == 1.0
-    # scene 2 orders its clusters the other way round: each cluster agrees on two scenes of three
-    assert cluster_direction_agreement(Fixed([[0, 1, 0, 1], [0, 1, 0, 1], [1, 0, 1, 0]]), data) == pytest.approx(2 / 3)
-    # a scene with one direction only casts no vote; with fewer than two voting scenes there is no answer
-    one_way = data[~((scene == 1) & (mode == 1)) & ~((scene == 2) & (mode == 1))]
-    assert cluster_direction_agreement(Fixed([[0, 1, 0, 1]] * 3), one_way) is None
-
-
 def test_training_follows_its_seed_whatever_the_global_generator_holds():
     data = _two_scenes(n_per_mode=4)
 
     def trained(seed, global_seed):
         torch.manual_seed(global_seed)  # what ran before in the process
         model, _ = train_mode_selector(data, config=ModeSelectorConfig(**SMALL, num_clusters=2),
-                                       train=TrainConfig(steps=10, batch_size=8, seed=seed, progress=False),
-                                       obs_noise=0.5)
+                                       train=TrainConfig(steps=10, batch_size=8, seed=seed, progress=False))
         return torch.cat([p.detach().flatten() for p in model.parameters()])
 
     assert torch.equal(trained(0, 1), trained(0, 2))
     assert not torch.equal(trained(0, 1), trained(1, 1))
 
 
-# --- the spatial decoder and the observation-free prior ---------------------------------------------
+# --- the spatial decoder ---------------------------------------------------------------------------------
 
 GRID = dict(num_views=2, obs_dim=4 * 8 * 8, embedding_dim=4 * 8 * 8, hidden=64, x_dim=8, y_dim=8)
 
@@ -445,46 +310,6 @@ def test_spatial_decoder_config_is_checked_and_survives_a_checkpoint(tmp_path):
     rep = obs.repeat_interleave(8, 0)
     clusters = torch.arange(8).repeat(3)
     assert torch.allclose(loaded.generate(rep, clusters, y=y, sample=False), model.generate(rep, clusters, y=y, sample=False))
-
-
-def test_prior_without_the_observation_is_the_same_for_every_object():
-    model = ModeSelector(ModeSelectorConfig(**SMALL, prior_observation=False))
-    prior = model.prior.module
-    for net in (prior.mean, prior.scale):  # away from the zero start, so that a dependence would show
-        torch.nn.init.normal_(net.out[-1].weight)
-    y = torch.randn(4, SMALL["y_dim"])
-    a, b = prior(y, torch.randn(4, 3, 8)), prior(y, torch.randn(4, 3, 8))
-    assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
-    seeing = ModeSelector(ModeSelectorConfig(**SMALL)).prior.module
-    torch.nn.init.normal_(seeing.mean.out[-1].weight)
-    assert not torch.allclose(seeing(y, torch.randn(4, 3, 8))[0], seeing(y, torch.randn(4, 3, 8))[0])
-
-
-def test_prior_without_the_latent_ignores_y_so_training_fits_the_prior_that_generates(tmp_path):
-    with pytest.raises(ValueError, match="prior_latent and prior_observation cannot both be False"):
-        ModeSelectorConfig(**SMALL, prior_latent=False, prior_observation=False)
-    cfg = ModeSelectorConfig(**SMALL, prior_latent=False)
-    model = ModeSelector(cfg)
-    prior = model.prior.module
-    for net in (prior.mean, prior.scale):  # away from the zero start, so that a dependence would show
-        torch.nn.init.normal_(net.out[-1].weight)
-    obs = torch.randn(4, 3, 8)
-    a, b = prior(torch.randn(4, SMALL["y_dim"]), obs), prior(torch.randn(4, SMALL["y_dim"]), obs)
-    assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
-    assert not torch.allclose(prior(torch.zeros(4, SMALL["y_dim"]), torch.randn(4, 3, 8))[0], a[0])
-    # generation is deterministic at the prior's mean whatever y is given, and the config survives a checkpoint
-    g1 = model.generate(obs, 2, y=torch.randn(4, SMALL["y_dim"]), sample=False)
-    g2 = model.generate(obs, 2, y=torch.randn(4, SMALL["y_dim"]), sample=False)
-    assert torch.equal(g1, g2)
-    torch.save({"model": model.state_dict(), "config": cfg.to_dict()}, tmp_path / "ms.pt")
-    loaded = load_mode_selector(tmp_path / "ms.pt")
-    assert loaded.config.prior_latent is False
-    assert torch.allclose(loaded.generate(obs, 2, sample=False), g1)
-    # the ELBO's x term then reads the prior only through O and c: every parameter still learns
-    data = TensorDict({keys.OBS_FEATURES: obs, keys.TASK_EMBEDDING: torch.randn(4, 3, 8)}, [4])
-    out = ModeSelectorLoss(model)(data)
-    sum(v for k, v in out.items() if k.startswith("loss_")).backward()
-    assert not [n for n, p in model.named_parameters() if p.grad is None]
 
 
 def _part_scenes(n_scenes: int, per_mode: int, *, seed: int) -> TensorDict:
@@ -578,8 +403,6 @@ def test_pipeline_gives_both_mode_selectors_one_decoder():
     assert (ms.num_clusters, vq.num_clusters) == (8, 8)
     with pytest.raises(ValueError, match="needs features that are an image grid"):
         mode_selector_configs(PipelineConfig.categories(), 5, 512, 512, grid=None)
-    ms, _ = mode_selector_configs(PipelineConfig(mode_selector_prior_latent=False), 5, 1024, 1024)
-    assert (ms.prior_latent, ms.prior_observation) == (False, True)
 
 
 def test_resuming_a_checkpoint_with_another_decoder_names_the_difference(tmp_path):
@@ -595,57 +418,23 @@ def test_resuming_a_checkpoint_with_another_decoder_names_the_difference(tmp_pat
                                   train=dataclasses.replace(quick, steps=8), checkpoint=tmp_path / "vq.pt")
 
 
-def test_resuming_a_mode_selector_under_other_coverage_options_is_refused(tmp_path):
+def test_resuming_a_mode_selector_under_another_coverage_weight_or_config_is_refused(tmp_path):
     data = synthetic_modes(64, num_views=3, obs_dim=8, embedding_dim=8, seed=0)
     cfg = ModeSelectorConfig(**SMALL, num_clusters=2)
     quick = TrainConfig(steps=4, batch_size=16, progress=False)
     train_mode_selector(data, config=cfg, train=quick, checkpoint=tmp_path / "ms.pt")
     with pytest.raises(ValueError, match=r"ms.pt: the checkpoint was trained with another loss config "
-                                         r"\(coverage_anchor='scene', not 'global'; coverage_weight=1.0, not 0.0\)"):
+                                         r"\(coverage_weight=1.0, not 0.0\)"):
         train_mode_selector(data, config=cfg, train=dataclasses.replace(quick, steps=8), checkpoint=tmp_path / "ms.pt",
-                            coverage_weight=0.0, coverage_anchor="global")
+                            coverage_weight=0.0)
     from actaim2.training import ResumeRefused
 
     with pytest.raises(ResumeRefused, match=r"ms.pt: the checkpoint was trained with another model config "
-                                            r"\(prior_latent=True, not False\)"):
-        train_mode_selector(data, config=dataclasses.replace(cfg, prior_latent=False),
+                                            r"\(embedding_direction=True, not False\)"):
+        train_mode_selector(data, config=dataclasses.replace(cfg, embedding_direction=False),
                             train=dataclasses.replace(quick, steps=8), checkpoint=tmp_path / "ms.pt")
     train_mode_selector(data, config=cfg, train=dataclasses.replace(quick, steps=8), checkpoint=tmp_path / "ms.pt")
     assert torch.load(tmp_path / "ms.pt", weights_only=False)["step"] == 8
     # without a config of its own, a resumed run takes the checkpoint's
     model, _ = train_mode_selector(data, train=dataclasses.replace(quick, steps=10), checkpoint=tmp_path / "ms.pt")
     assert model.config.num_clusters == 2
-
-
-def test_with_generated_embeddings_adds_each_samples_cluster_generation_and_leaves_the_global_generator():
-    """The action predictor's samples, then a copy whose embedding is the mode selector's draw for the cluster
-    it assigns each sample: the same draws for the same seed, whatever torch's global generator holds."""
-    from actaim2.collectors.training_data import with_generated_embeddings
-
-    model = ModeSelector(ModeSelectorConfig(**SMALL, num_clusters=4)).eval()
-    modes = synthetic_modes(6, num_modes=2, num_views=3, obs_dim=8, embedding_dim=8)
-    data = TensorDict({keys.OBS_FEATURES: modes.get(keys.OBS_FEATURES),
-                       keys.TASK_EMBEDDING: modes.get(keys.TASK_EMBEDDING).flatten(1),  # flattened, as stored
-                       keys.STAGE: torch.arange(6) % 4, keys.SAMPLE_WEIGHT: torch.linspace(0.5, 1.0, 6)}, [6])
-    torch.manual_seed(5)
-    out = with_generated_embeddings(data, model, seed=3)
-    after = torch.rand(1)
-    torch.manual_seed(5)
-    assert torch.equal(torch.rand(1), after)  # the draws did not touch the global generator
-    assert out.shape == (12,) and torch.equal(out[:6].get(keys.TASK_EMBEDDING), data.get(keys.TASK_EMBEDDING))
-    for k in (keys.OBS_FEATURES, keys.STAGE, keys.SAMPLE_WEIGHT):  # everything else copied with the samples
-        assert torch.equal(out[6:].get(k), data.get(k))
-    gen = out[6:].get(keys.TASK_EMBEDDING)
-    assert gen.shape == (6, 24) and not torch.allclose(gen, data.get(keys.TASK_EMBEDDING))
-    # each copy is a draw of the cluster its real embedding is assigned to
-    pairs = TensorDict({keys.OBS_FEATURES: data.get(keys.OBS_FEATURES),
-                        keys.TASK_EMBEDDING: data.get(keys.TASK_EMBEDDING).reshape(6, 3, 8)}, [6])
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(3)
-        clusters = model.assign(pairs)
-        expected = model.generate(pairs.get(keys.OBS_FEATURES), clusters, sample=True)
-    assert torch.allclose(gen, expected.reshape(6, 24), atol=1e-5)  # (batched apart: float rounding)
-    assert torch.equal(with_generated_embeddings(data, model, seed=3).get(keys.TASK_EMBEDDING), out.get(keys.TASK_EMBEDDING))
-    assert not torch.equal(with_generated_embeddings(data, model, seed=4)[6:].get(keys.TASK_EMBEDDING), gen)
-    with pytest.raises(KeyError, match="needs \\['obs_features'\\]"):
-        with_generated_embeddings(data.exclude(keys.OBS_FEATURES), model)

@@ -293,9 +293,7 @@ def _refrigerator(index: int) -> Design:
     else:
         zs = [(0.0, h)]
     # two doors: each handle near the split between them (the lower door's near its top, the upper's near its
-    # bottom), as on a fridge-freezer. With each handle within 0.1 of its door's middle, a tall one put them
-    # 0.6 m apart, and the placement's lift, which brings the doors' mean height to where the arm reaches
-    # with a horizontal approach (0.5 to 0.9 m), left both outside that band
+    # bottom), as on a fridge-freezer, so that both stand where the arm reaches with a horizontal approach
     at = [0.35, -0.35] if two_doors else [None]
     for k, (z0, z1) in enumerate(zs):
         _add_hinged_door(doc, design, rng, parent="base", idx=k, front_x=-d / 2, y_hinge=-side * w / 2,

@@ -9,8 +9,8 @@ Prints JSON: per density, each object's working modes (``"0+"``: joint 0 opened)
 per category. The scripted key poses read ground truth: this measures what the simulation lets
 the arm do, not a sampler.
 
-    .venv/bin/python benchmarks/scripted_modes.py --objects refrigerator:1 door:1 --densities 1000 300
-    .venv/bin/python benchmarks/scripted_modes.py --all   # every procedural object (about 25 minutes)
+    .venv/bin/python experiments/scripted_modes.py --objects refrigerator:1 door:1 --densities 1000 300
+    .venv/bin/python experiments/scripted_modes.py --all   # every procedural object (about 25 minutes)
 """
 
 from __future__ import annotations
