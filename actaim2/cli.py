@@ -3,7 +3,7 @@
 Commands:
     actaim2 doctor [--json]                  what this installation can do
     actaim2 train mode-selector --dataset DIR --out CKPT
-    actaim2 train action-predictor --dataset DIR [--mode-selector CKPT] --out CKPT
+    actaim2 train action-predictor --dataset DIR --out CKPT
     actaim2 evaluate mode-selector --dataset DIR --checkpoint CKPT [--json]
     actaim2 success-filter evaluate [--objects ...] [--trajectories N] [--json]
     actaim2 collect --objects ... --per-object N --out DIR   ActAIM2's Algorithm 1 (resumable)
@@ -67,20 +67,15 @@ def cmd_doctor(args) -> int:
     return 0 if rep["ok"] else 1
 
 
-def _objects_table(categories=None) -> list[dict]:
+def cmd_objects_list(args) -> int:
     from .envs.objects import list_procedural, procedural_object
 
     rows = []
-    for cat, idx in list_procedural(categories):
+    for cat, idx in list_procedural(args.category):
         asset = procedural_object(cat, idx)
         rows.append({"category": cat, "index": idx, "name": asset.name,
                      "joints": [{"name": j.name, "type": j.type, "lower": round(j.lower, 4),
                                  "upper": round(j.upper, 4), "semantic": j.semantic} for j in asset.joints]})
-    return rows
-
-
-def cmd_objects_list(args) -> int:
-    rows = _objects_table(args.category)
     if args.json:
         print(json.dumps(rows, indent=2))
     else:
@@ -118,7 +113,8 @@ def cmd_demo(args) -> int:
     return 0
 
 
-def _load_dataset(path):
+def _load_dataset(path, need=None):
+    """The TensorDict memmap at ``path``, with the entries ``need`` (default: a mode selector's) checked."""
     from tensordict import TensorDict
 
     from . import keys
@@ -126,10 +122,10 @@ def _load_dataset(path):
     if not Path(path).exists():
         raise SystemExit(f"actaim2: dataset {path} does not exist")
     td = TensorDict.load_memmap(path)
-    missing = [k for k in (keys.OBS_FEATURES, keys.TASK_EMBEDDING) if td.get(k, None) is None]
+    need = need or [keys.OBS_FEATURES, keys.TASK_EMBEDDING]
+    missing = [k for k in need if td.get(k, None) is None]
     if missing:
-        raise SystemExit(f"actaim2: dataset {path} has no {missing} (a TensorDict memmap with per-view "
-                         f"'{keys.OBS_FEATURES}' and '{keys.TASK_EMBEDDING}' is expected)")
+        raise SystemExit(f"actaim2: dataset {path} has no {missing} (a TensorDict memmap with {need} is expected)")
     return td
 
 
@@ -144,9 +140,26 @@ def _train_or_exit(fn, /, *args, **kwargs):
         raise SystemExit(f"actaim2: {e}") from None
 
 
+def _add_training_options(p, data: str, *, steps: int, batch_size: int, lr: float) -> None:
+    """The options both ``train`` commands take (``data``: the dataset's entries), read by :func:`_train_config`."""
+    p.add_argument("--dataset", required=True, help=f"TensorDict memmap with {data}")
+    p.add_argument("--out", required=True, help="checkpoint path (resumed from if it exists)")
+    for flag, kind, default in (("--steps", int, steps), ("--batch-size", int, batch_size), ("--lr", float, lr),
+                                ("--seed", int, 0)):
+        p.add_argument(flag, type=kind, default=default)
+    p.add_argument("--device", default="auto")
+    p.add_argument("--log-dir", default=None, help="CSV logs (torchrl CSVLogger)")
+
+
+def _train_config(args, **extra):
+    from .training import TrainConfig
+
+    return TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, device=args.device, seed=args.seed,
+                       **extra)
+
+
 def cmd_train_mode_selector(args) -> int:
     from .modules.mode_selector import ModeSelectorConfig, train_mode_selector
-    from .training import TrainConfig
 
     data = _load_dataset(args.dataset)
     V, Do = data.get("obs_features").shape[-2:]
@@ -161,54 +174,28 @@ def cmd_train_mode_selector(args) -> int:
     cfg = ModeSelectorConfig(num_views=V, obs_dim=Do, embedding_dim=data.get("task_embedding").shape[-1],
                              num_clusters=args.clusters, decoder=args.decoder, spatial_grid=grid)
     _, history = _train_or_exit(train_mode_selector, data, config=cfg, checkpoint=args.out, log_dir=args.log_dir,
-                                train=TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr,
-                                                  device=args.device, seed=args.seed),
-                                coverage_weight=args.coverage_weight)
+                                train=_train_config(args), coverage_weight=args.coverage_weight)
     print(json.dumps({"checkpoint": args.out, "final": history[-1] if history else None}))
     return 0
 
 
 def cmd_train_action_predictor(args) -> int:
-    from tensordict import TensorDict
-
     from . import keys
     from .modules.action_predictor import ActionPredictorConfig, train_action_predictor
-    from .training import TrainConfig
 
-    if not Path(args.dataset).exists():
-        raise SystemExit(f"actaim2: dataset {args.dataset} does not exist")
-    data = TensorDict.load_memmap(args.dataset)
-    need = [keys.ORTHO_VIEWS, keys.TASK_EMBEDDING, keys.STAGE, keys.ACTION]
-    missing = [k for k in need if data.get(k, None) is None]
-    if missing:
-        raise SystemExit(f"actaim2: dataset {args.dataset} has no {missing} (a TensorDict memmap of key-pose "
-                         f"samples with {need} is expected)")
-    data = data.select(*need, keys.OBS_FEATURES, strict=False).to_tensordict()
-    if args.mode_selector:
-        # train on the embeddings the policy will feed at run time: the mode selector's reconstruction
-        from .modules.mode_selector import load_mode_selector
-
-        ms = load_mode_selector(args.mode_selector)
-        if data.get(keys.OBS_FEATURES, None) is None:
-            raise SystemExit("actaim2: --mode-selector needs 'obs_features' in the dataset")
-        eps = data.get(keys.TASK_EMBEDDING)
-        with __import__("torch").no_grad():
-            rec = ms.inference(data.select(keys.OBS_FEATURES, keys.TASK_EMBEDDING).clone(False)).get(keys.GENERATED_EMBEDDING)
-        data.set(keys.TASK_EMBEDDING, rec.reshape(eps.shape))
-    V, C, S = data.get(keys.ORTHO_VIEWS).shape[1:4]
+    data = _load_dataset(args.dataset, [keys.ORTHO_VIEWS, keys.TASK_EMBEDDING, keys.STAGE, keys.ACTION])
+    data = data.select(keys.ORTHO_VIEWS, keys.TASK_EMBEDDING, keys.STAGE, keys.ACTION).to_tensordict()
     cfg = ActionPredictorConfig.paper() if args.paper else ActionPredictorConfig()
     eps = data.get(keys.TASK_EMBEDDING)
-    cfg.image_size, cfg.embedding_dim = int(S), int(eps[0].numel())
+    cfg.image_size, cfg.embedding_dim = int(data.get(keys.ORTHO_VIEWS).shape[3]), int(eps[0].numel())
     cfg.embedding_views = int(eps.shape[1]) if eps.dim() == 3 else 1  # one size per camera's part
     cfg.embedding_pool = args.embedding_pool
     if args.workspace:
-        cx, cy, cz, half = args.workspace
-        cfg.workspace_center, cfg.workspace_half_size = [cx, cy, cz], half
-    data.set(keys.TASK_EMBEDDING, data.get(keys.TASK_EMBEDDING).flatten(1))
+        *center, cfg.workspace_half_size = args.workspace
+        cfg.workspace_center = center
+    data.set(keys.TASK_EMBEDDING, eps.flatten(1))
     _, history = _train_or_exit(train_action_predictor, data, config=cfg, checkpoint=args.out, log_dir=args.log_dir,
-                                shift=args.shift,
-                                train=TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr,
-                                                  device=args.device, amp=args.amp, seed=args.seed))
+                                shift=args.shift, train=_train_config(args, amp=args.amp))
     print(json.dumps({"checkpoint": args.out, "final": history[-1] if history else None}))
     return 0
 
@@ -235,19 +222,23 @@ def cmd_evaluate_mode_selector(args) -> int:
     return 0
 
 
-def cmd_success_filter_evaluate(args) -> int:
-    _quiet_sapien()
+def _embedder(name: str):
+    """The task embedder of image encoder ``name`` (:data:`ENCODERS`)."""
     from .collectors.success import TaskEmbedder
-    from .collectors.success_eval import evaluate_success_filter
     from .modules.encoders import MultiViewEncoder, make_image_encoder
 
-    embedder = TaskEmbedder(MultiViewEncoder(make_image_encoder(args.encoder)))
+    return TaskEmbedder(MultiViewEncoder(make_image_encoder(name)))
+
+
+def cmd_success_filter_evaluate(args) -> int:
+    _quiet_sapien()
+    from .collectors.success_eval import evaluate_success_filter
+
     calib = args.calibration_objects or [f"{c}:{i}" for c in CATEGORY_NAMES for i in (4, 5)]
     rep = evaluate_success_filter(args.objects, calib, trajectories=args.trajectories,
-                                  calib_trajectories=args.calibration_trajectories, embedder=embedder,
+                                  calib_trajectories=args.calibration_trajectories, embedder=_embedder(args.encoder),
                                   camera_size=args.camera_size, seed=args.seed, gt_threshold=args.gt_threshold,
-                                  part_ratio=args.part_ratio,
-                                  scripted_fraction=args.scripted_fraction,
+                                  part_ratio=args.part_ratio, scripted_fraction=args.scripted_fraction,
                                   max_amount=args.max_amount)
     scores = rep.pop("_scores")
     if args.scores_out:
@@ -258,9 +249,8 @@ def cmd_success_filter_evaluate(args) -> int:
 
 def cmd_collect(args) -> int:
     _quiet_sapien()
+    from .collectors.dataset import DatasetError
     from .collectors.iterative import CollectionConfig, IterativeCollector
-    from .collectors.success import TaskEmbedder
-    from .modules.encoders import MultiViewEncoder, make_image_encoder
 
     mix = {}
     for item in args.mix:
@@ -273,15 +263,12 @@ def cmd_collect(args) -> int:
                            explore_mix=mix, gmm_share=args.gmm_share, num_clusters=args.clusters,
                            gmm_reverse_share=args.gmm_reverse_share, reach=args.reach or None,
                            grasp_proposer=args.grasp_proposer, workers=args.workers, backend=args.backend,
-                           num_envs=args.num_envs,
-                           camera_size=args.camera_size, num_cameras=args.cameras, num_points=args.points,
-                           success_rule=args.success_rule, part_ratio=args.part_ratio,
+                           num_envs=args.num_envs, camera_size=args.camera_size, num_cameras=args.cameras,
+                           num_points=args.points, success_rule=args.success_rule, part_ratio=args.part_ratio,
                            threshold=args.threshold, seed=args.seed)
-    from .collectors.dataset import DatasetError
-
-    embedder = TaskEmbedder(MultiViewEncoder(make_image_encoder(args.encoder)))
     try:
-        summary = IterativeCollector(args.objects, args.out, cfg, embedder=embedder, progress=not args.no_progress).run()
+        summary = IterativeCollector(args.objects, args.out, cfg, embedder=_embedder(args.encoder),
+                                     progress=not args.no_progress).run()
     except DatasetError as e:
         raise SystemExit(f"actaim2 collect: {e}") from None
     print(json.dumps(summary, indent=None if args.json else 2))
@@ -459,13 +446,14 @@ def _whole_number(minimum: int, unit: str):
     return parse
 
 
-#: ``evaluate policy`` and ``evaluate merge``'s ``--resample-objects``
-_RESAMPLE_OBJECTS_HELP = ("the bootstrap draws the objects too, with replacement: would the verdicts hold on other "
-                          "objects like these (default: on other episodes of these objects)")
-#: ``--budget``: episodes per object, at least one
-_budget = _whole_number(1, "episode")
-#: ``--action-predictor-shift`` and ``train action-predictor --shift``: voxels, 0 or more
-_shift = _whole_number(0, "voxel")
+def _add_comparison_options(p) -> None:
+    """``evaluate policy`` and ``evaluate merge``'s options of :func:`_add_comparison`."""
+    p.add_argument("--budget", type=_whole_number(1, "episode"), default=None,
+                   help="also compare the modes found in this many episodes per object (default: the number of "
+                        "clusters, one episode per cluster, where the result says it; shown where the objects had more)")
+    p.add_argument("--resample-objects", action="store_true",
+                   help="the bootstrap draws the objects too, with replacement: would the verdicts hold on other "
+                        "objects like these (default: on other episodes of these objects)")
 
 
 def _evaluation_result(path: str, split: str) -> dict:
@@ -504,7 +492,7 @@ def cmd_evaluate_policy(args) -> int:
     _quiet_sapien()
     from .collectors.iterative import make_collection_env
     from .evaluation.closed_loop import evaluate_methods, markdown_tables
-    from .pipeline import build_methods, run_summary
+    from .pipeline import build_methods, judge_visually, run_dataset, run_encoder, run_summary
 
     objects = args.objects
     if not objects:  # the run's training objects, from its summary
@@ -524,7 +512,6 @@ def cmd_evaluate_policy(args) -> int:
     if args.visual:
         from .collectors.success import TaskEmbedder
         from .evaluation.visual import EpisodeChange
-        from .pipeline import run_dataset, run_encoder
 
         try:
             encoder = run_encoder(args.run)  # the collection's (run_dataset checks)
@@ -538,27 +525,24 @@ def cmd_evaluate_policy(args) -> int:
     res.pop("frames", None)
     _add_comparison(res, args.budget, args.resample_objects)
     if dataset is not None:
-        from .pipeline import judge_visually
-
         res["visual"] = judge_visually(dataset, res)
     if args.json:
         print(json.dumps(res))
     else:
         print(markdown_tables(res, budget=args.budget))
         if dataset is not None:
-            print(visual_table(res["visual"]))
+            print("\nJudged by the visual filter (no labels; agreement: with the ground truth, for validation)\n")
+            _print_visual_table("method", "agreement", [
+                (name, v, "-" if v["validation"]["agreement"] is None else f"{v['validation']['agreement']:.3f}")
+                for name, v in res["visual"]["overall"].items()])
     return 0
 
 
-def visual_table(judged: dict) -> str:
-    """A markdown table of :func:`~actaim2.evaluation.visual.visual_metrics`' means over objects."""
-    lines = ["", "Judged by the visual filter (no labels; agreement: with the ground truth, for validation)", "",
-             "| method | visual ssr | visual modes | visual entropy | agreement |", "|---|---|---|---|---|"]
-    for name, v in judged["overall"].items():
-        agree = v["validation"]["agreement"]
-        lines.append(f"| {name} | {v['ssr']:.3f} | {v['modes']:.2f} of {v['modes_total']:.2f} | {v['entropy']:.3f} | "
-                     f"{'-' if agree is None else f'{agree:.3f}'} |")
-    return "\n".join(lines)
+def _print_visual_table(head: str, last: str, rows) -> None:
+    """A markdown table of ``(name, visual means, last cell)`` rows (:func:`~actaim2.evaluation.visual.visual_metrics`)."""
+    print(f"| {head} | visual ssr | visual modes | visual entropy | {last} |\n|---|---|---|---|---|")
+    for name, v, cell in rows:
+        print(f"| {name} | {v['ssr']:.3f} | {v['modes']:.2f} of {v['modes_total']:.2f} | {v['entropy']:.3f} | {cell} |")
 
 
 def cmd_evaluate_select_predictor(args) -> int:
@@ -580,12 +564,9 @@ def cmd_evaluate_select_predictor(args) -> int:
     if args.json:
         print(json.dumps(sel))
         return 0
-    print("| candidate | visual ssr | visual modes | visual entropy | gt ssr (validation) |\n|---|---|---|---|---|")
-    for i, c in enumerate(sel["candidates"]):
-        v, g = c["visual"], c["validation"]
-        mark = " (chosen)" if i == sel["chosen"] else ""
-        print(f"| {c['path']}{mark} | {v['ssr']:.3f} | {v['modes']:.2f} of {v['modes_total']:.2f} | "
-              f"{v['entropy']:.3f} | {g['ssr']:.3f} |")
+    _print_visual_table("candidate", "gt ssr (validation)", [
+        (c["path"] + (" (chosen)" if i == sel["chosen"] else ""), c["visual"], f"{c['validation']['ssr']:.3f}")
+        for i, c in enumerate(sel["candidates"])])
     if "installed" in sel:
         print(f"installed {sel['chosen_path']} as {sel['installed']}", file=sys.stderr)
     return 0
@@ -627,15 +608,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr = sub.add_parser("train", help="train a model")
     trs = tr.add_subparsers(dest="train_command", required=True)
     tm = trs.add_parser("mode-selector", help="the conditional GMVAE mode selector")
-    tm.add_argument("--dataset", required=True, help="TensorDict memmap with obs_features and task_embedding")
-    tm.add_argument("--out", required=True, help="checkpoint path (resumed from if it exists)")
+    _add_training_options(tm, "obs_features and task_embedding", steps=3000, batch_size=128, lr=1e-3)
     tm.add_argument("--clusters", type=int, default=8)
-    tm.add_argument("--steps", type=int, default=3000)
-    tm.add_argument("--batch-size", type=int, default=128)
-    tm.add_argument("--lr", type=float, default=1e-3)
-    tm.add_argument("--device", default="auto")
-    tm.add_argument("--seed", type=int, default=0)
-    tm.add_argument("--log-dir", default=None, help="CSV logs (torchrl CSVLogger)")
     tm.add_argument("--coverage-weight", type=float, default=1.0,
                     help="weight of the term that makes every cluster generate one of each scene's modes (0: none)")
     tm.add_argument("--decoder", choices=DECODERS, default="transformer",
@@ -644,25 +618,17 @@ def build_parser() -> argparse.ArgumentParser:
     tm.set_defaults(func=cmd_train_mode_selector)
 
     ta = trs.add_parser("action-predictor", help="the RVT-style action predictor")
-    ta.add_argument("--dataset", required=True, help="TensorDict memmap with ortho_views, task_embedding, stage, action")
-    ta.add_argument("--mode-selector", default=None, help="checkpoint: train on its reconstructed embeddings")
-    ta.add_argument("--out", required=True, help="checkpoint path (resumed from if it exists)")
-    ta.add_argument("--steps", type=int, default=2000)
-    ta.add_argument("--batch-size", type=int, default=16)
-    ta.add_argument("--lr", type=float, default=5e-4)
-    ta.add_argument("--device", default="auto")
+    _add_training_options(ta, "ortho_views, task_embedding, stage, action", steps=2000, batch_size=16, lr=5e-4)
     ta.add_argument("--amp", action="store_true", help="bfloat16 autocast on CUDA")
     ta.add_argument("--paper", action="store_true", help="the paper's size (220 px views, 8 joint layers)")
     ta.add_argument("--workspace", type=float, nargs=4, metavar=("CX", "CY", "CZ", "HALF"),
                     help="centre and half-size of the views' workspace cube")
-    ta.add_argument("--shift", type=_shift, default=0, metavar="VOXELS",
+    ta.add_argument("--shift", type=_whole_number(0, "voxel"), default=0, metavar="VOXELS",
                     help="train on samples moved, views and key pose together, by up to this many voxels along "
                          "each axis (RandomViewShift; default 0: as they are)")
     ta.add_argument("--embedding-pool", type=_whole_number(0, "cell"), default=0, metavar="CELLS",
                     help="read each camera's part of the task embedding area-averaged to CELLS x CELLS (its pixel "
                          "grid's side a multiple of CELLS; default 0: whole)")
-    ta.add_argument("--seed", type=int, default=0)
-    ta.add_argument("--log-dir", default=None)
     ta.set_defaults(func=cmd_train_action_predictor)
 
     ev = sub.add_parser("evaluate", help="evaluate a model")
@@ -690,11 +656,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help=f"the random and grasp baselines' reach test (metres; default {REACH}; 0: none)")
     ep.add_argument("--grasp-proposer", choices=GRASP_PROPOSERS, default="antipodal",
                     help="the grasp baseline's proposer")
-    ep.add_argument("--budget", type=_budget, default=None,
-                    help="also compare the modes found in this many episodes per object (default: the number "
-                         "of clusters, one episode per cluster; shown where the objects had more)")
-    ep.add_argument("--resample-objects", action="store_true",
-                    help=_RESAMPLE_OBJECTS_HELP)
+    _add_comparison_options(ep)
     ep.add_argument("--visual", action="store_true",
                     help="also judge every episode by the visual filter against the run's collected trajectories "
                          "(no labels; the result's 'visual')")
@@ -709,11 +671,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the run (collection and models) behind each result, one name per result: results "
                          "of one run pool, those of different runs stay apart (each object once per run, "
                          "named OBJECT@NAME)")
-    eg.add_argument("--budget", type=_budget, default=None,
-                    help="also compare the modes found in this many episodes per object (default: the "
-                         "results' number of clusters, where they say it: one episode per cluster)")
-    eg.add_argument("--resample-objects", action="store_true",
-                    help=_RESAMPLE_OBJECTS_HELP)
+    _add_comparison_options(eg)
     eg.add_argument("--figure", default=None, help="write the methods' bar charts and discovery curves here (PNG)")
     eg.add_argument("--json", action="store_true")
     eg.set_defaults(func=cmd_evaluate_merge)
@@ -778,7 +736,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="objects the threshold is calibrated on without labels (default: instances 4, 5)")
     se.add_argument("--trajectories", type=int, default=204)
     se.add_argument("--calibration-trajectories", type=int, default=120)
-    se.add_argument("--encoder", default="pixels", choices=["pixels", "vgg19", "vgg19-random"])
+    se.add_argument("--encoder", default="pixels", choices=ENCODERS)
     se.add_argument("--camera-size", type=int, default=64)
     se.add_argument("--gt-threshold", type=float, default=0.3, help="|dq| / range that counts as success")
     se.add_argument("--seed", type=int, default=0)
@@ -821,7 +779,7 @@ def build_parser() -> argparse.ArgumentParser:
     co.add_argument("--part-ratio", type=float, default=PART_RATIO, help=PART_RATIO_HELP)
     co.add_argument("--threshold", type=float, default=None,
                     help="fixed success threshold (default: calibrated; overrides --success-rule)")
-    co.add_argument("--encoder", default="pixels", choices=["pixels", "vgg19", "vgg19-random"])
+    co.add_argument("--encoder", default="pixels", choices=ENCODERS)
     co.add_argument("--seed", type=int, default=0)
     co.add_argument("--no-progress", action="store_true")
     co.add_argument("--json", action="store_true")

@@ -88,7 +88,6 @@ SUCCESS = "success"              # [B] bool, the visual success filter's verdict
 SUCCESS_SCORE = "success_score"  # [B] float, size of the task embedding
 CHANGE_MASK = "change_mask"      # [B, V, g, g] bool, where O_init and O_final differ (see ChangeMask)
 CHANGE_DEPTH = "change_depth"    # [B] float, net depth change where it changed (> 0: away from the cameras)
-CHANGE_MOTION = "change_motion"  # [B] float, how far the scene moved: the smaller half of its depth changes, metres
 CHANGE_DISPLACEMENT = "change_displacement"  # [B] float, how far the surface seen before moved, in 3D, metres
 
 # --- validation only: ground truth that no policy, sampler or filter may read --------------

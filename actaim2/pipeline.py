@@ -25,27 +25,14 @@ from . import keys
 from .robot import REACH
 
 
-def check_view_size(size: int) -> int:
-    """``action_predictor_view_size`` as the pipeline takes it (a positive multiple of 8: each view is cut
-    into 8 x 8 patches), else ValueError."""
-    if isinstance(size, bool) or not isinstance(size, int) or size < 8 or size % 8:
-        raise ValueError(f"action_predictor_view_size must be a positive multiple of 8 (pixels), got {size!r}")
-    return size
-
-
-def check_mode_selector_decoder(decoder: str) -> str:
-    """``decoder`` if :attr:`PipelineConfig.mode_selector_decoder` may be it (a ModeSelectorConfig decoder),
-    else ValueError."""
+def check_decoder_grid(decoder: str, grid: tuple[int, int, int] | None, *, encoder: str | None = None) -> None:
+    """A ValueError where ``decoder`` (:attr:`PipelineConfig.mode_selector_decoder`) is not a ModeSelectorConfig
+    decoder, or is ``"spatial"`` and would read features that are not an image grid (``grid`` None: not the
+    pixel encoder's; ``encoder``: its name, for the message)."""
     from .modules.mode_selector import DECODERS
 
     if decoder not in DECODERS:
         raise ValueError(f"mode_selector_decoder {decoder!r}: choose one of {DECODERS}")
-    return decoder
-
-
-def check_decoder_grid(decoder: str, grid: tuple[int, int, int] | None, *, encoder: str | None = None) -> None:
-    """A ValueError where the ``"spatial"`` decoders would read features that are not an image grid (``grid``
-    None: not the pixel encoder's; ``encoder``: its name, for the message)."""
     if decoder == "spatial" and grid is None:
         of = f" and encoder {encoder!r} gives none" if encoder else ""
         raise ValueError(f"mode_selector_decoder='spatial' needs features that are an image grid (the pixel "
@@ -65,7 +52,6 @@ def mode_selector_configs(cfg: PipelineConfig, views: int, obs_dim: int, embeddi
     from .modules.mode_selector import ModeSelectorConfig
     from .modules.vqvae import VQVAEConfig
 
-    check_mode_selector_decoder(cfg.mode_selector_decoder)
     check_decoder_grid(cfg.mode_selector_decoder, grid)
     spatial = cfg.mode_selector_decoder == "spatial"
     sizes = dict(num_views=views, obs_dim=obs_dim, embedding_dim=embedding_dim, num_clusters=cfg.clusters,
@@ -106,9 +92,7 @@ class PipelineConfig:
     visual filter passes most often is kept (:func:`select_action_predictor`).
 
     Evaluation: ``samples`` closed-loop episodes per cluster (K * samples per object and method), seeded by
-    ``seed``.
-
-    Why these defaults: docs/experiments/README.md.
+    ``seed``. Defaults chosen in docs/experiments/README.md.
     """
 
     objects: list = field(default_factory=lambda: ["storage_furniture:2", "storage_furniture:3", "faucet:1"])
@@ -143,28 +127,23 @@ class PipelineConfig:
             value, least = getattr(self, name), 0 if name in _NON_NEGATIVE_FIELDS else 1
             if isinstance(value, bool) or not isinstance(value, int) or value < least:
                 raise ValueError(f"{name} must be a whole number, {least} or more, got {value!r}")
-        check_view_size(self.action_predictor_view_size)
+        if self.action_predictor_view_size % 8:  # each view is cut into 8 x 8 patches
+            raise ValueError("action_predictor_view_size must be a positive multiple of 8 (pixels), got "
+                             f"{self.action_predictor_view_size!r}")
 
     @classmethod
     def large(cls, **overrides) -> PipelineConfig:
-        """The demo's objects at the sizes that measure ActAIM2 against its baselines (about an hour on 2 cores):
-        64 successes per object (up to 144 attempts), 3000 action-predictor steps, 6 episodes per cluster, models
-        trained on ``min_share`` 0.8 (why: docs/experiments/presets.md). ``overrides`` set any other field."""
+        """The demo's objects at the sizes below (about an hour on 2 cores); ``overrides`` set any other field.
+        Sizes chosen in docs/experiments/presets.md."""
         sizes = {"per_object": 64, "max_rounds": 12, "action_predictor_steps": 3000, "samples": 6, "min_share": 0.8}
         return cls(**{**sizes, **overrides})
 
     @classmethod
     def categories(cls, instances: int = 1, **overrides) -> PipelineConfig:
-        """All six categories: ``instances`` (1 or 2) training instances and one held-out instance of each.
-
-        The training instances are :data:`CATEGORY_OBJECTS` (with ``instances=2``, also
-        :data:`CATEGORY_OBJECTS_SECOND`), the held-out ones :data:`CATEGORY_HELDOUT`. 32 successes per object (up
-        to 72 attempts), 2000 action-predictor steps, 3 episodes per cluster, models trained on ``min_share`` 0.8,
-        action predictors trained on samples moved by up to 2 voxels and reading the task embedding as 4 x 4 cells
-        of each camera's pixel grid, both mode selectors decoding with convolutions over that grid, and each action
-        predictor trained three times with the visual filter's choice among them. On 2 cores about 75 minutes with
-        one instance, 100 with two (why: docs/experiments/presets.md). ``overrides`` set any other field.
-        """
+        """All six categories: ``instances`` (1 or 2) training instances of each (:data:`CATEGORY_OBJECTS`, then
+        :data:`CATEGORY_OBJECTS_SECOND`) and one held out (:data:`CATEGORY_HELDOUT`), at the sizes below (on 2 cores
+        about 75 minutes with one instance, 100 with two). ``overrides`` set any other field.
+        Sizes chosen in docs/experiments/presets.md."""
         if isinstance(instances, bool) or instances not in CATEGORY_INSTANCES:
             raise ValueError(f"PipelineConfig.categories trains on {' or '.join(map(str, CATEGORY_INSTANCES))} "
                              f"instances of each category, got {instances!r}")
@@ -179,7 +158,7 @@ class PipelineConfig:
 #: The :class:`PipelineConfig` fields that are whole numbers, 1 or more
 _POSITIVE_FIELDS = ("per_object", "round_size", "max_rounds", "workers", "camera_size", "clusters", "samples",
                     "mode_selector_steps", "action_predictor_steps", "action_predictor_batch", "action_predictor_dim",
-                    "action_predictor_view_points", "action_predictor_candidates")
+                    "action_predictor_view_size", "action_predictor_view_points", "action_predictor_candidates")
 #: and those that are whole numbers, 0 or more
 _NON_NEGATIVE_FIELDS = ("action_predictor_shift", "action_predictor_embedding_pool")
 
@@ -191,10 +170,6 @@ CATEGORY_HELDOUT = ("faucet:5", "storage_furniture:5", "table:5", "door:5", "ref
 #: ``PipelineConfig.categories(instances=2)``'s second training instance of each category: its
 #: lowest-numbered instance in neither tuple above (chosen by that rule, not by looking at the held-out ones)
 CATEGORY_OBJECTS_SECOND = ("faucet:0", "storage_furniture:0", "table:0", "door:1", "refrigerator:0", "switch:0")
-#: a second held-out instance of each category, for verdicts on twice the held-out objects (``--heldout`` or
-#: ``evaluate policy --objects``): its lowest-numbered instance in none of the three tuples above (chosen by
-#: that rule, not by results)
-CATEGORY_HELDOUT_SECOND = ("faucet:2", "storage_furniture:1", "table:2", "door:2", "refrigerator:2", "switch:1")
 #: the training instances of each category :meth:`PipelineConfig.categories` takes
 CATEGORY_INSTANCES = (1, 2)
 
@@ -236,10 +211,9 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None, *, progr
     from .training import TrainConfig
 
     cfg = config or PipelineConfig()
+    cfg.__post_init__()  # again: a field may have been set after construction
     check_min_share(cfg.min_share)  # before an hour of collection, not after
-    check_view_size(cfg.action_predictor_view_size)
-    check_mode_selector_decoder(cfg.mode_selector_decoder)
-    encoder = MultiViewEncoder(make_image_encoder(check_encoder(cfg.encoder)))
+    encoder = MultiViewEncoder(make_image_encoder(cfg.encoder))
     check_decoder_grid(cfg.mode_selector_decoder, getattr(encoder.image_encoder, "grid", None), encoder=cfg.encoder)
     if cfg.action_predictor_embedding_pool:  # a pool the embedding's grid cannot take, named now, not after collection
         try:
@@ -256,8 +230,7 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None, *, progr
     _log(f"collecting on {cfg.objects} ({cfg.per_object} successes per object, {cfg.workers} workers)")
     col = CollectionConfig(per_object=cfg.per_object, round_size=cfg.round_size, max_rounds=cfg.max_rounds,
                            workers=cfg.workers, camera_size=cfg.camera_size, num_clusters=cfg.clusters,
-                           reach=cfg.reach, grasp_proposer=cfg.grasp_proposer, seed=cfg.seed,
-                           gt_threshold=cfg.gt_threshold)
+                           reach=cfg.reach, grasp_proposer=cfg.grasp_proposer, seed=cfg.seed)
     collector = IterativeCollector(cfg.objects, out / "data", col, embedder=TaskEmbedder(encoder),
                                    progress=progress)
     collector.run()
@@ -354,10 +327,7 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None, *, progr
 
     summary = {"objects": cfg.objects, "heldout": cfg.heldout, "config": dataclasses.asdict(cfg),
                "dataset": {"n": stats["n"], "by_sampler": stats["by_sampler"]},
-               "mode_selector": ms_eval, "action_predictor_selection": selection,
-               "action_predictor_workspace": {"center": list(ap.config.workspace_center),
-                                              "half_size": ap.config.workspace_half_size},
-               "evaluation": results,
+               "mode_selector": ms_eval, "action_predictor_selection": selection, "evaluation": results,
                "timings": timings,
                "figures": {"tsne": tsne, "heatmaps": heat, "methods": fig, "video": video}}
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
@@ -565,17 +535,13 @@ def select_action_predictor(run_dir: str | Path, candidates: Sequence[str | Path
     visual success filter passes most often.
 
     Each candidate checkpoint drives the run's ActAIM2 policy (its CGMVAE mode selector;
-    ``conditioned=False``: the unconditioned baseline, each candidate a predictor trained with no mode
-    conditioning) for ``samples`` episodes per cluster on each of ``objects`` (default: the run's
-    training objects, from its ``summary.json``); ``clusters`` K (default: the mode selector's; unconditioned,
-    the run's, else 8) sets the episodes, ``K * samples`` per object, and every candidate draws the same
-    mode-selector latents. The episodes are judged by the collection's part rule
-    against the run's own collected trajectories of each object
-    (:func:`~actaim2.evaluation.visual.visual_metrics`, with the rule's settings from the dataset's
-    state), and the candidates are ranked by :data:`SELECTION_CRITERIA`. No ground truth is read to
-    choose; each candidate's ground-truth scores of the same episodes are kept under ``validation``.
-
-    Why the closed loop and not the fit: docs/experiments/action-predictor.md.
+    ``conditioned=False``: the unconditioned baseline) for ``samples`` episodes per cluster on each of
+    ``objects`` (default: the run's training objects, from its ``summary.json``); ``clusters`` K (default:
+    the mode selector's; unconditioned, the run's, else 8), every candidate drawing the same latents. The
+    episodes are judged against the run's collected trajectories of each object
+    (:func:`~actaim2.evaluation.visual.visual_metrics`) and the candidates ranked by
+    :data:`SELECTION_CRITERIA`; each one's ground-truth scores are kept under ``validation`` only.
+    Chosen so in docs/experiments/action-predictor.md.
 
     Returns:
         ``{"chosen": index, "chosen_path", "criteria", "candidates": [{"path", "visual": overall,
@@ -640,7 +606,7 @@ def write_report(path: Path, summary: dict) -> None:
     """The markdown report of a pipeline run."""
     from .evaluation.closed_loop import markdown_tables
 
-    ds = summary["dataset"]
+    ds, cfg, figures = summary["dataset"], summary["config"], summary["figures"]
     lines = ["# ActAIM2 pipeline report", "",
              f"Objects: {', '.join(summary['objects'])}; held out: {', '.join(summary['heldout']) or 'none'}.", "",
              "## Data collection", "", "| sampler | attempts | filter pass rate | gt success rate | gt modes |",
@@ -648,24 +614,17 @@ def write_report(path: Path, summary: dict) -> None:
     for s, v in ds["by_sampler"].items():
         lines.append(f"| {s} | {v['attempts']} | {v['filter_pass_rate']} | {v['gt_success_rate']} | "
                      f"{v['gt_modes_found']} |")
-    reach = summary.get("config", {}).get("reach")
+    reach, k, n = cfg["reach"], cfg["clusters"], cfg["samples"]
     lines += ["", "The random and grasp samplers, in collection and as baselines, "
               + (f"keep their key poses within {reach} m of the arm's shoulder." if reach else "have no reach test.")
-              + f" The grasp sampler's proposer: {summary.get('config', {}).get('grasp_proposer', 'antipodal')}."]
-    ms = summary["mode_selector"]
-    lines += ["", "## Mode selector", "", "```", json.dumps(ms, indent=1), "```", "",
-              f"![t-SNE of real and generated task embeddings]({Path(summary['figures']['tsne']).name})", "",
-              "## Action predictor", ""]
-    cfg = summary.get("config", {})
-    ws = summary.get("action_predictor_workspace")
-    if ws:
-        lines += [f"Workspace cube of the views and heatmaps: centre {ws['center']}, half side {ws['half_size']} m.", ""]
-    lines += [f"![heatmaps]({Path(summary['figures']['heatmaps']).name})", "", "## Closed-loop evaluation", ""]
-    if cfg.get("clusters"):
-        k, n = cfg["clusters"], cfg.get("samples", 1)
-        lines += [f"ActAIM2 and the VQ-VAE variant run {n} episode{'s' if n != 1 else ''} for each of their "
-                  f"K = {k} clusters on every object; the other methods run as many ({k * n}) in all. The ssr "
-                  "interval is the 95 % Wilson interval of the pooled episodes.", ""]
+              + f" The grasp sampler's proposer: {cfg['grasp_proposer']}.",
+              "", "## Mode selector", "", "```", json.dumps(summary["mode_selector"], indent=1), "```", "",
+              f"![t-SNE of real and generated task embeddings]({Path(figures['tsne']).name})", "",
+              "## Action predictor", "", f"![heatmaps]({Path(figures['heatmaps']).name})", "",
+              "## Closed-loop evaluation", "",
+              f"ActAIM2 and the VQ-VAE variant run {n} episode{'s' if n != 1 else ''} for each of their "
+              f"K = {k} clusters on every object; the other methods run as many ({k * n}) in all. The ssr "
+              "interval is the 95 % Wilson interval of the pooled episodes.", ""]
     for name, sel in (summary.get("action_predictor_selection") or {}).items():
         ranked = ", ".join(f"{c['visual']['ssr']:.3f}" for c in sel["candidates"])
         lines += [f"{name}: of {len(sel['candidates'])} trainings, the one whose episodes on the training objects the "
@@ -675,18 +634,18 @@ def write_report(path: Path, summary: dict) -> None:
               "its parts move. While the mode selector trained, its clusters were matched to each training "
               "object's embeddings (its coverage term), so that every cluster generates one of the object's "
               "modes.", ""]
-    if cfg.get("mode_selector_decoder") == "spatial":
+    if cfg["mode_selector_decoder"] == "spatial":
         lines += ["Both mode selectors decoded their embeddings with convolutions over each view's pixel grid "
                   "(mode_selector_decoder='spatial').", ""]
     for split, res in summary["evaluation"].items():
         lines += [f"### {split} instances", "", markdown_tables(res)]
-    lines += [f"![methods]({Path(summary['figures']['methods']).name})", "",
+    lines += [f"![methods]({Path(figures['methods']).name})", "",
               "The last panel is each method's discovery curve on the training objects: the modes found in b "
               "episodes per object, expected over every choice of b of its episodes (means over objects). Given "
               "enough episodes, a sampler finds every mode it can reach; the curve shows how many episodes that "
               "takes.", ""]
-    if summary["figures"].get("video"):
+    if figures["video"]:
         lines += ["Each cluster's execution on the first object (one frame per key pose):", "",
-                  f"![clusters]({Path(summary['figures']['video']).name})", ""]
+                  f"![clusters]({Path(figures['video']).name})", ""]
     lines += ["## Timings (s)", "", "```", json.dumps(summary["timings"]), "```", ""]
     path.write_text("\n".join(lines))

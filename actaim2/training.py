@@ -1,13 +1,9 @@
 """A small training loop shared by the models: CPU or CUDA, DDP under torchrun, resumable checkpoints.
 
-Data parallelism: launched by ``torchrun --nproc_per_node N``, each rank draws
-its own minibatches (a rank-seeded generator) and DDP averages the gradients;
-only rank 0 writes checkpoints and logs. Checkpoints are written atomically
-(temporary file + rename) and a run resumes from its last checkpoint. In one
-process a resumed run goes on exactly as an uninterrupted one would: the
-checkpoint holds the minibatch generator's state and the transform's (under DDP
-each rank reseeds its draws from the step).
-Metrics go to a torchrl logger (CSV by default).
+Under ``torchrun --nproc_per_node N`` each rank draws its own minibatches (a rank-seeded generator),
+DDP averages the gradients and only rank 0 writes checkpoints and logs. Checkpoints are written
+atomically; in one process a resumed run goes on exactly as an uninterrupted one would (under DDP
+each rank reseeds its draws from the step). Metrics go to a torchrl logger (CSV by default).
 """
 
 from __future__ import annotations
@@ -150,12 +146,10 @@ def fit(model: torch.nn.Module, loss_module: torch.nn.Module, data: TensorDictBa
         model_config: stored in the checkpoint so that the model can be rebuilt.
         loss_config: the loss's options (plain values: numbers, strings, lists), stored in the checkpoint.
             Resuming a checkpoint whose ``model_config`` or ``loss_config`` differs from the one given here
-            is a :class:`ResumeRefused` (a ValueError) naming each field that differs: a run cut off and
-            resumed under other options would be neither the one run nor the other.
-        transform: applied to each minibatch before the loss (an augmentation such as
-            :class:`~actaim2.envs.transforms.RandomViewShift`; it keeps its own generator). A transform
-            that is a ``torch.nn.Module`` has its ``state_dict`` (RandomViewShift's: its generator's
-            state) saved with the checkpoint and restored on resume.
+            is a :class:`ResumeRefused` (a ValueError) naming each field that differs.
+        transform: applied to each minibatch before the loss (e.g.
+            :class:`~actaim2.envs.transforms.RandomViewShift`); a ``torch.nn.Module``'s ``state_dict`` is
+            saved with the checkpoint and restored on resume.
 
     Returns:
         The logged history: one dict of floats every ``log_every`` steps.

@@ -33,6 +33,14 @@ def test_collect_workers_benchmark_prints_both_runs():
     assert res["speedups"] == [res["speedup"]] and isinstance(res["same_draws"], bool)
 
 
+@pytest.mark.slow
+def test_collect_benchmark_appends_each_trajectory_with_its_checksums():
+    res = _json(_run("collect.py", "--json", "--trajectories", "2", "--size", "32", "--cameras", "1",
+                     "--object", "switch:0"))
+    assert res["trajectories"] == 2 and res["finite_actions"] == 1.0
+    assert res["integrity_s"] > 0 and 0 < res["ratio_without_integrity"] < res["ratio"]
+
+
 def test_collect_workers_benchmark_rejects_an_odd_count():
     out = _run("collect_workers.py", "--trajectories", "3", timeout=120)
     assert out.returncode == 2 and "even number" in out.stderr

@@ -237,11 +237,7 @@ def test_cli_large_preset_sets_the_sizes_and_the_options_override_them():
 def test_cli_categories_preset_trains_on_one_or_two_instances_and_holds_out_another_of_every_category():
     from actaim2.cli import _pipeline_config, build_parser
     from actaim2.envs.objects import CATEGORIES, list_procedural
-    from actaim2.pipeline import (
-        CATEGORY_HELDOUT_SECOND,
-        CATEGORY_OBJECTS_SECOND,
-        PipelineConfig,
-    )
+    from actaim2.pipeline import CATEGORY_OBJECTS_SECOND, PipelineConfig
 
     parser = build_parser()
     cfg = _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--categories"]))
@@ -272,10 +268,6 @@ def test_cli_categories_preset_trains_on_one_or_two_instances_and_holds_out_anot
     for spec in CATEGORY_OBJECTS_SECOND:  # each category's lowest-numbered instance not used above
         cat, idx = spec.split(":")
         used = {int(o.split(":")[1]) for o in (*cfg.objects, *cfg.heldout) if o.split(":")[0] == cat}
-        assert int(idx) == min(i for c, i in list_procedural([cat]) if i not in used)
-    for spec in CATEGORY_HELDOUT_SECOND:  # and the lowest-numbered one left after the second training instance
-        cat, idx = spec.split(":")
-        used = {int(o.split(":")[1]) for o in (*two.objects, *two.heldout) if o.split(":")[0] == cat}
         assert int(idx) == min(i for c, i in list_procedural([cat]) if i not in used)
     assert (two.per_object, two.samples, two.min_share, two.action_predictor_shift) == (32, 3, 0.8, 2)
     unmoved = _pipeline_config(parser.parse_args(["pipeline", "--out", "x", "--categories", "2",

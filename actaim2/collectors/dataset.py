@@ -1,41 +1,17 @@
-"""ActAIM2's trajectory dataset on disk: atomic, append-only, resumable, checked.
+"""ActAIM2's trajectory dataset on disk: atomic, append-only, resumable, checked. A dataset folder::
 
-Layout of a dataset folder::
+    DIR/meta.json          how the data was collected (objects, cameras, encoder, ...)
+    DIR/state.json         the collection loop's state (success threshold, rounds)
+    DIR/records/0000000/   one trajectory: a tensordict memmap and info.json, its metadata (object, sampler,
+                           round, cluster, score, validation; "integrity": its files' sizes and SHA-256)
+    DIR/.tmp/              records being written (never read; removed by the next writer)
+    DIR/.lock              the writer's lock (an fcntl.flock, see TrajectoryDataset.lock)
+    DIR/quarantine/        damaged records set aside (see verify_dataset)
 
-    DIR/meta.json              how the data was collected (objects, cameras, encoder, ...)
-    DIR/state.json             the collection loop's state (success threshold, rounds)
-    DIR/records/0000000/       one trajectory: a tensordict memmap ...
-    DIR/records/0000000/info.json   ... and its metadata (object, sampler, round, score, ...)
-    DIR/.tmp/                  records being written (never read; removed by the next writer)
-    DIR/.lock                  the writer's lock (an ``fcntl.flock``; see :meth:`TrajectoryDataset.lock`)
-    DIR/quarantine/            damaged records set aside (see :func:`verify_dataset`)
-
-A record is written whole into ``.tmp`` and then renamed into ``records/``;
-a rename is atomic, so a record is either entirely there or not there at all,
-whatever kills the writer. JSON files are replaced the same way. Nothing is
-ever rewritten in place, so a killed collection loses at most the trajectory
-it was executing, and resuming never duplicates one (the loop derives its
-progress from the records present).
-
-Each record holds the trajectory's O (``obs_init``, ``obs_keyposes``,
-``obs_final``: camera keys), a (``action`` ``[4, 8]``), z (``task_embedding``,
-``obs_features``, ``success_score``), the primitive's report and the
-validation-only ground truth; ``info.json`` holds ``object``, ``sampler``,
-``round``, ``cluster`` (the GMM cluster that proposed it, or -1), the score and,
-under ``"validation"``, the ground-truth joint changes.
-
-Integrity: ``info.json`` also keeps, under ``"integrity"``, the size and the
-SHA-256 of every other file of the record, taken when it was written (so
-``sha256sum`` checks a file by hand). Opening a dataset checks every record's
-file sizes (records written before this against the shapes and dtypes of their
-memmap ``meta.json``); :meth:`TrajectoryDataset.load` checks them again and,
-on request, the checksums. A damaged record is set aside, never fatal to the
-rest: the scan logs one warning per damaged record (logger
-``actaim2.collectors.dataset``) and lists it in
-:attr:`TrajectoryDataset.damaged`; loading it raises :class:`DatasetError`
-naming the record, the file and the problem. Loads never write: the files are
-mapped read-only (copy-on-write), and a file shorter than its shape is an
-error, never zero-filled.
+Records are written into ``.tmp`` and renamed into ``records/``, JSON files replaced by a rename: a killed
+collection loses at most one trajectory, and resuming never duplicates one. A damaged record is logged once,
+listed in :attr:`TrajectoryDataset.damaged` and left out; loading it raises :class:`DatasetError` naming the
+record, the file and the problem. Loads never write nor zero-fill a short file.
 """
 
 from __future__ import annotations
@@ -57,48 +33,32 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-try:  # how tensordict names a key's file (identity for plain names)
-    from tensordict._utils_key_json import _encode_key_for_filesystem
-except ImportError:  # pragma: no cover - other tensordict versions
-    def _encode_key_for_filesystem(key: str, *, robust: bool = True) -> str:
-        return key
-
 FORMAT_VERSION = 1
-CHECKSUM = "sha256"
-"""The checksum :meth:`TrajectoryDataset.append` records (``hashlib`` name)."""
-INTEGRITY_KEY = "integrity"
-"""The ``info.json`` entry that holds a record's file sizes and checksums (not part of :meth:`~TrajectoryDataset.infos`)."""
-LOCK_FILE = ".lock"
-QUARANTINE_DIR = "quarantine"
+CHECKSUM = "sha256"  # the checksum append records (a hashlib name)
+INTEGRITY_KEY = "integrity"  # the info.json entry of a record's file sizes and checksums (not in infos())
+LOCK_FILE, QUARANTINE_DIR = ".lock", "quarantine"
 
 log = logging.getLogger(__name__)
-
 _RECORD_NAME = re.compile(r"\d{7,}")
-_LEADING_ID = re.compile(r"^(\d{7,})")
-_CHUNK = 16 << 20
 
 
 class DatasetError(RuntimeError):
     """A dataset folder that cannot be used (not a dataset, another format, a damaged record, another writer)."""
 
 
-class _Damage(Exception):
-    """Why a record is damaged (one line naming the file, relative to the record's folder)."""
+def _write_json(path: Path, obj, **kw) -> None:
+    with open(path, "w") as f:
+        json.dump(obj, f, sort_keys=True, **kw)
+        f.flush()
+        os.fsync(f.fileno())
 
 
 def write_json_atomic(path: str | Path, obj) -> None:
-    """Write ``obj`` as JSON to ``path`` through a temporary file and an atomic rename.
-
-    If anything fails (the disk is full, the rename raises) the temporary file is removed and
-    ``path`` keeps its old content.
-    """
+    """Write ``obj`` as JSON to ``path`` through a temporary file and an atomic rename (on failure ``path`` is kept)."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
     try:
-        with open(tmp, "w") as f:
-            json.dump(obj, f, indent=1, sort_keys=True)
-            f.flush()
-            os.fsync(f.fileno())
+        _write_json(tmp, obj, indent=1)
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
@@ -107,162 +67,103 @@ def write_json_atomic(path: str | Path, obj) -> None:
 
 def read_json(path: str | Path, what: str | None = None):
     """Parse the JSON file ``path``; :class:`DatasetError` naming it (as ``what``, default the path) if it is not JSON."""
-    path = Path(path)
+    what = what or str(path)
     try:
-        return _read_json(path, what or str(path))
-    except _Damage as e:
-        raise DatasetError(str(e)) from None
-
-
-def _read_json(path: Path, name: str):
-    try:
-        text = path.read_bytes()
-    except FileNotFoundError:
-        raise _Damage(f"{name}: missing") from None
+        text = Path(path).read_bytes()
     except OSError as e:
-        raise _Damage(f"{name}: unreadable ({e.strerror or e})") from None
+        raise DatasetError(f"{what}: missing" if isinstance(e, FileNotFoundError)
+                           else f"{what}: unreadable ({e.strerror or e})") from None
     try:
         return json.loads(text)
     except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise _Damage(f"{name}: not valid JSON ({e})") from None
+        raise DatasetError(f"{what}: not valid JSON ({e})") from None
 
 
 def file_digest(path: str | Path, algorithm: str = CHECKSUM) -> str:
-    """The hex digest of a file's bytes (``algorithm``: a ``hashlib`` name); a large file is read in chunks."""
+    """The hex digest of a file's bytes (``algorithm``: a ``hashlib`` name), read in chunks."""
     h = hashlib.new(algorithm)
     with open(path, "rb") as f:
-        if os.fstat(f.fileno()).st_size <= _CHUNK:
-            h.update(f.read())
-        else:
-            while chunk := f.read(_CHUNK):
-                h.update(chunk)
+        while chunk := f.read(16 << 20):
+            h.update(chunk)
     return h.hexdigest()
 
 
 def record_integrity(folder: str | Path, algorithm: str = CHECKSUM) -> dict:
-    """Sizes and checksums of the files of a record folder (all but ``info.json``), as ``append`` stores them.
-
-    Returns:
-        ``{"algorithm": algorithm, "files": {relative posix path: [size in bytes, hex digest]}}``.
-    """
+    """Sizes and checksums of a record folder's files (all but ``info.json``), as ``append`` stores them:
+    ``{"algorithm": algorithm, "files": {relative posix path: [size in bytes, hex digest]}}``."""
     folder = Path(folder)
-    files = {}
-    for dirpath, dirnames, filenames in os.walk(folder):
-        dirnames.sort()
-        rel_dir = Path(dirpath).relative_to(folder).as_posix()
-        for name in sorted(filenames):
-            rel = name if rel_dir == "." else f"{rel_dir}/{name}"
-            if rel != "info.json":
-                p = os.path.join(dirpath, name)
-                files[rel] = [os.stat(p).st_size, file_digest(p, algorithm)]
+    files = {p.relative_to(folder).as_posix(): [p.stat().st_size, file_digest(p, algorithm)]
+             for p in folder.rglob("*") if p.is_file() and p != folder / "info.json"}
     return {"algorithm": algorithm, "files": dict(sorted(files.items()))}
 
 
-_ITEMSIZE: dict[str, int] = {}
+def _recorded_files(integrity: object) -> Iterator[tuple[str, int | None, str, tuple | None]]:
+    """``(file, size, why that size, (algorithm, digest))`` of each file an ``info.json`` integrity entry records."""
+    if not (isinstance(integrity, dict) and isinstance(integrity.get("files"), dict)):
+        raise DatasetError(f"info.json: its {INTEGRITY_KEY!r} entry is malformed")
+    if (algorithm := integrity.get("algorithm", CHECKSUM)) not in hashlib.algorithms_available:
+        raise DatasetError(f"info.json: unknown checksum {algorithm!r}")
+    for rel, e in integrity["files"].items():
+        if not (isinstance(e, list) and len(e) == 2 and isinstance(e[0], int) and isinstance(e[1], str)):
+            raise DatasetError(f"info.json: its {INTEGRITY_KEY!r} entry for {rel} is malformed")
+        yield rel, e[0], f"{e[0]} when written", (algorithm, e[1])
 
 
-def _itemsize(dtype: object, where: str) -> int:
-    if dtype not in _ITEMSIZE:
-        t = getattr(torch, str(dtype).removeprefix("torch."), None) if isinstance(dtype, str) else None
-        if not isinstance(t, torch.dtype):
-            raise _Damage(f"{where}: unknown dtype {dtype!r}")
-        _ITEMSIZE[dtype] = torch.empty((), dtype=t).element_size()
-    return _ITEMSIZE[dtype]
-
-
-def _check_memmap_layout(folder: Path, rel: str = "") -> None:
-    """Check that the files of a tensordict memmap folder have the sizes its ``meta.json`` shapes and dtypes need."""
+def _memmap_files(folder: Path, rel: str = "") -> Iterator[tuple[str, int | None, str, tuple | None]]:
+    """The same from a memmap's ``meta.json`` shapes and dtypes (no digest; size None: a nested tensor)."""
     meta_name = f"{rel}meta.json"
-    meta = _read_json(folder / meta_name, meta_name)
+    meta = read_json(folder / meta_name, meta_name)
     if not isinstance(meta, dict):
-        raise _Damage(f"{meta_name}: not a JSON object")
-    for key, entry in meta.items():
-        if not isinstance(entry, dict):
+        raise DatasetError(f"{meta_name}: not a JSON object")
+    for key, e in meta.items():
+        if not isinstance(e, dict):
             continue
-        names = dict.fromkeys((_encode_key_for_filesystem(key), key))  # tensordict's name, then the legacy one
-        if entry.get("type") is not None:  # a nested tensordict (or non-tensor data): a folder of its own
-            sub = next((n for n in names if (folder / rel / n / "meta.json").is_file()), None)
-            if sub is None:
-                raise _Damage(f"{rel}{next(iter(names))}/meta.json: missing")
-            _check_memmap_layout(folder, f"{rel}{sub}/")
+        if e.get("type") is not None:  # a nested tensordict (or non-tensor data): a folder of its own
+            yield from _memmap_files(folder, f"{rel}{key}/")
             continue
-        dtype, shape = entry.get("dtype"), entry.get("shape")
+        dtype, shape = e.get("dtype"), e.get("shape")
         if dtype is None or shape is None:
             continue
-        name = next((n for n in names if (folder / rel / f"{n}.memmap").is_file()), None)
         if not isinstance(shape, list) or not all(isinstance(s, int) and s >= 0 for s in shape):
-            raise _Damage(f"{meta_name}: entry {key!r} has no valid shape ({shape!r})")
-        numel = math.prod(shape)
-        if name is None:
-            if numel == 0 and not entry.get("is_nested"):
-                continue  # tensordict writes no file for an empty tensor
-            raise _Damage(f"{rel}{next(iter(names))}.memmap: missing")
-        if entry.get("is_nested"):
-            continue  # the shape is that of the shapes: the sizes are in another file
-        fname = f"{rel}{name}.memmap"
-        size = (folder / fname).stat().st_size
-        need = numel * _itemsize(dtype, meta_name)
-        if size != need:
-            raise _Damage(f"{fname}: {size} bytes, its shape {shape} of {dtype} needs {need}")
+            raise DatasetError(f"{meta_name}: entry {key!r} has no valid shape ({shape!r})")
+        t = getattr(torch, dtype.removeprefix("torch."), None) if isinstance(dtype, str) else None
+        if not isinstance(t, torch.dtype):
+            raise DatasetError(f"{meta_name}: unknown dtype {dtype!r}")
+        need = None if e.get("is_nested") else math.prod(shape) * t.itemsize
+        if need != 0 or (folder / f"{rel}{key}.memmap").is_file():  # tensordict writes no file for an empty tensor
+            yield f"{rel}{key}.memmap", need, f"its shape {shape} of {dtype} needs {need}", None
 
 
-def _check_integrity(folder: Path, integrity: object, *, checksums: bool) -> None:
-    """Check the files of a record against the sizes (and, with ``checksums``, the digests) recorded at write time."""
-    if not (isinstance(integrity, dict) and isinstance(integrity.get("files"), dict)):
-        raise _Damage(f"info.json: its {INTEGRITY_KEY!r} entry is malformed")
-    algorithm = integrity.get("algorithm", CHECKSUM)
-    if algorithm not in hashlib.algorithms_available:
-        raise _Damage(f"info.json: unknown checksum {algorithm!r}")
-    for rel, entry in integrity["files"].items():
-        if not (isinstance(entry, list) and len(entry) == 2 and isinstance(entry[0], int) and isinstance(entry[1], str)):
-            raise _Damage(f"info.json: its {INTEGRITY_KEY!r} entry for {rel} is malformed")
-        p = folder / rel
-        try:
-            size = p.stat().st_size
-        except FileNotFoundError:
-            raise _Damage(f"{rel}: missing") from None
-        if size != entry[0]:
-            if rel.endswith(".json"):
-                _read_json(p, rel)  # garbage is named as such
-            raise _Damage(f"{rel}: {size} bytes, {entry[0]} when written")
-        if checksums:
-            digest = file_digest(p, algorithm)
-            if digest != entry[1]:
-                raise _Damage(f"{rel}: {algorithm} {digest[:16]}..., {entry[1][:16]}... when written")
-
-
-def _check_record(folder: Path, *, checksums: bool = False, layout: bool = False) -> dict:
-    """The info of a sound record folder (with its integrity entry); :class:`_Damage` saying why not.
-
-    Checks the sizes (recorded ones, or else those the memmap's ``meta.json`` needs), the layout
-    (``layout``: the memmap's ``meta.json`` files parse and fit the files; always for old records)
-    and the checksums (``checksums``).
-    """
+def _check_record(folder: Path, *, checksums: bool = False, full: bool = False) -> dict:
+    """The info of a sound record folder (with its integrity entry), after comparing its files' sizes with
+    those recorded (or their memmap ``meta.json`` needs), parsing its JSON files (``full``) and comparing the
+    checksums (``checksums``); :class:`DatasetError` saying why not."""
     if not _RECORD_NAME.fullmatch(folder.name):
-        raise _Damage("not a record (its name is not a record id)")
+        raise DatasetError("not a record (its name is not a record id)")
     if not folder.is_dir():
-        raise _Damage("not a folder")
+        raise DatasetError("not a folder")
     try:
         if not (folder / "info.json").exists():
             what = "an empty record folder" if not any(folder.iterdir()) else "a record folder left by an interrupted copy"
-            raise _Damage(f"info.json: missing ({what})")
-        info = _read_json(folder / "info.json", "info.json")
+            raise DatasetError(f"info.json: missing ({what})")
+        info = read_json(folder / "info.json", "info.json")
         if not isinstance(info, dict):
-            raise _Damage("info.json: not a JSON object")
-        if INTEGRITY_KEY in info:
-            _check_integrity(folder, info[INTEGRITY_KEY], checksums=checksums)
-        if layout or INTEGRITY_KEY not in info:
-            _check_memmap_layout(folder)
+            raise DatasetError("info.json: not a JSON object")
+        for rel, size, why, digest in _recorded_files(info[INTEGRITY_KEY]) if INTEGRITY_KEY in info else _memmap_files(folder):
+            if not (p := folder / rel).exists():
+                raise DatasetError(f"{rel}: missing")
+            if size is not None and (actual := p.stat().st_size) != size:
+                if rel.endswith(".json"):
+                    read_json(p, rel)  # garbage is named as such
+                raise DatasetError(f"{rel}: {actual} bytes, {why}")
+            if checksums and digest and (d := file_digest(p, digest[0])) != digest[1]:
+                raise DatasetError(f"{rel}: {digest[0]} {d[:16]}..., {digest[1][:16]}... when written")
+            if full and rel.endswith(".json"):
+                read_json(p, rel)
     except OSError as e:  # a file that cannot be read (permissions, I/O error)
-        name = Path(e.filename).relative_to(folder).as_posix() if e.filename and Path(e.filename).is_relative_to(folder) \
-            else "a file"
-        raise _Damage(f"{name}: unreadable ({e.strerror or e})") from None
+        name = os.path.relpath(e.filename, folder) if e.filename else "a file"
+        raise DatasetError(f"{name}: unreadable ({e.strerror or e})") from None
     return info
-
-
-def _id_number(name: str) -> int | None:
-    m = _LEADING_ID.match(name)
-    return int(m.group(1)) if m else None
 
 
 def _release_lock(fd: int) -> None:
@@ -271,47 +172,38 @@ def _release_lock(fd: int) -> None:
     os.close(fd)
 
 
-# datasets holding the writer lock: a forked child closes its copy of the descriptor (without
-# unlocking, which would release the parent's lock), so that it does not keep the lock alive
+# datasets holding the writer lock: a forked child closes (never unlocks) its copies, not to keep the lock alive
 _HELD_LOCKS: weakref.WeakSet = weakref.WeakSet()
 
 
 def _close_locks_in_child() -> None:
     for ds in list(_HELD_LOCKS):
-        detached = ds._lock_release.detach() if ds._lock_release is not None else None
-        if detached is not None:
+        if ds._lock_release is not None and (detached := ds._lock_release.detach()) is not None:
             with contextlib.suppress(OSError):
                 os.close(detached[2][0])
         ds._lock_release = None
     _HELD_LOCKS.clear()
 
 
-if hasattr(os, "register_at_fork"):
-    os.register_at_fork(after_in_child=_close_locks_in_child)
+os.register_at_fork(after_in_child=_close_locks_in_child)
 
 
 class TrajectoryDataset:
     """An append-only folder of trajectories (see the module docstring for the layout).
 
-    Opening scans the records: a damaged one is left out of :meth:`ids` / :meth:`infos`, logged once
-    (a warning of logger ``actaim2.collectors.dataset``) and kept in :attr:`damaged`.
-
     Args:
         root: the dataset folder.
-        create: make the folder when it does not exist (else :class:`DatasetError`). With
-            ``create=False`` opening writes nothing.
-        meta: written to ``meta.json`` when the dataset is created; when it exists,
-            the keys given must match the stored ones (one dataset, one setting).
-        lock: take the writer lock now (see :meth:`lock`); :class:`DatasetError` if another writer holds it.
+        create: make the folder if it does not exist (else :class:`DatasetError`); if False, opening writes nothing.
+        meta: written to ``meta.json`` on creation; else the keys given must match the stored ones.
+        lock: take the writer lock now (see :meth:`lock`).
         warn: log a warning for each damaged record the scan finds.
 
     Attributes:
-        damaged: ``{record id: reason}`` of the damaged records (the reason names the file and the problem).
+        damaged: ``{record id: reason}`` of the damaged records, left out of :meth:`ids` / :meth:`infos`.
         quarantined: ids of the records set aside under ``quarantine/`` (never reused).
 
-    Raises:
-        DatasetError: not a dataset, another format or setting, an unreadable ``meta.json``, or (``lock``)
-            another writer.
+    :class:`DatasetError` if ``root`` is not a dataset, of another format or setting, or another writer holds
+    the lock (``lock``).
 
     Examples:
         >>> import tempfile
@@ -326,30 +218,21 @@ class TrajectoryDataset:
     def __init__(self, root: str | Path, *, create: bool = True, meta: dict | None = None, lock: bool = False,
                  warn: bool = True):
         self.root = Path(root)
-        self.records_dir = self.root / "records"
-        self.tmp_dir = self.root / ".tmp"
-        self.quarantine_dir = self.root / QUARANTINE_DIR
-        self._lock_release = None
-        self._infos: dict[str, dict] = {}
-        self.damaged: dict[str, str] = {}
-        self.quarantined: list[str] = []
-        self._next = 0
-        self._scanned = False
+        self.records_dir, self.tmp_dir, self.quarantine_dir = (self.root / n for n in ("records", ".tmp", QUARANTINE_DIR))
+        self._lock_release, self._infos, self.damaged, self.quarantined = None, {}, {}, []
+        self._next, self._scanned = 0, False
         meta_path = self.root / "meta.json"
-        if not meta_path.exists():
+        if new := not meta_path.exists():
             if not create:
                 raise DatasetError(f"{self.root} is not an actaim2 dataset (no meta.json)")
-            allowed = (".tmp", "records", LOCK_FILE)
-            if self.root.exists() and any(p.name not in allowed for p in self.root.iterdir()):
+            if self.root.exists() and any(p.name not in (".tmp", "records", LOCK_FILE) for p in self.root.iterdir()):
                 raise DatasetError(f"{self.root} exists, is not empty and is not an actaim2 dataset")
             self.records_dir.mkdir(parents=True, exist_ok=True)
-            if lock:
-                self.lock()
-            if not meta_path.exists():  # (a writer that held the lock first may have made it)
-                write_json_atomic(meta_path, {"format_version": FORMAT_VERSION, **(meta or {})})
-        elif lock:
+        if lock:
             self.lock()
         try:
+            if new and not meta_path.exists():  # (a writer that held the lock first may have made it)
+                write_json_atomic(meta_path, {"format_version": FORMAT_VERSION, **(meta or {})})
             self.meta = read_json(meta_path)
             if not isinstance(self.meta, dict):
                 raise DatasetError(f"{meta_path}: not a JSON object")
@@ -362,40 +245,38 @@ class TrajectoryDataset:
                                        "use another folder")
             if create:
                 self.records_dir.mkdir(exist_ok=True)
-                self._clean_tmp()
+                if self.tmp_dir.exists() and not self.locked:  # half-written records, if no writer is at work
+                    with contextlib.suppress(DatasetError, OSError), self.writer():
+                        pass  # (the lock removes .tmp)
         except BaseException:
             self.unlock()
             raise
         self._scan(warn=warn)
         self._scanned = True
 
-    # --- reading -----------------------------------------------------------------------
     def _scan(self, *, warn: bool = True) -> None:
         """Read the records not seen yet (all of them at first; those of other writers since, on :meth:`lock`)."""
         names = sorted((p.name for p in self.records_dir.iterdir()), key=lambda n: (len(n), n)) \
             if self.records_dir.is_dir() else []
-        for name in names:
-            if name in self._infos or name in self.damaged:
-                continue
+        for name in (n for n in names if n not in self._infos and n not in self.damaged):
             try:
                 info = _check_record(self.records_dir / name)
-            except _Damage as e:
+            except DatasetError as e:
                 self.damaged[name] = str(e)
                 if warn:
                     log.warning("%s: skipping damaged record %s: %s", self.root, name, e)
-                continue
-            info.pop(INTEGRITY_KEY, None)
-            self._infos[name] = {"id": name, **info}
+            else:
+                self._infos[name] = {"id": name, **{k: v for k, v in info.items() if k != INTEGRITY_KEY}}
         if self.quarantine_dir.is_dir():
             self.quarantined = sorted(p.name for p in self.quarantine_dir.iterdir() if p.suffix != ".reason")
-        numbers = [n for n in map(_id_number, [*names, *self.quarantined]) if n is not None]
-        self._next = max(numbers, default=-1) + 1
+        used = [int(m[0]) for n in (*names, *self.quarantined) if (m := _RECORD_NAME.match(n))]
+        self._next = max(used, default=-1) + 1
 
     def __len__(self) -> int:
         return len(self._infos)
 
     def ids(self) -> list[str]:
-        """Ids of the sound records in write order (the scan reads them sorted; appends come in order)."""
+        """Ids of the sound records in write order."""
         return list(self._infos)
 
     def infos(self, **match) -> list[dict]:
@@ -408,92 +289,52 @@ class TrajectoryDataset:
         return DatasetError(f"record {record_id} of {self.root} is damaged: {reason}")
 
     def load(self, record_id: str, *, checksums: bool = False) -> TensorDict:
-        """One record as a memory-mapped, read-only (copy-on-write) TensorDict with batch size ``[]``.
-
-        The files' sizes are checked first (against those recorded at write time and those the memmap's
-        ``meta.json`` shapes and dtypes need); loading never changes a file.
-
-        Args:
-            record_id: an id of :meth:`ids`.
-            checksums: also compare each file's checksum with the one recorded at write time (reads the
-                whole record; records written before checksums were recorded have none to compare).
-
-        Raises:
-            KeyError: no such record.
-            DatasetError: the record is damaged (the message names the record, the file and the problem);
-                it then moves to :attr:`damaged`.
-        """
+        """One record as a memory-mapped, read-only (copy-on-write) TensorDict with batch size ``[]``, after
+        checking its files (sizes and JSON files; ``checksums``: also the checksums recorded at write time).
+        KeyError if there is no such record; :class:`DatasetError` (naming the record, the file and the
+        problem) if it is damaged: it then moves to :attr:`damaged`."""
         if record_id in self.damaged:
-            raise DatasetError(f"record {record_id} of {self.root} is damaged: {self.damaged[record_id]}")
+            raise self._damage(record_id, self.damaged[record_id])
         if record_id not in self._infos:
             raise KeyError(f"no record {record_id!r} in {self.root}")
-        path = self.records_dir / record_id
         try:
-            _check_record(path, checksums=checksums, layout=True)
-        except _Damage as e:
-            raise self._damage(record_id, str(e)) from None
-        try:
+            _check_record(path := self.records_dir / record_id, checksums=checksums, full=True)
             return TensorDict.load_memmap(path, mode="r")
+        except DatasetError as e:
+            raise self._damage(record_id, str(e)) from None
         except (OSError, RuntimeError, ValueError, KeyError, TypeError) as e:  # changed since the check
             raise self._damage(record_id, f"unreadable by tensordict ({type(e).__name__}: {e})") from None
 
-    def stack(self, record_ids: Iterable[str], select: Iterable | None = None, *,
-              checksums: bool = False) -> TensorDict:
-        """Load records into one TensorDict ``[len(ids)]`` (``select``: keys to keep, default all).
-
-        Raises:
-            DatasetError: one of them is damaged (see :meth:`load`).
-            ValueError: no ids.
-        """
-        tds = []
-        for rid in record_ids:
-            td = self.load(rid, checksums=checksums)
-            tds.append((td.select(*select) if select is not None else td).clone())
+    def stack(self, record_ids: Iterable[str], select: Iterable | None = None, *, checksums: bool = False) -> TensorDict:
+        """Load records (see :meth:`load`) into one TensorDict ``[len(ids)]`` (``select``: keys to keep,
+        default all); ValueError if there are none."""
+        tds = [self.load(rid, checksums=checksums) for rid in record_ids]
         if not tds:
             raise ValueError("no records to stack")
-        return torch.stack(tds)
+        return torch.stack([(td.select(*select) if select is not None else td).clone() for td in tds])
 
     def verify(self, *, checksums: bool = False) -> dict[str, str]:
-        """Check every record again (sizes, the memmaps' ``meta.json``, optionally the checksums).
-
-        Records found damaged leave :meth:`ids` / :meth:`infos` for :attr:`damaged`.
-
-        Args:
-            checksums: also compare every file's checksum with the one recorded at write time.
-
-        Returns:
-            ``{record id: reason}`` of every damaged record (:attr:`damaged`, a copy).
-        """
+        """Check every record again as :meth:`load` does (``checksums``: also the checksums); those found
+        damaged move to :attr:`damaged`. Returns ``{record id: reason}`` of every damaged record (a copy)."""
         for rid in list(self._infos):
             try:
-                _check_record(self.records_dir / rid, checksums=checksums, layout=True)
-            except _Damage as e:
+                _check_record(self.records_dir / rid, checksums=checksums, full=True)
+            except DatasetError as e:
                 self._damage(rid, str(e))
         return dict(self.damaged)
 
     @property
     def state(self) -> dict:
-        """The collection loop's saved state (``{}`` before the first save).
-
-        Raises:
-            DatasetError: ``state.json`` is not a JSON object (the message names the file).
-        """
+        """The collection loop's saved state (``{}`` before the first save); :class:`DatasetError` if damaged."""
         p = self.root / "state.json"
-        if not p.exists():
-            return {}
-        st = read_json(p)
+        st = read_json(p) if p.exists() else {}
         if not isinstance(st, dict):
             raise DatasetError(f"{p}: not a JSON object")
         return st
 
     def success_test(self):
-        """``passed(info) -> bool``: whether a record passed the visual success filter.
-
-        A dataset collected with the part rule (``success_rule: "part"`` in its state)
-        stores the ids that passed; otherwise each object's own calibrated threshold
-        applies, else the dataset's. With no calibration yet nothing passes. The
-        state is read once, when this is called.
-        """
+        """``passed(info) -> bool``: whether a record passed the visual success filter (the ids stored under
+        the part rule, else the object's calibrated threshold, else the dataset's; none before calibration)."""
         st = self.state
         if st.get("success_rule") == "part" and "passed" in st:
             ids = set(st["passed"])
@@ -506,7 +347,6 @@ class TrajectoryDataset:
 
         return passed
 
-    # --- the writer's lock ---------------------------------------------------------------
     @property
     def locked(self) -> bool:
         """Whether this object holds the writer lock."""
@@ -532,18 +372,9 @@ class TrajectoryDataset:
         return fd
 
     def lock(self) -> None:
-        """Take the writer lock (``fcntl.flock`` on ``ROOT/.lock``), so that no other writer can append.
-
-        The lock is released by :meth:`unlock`, when this object is garbage-collected, and by the
-        kernel when the process dies (a lock left by a killed process never blocks). Readers do not
-        lock. Taking it also removes the half-written records a killed writer left in ``.tmp`` and
-        reads the records other writers added since this object was opened. Calling it again while
-        holding the lock does nothing.
-
-        Raises:
-            DatasetError: another writer (another process, or another object of this one) holds the
-                lock; the message names the root and the holder's pid.
-        """
+        """Take the writer lock (``fcntl.flock`` on ``ROOT/.lock``; nothing if held), remove ``.tmp``'s half-written
+        records, read those other writers added. Released by :meth:`unlock`, garbage collection or the process's
+        death (a killed writer's never blocks); :class:`DatasetError` naming the holder's pid if another holds it."""
         if self._lock_release is not None:
             return
         fd = self._flock()
@@ -564,13 +395,7 @@ class TrajectoryDataset:
 
     @contextlib.contextmanager
     def writer(self) -> Iterator[TrajectoryDataset]:
-        """``with ds.writer():`` holds the writer lock for the block (see :meth:`lock`).
-
-        Releases it at the end only if the block took it (a lock already held stays held).
-
-        Raises:
-            DatasetError: another writer holds the lock.
-        """
+        """``with ds.writer():`` holds the writer lock for the block (a lock held before stays held)."""
         took = not self.locked
         self.lock()
         try:
@@ -584,37 +409,16 @@ class TrajectoryDataset:
         if self._lock_release is None:
             _release_lock(self._flock())
 
-    def _clean_tmp(self) -> None:
-        """Remove ``.tmp`` (half-written records) if no writer is at work."""
-        if self.tmp_dir.exists() and self._lock_release is None:
-            with contextlib.suppress(DatasetError, OSError):
-                self.lock()  # (removes .tmp)
-                self.unlock()
-
-    # --- writing -----------------------------------------------------------------------
     def save_state(self, state: dict) -> None:
-        """Replace ``state.json`` atomically with ``state``.
-
-        Raises:
-            DatasetError: another writer holds the lock.
-        """
+        """Replace ``state.json`` atomically with ``state``; :class:`DatasetError` if another writer holds the lock."""
         self._check_no_other_writer()
         write_json_atomic(self.root / "state.json", state)
 
     def append(self, record: TensorDictBase, info: dict) -> str:
-        """Write one trajectory atomically, with its files' sizes and checksums; returns its id.
-
-        Its id is one past the largest id ever used here (damaged and quarantined records included).
-        If the write fails, nothing of it is left and the dataset is as before.
-
-        Args:
-            record: one trajectory (batch size ``[]``).
-            info: its metadata, JSON-serialisable (``"id"`` and ``"integrity"`` are the dataset's).
-
-        Raises:
-            ValueError: ``record`` is a batch, or ``info`` uses a reserved key.
-            DatasetError: another writer holds the lock, or wrote this id.
-        """
+        """Write one trajectory (batch size ``[]``) and its metadata ``info`` (JSON-serialisable; ``"id"`` and
+        ``"integrity"`` are the dataset's) atomically, with its files' sizes and checksums; returns its id, one
+        past the largest ever used here. A failed write leaves nothing. ValueError for a batch or a reserved
+        key; :class:`DatasetError` if another writer holds the lock or wrote this id."""
         if record.batch_dims != 0:
             raise ValueError(f"append takes one trajectory (batch size []), got batch size {list(record.batch_size)}")
         if reserved := {"id", INTEGRITY_KEY} & set(info):
@@ -628,11 +432,7 @@ class TrajectoryDataset:
         tmp = self.tmp_dir / f"{rid}-{uuid.uuid4().hex}"
         try:
             record.detach().cpu().memmap(prefix=tmp)
-            integrity = record_integrity(tmp)
-            with open(tmp / "info.json", "w") as f:
-                json.dump({**info, INTEGRITY_KEY: integrity}, f, sort_keys=True)
-                f.flush()
-                os.fsync(f.fileno())
+            _write_json(tmp / "info.json", {**info, INTEGRITY_KEY: record_integrity(tmp)})
             os.rename(tmp, final)
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
@@ -642,25 +442,11 @@ class TrajectoryDataset:
         return rid
 
     def quarantine(self, record_ids: Iterable[str] | None = None) -> list[str]:
-        """Move damaged records into ``ROOT/quarantine/`` (atomic renames), each with a ``ID.reason`` note.
-
-        Holds the writer lock while it moves them (takes it if this object does not hold it). Their ids
-        are not reused.
-
-        Args:
-            record_ids: ids of :attr:`damaged` to move (default: all of them).
-
-        Returns:
-            The ids moved.
-
-        Raises:
-            KeyError: an id that is not in :attr:`damaged`.
-            DatasetError: another writer holds the lock.
-        """
+        """Move damaged records (default: all of :attr:`damaged`; KeyError for others) into ``ROOT/quarantine/``,
+        each with an ``ID.reason`` note, under the writer lock; returns the ids moved (never reused)."""
         ids = list(self.damaged) if record_ids is None else list(record_ids)
         if unknown := [i for i in ids if i not in self.damaged]:
             raise KeyError(f"not damaged records of {self.root}: {unknown}")
-        moved = []
         with self.writer():
             self.quarantine_dir.mkdir(exist_ok=True)
             for rid in ids:
@@ -671,30 +457,16 @@ class TrajectoryDataset:
                 os.rename(self.records_dir / rid, dest)
                 del self.damaged[rid]
                 self.quarantined.append(dest.name)
-                moved.append(rid)
-        return moved
+        return ids
 
 
 def verify_dataset(root: str | Path, *, checksums: bool = False, quarantine: bool = False) -> dict:
-    """Check every record of a dataset; optionally move the damaged ones into ``ROOT/quarantine/``.
+    """Check every record of a dataset (``checksums``: also the checksums); ``quarantine``: move the damaged
+    ones into ``ROOT/quarantine/`` (under the writer lock), so that the dataset reopens with none.
 
-    Logs nothing itself (the report says it all). With ``quarantine``, holds the writer lock while
-    moving, so it refuses while a collection writes to ``root``.
-
-    Args:
-        root: the dataset folder.
-        checksums: also compare every file's checksum with the one recorded at write time.
-        quarantine: move the damaged records away, so that the dataset reopens with none.
-
-    Returns:
-        ``{"root", "records" (sound records), "damaged" ({id: reason}), "quarantined" (ids moved now),
-        "problems" (dataset files that are damaged, e.g. ``state.json``), "checksums", "ok"}``;
-        ``ok`` is whether nothing was found damaged (before any quarantine).
-
-    Raises:
-        DatasetError: ``root`` is not a readable dataset (no or a damaged ``meta.json``), or (``quarantine``)
-            another writer holds the lock.
-    """
+    Returns ``{"root", "records" (sound records), "damaged" ({id: reason}), "quarantined" (ids moved now),
+    "problems" (damaged dataset files, e.g. ``state.json``), "checksums", "ok"}`` (``ok``: nothing was found
+    damaged). :class:`DatasetError` if ``root`` is not a readable dataset or another writer holds the lock."""
     ds = TrajectoryDataset(root, create=False, warn=False)
     damaged = ds.verify(checksums=checksums)
     problems = []

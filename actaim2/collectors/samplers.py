@@ -52,12 +52,10 @@ def behind_observed_surface(points: torch.Tensor, depth: torch.Tensor, intrinsic
 class RandomSampler(TensorDictModuleBase):
     """ActAIM2's random sampling on the observed point cloud.
 
-    The interaction point p1 is a random point of the cloud, R0 a uniformly
-    random rotation, p0 sits ``approach_distance`` behind p1 along R0's approach
-    axis, and p2 is p1 moved by a random displacement inside the workspace box.
-    A configuration whose p0 or p2 lies inside the observed geometry (closer
-    than ``min_clearance`` to a cloud point) is rejected and drawn again.
-    Sequence: ``{(p0,R0,open), (p1,R0,open), (p1,R0,closed), (p2,R0,closed)}``.
+    p1 is a random point of the cloud, R0 a uniformly random rotation, p0 sits
+    ``approach_distance`` behind p1 along R0's approach axis, and p2 is p1 moved by a
+    random displacement inside the box. A draw whose p0 or p2 lies inside the observed
+    geometry is drawn again. Sequence: ``{(p0,R0,open), (p1,R0,open), (p1,R0,closed), (p2,R0,closed)}``.
 
     Args:
         bounds: ``[2, 3]`` valid area for p1 and p2 (world, metres).
@@ -67,11 +65,9 @@ class RandomSampler(TensorDictModuleBase):
         max_tries: draws per sample before keeping the best one.
         seed: the sampler's own generator.
         occlusion_prefix: where the cameras for the inside test are (None: no inside test).
-        reach: reject draws with a key pose farther than this (metres) from the arm's
-            ``shoulder`` (None, the default and the paper's sampler: no reach test; the
-            collection loop passes :data:`~actaim2.robot.REACH`; why: docs/experiments/collection.md).
-        shoulder: world position of the arm's shoulder (default: :data:`~actaim2.robot.SHOULDER`, a Panda
-            at the origin).
+        reach: reject draws with a key pose farther than this (metres) from ``shoulder`` (None: no
+            reach test, the paper's sampler; the collection passes :data:`~actaim2.robot.REACH`).
+        shoulder: world position of the arm's shoulder.
 
     Keys: reads ``points`` and ``point_mask`` (and, when present, the depth,
     intrinsics and cam2world under ``occlusion_prefix``); writes ``action`` ``[B, 4, 8]``.
@@ -207,9 +203,8 @@ class HandleSegment(NamedTuple):
     Attributes:
         indices: the segment's points (indices into the cloud).
         normal: ``[3]`` normal of the face it stands on, turned to the robot (up for a top).
-        hinge: ``[3]`` unit vector, horizontal in the face, from the handle towards the face's
-            far vertical edge when the handle sits off-centre on a front (as on a hinged door,
-            whose hinge is the edge away from the handle); zeros when there is no such edge.
+        hinge: ``[3]`` unit vector, horizontal in the face, from a handle off-centre on a front towards
+            the face's far vertical edge (a door's likely hinge); zeros for any other handle.
         lever: distance from the handle to that edge (0 when ``hinge`` is zeros).
     """
 
@@ -291,35 +286,20 @@ def handle_segments(points, *, plane_distance: float = 0.01, eps: float = 0.02, 
                     seed: int | None = None) -> list[HandleSegment]:
     """Segments of a cloud that look like handles, knobs, levers or buttons, each with its supporting face.
 
-    Up to ``max_planes`` planes are fitted with RANSAC and removed (a cabinet's
-    front, top and sides, a wall, a door, a base). A near-horizontal plane's
-    normal is taken upwards (a top); any other's is turned towards ``viewpoint``
-    (where the robot works from). A plane is a face unless it is narrower than
-    ``min_plane_extent`` (a bar, a post) or its points fill less than
-    ``min_face_fill`` of its bounding box in ``face_cell`` cells (coplanar pieces
-    apart, such as a row of drawer handles, or a table's small drawer front and
-    the legs beside it). A plane that is not a face is tried once more as its
-    largest connected piece (DBSCAN), refitted; if that is no face either, its
-    points stay for the segments and the next plane is fitted without them. At
-    most ``2 * max_planes`` planes are tried, each with ``ransac_iterations``.
+    Up to ``max_planes`` planes (a cabinet's front, top and sides, a wall, a base) are fitted with
+    RANSAC (``ransac_iterations`` each, at most ``2 * max_planes`` tries) and removed. A near-horizontal
+    plane's normal is taken upwards (a top), any other's towards ``viewpoint``. A plane is a face unless
+    it is narrower than ``min_plane_extent`` or fills less than ``min_face_fill`` of its bounding box in
+    ``face_cell`` cells (coplanar pieces apart, such as a row of handles); a plane that is not a face is
+    tried once more as its largest connected piece, refitted, else its points stay for the segments.
 
-    DBSCAN splits the points off the planes into segments. A segment is kept when
-    it is small (largest extent below ``max_extent``), is not a flat patch (spread
-    by more than ``flat_patch``, a standard deviation in metres, in two directions
-    and under a third of that in the third: a piece of a face seen past an
-    occluder), and stands on the visible side of a plane (its median offset at
-    most ``max_offset``) over that plane's extent; it is paired with the nearest
-    such plane. A segment on a top that another top covers (a table's leg standing
-    on its lower shelf, under the table top) is dropped: no gripper reaches it from
-    above. A segment on a top is cut to its upper ``top_depth`` (what a
-    gripper coming from above can grasp: a lever, a knob). A segment on a front
-    whose centre is off the face's centre by at least ``off_centre`` of the
-    face's width gets the face's far edge as its likely hinge
-    (:class:`HandleSegment`).
-
-    ``seed`` seeds open3d's RANSAC (None leaves open3d's global stream as it is).
-
-    Returns a list of :class:`HandleSegment`.
+    DBSCAN splits the rest into segments. A segment is kept when it is small (extent below
+    ``max_extent``), not a flat patch (spread by more than ``flat_patch`` in two directions and under a
+    third of that in the third), and stands on the visible side of a face (median offset at most
+    ``max_offset``) over its extent; it is paired with the nearest such face. A segment on a top under
+    another top (a table's leg) is dropped; one on a top is cut to its upper ``top_depth``. A segment on
+    a front off the face's centre by ``off_centre`` of its width gets the face's far edge as its likely
+    hinge. ``seed`` seeds open3d's RANSAC (None: open3d's global stream).
     """
     import open3d as o3d
 
@@ -405,29 +385,18 @@ def handle_segments(points, *, plane_distance: float = 0.01, eps: float = 0.02, 
 class GraspHeuristicSampler(RandomSampler):
     """ActAIM2's heuristic grasp sampling: grasp a handle- or button-like segment of the cloud.
 
-    Crops the cloud to ``bounds``, removes the dominant plane, segments the rest
-    with DBSCAN, keeps handle-like segments (:func:`handle_segments`), proposes
-    grasps with a pluggable ``proposer`` (default :class:`AntipodalGraspProposer`,
-    normals from open3d) and uses the best as p1 / R0; p0 and p2 are drawn as in
-    :class:`RandomSampler`. With no handle-like segment it falls back to random sampling.
+    Crops the cloud to ``bounds``, finds handle-like segments (:func:`handle_segments`), proposes
+    grasps with a pluggable ``proposer`` (default :class:`AntipodalGraspProposer`) and uses the best as
+    p1 / R0; p0 and p2 are drawn as in :class:`RandomSampler`, which it falls back to when no segment
+    is found.
 
-    The move p1 -> p2 is the random sampler's with one change: with probability
-    ``along_normal`` its direction follows the face the handle stands on: on a
-    front, a pull or a push along the face's normal; on a top (a lever, a knob),
-    a random direction over the top. A handle centred on its front (a drawer's)
-    moves straight, with a random sideways part of up to 0.3 of the move; one
-    off-centre (a door's, see :class:`HandleSegment`) is turned by an angle drawn
-    in ``door_turn`` about the face's far edge, moving along the chord of that
-    arc, so a grasped door handle is not dragged off its circle, and the hand
-    turns with the door, by the same angle about the hinge's axis (the last key
-    pose's rotation, which the primitive slerps along the move). The faces are
-    the heuristic's own observation, not ground truth. ``along_normal=0`` gives
-    the paper's p2 (why: docs/experiments/collection.md).
-
-    A part on a top is gripped from either side, as the proposer's grasp, or,
-    with probability ``top_roll``, turned a quarter about the approach, one
-    finger above the part and one below it (a lever that hinges up is lifted
-    only by a finger under it).
+    With probability ``along_normal`` the move p1 -> p2 follows the face the handle stands on: on a
+    front, a pull or a push along its normal (up to 0.3 of the move sideways) for a centred handle;
+    for an off-centre one (a door's, see :class:`HandleSegment`), a turn by an angle drawn in
+    ``door_turn`` about the face's far edge, along the arc's chord, the hand turning with the door; on
+    a top, a random direction over it (``along_normal=0``: the paper's p2). With probability
+    ``top_roll`` a part on a top is gripped turned a quarter about the approach, one finger above the
+    part and one below it.
 
     Args:
         bounds: as :class:`RandomSampler`.
@@ -440,17 +409,13 @@ class GraspHeuristicSampler(RandomSampler):
         along_normal: share of moves drawn around the plane normal.
         move_distance: ``(min, max)`` of |p2 - p1|; longer than the random sampler's
             by default, since a grasped part moves by what the gripper moves.
-        viewpoint: where the robot works from (its base is at the origin); faces turned to it rank first.
-        top_tilt: a part on a top is approached from the robot's side, tilted down by
-            ``atan(top_tilt)`` (straight down is out of reach for most objects).
-        side_reach: heights (world z) between which the arm can approach horizontally;
-            handles on a front outside them are skipped (the robot's own kinematics: a
-            Panda at the origin has no horizontal IK solution below about 0.48 m).
-        door_turn: ``(min, max)`` angle (radians) an off-centre handle is turned about its
-            likely hinge; the move's length follows from the handle's distance to the hinge.
+        viewpoint: where the robot works from; faces turned to it rank first.
+        top_tilt: a part on a top is approached from the robot's side, tilted down by ``atan(top_tilt)``.
+        side_reach: heights (world z) between which the arm can approach horizontally; handles on a
+            front outside them are skipped.
+        door_turn: ``(min, max)`` angle (radians) an off-centre handle is turned about its likely hinge.
         max_door_move: longest such move (metres).
-        top_roll: share of the grasps of a part on a top turned a quarter about the approach,
-            fingers above and below the part (0: always the proposer's grasp).
+        top_roll: share of a top part's grasps turned a quarter about the approach.
         **kwargs: :class:`RandomSampler`'s options.
     """
 
@@ -597,31 +562,17 @@ class GraspHeuristicSampler(RandomSampler):
 class GMMAdaptiveSampler(TensorDictModuleBase):
     """ActAIM2's adaptive sampling: cluster the successes' task embeddings, then sample actions per cluster.
 
-    :meth:`fit` fits a K-component Gaussian mixture (scikit-learn) to the task
-    embeddings of the successful trajectories so far (reduced by PCA), labels each
-    trajectory with its cluster, and fits a Gaussian mixture over the action
-    vectors of each cluster (up to ``action_components`` components, one per
-    success in a smaller cluster). ``forward`` then draws an equal number of
-    actions from every cluster (round-robin over the clusters), puts each draw back
-    on the samplers' key-pose structure (the grasp point of stage 1 closed on at
-    stage 2, stage 1's rotation for stages 0-2) and writes them with their ``cluster``.
+    :meth:`fit` fits a K-component Gaussian mixture to the successes' task embeddings (reduced by
+    PCA) and a Gaussian mixture over the actions of each cluster. ``forward`` draws from the clusters
+    in turn, puts each draw back on the samplers' key-pose structure (stage 1's grasp point closed on
+    at stage 2, stage 1's rotation for stages 0-2) and writes its ``cluster``.
 
-    A share ``reverse_share`` of the draws goes beyond the paper: it reverses the
-    drawn move, to try the opposite direction of a mode already found (a drawer
-    that opened may close, a faucet turned left may turn right; every object
-    starts half-open). A move that mostly follows the approach direction (a pull
-    or a push) has that component reflected and keeps its sideways part, which
-    turns a door's chord into the reverse arc (both bend towards the hinge); any
-    other move (a turn across a top) is reflected through the grasp point. The
-    hand's turn from the grasp to the last key pose is reversed too (a door's
-    handle turns back the other way, see ``follow_door`` of
-    :class:`GraspHeuristicSampler`). Such draws are flagged in
-    ``("sampler", "reversed")``.
+    A share ``reverse_share`` of the draws goes beyond the paper: it reverses the drawn move
+    (:func:`reverse_move`), and the hand's turn over it, to try the opposite direction of a mode
+    already found (every object starts half-open). Such draws are flagged in ``("sampler", "reversed")``.
 
-    The fitted action mixtures live in fixed-size buffers (``means``, ``stds``,
-    ``log_weights``, ``active``) and are sampled with torch, so a copy of the
-    sampler in a collector's worker process sees a refit made in the main process
-    once its buffers are shared (``share_memory()``), as torchrl shares policy weights.
+    The fitted mixtures live in fixed-size buffers, so a collector worker's copy sees a refit once
+    they are shared (``share_memory()``).
 
     Args:
         bounds: ``[2, 3]`` box the sampled positions are clipped to.
@@ -629,9 +580,8 @@ class GMMAdaptiveSampler(TensorDictModuleBase):
         action_components: components of each cluster's action mixture (at most the cluster's size).
         pca_dim: embedding dimensions kept before clustering.
         reverse_share: share of draws whose move is reversed (0 keeps the paper's sampler).
-        std_floor: the least standard deviation of an action dimension (metres for
-            positions): a mixture fitted on a few successes is not narrower than this,
-            and a lone success is drawn with this spread.
+        std_floor: the least standard deviation of an action dimension (a lone success is drawn
+            with this spread).
         seed: for the mixtures and the draws.
 
     Examples:

@@ -1,19 +1,12 @@
 """The visual success filter: task embeddings z = E(O_init) - E(O_final) and a calibrated threshold.
 
-Success is decided from vision alone. :class:`TaskEmbedder` encodes the
-robot-hidden observations before and after a trajectory with a frozen
-multi-view encoder; the task embedding is their difference and the success
-score its size. Two rules turn scores into verdicts, neither with labels:
-
-- :class:`SuccessFilter`: one threshold, calibrated by a two-component mixture on
-  the log scores (:func:`unsupervised_threshold`);
-- :func:`partwise_success`: per moving part. :class:`ChangeMask` says where each
-  trajectory changed the scene and how far it moved; the trajectories of one
-  object are grouped by where they changed, and each is judged against the
-  largest move of its group. This is what the collection loop uses
-  (``success_rule="part"``; why: docs/experiments/success-filter.md).
-
-A ground-truth calibration exists for validation only.
+:class:`TaskEmbedder` encodes the robot-hidden observations before and after a trajectory with a
+frozen multi-view encoder; the task embedding is their difference and the success score its size.
+Two rules turn scores into verdicts, neither with labels: :class:`SuccessFilter`, one threshold
+calibrated by a two-component mixture on the log scores (:func:`unsupervised_threshold`), and
+:func:`partwise_success`, per moving part (:class:`ChangeMask` says where and how far each
+trajectory changed the scene), which the collection loop uses (default chosen in
+docs/experiments/success-filter.md). A ground-truth calibration exists for validation only.
 """
 
 from __future__ import annotations
@@ -66,36 +59,25 @@ class TaskEmbedder(TensorDictModuleBase):
 
 class ChangeMask(TensorDictModuleBase):
     """``obs_init`` / ``obs_final`` camera images -> ``change_mask`` ``[B, V, grid, grid]`` bool: where the scene
-    changed, ``change_depth`` ``[B]``: which way, and ``change_motion`` ``[B]``: how far.
+    changed, ``change_depth`` ``[B]``: which way, and ``change_displacement`` ``[B]``: how far.
 
     A pixel changed when its depth moved by more than ``depth_tol`` metres (where
     both images have depth) or a colour channel by more than ``colour_tol`` (of
-    255). Rendering is deterministic, so an untouched scene gives an empty mask.
-    A part touched without moving can still shift a silhouette by a fraction of a
-    pixel, and the few edge pixels that flip between the part and the background
-    behind it change depth by metres; so a depth change counts only where at least
-    ``min_neighbours`` pixels of its 3 x 3 neighbourhood (itself included) changed
-    depth too. Each view is pooled to ``grid x grid`` cells; a cell changed when any of its
-    pixels did. The mask locates a change, it does not measure it: it is what
-    :func:`partwise_success` groups trajectories by. ``change_depth`` is the depth
-    change summed over the pixels whose depth moved, per view pixel (metres):
-    positive when the scene moved away from the cameras (a drawer pushed in),
-    negative when it came towards them (a drawer pulled out).
+    255). A depth change counts only where at least ``min_neighbours`` pixels of
+    its 3 x 3 neighbourhood (itself included) changed depth too: a part touched
+    without moving can flip a few edge pixels between it and the background. Each
+    view is pooled to ``grid x grid`` cells; a cell changed when any of its pixels
+    did. :func:`partwise_success` groups trajectories by the mask. ``change_depth``
+    is the depth change summed over the pixels whose depth moved, per view pixel
+    (metres): positive when the scene moved away from the cameras (a drawer pushed
+    in), negative when it came towards them.
 
-    ``change_motion`` ``[B]`` (metres) is how far the scene moved along the cameras'
-    rays: the mean of the smaller half of the depth changes ``|d1 - d0|`` over the
-    pixels whose depth moved the way of ``change_depth``, all views together (0
-    where none did). The collection records it; the part rule does not read it.
-
-    ``change_displacement`` ``[B]`` (metres) measures the move in 3D, from the
-    cameras' intrinsics and poses: the pixels of O_init whose depth moved are
-    back-projected to points, and for each the distance to the nearest point of
-    O_final's fused cloud (all views) is taken; the displacement is their
-    ``displacement_quantile`` (0.95), which reads the far end of a part (a door's
-    edge, not its hinge). It needs ``obs_init``'s ``intrinsics`` and
-    ``cam2world``; the cameras are fixed, so O_final's are the same.
-    :func:`partwise_success` compares a part's moves by a blend of it and the task
-    embedding's score (:func:`change_size`).
+    ``change_displacement`` (metres) measures the move in 3D: the pixels of O_init
+    whose depth moved are back-projected to points, and for each the distance to
+    the nearest point of O_final's fused cloud (all views) is taken; the
+    displacement is their 0.95 quantile (a door's edge, not its hinge). It needs ``obs_init``'s
+    ``intrinsics`` and ``cam2world`` (the cameras are fixed, so O_final's are the
+    same). :func:`change_size` blends it with the task embedding's score.
 
     Args:
         grid: cells per side of each view's mask.
@@ -103,8 +85,6 @@ class ChangeMask(TensorDictModuleBase):
         colour_tol: colour change that counts, in 0-255 units.
         min_neighbours: depth-changed pixels of a 3 x 3 neighbourhood, itself included, for a
             depth change to count (1: every pixel counts).
-        displacement_quantile: the quantile of the moved points' distances that
-            ``change_displacement`` reports.
 
     Examples:
         >>> import torch
@@ -122,28 +102,22 @@ class ChangeMask(TensorDictModuleBase):
         (torch.Size([1, 2, 4, 4]), 0, 1, True)
         >>> out["change_depth"]  # 64 of 2 x 1024 view pixels, 0.1 m closer
         tensor([-0.0031])
-        >>> out["change_motion"]  # each of them moved 0.1 m
-        tensor([0.1000])
         >>> round(float(out["change_displacement"]), 2)  # the old surface is about 0.1 m from anything now
         0.11
     """
 
-    def __init__(self, grid: int = 16, *, depth_tol: float = 0.004, colour_tol: float = 20.0, min_neighbours: int = 3,
-                 displacement_quantile: float = 0.95):
+    def __init__(self, grid: int = 16, *, depth_tol: float = 0.004, colour_tol: float = 20.0, min_neighbours: int = 3):
         super().__init__()
         if not 1 <= int(min_neighbours) <= 9:
             raise ValueError(f"min_neighbours counts pixels of a 3 x 3 neighbourhood: 1 to 9, got {min_neighbours}")
-        if not 0.0 <= float(displacement_quantile) <= 1.0:
-            raise ValueError(f"displacement_quantile is a quantile: 0 to 1, got {displacement_quantile}")
         self.grid, self.depth_tol, self.colour_tol = int(grid), float(depth_tol), float(colour_tol)
         self.min_neighbours = int(min_neighbours)
-        self.displacement_quantile = float(displacement_quantile)
         #: the robot-hidden images it compares, and the cameras the displacement needs
         self.image_keys = [(keys.OBS_INIT, keys.RGB), (keys.OBS_INIT, keys.DEPTH),
                            (keys.OBS_FINAL, keys.RGB), (keys.OBS_FINAL, keys.DEPTH)]
         self.camera_keys = [(keys.OBS_INIT, keys.INTRINSICS), (keys.OBS_INIT, keys.CAM2WORLD)]
         self.in_keys = self.image_keys + self.camera_keys
-        self.out_keys = [keys.CHANGE_MASK, keys.CHANGE_DEPTH, keys.CHANGE_MOTION, keys.CHANGE_DISPLACEMENT]
+        self.out_keys = [keys.CHANGE_MASK, keys.CHANGE_DEPTH, keys.CHANGE_DISPLACEMENT]
 
     def _depth_moved(self, depth0: torch.Tensor, depth1: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(d1 - d0, moved)`` ``[..., H, W]``: the depth change, and where it counts (both images have depth)."""
@@ -167,20 +141,6 @@ class ChangeMask(TensorDictModuleBase):
         cells = F.adaptive_max_pool2d(pix.reshape(-1, 1, *hw), self.grid)
         return cells.reshape(*lead, self.grid, self.grid).bool()
 
-    @staticmethod
-    def _net(diff: torch.Tensor, moved: torch.Tensor) -> torch.Tensor:
-        return (diff * moved).sum((-1, -2, -3)) / float(diff.shape[-1] * diff.shape[-2] * diff.shape[-3])
-
-    @staticmethod
-    def _motion(diff: torch.Tensor, moved: torch.Tensor, net: torch.Tensor) -> torch.Tensor:
-        along = moved & ((diff > 0) == (net > 0)[..., None, None, None])  # the pixels that moved the net way
-        a = torch.where(along, diff.abs(), torch.inf).flatten(-3)  # [..., V * H * W]
-        n = along.flatten(-3).sum(-1)
-        k = (n + 1) // 2  # the smaller half, the middle one included
-        small = torch.arange(a.shape[-1], device=a.device) < k[..., None]
-        total = torch.where(small, a.sort(-1).values, 0.0).sum(-1)
-        return total / k.clamp_min(1)
-
     def _displacement(self, depth0: torch.Tensor, depth1: torch.Tensor, intrinsics: torch.Tensor,
                       cam2world: torch.Tensor, moved: torch.Tensor) -> torch.Tensor:
         from scipy.spatial import cKDTree
@@ -199,31 +159,8 @@ class ChangeMask(TensorDictModuleBase):
             old, new = p0[b][seen0[b]], p1[b][seen1[b]]
             if len(old) and len(new):
                 dist = cKDTree(new.numpy()).query(old.numpy())[0]
-                out[b] = float(np.quantile(dist, self.displacement_quantile))
+                out[b] = float(np.quantile(dist, 0.95))
         return out.reshape(lead)
-
-    @torch.no_grad()
-    def displacement(self, depth0: torch.Tensor, depth1: torch.Tensor, intrinsics: torch.Tensor,
-                     cam2world: torch.Tensor) -> torch.Tensor:
-        """How far the surface seen in O_init moved, in 3D, from tensors: depth ``[..., V, H, W, 1]`` twice,
-        intrinsics ``[..., V, 3, 3]``, cam2world ``[..., V, 4, 4]`` -> ``[...]`` (metres)."""
-        return self._displacement(depth0, depth1, intrinsics, cam2world, self._depth_moved(depth0, depth1)[1])
-
-    @torch.no_grad()
-    def change(self, rgb0: torch.Tensor, depth0: torch.Tensor, rgb1: torch.Tensor, depth1: torch.Tensor) -> torch.Tensor:
-        """The mask from tensors: rgb ``[..., H, W, 3]`` (0-255), depth ``[..., H, W, 1]`` -> ``[..., grid, grid]``."""
-        return self._cells(self._depth_moved(depth0, depth1)[1], rgb0, rgb1)
-
-    @torch.no_grad()
-    def depth_change(self, depth0: torch.Tensor, depth1: torch.Tensor) -> torch.Tensor:
-        """Net depth change from tensors: ``[..., V, H, W, 1]`` twice -> ``[...]`` (metres per view pixel)."""
-        return self._net(*self._depth_moved(depth0, depth1))
-
-    @torch.no_grad()
-    def motion(self, depth0: torch.Tensor, depth1: torch.Tensor) -> torch.Tensor:
-        """How far the scene moved, from tensors: ``[..., V, H, W, 1]`` twice -> ``[...]`` (metres)."""
-        diff, moved = self._depth_moved(depth0, depth1)
-        return self._motion(diff, moved, self._net(diff, moved))
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -234,9 +171,7 @@ class ChangeMask(TensorDictModuleBase):
         rgb0, d0, rgb1, d1 = (tensordict.get(k) for k in self.image_keys)
         diff, moved = self._depth_moved(d0, d1)  # once, for every output
         tensordict.set(keys.CHANGE_MASK, self._cells(moved, rgb0, rgb1))
-        net = self._net(diff, moved)
-        tensordict.set(keys.CHANGE_DEPTH, net)
-        tensordict.set(keys.CHANGE_MOTION, self._motion(diff, moved, net))
+        tensordict.set(keys.CHANGE_DEPTH, (diff * moved).sum((-1, -2, -3)) / float(math.prod(diff.shape[-3:])))
         intrinsics, cam2world = (tensordict.get(k) for k in self.camera_keys)
         tensordict.set(keys.CHANGE_DISPLACEMENT, self._displacement(d0, d1, intrinsics, cam2world, moved))
         return tensordict
@@ -272,28 +207,20 @@ def change_groups(masks, *, overlap: float = 0.5) -> np.ndarray:
     return np.array([first[lab] for lab in raw], dtype=np.int64)
 
 
-def partwise_success(scores, masks, *, ratio: float = PART_RATIO, overlap: float = 0.5,
-                     floor: float = 1e-5, depth_change=None) -> tuple[np.ndarray, np.ndarray]:
+def partwise_success(scores, masks, *, depth_change, ratio: float = PART_RATIO, overlap: float = 0.5,
+                     floor: float = 1e-5) -> tuple[np.ndarray, np.ndarray]:
     """Success per moving part, without labels: ``(passed [N] bool, part [N] int)`` for one object's trajectories.
 
-    Every object starts half-open, each joint at the middle of its range, so a
-    part can move half its range either way, and across many trajectories the
-    largest change a part shows is close to a move to one of its limits. The
-    trajectories whose score is above the noise ``floor`` are grouped by where
-    they changed the scene (:func:`change_groups`), and one passes when its score
-    reaches ``ratio`` times the largest score of its group. The collection loop
-    passes :func:`change_size` as the scores, which grows with the move.
-    ``part`` is the group (-1: nothing changed).
-
-    With ``depth_change`` (``[N]``, :class:`ChangeMask`'s ``change_depth``) each
-    group is split by the direction of the move, towards the cameras or away,
-    and each direction is compared with its own largest change (the collection
-    loop does).
-
-    The rule needs an object's trajectories together, and it trusts that each
-    group's largest change is a real move: a part that was only ever nudged has
-    its largest nudge pass. The collection loop applies it to each object after
-    every round (see :meth:`~actaim2.collectors.IterativeCollector.calibrate`).
+    Every object starts half-open, so across many trajectories the largest change a
+    part shows is close to a move to one of its limits. The trajectories whose score
+    is above the noise ``floor`` are grouped by where they changed the scene
+    (:func:`change_groups`), each group is split by the direction of the move
+    (``depth_change`` ``[N]``, :class:`ChangeMask`'s ``change_depth``: towards the
+    cameras or away), and one passes when its score reaches ``ratio`` times the
+    largest of its group and direction. ``part`` is the group (-1: nothing changed).
+    The collection loop passes :func:`change_size` as the scores, for each object
+    after every round (:meth:`~actaim2.collectors.IterativeCollector.calibrate`). A
+    part that was only ever nudged has its largest nudge pass.
 
     Examples:
         >>> import numpy as np
@@ -301,7 +228,7 @@ def partwise_success(scores, masks, *, ratio: float = PART_RATIO, overlap: float
         >>> drawer[:, :2], door[:, 8:] = True, True
         >>> masks = np.concatenate([drawer, door, np.zeros((1, 16), bool)])
         >>> scores = [0.02, 0.005, 0.3, 0.1, 0.0]  # a full and a slight move of each part; a miss
-        >>> passed, part = partwise_success(scores, masks)
+        >>> passed, part = partwise_success(scores, masks, depth_change=[-0.01] * 5)
         >>> passed.tolist(), part.tolist()
         ([True, False, True, False, False], [0, 0, 1, 1, -1])
     """
@@ -309,12 +236,12 @@ def partwise_success(scores, masks, *, ratio: float = PART_RATIO, overlap: float
     m = np.asarray(masks, dtype=bool).reshape(len(s), -1)
     passed, part = np.zeros(len(s), dtype=bool), np.full(len(s), -1, dtype=np.int64)
     idx = np.flatnonzero((s > floor) & m.any(1))
-    d = None if depth_change is None else np.asarray(depth_change, dtype=np.float64).reshape(-1)
-    if d is not None and len(d) != len(s):
+    d = np.asarray(depth_change, dtype=np.float64).reshape(-1)
+    if len(d) != len(s):
         raise ValueError(f"partwise_success: {len(s)} scores but {len(d)} depth changes")
     if len(idx):
         part[idx] = change_groups(m[idx], overlap=overlap)
-        passed[idx] = group_shares(s[idx], part[idx], None if d is None else d[idx]) >= ratio
+        passed[idx] = group_shares(s[idx], part[idx], d[idx]) >= ratio
     return passed, part
 
 

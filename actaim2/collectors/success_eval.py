@@ -1,20 +1,14 @@
 """Measure the visual success filter against ground truth on procedural objects.
 
-Evaluation trajectories mix uniformly random key poses with scripted
-interactions built from the procedural objects' known handles (each moving a
-part by a random fraction of its range), so that both outcomes are well
-represented; a scripted interaction is used on an object only where a trial
-run shows that it works there. This is evaluation data only: nothing is tuned
-on it, and the filter never sees which trajectories were scripted. Ground
-truth labels a trajectory a success when some joint moved by at least
-``threshold`` of its range.
-
-Both of the filter's rules are scored on the same trajectories: one threshold,
-calibrated without labels on other objects than those scored, and the part rule
-(:func:`~actaim2.collectors.success.partwise_success`), which judges each scored
-object's trajectories against one another, with no labels and no calibration
-objects. The part rule needs enough trajectories per object for each part's
-largest change to be a move to a limit: ask for more ``trajectories`` to give it them.
+Evaluation trajectories mix uniformly random key poses with scripted interactions
+built from the procedural objects' known handles (each moving a part by a random
+fraction of its range), used on an object only where a trial run shows that they
+work there. Nothing is tuned on this data, and the filter never sees which
+trajectories were scripted. Ground truth labels a trajectory a success when some
+joint moved by at least ``gt_threshold`` of its range. Both rules are scored: one
+threshold calibrated without labels on other objects, and the part rule
+(:func:`~actaim2.collectors.success.partwise_success`), which needs enough
+trajectories per object for each part's largest change to be a move to a limit.
 """
 
 from __future__ import annotations
@@ -74,20 +68,16 @@ def collect_scored(objects, per_object: int, *, embedder: TaskEmbedder, scripted
                    progress: bool = True) -> dict:
     """Run ``per_object`` trajectories on each object; return per-trajectory scores and labels.
 
-    The scripted interactions that work on an object (:func:`workable_interactions`,
-    tried once each beforehand and not scored) make a share ``scripted_fraction`` of
-    its trajectories: each moves its part by a uniform ``0.05 .. max_amount`` of its
-    range (from the middle, 0.5 reaches the limit and a larger amount pushes against
-    it). The rest, and all of an object with no workable interaction (a faucet's
-    knobs, which a straight move cannot turn), are uniformly random key poses. A
-    scripted move too small to script (a handle close to its joint's axis, moved by
-    a small amount) is replaced by a random one.
+    The interactions that work on an object (:func:`workable_interactions`) make a share
+    ``scripted_fraction`` of its trajectories, each moving its part by a uniform ``0.05 ..
+    max_amount`` of its range from the middle (0.5 reaches the limit). The rest, and all of an
+    object with no workable interaction, are uniformly random key poses (as is a move too small
+    to script).
 
     Returns ``{"object", "kind", "score", "mask", "depth", "displacement", "label", "change"}``
     lists (``mask``, ``depth``, ``displacement``: :class:`~actaim2.collectors.success.ChangeMask`'s
-    flat mask, depth change and displacement; ``change`` is the largest ``|Δq| / range``, validation
-    only) and
-    ``"interactions"``: per object, how many catalog entries there were and how many worked.
+    outputs; ``change``: the largest ``|Δq| / range``) and ``"interactions"``: per object, how many
+    catalog entries there were and how many worked.
     """
     rng = np.random.default_rng(seed)
     masker = ChangeMask()

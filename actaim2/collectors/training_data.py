@@ -8,14 +8,10 @@
   pose for the others), z, the stage and a_i as the target.
 
 Both add a ``sample_weight`` (:func:`visual_mode_weights`) that :func:`~actaim2.training.fit`
-draws minibatches by: every way the filter saw an object move (its part-and-direction groups)
-counts as much as every other, however often the samplers found it (a way seen only once counts
-half). ``min_share`` leaves out the moves that fall short of their way's largest
-(:func:`successful_records`). (why: docs/experiments/training-data.md)
-
-The observation the policy sees is rendered by :class:`~actaim2.envs.transforms.ObservationViews`, the
-same module the closed-loop policy uses, so training and execution match.
-Ground truth is copied under ``validation`` for evaluation only.
+draws minibatches by; ``min_share`` leaves out the moves that fall short of their way's largest
+(:func:`successful_records`). The views are rendered by
+:class:`~actaim2.envs.transforms.ObservationViews`, as in the closed-loop policy. Ground truth
+is copied under ``validation`` for evaluation only.
 """
 
 from __future__ import annotations
@@ -42,7 +38,6 @@ def successful_records(ds: TrajectoryDataset, threshold: float | None = None, *,
 
     ``min_share``: keep only those whose change is at least this share of the largest change of
     their visual way (:func:`change_shares`); None keeps every one the filter kept.
-    (why: docs/experiments/training-data.md)
     """
     if threshold is None and ds.state.get("threshold") is None and "passed" not in ds.state:
         raise ValueError(f"{ds.root} has no calibrated success filter yet (collect a round first, or pass threshold=)")
@@ -81,11 +76,9 @@ def _visual_way(ds: TrajectoryDataset, rec: dict, *, directional: bool = True) -
 def change_shares(ds: TrajectoryDataset, recs: list[dict]) -> np.ndarray:
     """``[M]``: each record's change over the largest change among ``recs`` of its visual way.
 
-    The change is the size the dataset's part rule compared (from each record's score and
-    ``change_displacement``: :func:`~actaim2.collectors.success.change_size`), and the way is the record's
-    part and the direction of its move
-    (:func:`~actaim2.collectors.success.group_shares`). A dataset judged by a threshold has one
-    part per object and its scores are compared. No ground truth is read.
+    The change is what the dataset's part rule compared (:func:`~actaim2.collectors.success.change_size`),
+    the way the record's part and direction (:func:`~actaim2.collectors.success.group_shares`); a dataset
+    judged by a threshold has one part per object and its scores are compared. No ground truth is read.
     """
     size, parts, depth = _change_sizes(ds, recs)
     return group_shares(size, parts, depth)
@@ -115,8 +108,7 @@ def visual_mode_weights(ds: TrajectoryDataset, recs: list[dict], *, min_count: i
     A way is the filter's own (object, part, towards-the-cameras-or-not): the part is the record's
     group in the part rule (``ds.state["parts"]``, see :func:`~actaim2.collectors.success.partwise_success`;
     one group per object when the dataset was judged by a threshold) and the direction the sign of its
-    ``change_depth``. A way seen fewer than ``min_count`` times weighs less: a lone trajectory is as
-    often the filter's mistake as a mode. (why: docs/experiments/training-data.md)
+    ``change_depth``. Default ``min_count`` chosen in docs/experiments/training-data.md.
 
     Raises:
         ValueError: ``min_count`` below 1.

@@ -139,7 +139,6 @@ def voxel_downsample(points: torch.Tensor, colors: torch.Tensor, valid: torch.Te
 
 def fuse_point_cloud(rgb: torch.Tensor, depth: torch.Tensor, intrinsics: torch.Tensor, cam2world: torch.Tensor,
                      *, num_points: int = 8192, bounds: torch.Tensor | None = None, voxel_size: float | None = 0.005,
-                     segmentation: torch.Tensor | None = None, keep_ids: Sequence[int] | None = None,
                      generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """One world-frame RGB point cloud of fixed size from V RGB-D cameras.
 
@@ -150,8 +149,6 @@ def fuse_point_cloud(rgb: torch.Tensor, depth: torch.Tensor, intrinsics: torch.T
         num_points: points per cloud.
         bounds: ``[2, 3]`` workspace box; points outside are dropped.
         voxel_size: voxel edge for downsampling (metres), or None for none.
-        segmentation: ``[B, V, H, W, 1]`` ids, with ``keep_ids`` the ids to keep
-            (crop to the object).
         generator: for reproducible sampling.
 
     Returns:
@@ -166,9 +163,6 @@ def fuse_point_cloud(rgb: torch.Tensor, depth: torch.Tensor, intrinsics: torch.T
     if bounds is not None:
         b = bounds.to(pts)
         valid &= ((pts >= b[0]) & (pts <= b[1])).all(-1)
-    if segmentation is not None and keep_ids is not None:
-        ids = torch.as_tensor(list(keep_ids), device=segmentation.device, dtype=segmentation.dtype)
-        valid &= torch.isin(segmentation.reshape(B, -1), ids)
     if voxel_size:
         pts, col, valid = voxel_downsample(pts, col, valid, voxel_size,
                                            origin=None if bounds is None else bounds[0].to(pts))
@@ -264,19 +258,9 @@ class OrthoViews:
         local = torch.einsum("vij,...pj->...vpi", f, points - c) / (2 * self.half_size) + 0.5
         return torch.cat([local[..., :2] * self.image_size, local[..., 2:]], -1)
 
-    def from_view(self, coords: torch.Tensor, view: int | torch.Tensor) -> torch.Tensor:
-        """Inverse of :meth:`to_view` for one view: ``[..., 3]`` (column, row, depth) -> ``[..., 3]`` world."""
-        f = self.frames.to(coords)[view]
-        local = torch.cat([coords[..., :2] / self.image_size, coords[..., 2:]], -1) - 0.5
-        return torch.einsum("...ji,...j->...i", f, local * (2 * self.half_size)) + self.center.to(coords)
-
     def point_to_pixel(self, points: torch.Tensor) -> torch.Tensor:
         """``[..., P, 3]`` -> ``[..., P, V, 2]`` continuous pixel coordinates (column, row) in every view."""
         return self.to_view(points)[..., :2].movedim(-3, -2)
-
-    def pixel_to_point(self, pixel: torch.Tensor, depth: torch.Tensor, view: int) -> torch.Tensor:
-        """A pixel ``[..., 2]`` of ``view`` with its depth ``[...]`` in [0, 1] -> world point ``[..., 3]``."""
-        return self.from_view(torch.cat([pixel, depth[..., None]], -1), view)
 
     def triangulate(self, pixels: torch.Tensor) -> torch.Tensor:
         """World point from its pixels in every view, ``[..., V, 2]`` -> ``[..., 3]`` (least squares)."""
@@ -326,14 +310,6 @@ class OrthoViews:
         out[:, :, 9] = occf
         return out.reshape(B, V, len(VIEW_CHANNELS), S, S)
 
-    def _check_views(self, views: torch.Tensor, what: str) -> tuple[int, ...]:
-        """``views``' shape ``(B, V, C, S, S)``, or ValueError naming ``what`` where they are not rendered views of
-        these orthographic views."""
-        if views.dim() != 5 or views.shape[2] != len(VIEW_CHANNELS) or views.shape[1] != len(self.views):
-            raise ValueError(f"{what}: views {tuple(views.shape)} are not [B, {len(self.views)}, "
-                             f"{len(VIEW_CHANNELS)}, S, S] views of these {len(self.views)} orthographic views")
-        return tuple(views.shape)
-
     def shift_views(self, views: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
         """Rendered views ``[B, V, 10, S, S]`` of a cloud, as they would be of the same cloud moved by
         ``shift`` ``[B, 3]`` whole voxels (:attr:`pixel_size`) along the world axes.
@@ -342,10 +318,12 @@ class OrthoViews:
         pixels and its depth and coordinate channels by constants: the result is what :meth:`render`
         gives for the moved points wherever the cloud stays inside the cube. Near its faces it differs:
         nothing comes in from outside (those points were never rendered), and a pixel whose nearest point
-        leaves the cube is left empty where :meth:`render` would show the point behind it. RVT augments its
-        training samples with moves like these.
+        leaves the cube is left empty where :meth:`render` would show the point behind it.
         """
-        B, V, C, S, _ = self._check_views(views, "shift_views")
+        if views.dim() != 5 or views.shape[2] != len(VIEW_CHANNELS) or views.shape[1] != len(self.views):
+            raise ValueError(f"shift_views: views {tuple(views.shape)} are not [B, {len(self.views)}, "
+                             f"{len(VIEW_CHANNELS)}, S, S] views of these {len(self.views)} orthographic views")
+        B, V, C, S, _ = views.shape
         if shift.shape != (B, 3):
             raise ValueError(f"shift_views: shift must be [B, 3] = [{B}, 3] voxels, got {tuple(shift.shape)}")
         t = shift.to(views).round()
@@ -365,49 +343,35 @@ class OrthoViews:
                          views[:, :, 7:9], occf[:, :, None]], 2)
         return out
 
-    def grid_points(self, resolution: int) -> torch.Tensor:
-        """``[R^3, 3]`` centres of a regular grid over the workspace cube."""
-        lin = (torch.arange(resolution, dtype=torch.float32) + 0.5) / resolution * 2 - 1
-        g = torch.stack(torch.meshgrid(lin, lin, lin, indexing="ij"), -1).reshape(-1, 3)
-        return g * self.half_size + self.center
+    def heatmaps_to_point(self, heatmaps: torch.Tensor) -> torch.Tensor:
+        """The 3D point ``[B, 3]`` whose projections score best on per-view heatmaps ``[B, V, S, S]``
+        (non-negative: probabilities or softmaxed logits).
 
-    def heatmaps_to_point(self, heatmaps: torch.Tensor, *, resolution: int | None = None,
-                          eps: float = 1e-12, refine: int = 2) -> torch.Tensor:
-        """The 3D point whose projections score best on per-view heatmaps.
-
-        Each candidate of a grid over the workspace is scored by the sum over
-        views of the log heatmap value at its projection; the best candidate is
-        refined on a finer grid around it.
-
-        Args:
-            heatmaps: ``[B, V, S, S]`` non-negative (probabilities or softmaxed logits).
-            resolution: candidate grid per axis (default ``S // 2``; the refinement recovers the rest).
-            refine: half-width (pixels) of a local soft-argmax window in each view
-                around the best candidate's projection; the sub-pixel pixels are then
-                triangulated (0 disables it).
-
-        Returns:
-            ``[B, 3]`` world points.
+        Each candidate of a grid over the workspace (``max(8, S // 2)`` per axis) is scored by the sum over
+        views of the log heatmap value at its projection; the best candidate is refined on a finer grid
+        around it, then to sub-pixel: the heatmap's centre of mass in a 5 x 5 window around its projection
+        in each view, triangulated.
         """
         B = heatmaps.shape[0]
         S = self.image_size
+        eps, refine = 1e-12, 2
         logh = torch.log(heatmaps.clamp_min(0) + eps).reshape(B, len(self.views), -1)
-        res = resolution or max(8, S // 2)
+        res = max(8, S // 2)
 
         def score(cands: torch.Tensor) -> torch.Tensor:  # cands [B, P, 3] -> [B, P]
             pix = self.to_view(cands)[..., :2].floor().long().clamp(0, S - 1)  # [B, V, P, 2]
             lin = pix[..., 1] * S + pix[..., 0]
             return logh.gather(2, lin).sum(1)
 
-        grid = self.grid_points(res).to(heatmaps)
+        lin = (torch.arange(res, dtype=torch.float32) + 0.5) / res * 2 - 1  # a regular grid over the cube
+        grid = (torch.stack(torch.meshgrid(lin, lin, lin, indexing="ij"), -1).reshape(-1, 3) * self.half_size
+                + self.center).to(heatmaps)
         best = grid[score(grid.expand(B, -1, -1)).argmax(1)]  # [B, 3]
         step = 2 * self.half_size / res
         fine = torch.stack(torch.meshgrid(*[torch.linspace(-step, step, 9, device=heatmaps.device)] * 3,
                                           indexing="ij"), -1).reshape(-1, 3)
         cands = best[:, None] + fine[None]
         point = cands.gather(1, score(cands).argmax(1)[:, None, None].expand(-1, 1, 3)).squeeze(1)
-        if not refine:
-            return point
         # sub-pixel: the heatmap's centre of mass in a small window around the projection, per view
         V = len(self.views)
         pix = self.to_view(point[:, None])[..., 0, :2].floor().long()  # [B, V, 2]

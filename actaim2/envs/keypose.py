@@ -6,11 +6,11 @@ and a gripper state (1 = open, 0 = closed). :class:`KeyPoses` is a
 Its flat form, ``[..., 4, 8]`` = position (3), quaternion (4), gripper (1), is
 what torchrl envs and policies exchange under ``"action"``.
 
-Rotations convert to matrices, to the paper's ``(p, R, q)`` and to the XYZ
-Euler angles of ManiSkill's ``pd_ee_pose`` controller. The Euler conversion
-runs in float64 through SciPy, which stays correct at the gimbal-lock case of
-a horizontal approach (the TCP z-axis along +-x), where ManiSkill's own
-matrix-to-Euler conversion is off by about 1.5 rad.
+Rotations convert to matrices and to the XYZ Euler angles of ManiSkill's
+``pd_ee_pose`` controller. The Euler conversion runs in float64 through SciPy,
+which stays correct at the gimbal-lock case of a horizontal approach (the TCP
+z-axis along +-x), where ManiSkill's own matrix-to-Euler conversion is off by
+about 1.5 rad.
 """
 
 from __future__ import annotations
@@ -165,14 +165,6 @@ class KeyPoses:
         """``[..., 3, 3]``."""
         return quat_to_matrix(self.quaternion)
 
-    def to_prq(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """The paper's ``(p, R, q)``: position, rotation matrix, gripper state in {0, 1}."""
-        return self.position, self.rotation_matrix(), (self.gripper > 0.5).to(self.position.dtype)
-
-    def euler_xyz(self) -> torch.Tensor:
-        """``[..., 3]`` XYZ Euler angles for ``pd_ee_pose``."""
-        return quat_to_euler_xyz(self.quaternion)
-
     def problems(self, *, bounds: torch.Tensor | None = None, tol: float = 1e-3) -> list[list[str]]:
         """Per batch entry (flattened), the list of what is wrong; empty lists are valid."""
         n_stage = self.shape[-1] if len(self.shape) else 1
@@ -204,9 +196,3 @@ class KeyPoses:
         """Boolean validity per batch entry (shape: the batch shape without the stage dim)."""
         ok = torch.tensor([not p for p in self.problems(bounds=bounds, tol=tol)], dtype=torch.bool)
         return ok.reshape(self.shape[:-1]) if len(self.shape) > 1 else ok.reshape(())
-
-    def check(self, *, bounds: torch.Tensor | None = None, tol: float = 1e-3) -> None:
-        """Raise :class:`InvalidKeyPoseError` naming every problem, if any."""
-        msgs = [f"[{i}] " + "; ".join(p) for i, p in enumerate(self.problems(bounds=bounds, tol=tol)) if p]
-        if msgs:
-            raise InvalidKeyPoseError("invalid key poses: " + " | ".join(msgs))

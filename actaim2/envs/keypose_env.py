@@ -55,7 +55,6 @@ class KeyPoseEnv(EnvBase):
         sim_backend: ``"auto"``, ``"physx_cpu"`` or ``"physx_cuda"``.
         primitive_config: a :class:`~actaim2.envs.primitive.PrimitiveConfig`.
         include_validation: write the validation-only ground truth (default True).
-        segmentation: also capture per-pixel segmentation.
         **task_kwargs: further keyword arguments of the task.
 
     Examples:
@@ -68,7 +67,7 @@ class KeyPoseEnv(EnvBase):
     def __init__(self, object="storage_furniture:0", *, stepwise: bool = False, num_envs: int = 1,
                  camera_width: int = 128, camera_height: int = 128, num_cameras: int = 5,
                  sim_backend: str = "auto", primitive_config: PrimitiveConfig | None = None,
-                 include_validation: bool = True, segmentation: bool = False, **task_kwargs):
+                 include_validation: bool = True, **task_kwargs):
         gpu = sim_backend in ("physx_cuda", "gpu") or (sim_backend == "auto" and num_envs > 1)
         control_mode = "pd_ee_pose" if gpu else "pd_joint_pos"
         obs_mode = "state"  # physics steps render nothing; cameras are captured at key poses only
@@ -82,7 +81,7 @@ class KeyPoseEnv(EnvBase):
         super().__init__(device=base.device, batch_size=torch.Size([base.num_envs]))
         self.stepwise = bool(stepwise)
         self.include_validation = include_validation
-        self.primitive = KeyPosePrimitive(self._gym, primitive_config, segmentation=segmentation)
+        self.primitive = KeyPosePrimitive(self._gym, primitive_config)
         self._seed: int | None = None
         self._stage = torch.zeros(self.batch_size, dtype=torch.long, device=self.device)
         self._grip_prev = torch.full(self.batch_size, OPEN, device=self.device)
@@ -96,10 +95,6 @@ class KeyPoseEnv(EnvBase):
     def base_env(self):
         """The unwrapped ManiSkill task."""
         return self._gym.unwrapped
-
-    @property
-    def object_name(self) -> str:
-        return self.base_env.assets[0].name
 
     @property
     def workspace(self) -> torch.Tensor:

@@ -38,13 +38,12 @@ def _as_tensor(x, device) -> torch.Tensor:
     return torch.as_tensor(np.asarray(x), device=device)
 
 
-def stack_cameras(sensor_data: Mapping, sensor_param: Mapping, *, names=None) -> dict[str, torch.Tensor]:
+def stack_cameras(sensor_data: Mapping, sensor_param: Mapping) -> dict[str, torch.Tensor]:
     """Stack ManiSkill's per-camera ``sensor_data`` / ``sensor_param`` into the view-stacked schema.
 
     Args:
         sensor_data: ``{camera: {"rgb": [B,H,W,3] uint8, "depth": [B,H,W,1] int16 mm, ...}}``.
         sensor_param: ``{camera: {"intrinsic_cv": [B,3,3], "extrinsic_cv": [B,3,4], ...}}``.
-        names: camera order (default: the dict order of ``sensor_data``).
 
     Returns:
         A dict keyed by :mod:`actaim2.keys` names with a view dimension after the batch.
@@ -52,7 +51,7 @@ def stack_cameras(sensor_data: Mapping, sensor_param: Mapping, *, names=None) ->
     Raises:
         ValueError: cameras of different sizes, or a camera missing its parameters.
     """
-    names = list(sensor_data) if names is None else list(names)
+    names = list(sensor_data)  # the cameras in the dict's order
     if not names:
         return {}
     sizes = {n: tuple(sensor_data[n]["rgb"].shape[-3:-1]) if "rgb" in sensor_data[n]

@@ -26,8 +26,10 @@ from .keypose import (
     OPEN,
     InvalidKeyPoseError,
     KeyPoses,
+    matrix_to_quat,
     quat_angle,
     quat_to_euler_xyz,
+    quat_to_matrix,
     slerp,
 )
 from .maniskill_env import stack_cameras
@@ -60,7 +62,6 @@ class PrimitiveConfig:
     reach_radius: float = 1.0
 
 
-
 class KeyPosePrimitive:
     """Executes :class:`~actaim2.envs.keypose.KeyPoses` on an ``ActAIM2-Articulated-v1`` env.
 
@@ -69,9 +70,9 @@ class KeyPosePrimitive:
             (waypoints through pinocchio IK, then joint PD control: the CPU default)
             or ``"pd_ee_pose"`` (ManiSkill's batched end-effector control, for the GPU sim).
         config: a :class:`PrimitiveConfig`.
-        workspace: ``[2, 3]`` box that key poses must lie in (default: the
-            object's box from ``workspace_bounds(margin=0.3)``).
-        segmentation: also capture per-pixel segmentation (default: as the env's ``obs_mode``).
+
+    Key poses must lie in :attr:`workspace`, the object's box from ``workspace_bounds(margin=0.3)``
+    (None, no check, for a task without one).
 
     Examples:
         >>> import gymnasium as gym
@@ -82,8 +83,7 @@ class KeyPosePrimitive:
         >>> traj["primitive", "reached"]  # doctest: +SKIP
     """
 
-    def __init__(self, env, config: PrimitiveConfig | None = None, *, workspace: torch.Tensor | None = None,
-                 segmentation: bool | None = None):
+    def __init__(self, env, config: PrimitiveConfig | None = None):
         self.base = env.unwrapped if hasattr(env, "unwrapped") else env
         mode = getattr(self.base, "control_mode", None)
         if mode not in ("pd_joint_pos", "pd_ee_pose"):
@@ -91,12 +91,9 @@ class KeyPosePrimitive:
                              f"default) or 'pd_ee_pose' (batched, for the GPU sim); the env has {mode!r}")
         self.joint_control = mode == "pd_joint_pos"
         self.config = config or PrimitiveConfig()
-        self.segmentation = segmentation
         self.device = self.base.device
         self.num_envs = self.base.num_envs
-        if workspace is None and hasattr(self.base, "workspace_bounds"):
-            workspace = self.base.workspace_bounds(margin=0.3)
-        self.workspace = None if workspace is None else torch.as_tensor(workspace, dtype=torch.float32)
+        self.workspace = self.base.workspace_bounds(margin=0.3) if hasattr(self.base, "workspace_bounds") else None
         self.control_steps = 0  # control steps taken since construction (for benchmarks)
         if self.joint_control:
             robot = self.base.agent.robot
@@ -119,8 +116,6 @@ class KeyPosePrimitive:
 
     def _to_root(self, p: torch.Tensor, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """World -> robot-root frame, for ``p [..., B, 3]`` and ``q [..., B, 4]``."""
-        from .keypose import matrix_to_quat, quat_to_matrix
-
         rp, rq = self._root()
         R = quat_to_matrix(rq).to(p)  # [B, 3, 3]
         p_root = torch.einsum("bji,...bj->...bi", R, p - rp.to(p))
@@ -216,7 +211,7 @@ class KeyPosePrimitive:
 
     def capture(self, *, hide_robot: bool) -> TensorDict:
         """All cameras now, in the view-stacked key schema, ``[num_envs]``."""
-        raw = self.base.capture_sensors(hide_robot=hide_robot, segmentation=self.segmentation)
+        raw = self.base.capture_sensors(hide_robot=hide_robot)
         return TensorDict(stack_cameras(raw["sensor_data"], raw["sensor_param"]), batch_size=[self.num_envs],
                           device=self.device)
 

@@ -11,14 +11,13 @@ from PIL import Image, ImageDraw
 from .. import keys
 
 
-def depth_to_image(depth: np.ndarray, *, near: float | None = None, far: float | None = None) -> np.ndarray:
-    """Colour-free visualisation of a depth map in metres (0 = no return): near is bright."""
+def depth_to_image(depth: np.ndarray) -> np.ndarray:
+    """Colour-free visualisation of a depth map in metres (0 = no return): the nearest is bright."""
     d = np.asarray(depth, dtype=np.float32).squeeze(-1)
     valid = d > 0
     if not valid.any():
         return np.zeros((*d.shape, 3), np.uint8)
-    lo = float(d[valid].min()) if near is None else near
-    hi = float(d[valid].max()) if far is None else far
+    lo, hi = float(d[valid].min()), float(d[valid].max())
     g = np.where(valid, 1.0 - (d - lo) / max(hi - lo, 1e-6), 0.0)
     return np.repeat((np.clip(g, 0, 1) * 255).astype(np.uint8)[..., None], 3, -1)
 
@@ -74,8 +73,6 @@ def render_object(obj: str, out_dir: str | os.PathLike, *, width: int = 128, hei
     sheet_path = out / "contact_sheet.png"
     sheet.save(sheet_path)
     return {"object": obj, "images": paths, "contact_sheet": str(sheet_path)}
-
-
 
 
 def ortho_views_image(views, *, names=None, scale: int = 2) -> Image.Image:

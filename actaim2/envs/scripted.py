@@ -14,12 +14,11 @@ import torch
 
 from .keypose import CLOSED, OPEN, KeyPoses, look_rotation
 from .objects import ArticulatedObjectAsset
-from .task import Placement
+from .objects.loader import _axis_angle
+from .task import Placement, place_object
 
 
 def _rotate_about(point: np.ndarray, pivot: np.ndarray, axis: np.ndarray, angle: float) -> np.ndarray:
-    from .objects.loader import _axis_angle
-
     return pivot + _axis_angle(axis, angle) @ (point - pivot)
 
 
@@ -130,8 +129,6 @@ def interaction_catalog(asset: ArticulatedObjectAsset, placement: Placement | No
     (a knob turned about its own axis) are left out. Returns dicts of
     ``scripted_keyposes`` keyword arguments.
     """
-    from .task import place_object
-
     placement = placement or place_object(asset)
     out = []
     for j in asset.joints:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -94,20 +93,19 @@ def object_workspace_bounds(assets, placements, *, margin: float = 0.1) -> torch
     return torch.tensor(np.stack([lo, hi]), dtype=torch.float32)
 
 
-def workspace_bounds_of(obj, *, margin: float = 0.1, standoff: float = 0.42) -> torch.Tensor:
-    """The task's :meth:`~ActAIM2ArticulatedEnv.workspace_bounds` for an object spec, without building a scene."""
+def workspace_bounds_of(obj, *, margin: float = 0.1) -> torch.Tensor:
+    """The task's :meth:`~ActAIM2ArticulatedEnv.workspace_bounds` for an object spec (at the default
+    standoff), without building a scene."""
     asset = resolve_object(obj)
-    return object_workspace_bounds([asset], [place_object(asset, standoff=standoff)], margin=margin)
+    return object_workspace_bounds([asset], [place_object(asset)], margin=margin)
 
 
-def camera_poses(bounds: np.ndarray, *, num_cameras: int = 5, elevation_deg: float = 30.0,
-                 azimuths_deg: Sequence[float] | None = None, fov: float = 1.0) -> list[sapien.Pose]:
+def camera_poses(bounds: np.ndarray, *, num_cameras: int = 5, fov: float = 1.0) -> list[sapien.Pose]:
     """Poses of cameras that encircle an object with world ``bounds``.
 
-    ``num_cameras - 1`` cameras stand on a ring around the object (default
-    azimuths spread over the front half and the sides, where the robot works)
-    and the last one looks down from above. Each is far enough to see the
-    whole object with field of view ``fov`` (radians).
+    ``num_cameras - 1`` cameras stand on a ring around the object, 30 degrees up, at azimuths spread
+    over the front half and the sides, where the robot works, and the last one looks down from above.
+    Each is far enough to see the whole object with field of view ``fov`` (radians).
     """
     if num_cameras < 1:
         raise ValueError(f"num_cameras must be >= 1, got {num_cameras}")
@@ -115,13 +113,10 @@ def camera_poses(bounds: np.ndarray, *, num_cameras: int = 5, elevation_deg: flo
     radius_obj = 0.5 * float(np.linalg.norm(bounds[1] - bounds[0]))
     dist = max(0.7, 0.95 * radius_obj / math.sin(fov / 2))
     n_ring = num_cameras - 1 if num_cameras > 1 else 1
-    if azimuths_deg is None:
-        # 180 deg faces the robot side (-x). Spread from front-left to front-right through the sides.
-        azimuths_deg = [180.0] if n_ring == 1 else list(np.linspace(180 - 110, 180 + 110, n_ring))
-    if len(azimuths_deg) != n_ring:
-        raise ValueError(f"expected {n_ring} azimuths, got {len(azimuths_deg)}")
+    # 180 deg faces the robot side (-x). Spread from front-left to front-right through the sides.
+    azimuths_deg = [180.0] if n_ring == 1 else list(np.linspace(180 - 110, 180 + 110, n_ring))
     poses = []
-    el = math.radians(elevation_deg)
+    el = math.radians(30.0)
     for az in azimuths_deg:
         a = math.radians(az)
         eye = centre + dist * np.array([math.cos(el) * math.cos(a), math.cos(el) * math.sin(a), math.sin(el)])
@@ -174,7 +169,7 @@ class ActAIM2ArticulatedEnv(BaseEnv):
     """
 
     SUPPORTED_ROBOTS = ["panda"]
-    SUPPORTED_REWARD_MODES = ("none", "sparse")
+    SUPPORTED_REWARD_MODES = ("none",)
     agent: Panda
 
     def __init__(self, *args, object="storage_furniture:0", robot_uids="panda", num_cameras: int = 5,
@@ -299,9 +294,6 @@ class ActAIM2ArticulatedEnv(BaseEnv):
         return dict(max_joint_change=change.max(dim=-1).values,
                     moved=change.max(dim=-1).values >= self.success_threshold)
 
-    def compute_sparse_reward(self, obs, action, info):
-        return info["moved"].float()
-
     # --- validation-only ground truth ---------------------------------------------------
     def ground_truth(self) -> dict[str, torch.Tensor]:
         """Joint values and limits of the object: for validation code only, never for a policy.
@@ -330,10 +322,6 @@ class ActAIM2ArticulatedEnv(BaseEnv):
         """
         return object_workspace_bounds(self.assets, self.placements, margin=margin)
 
-    def object_segmentation_ids(self) -> list[int]:
-        """Segmentation ids of the object's links (to crop a point cloud to the object)."""
-        return sorted({int(i) for link in self.object.links for i in link.per_scene_id.reshape(-1).tolist()})
-
     # --- robot-hidden capture -----------------------------------------------------------
     def _robot_bodies(self):
         if self._robot_render_bodies is None:
@@ -351,14 +339,14 @@ class ActAIM2ArticulatedEnv(BaseEnv):
         for comp in self._robot_bodies():
             comp.visibility = 1.0 if visible else 0.0
 
-    def capture_sensors(self, *, hide_robot: bool = False, segmentation: bool | None = None) -> dict:
+    def capture_sensors(self, *, hide_robot: bool = False) -> dict:
         """Render every camera now and return ManiSkill's ``{"sensor_data", "sensor_param"}``.
 
         Works in any ``obs_mode`` (with ``"state"`` nothing is rendered on
         ``step``, so images are paid for only where they are captured). With
         ``hide_robot=True`` the robot is invisible in the images (O_init /
-        O_final of a trajectory); its physics is untouched. ``segmentation``
-        defaults to what ``obs_mode`` asks for.
+        O_final of a trajectory); its physics is untouched. Segmentation is
+        captured where ``obs_mode`` asks for it.
 
         Hiding sets ``visibility = 0`` on every render body of the robot's links
         (well under a millisecond on the CPU renderer). On the GPU sim's batched
@@ -366,9 +354,7 @@ class ActAIM2ArticulatedEnv(BaseEnv):
         """
         from mani_skill.sensors.camera import Camera
 
-        if segmentation is None:
-            visual = getattr(self.obs_mode_struct, "visual", None)
-            segmentation = bool(getattr(visual, "segmentation", False))
+        segmentation = bool(getattr(getattr(self.obs_mode_struct, "visual", None), "segmentation", False))
         if hide_robot:
             self.set_robot_visible(False)
         try:

@@ -38,19 +38,16 @@ class FusedPointCloud(Transform):
     """Fuse every camera's RGB-D into one world-frame RGB point cloud of fixed size.
 
     Back-projection goes through pixel centres; points are bounded to a
-    workspace box, optionally cropped to given segmentation ids, voxel-averaged
-    and sampled to ``num_points``.
+    workspace box, voxel-averaged and sampled to ``num_points``.
 
     Args:
         num_points: points per cloud (default 16384).
         bounds: ``[2, 3]`` workspace box (world, metres), or None.
         voxel_size: voxel edge in metres (default 5 mm), or None.
-        keep_segmentation_ids: crop to these ids (needs a ``segmentation`` key).
         seed: seed of the point sampling, restarted at every call, so the same
             observation always gives the same cloud (a resumed collection, or two
-            collector workers, see what one process saw); None samples from torch's
-            global stream.
-        in_keys: rgb, depth, intrinsics, cam2world (and segmentation when cropping).
+            collector workers, see what one process saw).
+        in_keys: rgb, depth, intrinsics, cam2world.
         out_keys: points, colours, mask.
 
     Examples:
@@ -63,38 +60,24 @@ class FusedPointCloud(Transform):
     """
 
     def __init__(self, *, num_points: int = 16384, bounds: torch.Tensor | None = None,
-                 voxel_size: float | None = 0.005, keep_segmentation_ids: Sequence[int] | None = None,
-                 seed: int | None = 0, in_keys=None, out_keys=None):
-        crop = keep_segmentation_ids is not None
-        if in_keys is None:
-            in_keys = [keys.RGB, keys.DEPTH, keys.INTRINSICS, keys.CAM2WORLD] + ([keys.SEGMENTATION] if crop else [])
-        if out_keys is None:
-            out_keys = [keys.POINTS, keys.POINT_COLORS, keys.POINT_MASK]
-        if len(in_keys) != (5 if crop else 4) or len(out_keys) != 3:
-            raise ValueError("FusedPointCloud takes in_keys (rgb, depth, intrinsics, cam2world[, segmentation]) "
+                 voxel_size: float | None = 0.005, seed: int = 0, in_keys=None, out_keys=None):
+        in_keys = in_keys or [keys.RGB, keys.DEPTH, keys.INTRINSICS, keys.CAM2WORLD]
+        out_keys = out_keys or [keys.POINTS, keys.POINT_COLORS, keys.POINT_MASK]
+        if len(in_keys) != 4 or len(out_keys) != 3:
+            raise ValueError("FusedPointCloud takes in_keys (rgb, depth, intrinsics, cam2world) "
                              "and out_keys (points, colors, mask)")
         super().__init__(in_keys=in_keys, out_keys=out_keys)
         self.num_points = int(num_points)
         self.register_buffer("bounds", None if bounds is None else torch.as_tensor(bounds, dtype=torch.float32))
         self.voxel_size = voxel_size
-        self.keep_segmentation_ids = None if keep_segmentation_ids is None else list(keep_segmentation_ids)
         self.seed = seed
-
-    def _gen(self, device) -> torch.Generator | None:
-        if self.seed is None:
-            return None
-        return torch.Generator(device=device).manual_seed(self.seed)
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         _require(next_tensordict, self.in_keys, type(self).__name__)
-        rgb, bs = _flat(next_tensordict, self.in_keys[0])
-        depth, _ = _flat(next_tensordict, self.in_keys[1])
-        intr, _ = _flat(next_tensordict, self.in_keys[2])
-        c2w, _ = _flat(next_tensordict, self.in_keys[3])
-        seg = _flat(next_tensordict, self.in_keys[4])[0] if self.keep_segmentation_ids is not None else None
+        (rgb, bs), (depth, _), (intr, _), (c2w, _) = (_flat(next_tensordict, k) for k in self.in_keys)
         pts, col, mask = fuse_point_cloud(rgb, depth, intr, c2w, num_points=self.num_points, bounds=self.bounds,
-                                          voxel_size=self.voxel_size, segmentation=seg,
-                                          keep_ids=self.keep_segmentation_ids, generator=self._gen(rgb.device))
+                                          voxel_size=self.voxel_size,
+                                          generator=torch.Generator(device=rgb.device).manual_seed(self.seed))
         for key, val in zip(self.out_keys, (pts, col, mask), strict=True):
             next_tensordict.set(key, val.reshape(*bs, *val.shape[1:]))
         return next_tensordict
@@ -188,19 +171,13 @@ class ObservationViews(TensorDictModuleBase):
         c, h = views.center, views.half_size
         self.register_buffer("bounds", torch.stack([c - h, c + h]).float())
 
-    def cloud(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Size]:
-        """The fused cloud behind the views: ``points [N, P, 3]``, ``colors [N, P, 3]``, ``mask [N, P]``
-        (the tensordict's batch dims flattened into ``N``) and that batch shape."""
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         _require(tensordict, self.in_keys, type(self).__name__)
         (rgb, bs), (depth, _), (intr, _), (c2w, _) = (_flat(tensordict, k) for k in self.in_keys)
         # a fresh generator per call: the same observation always gives the same cloud
         g = torch.Generator(device=rgb.device).manual_seed(self.seed)
         pts, col, mask = fuse_point_cloud(rgb, depth, intr, c2w, num_points=self.num_points,
                                           bounds=self.bounds.to(rgb.device), voxel_size=0.005, generator=g)
-        return pts, col, mask, bs
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        pts, col, mask, bs = self.cloud(tensordict)
         v = self.views.render(pts, col, mask)
         tensordict.set(keys.ORTHO_VIEWS, v.reshape(*bs, *v.shape[1:]))
         return tensordict
@@ -213,9 +190,7 @@ class RandomViewShift(TensorDictModuleBase):
     number of voxels along each world axis, at most ``max_shift`` each way
     (:meth:`~actaim2.envs.geometry.OrthoViews.shift_views`), and its key pose's position by the same
     move; the rotation and the gripper are left as they are. A sample whose moved position would leave
-    the workspace cube (less one voxel) is left unmoved. RVT trains on moves like these so that its
-    heatmaps follow what the views show rather than where in the cube it usually is
-    (why: docs/experiments/view-augmentation.md).
+    the workspace cube (less one voxel) is left unmoved (why: docs/experiments/view-augmentation.md).
 
     Args:
         views: the action predictor's :class:`~actaim2.envs.geometry.OrthoViews`.

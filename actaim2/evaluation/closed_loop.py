@@ -8,19 +8,13 @@ each). Policies conditioned on a cluster (ActAIM2, the VQ-VAE variant) run
 Scores (ground truth, read after the episode for scoring only):
 
 - ``ssr``: sample success rate, the share of episodes that moved some joint by
-  at least ``gt_threshold`` of its range, with ``ssr_ci``, its 95 % Wilson
-  interval (a few episodes per object leave it wide: read a gap between two
-  methods against it);
+  at least ``gt_threshold`` of its range, with ``ssr_ci``, its 95 % Wilson interval;
 - ``modes_found`` of ``modes_total``: distinct (joint, direction) pairs reached
   by successful episodes, out of two per joint;
 - ``normalized_entropy``: entropy of the successful episodes' modes (the
-  largest joint change of each) divided by ``log(modes_total)``; 1 when the
-  successes spread evenly over every mode, 0 when they all do the same thing;
+  largest joint change of each) divided by ``log(modes_total)``;
 - ``discovery``: the modes found in ``b`` of the episodes, expected over every way of
-  choosing them, for ``b`` = 1 to all (:func:`discovery_curve`): how fast a method finds
-  the modes, where ``modes_found`` says only how many all its episodes found. Given
-  enough episodes a random sampler finds every mode it can reach at all; the curve
-  tells a method that finds them in a few episodes from one that needs many.
+  choosing them, for ``b`` = 1 to all (:func:`discovery_curve`).
 """
 
 from __future__ import annotations
@@ -106,9 +100,7 @@ def discovery_curve(deltas, *, gt_threshold: float = 0.3) -> np.ndarray:
     of the episodes reach (a joint moved by ``gt_threshold`` of its range, in one direction)
     is among ``b`` episodes drawn without replacement with probability
     ``1 - C(n - c, b) / C(n, b)``, and the curve sums that over the modes. Its last value is
-    :func:`mode_metrics`'s ``modes_found``. Two methods are compared at one budget ``b``
-    whatever their numbers of episodes; at ``b`` = K, one episode per cluster, the budget
-    of a cluster-conditioned policy that tries each of its K clusters once.
+    :func:`mode_metrics`'s ``modes_found``.
 
     Examples:
         >>> discovery_curve([[0.5], [0.5], [-0.5], [0.0]]).round(3).tolist()  # 0+ twice, 0- once
@@ -236,19 +228,10 @@ def compare_methods(result: dict, method: str = "actaim2", *, objects=None, resa
     Each row also has ``modes_at_budget``, compared alike but not part of the goal: the
     modes found in ``budget`` episodes per object, expected (:func:`discovery_curve`); by
     default the result's ``num_clusters`` (one episode per cluster); none where it has
-    none, where an object had fewer episodes, or where none had more. ``modes_found``
-    counts what all the episodes found, so enough episodes of any sampler reach its
-    ceiling; this tells how fast.
+    none, where an object had fewer episodes, or where none had more.
 
-    A resample repeats some episodes and leaves out others, so it finds fewer
-    distinct modes than the episodes did; both sides lose alike, so the
-    difference stays fair, but its interval is a cautious one.
-
-    The interval above asks whether another draw of the same objects' episodes would
-    keep the verdict. With ``resample_objects`` each resample also draws the objects,
-    with replacement and the same ones for both methods: whether other objects like
-    these (another instance, another run's models: :func:`merge_results`' ``runs``)
-    would. That interval is wider wherever the methods' gap changes from object to object.
+    With ``resample_objects`` each resample also draws the objects, with replacement and
+    the same ones for both methods: would the verdict hold on other objects like these.
 
     Raises:
         KeyError: ``method`` or an object is not in the result.
@@ -331,12 +314,10 @@ def evaluate_methods(objects, methods: dict[str, dict], *, env_fn: Callable, num
         num_clusters: K; conditioned policies run ``samples`` episodes per cluster,
             the others ``K * samples`` episodes.
         video_object: record per-cluster frames of the conditioned methods on this object.
-        seed: the policies' draws (a mode selector's latent, the points a policy fuses) on each
-            object come from torch's generator seeded with :func:`episode_seed` of ``seed``, the
-            object and the method, inside :func:`torch.random.fork_rng` (the caller's generator
-            is left as it was). So a method's episodes do not depend on which other methods ran,
-            and another ``seed`` gives an independent repetition (:func:`merge_results` pools
-            them). The samplers of the baselines take their own seed when ``methods`` is built.
+        seed: the policies' draws on each object come from torch's generator seeded with
+            :func:`episode_seed` of ``seed``, the object and the method, inside
+            :func:`torch.random.fork_rng` (the caller's generator is left as it was): a method's
+            episodes do not depend on which others ran. The baselines' samplers take their own seed.
         visual: an :class:`~actaim2.evaluation.visual.EpisodeChange`: each object's method metrics
             also keep ``visual``, its measures of each episode, for
             :func:`~actaim2.evaluation.visual.visual_metrics` (the episodes judged without labels).
@@ -367,9 +348,7 @@ def evaluate_methods(objects, methods: dict[str, dict], *, env_fn: Callable, num
                 per_object[obj][name] = mode_metrics(deltas, gt_threshold=gt_threshold)
                 if seen is not None:
                     per_object[obj][name]["visual"] = seen
-                # the episodes themselves, for comparisons with intervals (compare_methods); unrounded, so
-                # that a change just short of the threshold stays a failure there too
-                per_object[obj][name]["deltas"] = deltas
+                per_object[obj][name]["deltas"] = deltas  # unrounded, for compare_methods
         finally:
             env.close()
     bar.close()
@@ -429,9 +408,7 @@ def merge_results(*results: dict, runs: Sequence[str] | None = None) -> dict:
 
     ``runs`` names the run (the collection and models) behind each result. Results of one run
     pool as above; those of different runs stay apart, each object once per run, named
-    ``"<object>@<run>"``, so every run's policies are scored as what they are and the means and
-    :func:`compare_methods` take each run's objects as objects of their own. Pooling different
-    runs' episodes instead would count as one method's modes what several models found between them.
+    ``"<object>@<run>"``: the means and :func:`compare_methods` take them as objects of their own.
 
     Raises:
         ValueError: no results; thresholds that differ; a method on an object without episodes,

@@ -1,19 +1,12 @@
 """Closed-loop episodes scored by the visual success filter: what a user without labels can measure.
 
-:func:`~actaim2.evaluation.closed_loop.evaluate_methods` scores its episodes by the
-ground truth, which a user of a real robot does not have. With ``visual=`` an
-:class:`EpisodeChange`, each episode also keeps what the collection's part rule reads
-of a trajectory (the task embedding's score and :class:`~actaim2.collectors.success.ChangeMask`'s
-measures of robot-hidden O_init against O_final), and :func:`visual_metrics` judges
-the episodes as the collection judges its trajectories
-(:func:`~actaim2.collectors.success.partwise_success`): per object, grouped by where the
-scene changed and which way, each against the largest change of its group. The
-groups of the object's collected trajectories (``reference``) take part, so an
-episode is judged against the moves the collection saw, not only against the
-episodes of the methods being compared.
-
-This is how :func:`~actaim2.pipeline.select_action_predictor` chooses among
-trainings of the action predictor without labels.
+With ``visual=`` an :class:`EpisodeChange`,
+:func:`~actaim2.evaluation.closed_loop.evaluate_methods` keeps what the collection's part
+rule reads of each episode (robot-hidden O_init against O_final), and :func:`visual_metrics`
+judges the episodes as the collection judges its trajectories
+(:func:`~actaim2.collectors.success.partwise_success`), the object's collected trajectories
+(``reference``) in the groups. :func:`~actaim2.pipeline.select_action_predictor` chooses among
+trainings of the action predictor so.
 """
 
 from __future__ import annotations
@@ -56,7 +49,7 @@ class EpisodeChange:
         if stage is not None and int(stage.reshape(-1)[0]) < NUM_STAGES:
             return None
         td = TensorDict({keys.OBS_INIT: nxt.get(keys.OBS_INIT), keys.OBS_FINAL: nxt.get(keys.OBS_FINAL)}, [1])
-        return change_record(self.change(self.embedder(td))[0], self.change)
+        return change_record(self.change(self.embedder(td))[0])
 
 
 def _modes(passed: np.ndarray, mode: np.ndarray) -> Counter:
@@ -107,11 +100,6 @@ def visual_metrics(result: dict, *, reference: dict[str, list[dict]] | None = No
             raise KeyError(f"visual_metrics: {obj}'s episodes of {missing} have no visual records "
                            "(run evaluate_methods with visual=EpisodeChange(...))")
         rows = [r for r in reference.get(obj, []) if r is not None]
-        old = [r.get("id", i) for i, r in enumerate(rows)
-               if not {"score", "change", "change_depth", "change_displacement"} <= set(r)]
-        if old:
-            raise ValueError(f"visual_metrics: {obj}'s reference records {old[:5]} have no change measures (a dataset "
-                             "from before the part rule): collect it again, or leave reference out")
         owner = [None] * len(rows)
         for name, m in methods.items():
             for r in m["visual"]:

@@ -6,7 +6,7 @@ and the key-pose stage (0-3). Each view is cut into patches; per-view
 attention layers run on each view's tokens, then joint attention layers on
 the tokens of all views. eps and the stage enter every token (added to the
 tokens before every per-view layer and the first ``cond_layers`` joint
-layers). Outputs: a translation heatmap per view at full resolution
+layers), read as a direction plus a log size (:func:`condition_input`). Outputs: a translation heatmap per view at full resolution
 (upsampled from the patch tokens), rotation as 72 bins per XYZ Euler axis,
 and gripper open / closed logits. :func:`decode` turns them into a key pose; trained by
 :func:`train_action_predictor`, it picks the rotation among the training data's
@@ -33,6 +33,7 @@ from ..envs.keypose import (
     matrix_to_quat,
     quat_to_euler_xyz,
 )
+from ..envs.transforms import RandomViewShift
 from .common import direction_and_log_size
 from .encoders import pixel_grid
 
@@ -43,15 +44,15 @@ AP = keys.ACTION_PREDICTOR
 class ActionPredictorConfig:
     """Sizes of the multi-view transformer. ``paper()`` gives the paper's size.
 
-    ``embedding_norm``: the task embedding enters as its direction, each of its ``embedding_views``
-    equal parts divided by its root mean square, plus the log of that size (:func:`condition_input`);
-    False: it enters raw (why: docs/experiments/action-predictor.md).
+    ``embedding_views``: the task embedding enters as its direction, each of its ``embedding_views``
+    equal parts divided by its root mean square, plus the log of that size (:func:`condition_input`;
+    why: docs/experiments/action-predictor.md).
     ``view_points``: the fused cloud behind the views; a larger ``image_size`` needs more to leave no holes.
 
     ``embedding_pool``: each of the ``embedding_views`` parts of the task embedding is read as the pixel
     encoder's grid (channels x side x side, :func:`~actaim2.modules.encoders.pixel_grid`) and area-averaged
     to ``embedding_pool`` x ``embedding_pool`` cells before it enters (:func:`pool_embedding`); 0, the
-    default, takes it whole (why: docs/experiments/action-predictor.md).
+    default, takes it whole.
 
     ``workspace_center`` / ``workspace_half_size``: the views' cube (world, metres).
     """
@@ -67,7 +68,6 @@ class ActionPredictorConfig:
     joint_layers: int = 4
     cond_layers: int = 2
     rotation_bins: int = 72
-    embedding_norm: bool = True
     embedding_views: int = 1
     embedding_pool: int = 0
     workspace_center: list[float] = field(default_factory=lambda: [0.7, 0.0, 0.6])
@@ -157,13 +157,12 @@ class MultiViewTransformer(nn.Module):
         self.patch = nn.Conv2d(cfg.in_channels, cfg.dim, cfg.patch_size, stride=cfg.patch_size)
         self.pos = nn.Parameter(torch.randn(1, 1, g * g, cfg.dim) * 0.02)
         self.view_embed = nn.Parameter(torch.randn(1, V, 1, cfg.dim) * 0.02)
-        if cfg.embedding_norm and cfg.embedding_dim % cfg.embedding_views:
+        if cfg.embedding_dim % cfg.embedding_views:
             raise ValueError(f"embedding_dim {cfg.embedding_dim} is not a multiple of embedding_views {cfg.embedding_views}")
         self.embedding_grid = embedding_grid(cfg)
         pooled = cfg.embedding_dim if self.embedding_grid is None else \
             cfg.embedding_views * self.embedding_grid[0] * cfg.embedding_pool ** 2
-        cond_in = pooled + (cfg.embedding_views if cfg.embedding_norm else 0)
-        self.cond = nn.Sequential(nn.Linear(cond_in, cfg.dim), nn.GELU(), nn.Linear(cfg.dim, cfg.dim))
+        self.cond = nn.Sequential(nn.Linear(pooled + cfg.embedding_views, cfg.dim), nn.GELU(), nn.Linear(cfg.dim, cfg.dim))
         self.stage = nn.Embedding(NUM_STAGES, cfg.dim)
         self.view_layers = nn.ModuleList([_layer(cfg) for _ in range(cfg.view_layers)])
         self.joint_layers = nn.ModuleList([_layer(cfg) for _ in range(cfg.joint_layers)])
@@ -181,7 +180,7 @@ class MultiViewTransformer(nn.Module):
         e = embedding.flatten(1)
         if self.embedding_grid is not None:
             e = pool_embedding(e, cfg.embedding_views, self.embedding_grid, cfg.embedding_pool)
-        e = condition_input(e, cfg.embedding_views) if cfg.embedding_norm else e
+        e = condition_input(e, cfg.embedding_views)
         cond = (self.cond(e) + self.stage(stage.long().clamp(0, NUM_STAGES - 1)))[:, None, None]
         for layer in self.view_layers:
             tok = layer((tok + cond).flatten(0, 1)).reshape(B, V, g * g, cfg.dim)
@@ -223,7 +222,7 @@ class ActionPredictor(nn.Module):
         bins = cfg.rotation_bins
         self.register_buffer("bin_centres", -math.pi + (torch.arange(bins) + 0.5) * (2 * math.pi / bins))
         # the rotation vocabulary (set_rotation_vocabulary): the training rotations of each stage; while it
-        # is empty, rotations decode bin by bin
+        # is empty (an untrained predictor), rotations decode bin by bin
         self.register_buffer("rotation_vocabulary", torch.zeros(0, 4))
         self.register_buffer("rotation_vocabulary_stage", torch.zeros(0, dtype=torch.long))
 
@@ -239,12 +238,9 @@ class ActionPredictor(nn.Module):
     def set_rotation_vocabulary(self, data: TensorDictBase) -> int:
         """Decode rotations among the training rotations of ``data`` (``stage``, ``action``); returns how many.
 
-        The network scores each Euler axis's bins apart. Where a scene has several ways to
-        hold the hand (two doors, a parallel gripper's two rolls), the three best bins may
-        come from different ones: the hand then turns to a rotation none of the data had. So
-        :meth:`decode_rotation` takes, of the stage's training rotations (the first of each
-        distinct bin triple), the one whose three bins score best together
-        (why: docs/experiments/action-predictor.md).
+        :meth:`decode_rotation` then takes, of the stage's training rotations (the first of each distinct
+        bin triple), the one whose three bins score best together, rather than each Euler axis's best bin
+        (which may mix two ways of holding the hand; why: docs/experiments/decoding.md).
         """
         missing = [k for k in (keys.STAGE, keys.ACTION) if data.get(k, None) is None]
         if missing:
@@ -377,14 +373,14 @@ def synthetic_keypose_data(n: int, *, config: ActionPredictorConfig, scenes: int
 
 
 def train_action_predictor(data: TensorDictBase, *, config: ActionPredictorConfig, train=None, checkpoint=None,
-                           log_dir=None, sigma: float = 1.5, shift: int = 0):
+                           log_dir=None, shift: int = 0):
     """Fit an :class:`ActionPredictor` on ``data`` (``ortho_views``, ``task_embedding``, ``stage``, ``action``).
 
     ``shift``: each minibatch's samples move, views and key pose together, by up to this many voxels
     along each axis (:class:`~actaim2.envs.transforms.RandomViewShift`, seeded from ``train.seed``;
     0, the default: as they are). A ``checkpoint`` that exists is resumed with its own model config;
-    resuming it under another ``sigma`` or ``shift`` is refused, naming them
-    (:class:`~actaim2.training.ResumeRefused`).
+    resuming it under another ``shift`` is refused, naming it (:class:`~actaim2.training.ResumeRefused`).
+    The heatmaps' Gaussian targets have a sigma of 1.5 pixels (:class:`~actaim2.objectives.ActionPredictorLoss`).
 
     Returns ``(model, history)``.
     """
@@ -397,14 +393,12 @@ def train_action_predictor(data: TensorDictBase, *, config: ActionPredictorConfi
     torch.manual_seed(train.seed)  # the initialisation, as the minibatches, follows train.seed
     model = ActionPredictor(config)
     model.set_rotation_vocabulary(data)
-    loss = ActionPredictorLoss(model, sigma=sigma)
+    loss = ActionPredictorLoss(model)
     sel = data.select(keys.ORTHO_VIEWS, keys.TASK_EMBEDDING, keys.STAGE, keys.ACTION, keys.SAMPLE_WEIGHT, strict=False)
-    from ..envs.transforms import RandomViewShift
-
     augment = RandomViewShift(model.views, max_shift=shift, seed=train.seed) if shift else None
     history = fit(model, loss, sel, config=train, checkpoint=checkpoint,
                   logger=make_logger(log_dir, "action_predictor"), model_config=config.to_dict(), transform=augment,
-                  loss_config={"sigma": float(sigma), "shift": int(shift)})
+                  loss_config={"shift": int(shift)})
     return model, history
 
 

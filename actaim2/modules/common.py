@@ -3,10 +3,22 @@
 from __future__ import annotations
 
 import math
+from dataclasses import asdict
 
 import torch
 from torch import nn
 from torch.nn import functional as F
+
+
+class ConfigDict:
+    """``to_dict`` / ``from_dict`` (its inverse, for a checkpoint's config) of a dataclass config."""
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict):
+        return cls(**d)
 
 
 def positive_scale(raw: torch.Tensor, *, minimum: float = 1e-3) -> torch.Tensor:
@@ -53,11 +65,15 @@ class ResidualMLP(nn.Module):
         return self.out(self.blocks(self.inp(x)))
 
 
-def check_spatial_grid(grid, obs_dim: int, embedding_dim: int, *, needed: bool) -> tuple[int, int, int] | None:
+def check_spatial_grid(decoder: str, decoders: tuple[str, ...], grid, obs_dim: int,
+                       embedding_dim: int) -> tuple[int, int, int] | None:
     """A config's ``spatial_grid`` as a tuple (None stays None): ``(channels, height, width)`` whose product is
-    both ``obs_dim`` and ``embedding_dim``; ``needed`` (a spatial decoder) and None is a ValueError too."""
+    both ``obs_dim`` and ``embedding_dim``. A ``decoder`` not among ``decoders``, or ``"spatial"`` without a
+    grid, is a ValueError too."""
+    if decoder not in decoders:
+        raise ValueError(f"unknown decoder {decoder!r}; choose one of {decoders}")
     if grid is None:
-        if needed:
+        if decoder == "spatial":
             raise ValueError("decoder='spatial' needs spatial_grid, the (channels, height, width) of a view's features")
         return None
     grid = tuple(int(v) for v in grid)
@@ -72,14 +88,12 @@ class SpatialDecoder(nn.Module):
     modulated by a latent.
 
     For features that are an image grid (:class:`~actaim2.modules.encoders.PixelEncoder`: a view's
-    downsampled RGB and depth), a task embedding is the change of that grid, and a mode's change happens
-    where the moving part is: a drawer pulled out comes nearer the camera over the drawer's front. A
-    decoder over the flattened features meets an object it has not seen as a point in that space it
-    cannot place; here a trunk of 3 x 3 convolutions reads the view's raw features and each pixel's
-    coordinates, the latent scales and shifts the trunk's channels (FiLM), and two more convolutions write
-    the change at every pixel. A learned per-view, per-pixel offset holds what is the same for every
-    sample (a standardisation's mean); ``extra`` more outputs per view (a log size) come from the latent
-    and the trunk's pooled features.
+    downsampled RGB and depth), whose task embedding is the change of that grid: a trunk of 3 x 3
+    convolutions reads the view's raw features and each pixel's coordinates, the latent scales and shifts
+    the trunk's channels (FiLM), and two more convolutions write the change at every pixel. A learned
+    per-view, per-pixel offset holds what is the same for every sample; ``extra`` more outputs per view
+    (a log size) come from the latent and the trunk's pooled features
+    (why: docs/experiments/mode-selector.md).
 
     Args:
         grid: ``(channels, height, width)`` of a view's features, channels first.

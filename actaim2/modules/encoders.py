@@ -30,16 +30,16 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
 class VGG19Features(nn.Module):
-    """VGG-19 convolutional layers with torchvision's parameter names (``features.N.weight``).
+    """VGG-19 convolutional layers with torchvision's parameter names (``features.N.weight``), global
+    average pooled to 512 features.
 
     Args:
         weights: a path to a torchvision VGG-19 state dict, ``"auto"`` (use one found
             locally, else random init), or None (random init).
         seed: seed of the random initialisation.
-        pool: output spatial size before flattening (1 = global average, 512 features).
     """
 
-    def __init__(self, weights: str | None = "auto", *, seed: int = 0, pool: int = 1):
+    def __init__(self, weights: str | None = "auto", *, seed: int = 0):
         super().__init__()
         layers: list[nn.Module] = []
         c = 3
@@ -50,7 +50,6 @@ class VGG19Features(nn.Module):
                 layers += [nn.Conv2d(c, v, 3, padding=1), nn.ReLU(inplace=True)]
                 c = v
         self.features = nn.Sequential(*layers)
-        self.pool = pool
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1))
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1))
         path = find_vgg19_weights() if weights == "auto" else weights
@@ -73,28 +72,22 @@ class VGG19Features(nn.Module):
         self.requires_grad_(False)
         self.eval()
 
-    @property
-    def out_dim(self) -> int:
-        return 512 * self.pool * self.pool
+    out_dim = 512
 
     def forward(self, rgb: torch.Tensor, depth: torch.Tensor | None = None) -> torch.Tensor:
-        x = (rgb - self.mean) / self.std
-        f = self.features(x)
-        return F.adaptive_avg_pool2d(f, self.pool).flatten(1)
+        return F.adaptive_avg_pool2d(self.features((rgb - self.mean) / self.std), 1).flatten(1)
 
 
 class PixelEncoder(nn.Module):
     """Area-downsampled RGB and depth of a view, flattened (no weights).
 
     Args:
-        size: grid side (default 16: 16 x 16 x (3 + 1) = 1024 features).
-        depth_weight: scale of the depth channels (metres) against colours in [0, 1].
+        size: grid side (default 16: 16 x 16 x (3 + 1) = 1024 features; depth in metres, colours in [0, 1]).
     """
 
-    def __init__(self, size: int = 16, *, depth_weight: float = 1.0):
+    def __init__(self, size: int = 16):
         super().__init__()
         self.size = size
-        self.depth_weight = depth_weight
         self.source = f"pixels({size}x{size}, rgb+depth)"
 
     @property
@@ -107,12 +100,9 @@ class PixelEncoder(nn.Module):
         return 4, self.size, self.size
 
     def forward(self, rgb: torch.Tensor, depth: torch.Tensor | None = None) -> torch.Tensor:
-        parts = [F.adaptive_avg_pool2d(rgb, self.size)]
-        if depth is not None:
-            parts.append(self.depth_weight * F.adaptive_avg_pool2d(depth, self.size))
-        else:
-            parts.append(torch.zeros_like(parts[0][:, :1]))
-        return torch.cat(parts, 1).flatten(1)
+        colour = F.adaptive_avg_pool2d(rgb, self.size)
+        depth = F.adaptive_avg_pool2d(depth, self.size) if depth is not None else torch.zeros_like(colour[:, :1])
+        return torch.cat([colour, depth], 1).flatten(1)
 
 
 def pixel_grid(feature_dim: int) -> tuple[int, int, int]:
@@ -147,14 +137,12 @@ class MultiViewEncoder(nn.Module):
 
     Args:
         image_encoder: a module ``(rgb [N, 3, H, W] in [0, 1], depth [N, 1, H, W] or None) -> [N, D]``.
-        use_depth: pass depth to the image encoder.
         chunk: views encoded per forward pass (bounds memory).
     """
 
-    def __init__(self, image_encoder: nn.Module, *, use_depth: bool = True, chunk: int = 64):
+    def __init__(self, image_encoder: nn.Module, *, chunk: int = 64):
         super().__init__()
         self.image_encoder = image_encoder
-        self.use_depth = use_depth
         self.chunk = chunk
 
     @torch.no_grad()
@@ -163,7 +151,7 @@ class MultiViewEncoder(nn.Module):
         x = rgb.reshape(-1, *rgb.shape[-3:]).permute(0, 3, 1, 2).float()
         x = x / 255.0 if not rgb.is_floating_point() else x
         d = None
-        if self.use_depth and depth is not None:
+        if depth is not None:
             d = depth.reshape(-1, *depth.shape[-3:]).permute(0, 3, 1, 2).float()
         outs = [self.image_encoder(x[i:i + self.chunk], None if d is None else d[i:i + self.chunk])
                 for i in range(0, x.shape[0], self.chunk)]

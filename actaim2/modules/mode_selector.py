@@ -8,12 +8,10 @@ frozen image encoder, ``[V, D_o]``) and a task embedding ``eps`` (``[V, D_e]``):
     x | y, c, O ~ N(mu_c(y, O), sigma_c(y, O)^2)      per-view latent [V, D_x]
     eps | x, O ~ N(g(x, O), sigma_eps^2)               g: multi-view transformer decoder
 
-The networks see standardised inputs (``f`` and ``eps`` minus their training means, over their
-mean std, :meth:`ModeSelector.set_statistics`) and the decoder outputs a standardised
-embedding, so that ``sigma_eps`` is in units of the embeddings' spread. With ``embedding_direction``
-(the default) the embedding the networks see is each view's direction and the log of its size, each
-standardised (:class:`DirectionStandardise`), as the action predictor reads it.
-(why: docs/experiments/mode-selector.md)
+The networks see standardised inputs (:meth:`ModeSelector.set_statistics`): ``f`` minus its training
+mean over its mean std, and ``eps`` as each view's direction and the log of its size, each standardised
+(:class:`DirectionStandardise`), as the action predictor reads it; the decoder outputs the embedding in
+that form, so that ``sigma_eps`` is in units of the embeddings' spread (why: docs/experiments/mode-selector.md).
 
 Inference: ``q(x | eps, O)`` and ``q(y | eps, O)`` are residual MLPs (Gaussian);
 ``q(c | x, y, O)`` follows from Bayes' rule, ``q(c) ∝ pi_c N(x; mu_c, sigma_c)``.
@@ -31,7 +29,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -47,6 +45,7 @@ from torch.distributions import Independent, Normal
 
 from .. import keys
 from .common import (
+    ConfigDict,
     ResidualMLP,
     SpatialDecoder,
     check_spatial_grid,
@@ -57,7 +56,7 @@ from .common import (
 
 
 @dataclass
-class ModeSelectorConfig:
+class ModeSelectorConfig(ConfigDict):
     """Sizes of the conditional GMVAE.
 
     Attributes:
@@ -72,9 +71,6 @@ class ModeSelectorConfig:
         embedding_scale: sigma_eps of the Gaussian likelihood of eps as the networks see it, standardised
             (in units of the training embeddings' std, see :meth:`ModeSelector.set_statistics`).
         max_prior_scale: upper bound of the per-cluster prior scales.
-        embedding_direction: the networks see and generate each view's task embedding as its direction
-            (the view's embedding over its root mean square) plus the log of that size, both
-            standardised (:class:`DirectionStandardise`), instead of the embedding itself standardised.
         decoder: ``"transformer"`` (:class:`MultiViewDecoder`) or ``"spatial"``
             (:class:`~actaim2.modules.common.SpatialDecoder`:
             convolutions over each view's image grid, for features that are one, such as
@@ -96,34 +92,24 @@ class ModeSelectorConfig:
     decoder_heads: int = 4
     embedding_scale: float = 0.1
     max_prior_scale: float = 0.5
-    embedding_direction: bool = True
     decoder: str = "transformer"
     spatial_grid: tuple[int, int, int] | None = None
     spatial_channels: int = 32
 
     def __post_init__(self):
-        if self.decoder not in DECODERS:
-            raise ValueError(f"unknown decoder {self.decoder!r}; choose one of {DECODERS}")
-        self.spatial_grid = check_spatial_grid(self.spatial_grid, self.obs_dim, self.embedding_dim,
-                                               needed=self.decoder == "spatial")
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> ModeSelectorConfig:
-        """The inverse of :meth:`to_dict`, for a checkpoint's config."""
-        return cls(**d)
+        self.spatial_grid = check_spatial_grid(self.decoder, DECODERS, self.spatial_grid, self.obs_dim,
+                                               self.embedding_dim)
 
     @property
     def token_dim(self) -> int:
-        """Per-view size of the embedding the networks see: ``embedding_dim`` (+1, the log size, with
-        ``embedding_direction``)."""
-        return self.embedding_dim + int(self.embedding_direction)
+        """Per-view size of the embedding the networks see: ``embedding_dim`` + 1 (the log size)."""
+        return self.embedding_dim + 1
 
 
 #: the decoders p(eps | x, O) a :class:`ModeSelectorConfig` can name
 DECODERS = ("transformer", "spatial")
+#: where validation data hold their ground-truth mode (never read by a model)
+MODE_LABEL = (keys.VALIDATION, "mode")
 
 
 # --- networks ----------------------------------------------------------------------------------
@@ -255,14 +241,11 @@ class Standardise(nn.Module):
     def forward(self, v: torch.Tensor) -> torch.Tensor:
         return (v - self.mean) / self.scale
 
-    def inverse(self, v: torch.Tensor) -> torch.Tensor:
-        return v * self.scale + self.mean
-
 
 class Unstandardise(nn.Module):
-    """The inverse of a :class:`Standardise` or a :class:`DirectionStandardise` (shares its buffers)."""
+    """The inverse of a :class:`DirectionStandardise` (shares its buffers)."""
 
-    def __init__(self, standardise: Standardise | DirectionStandardise):
+    def __init__(self, standardise: DirectionStandardise):
         super().__init__()
         self.standardise = standardise
 
@@ -285,32 +268,23 @@ class DirectionStandardise(nn.Module):
     def __init__(self, shape: tuple[int, ...], *, eps: float = 1e-6):
         super().__init__()
         self.eps = eps
-        self.register_buffer("mean", torch.zeros(shape))
-        self.register_buffer("scale", torch.ones(()))
-        self.register_buffer("log_mean", torch.zeros(shape[:-1]))
-        self.register_buffer("log_scale", torch.ones(()))
-
-    def _parts(self, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return direction_and_log_size(v, eps=self.eps)
+        self.direction = Standardise(shape)
+        self.log_size = Standardise(shape[:-1])
 
     @torch.no_grad()
     def set_statistics(self, values: torch.Tensor) -> None:
-        if values.shape[1:] != self.mean.shape:
-            raise ValueError(f"statistics of shape {tuple(self.mean.shape)} from values {tuple(values.shape)}")
-        direction, log_size = self._parts(values)
-        for (mean, scale), part in (((self.mean, self.scale), direction), ((self.log_mean, self.log_scale), log_size)):
-            m, sc = standardisation(part)
-            mean.copy_(m)
-            scale.copy_(sc)
+        direction, log_size = direction_and_log_size(values, eps=self.eps)
+        self.direction.set_statistics(direction)  # (a ValueError names values of another shape)
+        self.log_size.set_statistics(log_size)
 
     def forward(self, v: torch.Tensor) -> torch.Tensor:
-        direction, log_size = self._parts(v)
-        return torch.cat([(direction - self.mean) / self.scale,
-                          ((log_size - self.log_mean) / self.log_scale).unsqueeze(-1)], -1)
+        direction, log_size = direction_and_log_size(v, eps=self.eps)
+        return torch.cat([self.direction(direction), self.log_size(log_size).unsqueeze(-1)], -1)
 
     def inverse(self, v: torch.Tensor) -> torch.Tensor:
-        direction, _ = self._parts(v[..., :-1] * self.scale + self.mean)
-        return direction * (v[..., -1] * self.log_scale + self.log_mean).exp().unsqueeze(-1)
+        d, s = self.direction, self.log_size
+        direction, _ = direction_and_log_size(v[..., :-1] * d.scale + d.mean, eps=self.eps)
+        return direction * (v[..., -1] * s.scale + s.mean).exp().unsqueeze(-1)
 
 
 class _SelectCluster(nn.Module):
@@ -359,7 +333,7 @@ class ModeSelector(nn.Module):
         obs, eps = (MS, "obs_standardised"), (MS, "embedding_standardised")
         self.obs_norm = TensorDictModule(Standardise((cfg.num_views, cfg.obs_dim)), in_keys=[keys.OBS_FEATURES],
                                          out_keys=[obs])
-        norm = (DirectionStandardise if cfg.embedding_direction else Standardise)((cfg.num_views, cfg.embedding_dim))
+        norm = DirectionStandardise((cfg.num_views, cfg.embedding_dim))
         self.embedding_norm = TensorDictModule(norm, in_keys=[keys.TASK_EMBEDDING], out_keys=[eps])
         self.q_y = TensorDictModule(PosteriorY(cfg), in_keys=[eps, obs], out_keys=[(MS, "y_loc"), (MS, "y_scale")])
         self.q_x = TensorDictModule(PosteriorX(cfg), in_keys=[eps, obs], out_keys=[(MS, "x_loc"), (MS, "x_scale")])
@@ -404,11 +378,6 @@ class ModeSelector(nn.Module):
         self.obs_norm.module.set_statistics(data.get(keys.OBS_FEATURES).float())
         self.embedding_norm.module.set_statistics(data.get(keys.TASK_EMBEDDING).float())
 
-    @property
-    def embedding_std(self) -> torch.Tensor:
-        """The scale that standardises task embeddings (with ``embedding_direction``: their directions)."""
-        return self.embedding_norm.module.scale
-
     # --- inference API ------------------------------------------------------------------
     @torch.no_grad()
     def assign(self, tensordict: TensorDictBase) -> torch.Tensor:
@@ -439,9 +408,8 @@ class ModeSelector(nn.Module):
         B, K = obs_features.shape[0], self.config.num_clusters
         rep = obs_features.unsqueeze(1).expand(B, K, *obs_features.shape[1:]).reshape(B * K, *obs_features.shape[1:])
         clusters = torch.arange(K, device=obs_features.device).repeat(B)
-        y = None if sample else torch.zeros(B * K, self.config.y_dim, device=obs_features.device)
-        if y is None:
-            y = torch.randn(B, self.config.y_dim, device=obs_features.device).repeat_interleave(K, 0)
+        y = torch.randn(B, self.config.y_dim, device=obs_features.device).repeat_interleave(K, 0) if sample else \
+            torch.zeros(B * K, self.config.y_dim, device=obs_features.device)
         out = self.generate(rep, clusters, y=y, sample=sample)
         return out.reshape(B, K, *out.shape[1:])
 
@@ -506,27 +474,23 @@ def init_clusters(model: ModeSelector, data: TensorDictBase, *, seed: int = 0, m
 
 
 def train_mode_selector(data: TensorDictBase, *, config: ModeSelectorConfig | None = None, train=None,
-                        checkpoint=None, log_dir=None, warmup_fraction: float = 0.3,
-                        temperature: tuple[float, float, float] = (1.0, 0.5, 2e-3), coverage_weight: float = 1.0):
+                        checkpoint=None, log_dir=None, coverage_weight: float = 1.0):
     """Fit a :class:`ModeSelector` on ``data`` (``obs_features``, ``task_embedding``).
 
-    Training has two phases, as VaDE: a warm-up (``warmup_fraction`` of the
-    steps) trains the encoder and decoder with x pulled to N(0, I); a Gaussian
-    mixture fitted to the posterior means of x then initialises the per-cluster
-    priors, and the full ELBO (Gumbel-softmax clusters, annealed temperature)
-    trains the rest, with the coverage term that ties every cluster's generation,
-    for each observation seen several times, to one of its embeddings.
+    Training has two phases, as VaDE: a warm-up (30 % of the steps) trains the encoder and decoder
+    with x pulled to N(0, I); a Gaussian mixture fitted to the posterior means of x then initialises
+    the per-cluster priors, and the full ELBO (Gumbel-softmax clusters, the temperature annealed from
+    1.0 to 0.5 at a rate of 2e-3 per step) trains the rest, with the coverage term that ties every
+    cluster's generation, for each observation seen several times, to one of its embeddings.
 
     Args:
         data: TensorDict ``[N]``.
         config: model sizes (default: inferred from ``data``'s shapes).
         train: a :class:`~actaim2.training.TrainConfig` (``steps`` counts both phases).
         checkpoint: path to write and resume from. A resumed run takes the checkpoint's model config; one
-            cut off under another ``config`` (a field the checkpoint holds with another value) or other loss
-            options (the ones below) is refused, naming them.
+            cut off under another ``config`` (a field the checkpoint holds with another value) or another
+            ``coverage_weight`` is refused, naming them.
         log_dir: where the CSV logger writes (None: no logging).
-        warmup_fraction: share of the steps spent warming up.
-        temperature: Gumbel-softmax ``(initial, minimum, anneal rate per step)``.
         coverage_weight: weight of the loss's term that makes every cluster generate one of each scene's
             modes (:class:`~actaim2.objectives.ModeSelectorLoss`; 0 leaves the plain ELBO).
 
@@ -559,14 +523,12 @@ def train_mode_selector(data: TensorDictBase, *, config: ModeSelectorConfig | No
     torch.manual_seed(train.seed)
     model = ModeSelector(config)
     model.set_statistics(data)
-    loss = ModeSelectorLoss(model, temperature=temperature[0], min_temperature=temperature[1], anneal_rate=temperature[2],
-                            coverage_weight=coverage_weight)
+    loss = ModeSelectorLoss(model, temperature=1.0, min_temperature=0.5, anneal_rate=2e-3, coverage_weight=coverage_weight)
     logger = make_logger(log_dir, "mode_selector")
     subset = data.select(keys.OBS_FEATURES, keys.TASK_EMBEDDING, keys.SAMPLE_WEIGHT, strict=False)
-    warm = int(round(warmup_fraction * train.steps))
-    # a run cut off and resumed under other loss options is refused (fit names the fields)
-    options = dict(warmup_fraction=float(warmup_fraction), temperature=[float(t) for t in temperature],
-                   coverage_weight=float(coverage_weight))
+    warm = int(round(0.3 * train.steps))
+    # a run cut off and resumed under another coverage weight is refused (fit names the field)
+    options = dict(coverage_weight=float(coverage_weight))
     history: list[dict] = []
     if warm > 0 and resumed_step < warm:
         loss.warmup = True
@@ -597,8 +559,7 @@ def load_mode_selector(checkpoint, map_location="cpu") -> ModeSelector:
 
 
 @torch.no_grad()
-def evaluate_mode_selector(model: ModeSelector, data: TensorDictBase, *, mode_key=(keys.VALIDATION, "mode"),
-                           scene_tolerance: float = 0.01) -> dict:
+def evaluate_mode_selector(model: ModeSelector, data: TensorDictBase) -> dict:
     """Reconstruction error, how close generation stays to the data, and (validation only) NMI / ARI of the
     assigned clusters against ground-truth modes.
 
@@ -622,7 +583,7 @@ def evaluate_mode_selector(model: ModeSelector, data: TensorDictBase, *, mode_ke
     }
     norm = model.embedding_norm.module
     std_eps = norm(eps.float()).flatten(1)
-    label = scene_labels(model.obs_norm.module(data.get(keys.OBS_FEATURES).float()), tolerance=scene_tolerance)
+    label = scene_labels(model.obs_norm.module(data.get(keys.OBS_FEATURES).float()), tolerance=0.01)
     ratios = []
     for i in torch.unique(label):
         real = torch.unique(std_eps[label == i], dim=0)
@@ -636,17 +597,16 @@ def evaluate_mode_selector(model: ModeSelector, data: TensorDictBase, *, mode_ke
         r = torch.cat(ratios)
         res["generation_offset"] = float(r.median())
         res["generation_offset_max"] = float(r.max())
-    if data.get(mode_key, None) is not None:
-        res.update(cluster_label_scores(data, clusters, mode_key=mode_key))
+    if data.get(MODE_LABEL, None) is not None:
+        res.update(cluster_label_scores(data, clusters))
     return res
 
 
-def cluster_label_scores(data: TensorDictBase, clusters: torch.Tensor, *,
-                         mode_key=(keys.VALIDATION, "mode")) -> dict:
+def cluster_label_scores(data: TensorDictBase, clusters: torch.Tensor) -> dict:
     """Validation only: ``nmi`` and ``ari`` of a mode selector's ``clusters`` ``[N]`` of ``data`` against its
-    ground-truth modes under ``mode_key``. The CGMVAE's and the VQ-VAE's evaluations share it."""
+    ground-truth modes under :data:`MODE_LABEL`. The CGMVAE's and the VQ-VAE's evaluations share it."""
     from sklearn.metrics import adjusted_rand_score, normalized_mutual_info_score
 
-    modes = data.get(mode_key).reshape(-1).cpu().numpy()
+    modes = data.get(MODE_LABEL).reshape(-1).cpu().numpy()
     c = clusters.reshape(-1).cpu().numpy()
     return {"nmi": float(normalized_mutual_info_score(modes, c)), "ari": float(adjusted_rand_score(modes, c))}

@@ -1,11 +1,10 @@
 """A VQ-VAE mode selector: the paper's comparison for the conditional GMVAE.
 
 The encoder maps (z, O) to a latent, which snaps to the nearest of K codebook
-vectors (straight-through gradients); the decoder maps (code, O) back to z. The
-model works on standardised embeddings (``embedding_mean`` and
-``embedding_scale``, set from the training data), or with ``embedding_direction``
-(the default, as the CGMVAE's) on each view's direction and log size
-(:class:`~actaim2.modules.mode_selector.DirectionStandardise`). (why: docs/experiments/mode-selector.md)
+vectors (straight-through gradients); the decoder maps (code, O) back to z. As the
+CGMVAE, the model works on each view's direction and log size, standardised with the
+training data (:class:`~actaim2.modules.mode_selector.DirectionStandardise`;
+why: docs/experiments/mode-selector.md).
 A cluster is a codebook entry: :meth:`VQVAEModeSelector.generate` decodes
 code k with the observation. It has the :class:`~actaim2.modules.mode_selector.ModeSelector`'s
 interface (``generate``, ``generate_all``, ``assign``), so a policy takes either.
@@ -14,15 +13,15 @@ interface (``generate``, ``generate_all``, ``assign``), so a policy takes either
 from __future__ import annotations
 
 import os
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
 
 from .. import keys
-from .common import ResidualMLP, SpatialDecoder, check_spatial_grid, standardisation
-from .mode_selector import DirectionStandardise
+from .common import ConfigDict, ResidualMLP, SpatialDecoder, check_spatial_grid
+from .mode_selector import MODE_LABEL, DirectionStandardise, cluster_label_scores
 
 MS = keys.MODE_SELECTOR
 #: the VQ-VAE's decoders
@@ -30,7 +29,7 @@ VQ_DECODERS = ("mlp", "spatial")
 
 
 @dataclass
-class VQVAEConfig:
+class VQVAEConfig(ConfigDict):
     num_views: int = 5
     obs_dim: int = 1024
     embedding_dim: int = 1024
@@ -38,8 +37,6 @@ class VQVAEConfig:
     code_dim: int = 8
     hidden: int = 256
     commitment: float = 0.25
-    #: see ModeSelectorConfig.embedding_direction
-    embedding_direction: bool = True
     #: "mlp" (the decoder maps the code and the projected observation, all views at once) or "spatial"
     #: (:class:`~actaim2.modules.common.SpatialDecoder` on each view's grid, the code in every view)
     decoder: str = "mlp"
@@ -48,22 +45,12 @@ class VQVAEConfig:
     spatial_channels: int = 32
 
     def __post_init__(self):
-        if self.decoder not in VQ_DECODERS:
-            raise ValueError(f"unknown decoder {self.decoder!r}; choose one of {VQ_DECODERS}")
-        self.spatial_grid = check_spatial_grid(self.spatial_grid, self.obs_dim, self.embedding_dim,
-                                               needed=self.decoder == "spatial")
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> VQVAEConfig:
-        """The inverse of :meth:`to_dict`, for a checkpoint's config."""
-        return cls(**d)
+        self.spatial_grid = check_spatial_grid(self.decoder, VQ_DECODERS, self.spatial_grid, self.obs_dim,
+                                               self.embedding_dim)
 
     @property
     def token_dim(self) -> int:
-        return self.embedding_dim + int(self.embedding_direction)
+        return self.embedding_dim + 1  # the direction and the log size
 
 
 class VQVAEModeSelector(nn.Module):
@@ -96,36 +83,15 @@ class VQVAEModeSelector(nn.Module):
                                           channels=c.spatial_channels, extra=c.token_dim - c.embedding_dim)
         else:
             self.decoder = ResidualMLP(c.code_dim + c.hidden, emb, hidden=c.hidden)
-        self.register_buffer("embedding_mean", torch.zeros(c.num_views, c.embedding_dim))
-        self.register_buffer("embedding_scale", torch.ones(()))
-        self.direction = DirectionStandardise((c.num_views, c.embedding_dim)) if c.embedding_direction else None
-
-    @torch.no_grad()
-    def set_embedding_statistics(self, embeddings: torch.Tensor) -> None:
-        """Standardise with the training embeddings ``[N, V, D_e]``: their mean, and their std over dimensions."""
-        mean, scale = standardisation(embeddings)
-        self.embedding_mean.copy_(mean)
-        self.embedding_scale.copy_(scale)
-        if self.direction is not None:
-            self.direction.set_statistics(embeddings.float())
-
-    def standardise(self, embedding: torch.Tensor) -> torch.Tensor:
-        if self.direction is not None:
-            return self.direction(embedding)
-        return (embedding - self.embedding_mean) / self.embedding_scale
-
-    def unstandardise(self, standardised: torch.Tensor) -> torch.Tensor:
-        if self.direction is not None:
-            return self.direction.inverse(standardised)
-        return self.embedding_mean + self.embedding_scale * standardised
+        #: standardises the embeddings; its statistics are set from the training embeddings
+        self.direction = DirectionStandardise((c.num_views, c.embedding_dim))
 
     def _obs(self, obs_features: torch.Tensor) -> torch.Tensor:
         return self.obs_proj(obs_features.flatten(1))
 
     def _decode(self, code: torch.Tensor, obs_features: torch.Tensor, o: torch.Tensor | None = None) -> torch.Tensor:
-        """A standardised embedding ``[B, V, D_e]`` (``[B, V, D_e + 1]`` with ``embedding_direction``) from
-        the code ``[B, code_dim]`` and the observation: the raw features (spatial), or their projection
-        ``o`` (computed here when not given)."""
+        """A standardised embedding ``[B, V, D_e + 1]`` from the code ``[B, code_dim]`` and the observation:
+        the raw features (spatial), or their projection ``o`` (computed here when not given)."""
         c = self.config
         if c.decoder == "spatial":
             return self.decoder(code[:, None].expand(-1, c.num_views, -1), obs_features)
@@ -138,12 +104,12 @@ class VQVAEModeSelector(nn.Module):
             raise KeyError(f"VQVAEModeSelector needs {missing}")
         obs_features = tensordict.get(keys.OBS_FEATURES)
         o = self._obs(obs_features)
-        z_e = self.encoder(torch.cat([self.standardise(tensordict.get(keys.TASK_EMBEDDING)).flatten(1), o], -1))
+        z_e = self.encoder(torch.cat([self.direction(tensordict.get(keys.TASK_EMBEDDING)).flatten(1), o], -1))
         idx = torch.cdist(z_e, self.codebook.weight).argmin(-1)
         z_q = self.codebook(idx)
         z_st = z_e + (z_q - z_e).detach()  # straight-through
         rec = self._decode(z_st, obs_features, o)
-        tensordict.set(keys.GENERATED_EMBEDDING, self.unstandardise(rec))
+        tensordict.set(keys.GENERATED_EMBEDDING, self.direction.inverse(rec))
         tensordict.set((MS, "standardised_reconstruction"), rec)
         tensordict.set(keys.CLUSTER, idx)
         tensordict.set((MS, "z_e"), z_e)
@@ -161,7 +127,7 @@ class VQVAEModeSelector(nn.Module):
         code = self.codebook(cluster)
         if sample:
             code = code + noise * torch.randn_like(code) * self.codebook.weight.std()
-        return self.unstandardise(self._decode(code, obs_features))
+        return self.direction.inverse(self._decode(code, obs_features))
 
     def generate_all(self, obs_features: torch.Tensor, *, sample: bool = True) -> torch.Tensor:
         B, K = obs_features.shape[0], self.config.num_clusters
@@ -181,7 +147,7 @@ class VQVAELoss(nn.Module):
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         out = self.model(tensordict.select(*self.model.in_keys).clone(False))
         z_e, z_q = out.get((MS, "z_e")), out.get((MS, "z_q"))
-        target = self.model.standardise(tensordict.get(keys.TASK_EMBEDDING))
+        target = self.model.direction(tensordict.get(keys.TASK_EMBEDDING))
         rec = (out.get((MS, "standardised_reconstruction")) - target).pow(2).mean()
         return TensorDict({"loss_reconstruction": rec, "loss_codebook": (z_q - z_e.detach()).pow(2).mean(),
                            "loss_commitment": self.model.config.commitment * (z_e - z_q.detach()).pow(2).mean()}, [])
@@ -208,7 +174,7 @@ def train_vqvae_mode_selector(data: TensorDictBase, *, config: VQVAEConfig | Non
     config = config or VQVAEConfig(num_views=V, obs_dim=Do, embedding_dim=De)
     torch.manual_seed(train.seed)  # the codebook's initialisation decides much: make it reproducible
     model = VQVAEModeSelector(config)
-    model.set_embedding_statistics(data.get(keys.TASK_EMBEDDING))
+    model.direction.set_statistics(data.get(keys.TASK_EMBEDDING).float())
     loss = VQVAELoss(model)
     subset = data.select(keys.OBS_FEATURES, keys.TASK_EMBEDDING, keys.SAMPLE_WEIGHT, strict=False)
     logger = make_logger(log_dir, "vqvae")
@@ -239,15 +205,12 @@ def load_vqvae_mode_selector(checkpoint: str | os.PathLike, map_location="cpu") 
     return model.eval()
 
 
-def evaluate_vqvae_mode_selector(model: VQVAEModeSelector, data: TensorDictBase, *,
-                                 mode_key=(keys.VALIDATION, "mode")) -> dict:
+def evaluate_vqvae_mode_selector(model: VQVAEModeSelector, data: TensorDictBase) -> dict:
     """The VQ-VAE's clusters against the ground-truth modes (validation only), as
     :func:`~actaim2.modules.mode_selector.evaluate_mode_selector` scores the CGMVAE's: ``n``,
     ``clusters_used``, ``nmi`` and ``ari``."""
-    from .mode_selector import cluster_label_scores
-
-    if data.get(mode_key, None) is None:
-        raise KeyError(f"evaluate_vqvae_mode_selector needs the validation labels {mode_key!r}")
+    if data.get(MODE_LABEL, None) is None:
+        raise KeyError(f"evaluate_vqvae_mode_selector needs the validation labels {MODE_LABEL!r}")
     c = model.assign(data)
     return {"n": int(len(c)), "clusters_used": int(c.unique().numel()),
-            **cluster_label_scores(data, c, mode_key=mode_key)}
+            **cluster_label_scores(data, c)}

@@ -31,13 +31,10 @@ class ActionPredictorLoss(LossModule):
         sigma: standard deviation of the Gaussian heatmap targets, pixels (default 1.5).
     """
 
-    def __init__(self, model: ActionPredictor, *, sigma: float = 1.5, rotation_weight: float = 1.0,
-                 gripper_weight: float = 1.0):
+    def __init__(self, model: ActionPredictor, *, sigma: float = 1.5):
         super().__init__()
         self.model = model
         self.sigma = sigma
-        self.rotation_weight = rotation_weight
-        self.gripper_weight = gripper_weight
 
     @property
     def in_keys(self):
@@ -57,5 +54,4 @@ class ActionPredictorLoss(LossModule):
         rot = td.get((AP, "rotation_logits"))
         loss_rot = F.cross_entropy(rot.reshape(-1, rot.shape[-1]), rot_t.reshape(-1))
         loss_grip = F.cross_entropy(td.get((AP, "gripper_logits")), (target[:, 7] > 0.5).long())
-        return TensorDict({"loss_heatmap": loss_heat, "loss_rotation": self.rotation_weight * loss_rot,
-                           "loss_gripper": self.gripper_weight * loss_grip}, [])
+        return TensorDict({"loss_heatmap": loss_heat, "loss_rotation": loss_rot, "loss_gripper": loss_grip}, [])

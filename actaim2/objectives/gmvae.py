@@ -51,45 +51,37 @@ class ModeSelectorLoss(LossModule):
     embedding, standardised as the networks see it), ``loss_kl_x`` (KL of q(x | eps, O) to the prior of the
     Gumbel-softmax-sampled cluster), ``loss_kl_y`` (KL of q(y | eps, O) to
     N(0, I)), ``loss_kl_c`` (KL of q(c | x, y, O) to pi), each averaged over
-    the batch, ``loss_cluster_balance`` (see ``balance_weight``), ``loss_coverage`` (see
+    the batch, ``loss_cluster_balance`` (``log K - H(mean_b q(c | x, y, O))``, which keeps the batch from
+    collapsing onto one cluster), ``loss_coverage`` (see
     ``coverage_weight``), plus ``temperature`` and ``cluster_entropy`` (diagnostics, not losses).
 
-    The ELBO trains a cluster's prior p(x | c, O) only on the observations whose embeddings it is
-    assigned, so for another observation that cluster generates whatever the networks extrapolate.
-    ``loss_coverage`` ties generation to the data, scene by scene: the samples of a batch whose
-    observations coincide (``scene_tolerance``) form a scene; the cost of cluster c for sample j is
+    ``loss_coverage`` ties every cluster's generation to the data, scene by scene: the samples of a batch
+    whose observations coincide (``scene_tolerance``) form a scene; the cost of cluster c for sample j is
     -log p(x_j | c, O) under the generation's prior (y at its mean), with x_j the posterior mean of the
     sample's latent (a target: only the prior learns from it, the encoder and decoder do not). The
     clusters and the scene's samples are matched by entropic optimal transport with uniform marginals
     (:func:`balanced_plan`), so that every cluster generates one of the scene's modes and the modes share
-    the clusters out evenly (minibatches drawn by ``sample_weight`` make a rare mode as frequent as a
-    common one). A scene of one sample (or of one sample drawn several times) is left out: it would pull
-    every cluster onto its one embedding. (why: docs/experiments/mode-selector.md)
+    the clusters out evenly. A scene of one sample (or of one sample drawn several times) is left out
+    (why: docs/experiments/mode-selector.md).
 
     Args:
         model: the mode selector.
         temperature: initial Gumbel-softmax temperature.
         min_temperature: floor of the schedule.
         anneal_rate: ``tau(step) = max(min, tau0 * exp(-rate * step))``.
-        kl_c_weight: weight of the cluster KL.
-        balance_weight: weight of ``loss_cluster_balance = log K - H(mean_b q(c | x, y, O))``,
-            which keeps the batch from collapsing onto one cluster (0 disables it).
         coverage_weight: weight of ``loss_coverage`` (0 disables it).
         scene_tolerance: two observations are one scene when their standardised features lie
             closer than this share of their typical norm (renders of one scene differ by noise).
     """
 
     def __init__(self, model: ModeSelector, *, temperature: float = 1.0, min_temperature: float = 0.5,
-                 anneal_rate: float = 1e-3, kl_c_weight: float = 1.0, balance_weight: float = 1.0,
-                 coverage_weight: float = 1.0, scene_tolerance: float = 0.01):
+                 anneal_rate: float = 1e-3, coverage_weight: float = 1.0, scene_tolerance: float = 0.01):
         super().__init__()
         if coverage_weight < 0 or scene_tolerance < 0:
             raise ValueError(f"coverage_weight and scene_tolerance must be >= 0, got {coverage_weight}, {scene_tolerance}")
         self.coverage_weight, self.scene_tolerance = float(coverage_weight), float(scene_tolerance)
         self.model = model
         self.tau0, self.min_tau, self.anneal_rate = temperature, min_temperature, anneal_rate
-        self.kl_c_weight = kl_c_weight
-        self.balance_weight = balance_weight
         self.register_buffer("temperature", torch.tensor(float(temperature)))
         #: during warm-up the cluster terms are off and x is pulled towards N(0, I): an
         #: autoencoder whose latents then initialise the mixture prior (as VaDE does)
@@ -166,8 +158,8 @@ class ModeSelectorLoss(LossModule):
             "loss_reconstruction": nll.mean(),
             "loss_kl_x": kl_x.mean(),
             "loss_kl_y": kl_y.mean(),
-            "loss_kl_c": self.kl_c_weight * kl_c.mean(),
-            "loss_cluster_balance": self.balance_weight * (math.log(logits.shape[-1]) - entropy),
+            "loss_kl_c": kl_c.mean(),
+            "loss_cluster_balance": math.log(logits.shape[-1]) - entropy,
             "loss_coverage": self.coverage_weight * self._coverage(td) if self.coverage_weight else
             torch.zeros((), device=nll.device),
             "temperature": self.temperature.detach().clone(),

@@ -95,7 +95,7 @@ print("task embedding", tuple(first[keys.TASK_EMBEDDING].shape), "action", tuple
 # poses back-project its pixels), the parts that gives, and which trajectories changed the scene
 # by 0.7 of the largest change of their part and direction, the change being a blend of the task
 # embedding's score and the displacement. This is what the loop does after every round (the small
-# run uses a fixed threshold instead). Each record also stores its mask, depth change, motion and
+# run uses a fixed threshold instead). Each record also stores its mask, depth change and
 # displacement.
 masker = ChangeMask()
 infos = ds.infos()

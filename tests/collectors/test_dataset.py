@@ -226,14 +226,14 @@ def test_part_rule_compares_how_far_a_part_moved_not_its_embedding_score(tmp_pat
 
     drawer = torch.zeros(2, 4, 4, dtype=torch.bool)
     drawer[0, 0] = True
-    # (score, change_motion, change_displacement, delta), all pulls: the score saturates (a fifth of the
-    # range scores 0.8 of a full pull), the motion and the displacement follow the pull
-    rows = [(0.2, 0.1, 0.3, 0.5), (0.16, 0.04, 0.1, 0.2), (0.18, 0.08, 0.25, 0.4), (0.05, 0.01, 0.02, 0.05)]
+    # (score, change_displacement, delta), all pulls: the score saturates (a fifth of the range scores
+    # 0.8 of a full pull), the displacement follows the pull
+    rows = [(0.2, 0.3, 0.5), (0.16, 0.1, 0.2), (0.18, 0.25, 0.4), (0.05, 0.02, 0.05)]
     col = IterativeCollector(["cabinet:0"], tmp_path / "d", CollectionConfig(min_calibration=4), progress=False)
-    for i, (score, motion, disp, delta) in enumerate(rows):
+    for i, (score, disp, delta) in enumerate(rows):
         col.dataset.append(_rec(i), {**_info(i, obj="cabinet:0", score=score, delta=(delta,)),
                                      "change": pack_mask(drawer), "change_depth": -0.01,
-                                     "change_motion": motion, "change_displacement": disp})
+                                     "change_displacement": disp})
     col.calibrate()
     # the score alone would pass the fifth-of-a-range pull ("1") too
     assert [r["id"][-1] for r in col.successes("cabinet:0")] == ["0", "2"]

@@ -107,16 +107,18 @@ def test_change_mask_locates_a_change_and_ignores_pixels_without_depth():
     assert ChangeMask(grid=4)(td)[keys.CHANGE_DEPTH].tolist() == pytest.approx([-0.1 / 8])
     away = o.clone()
     away[keys.DEPTH][0, 0, :8] += 0.05
-    assert ChangeMask().depth_change(o[keys.DEPTH], away[keys.DEPTH]).item() > 0
-    assert ChangeMask().depth_change(o[keys.DEPTH], o[keys.DEPTH]).item() == 0.0
+    assert ChangeMask()(TensorDict({keys.OBS_INIT: o, keys.OBS_FINAL: away}, [1]))[keys.CHANGE_DEPTH].item() > 0
+    assert ChangeMask()(TensorDict({keys.OBS_INIT: o, keys.OBS_FINAL: o}, [1]))[keys.CHANGE_DEPTH].item() == 0.0
     recoloured = o.clone()
     recoloured[keys.RGB][0, 0, :16, :16] = 255 - recoloured[keys.RGB][0, 0, :16, :16]  # the top-left quarter
     m = ChangeMask(grid=4)(TensorDict({keys.OBS_INIT: o, keys.OBS_FINAL: recoloured}, [1]))[keys.CHANGE_MASK]
     assert m[0, 0, :2, :2].all() and m.sum() == 4
     with pytest.raises(KeyError, match="O_init and O_final"):
         ChangeMask()(TensorDict({keys.OBS_INIT: o}, [1]))
+    cropped = o.clone()
+    cropped[keys.RGB] = o[keys.RGB][..., :16, :]
     with pytest.raises(ValueError, match="differ in shape"):
-        ChangeMask().change(o[keys.RGB], o[keys.DEPTH], o[keys.RGB][..., :16, :], o[keys.DEPTH])
+        ChangeMask()(TensorDict({keys.OBS_INIT: o, keys.OBS_FINAL: cropped}, [1]))
 
 
 def test_change_mask_ignores_isolated_pixels_of_a_shifted_silhouette():
@@ -128,37 +130,15 @@ def test_change_mask_ignores_isolated_pixels_of_a_shifted_silhouette():
     td = TensorDict({keys.OBS_INIT: o, keys.OBS_FINAL: flicker}, [1])
     out = ChangeMask(grid=4)(td.clone())
     assert not out[keys.CHANGE_MASK].any()
-    assert out[keys.CHANGE_DEPTH].item() == 0.0 and out[keys.CHANGE_MOTION].item() == 0.0
-    every = ChangeMask(grid=4, min_neighbours=1)(td.clone())  # counting every pixel: two changed cells, metres of motion
-    assert int(every[keys.CHANGE_MASK].sum()) == 2 and every[keys.CHANGE_MOTION].item() == pytest.approx(4.0)
+    assert out[keys.CHANGE_DEPTH].item() == 0.0
+    every = ChangeMask(grid=4, min_neighbours=1)(td.clone())  # counting every pixel: two changed cells
+    assert int(every[keys.CHANGE_MASK].sum()) == 2 and every[keys.CHANGE_DEPTH].item() > 0
     moved = o.clone()
     moved[keys.DEPTH][0, 1, 10:13, 20:22] -= 0.05  # a real move, however thin, is two pixels wide
     assert int(ChangeMask(grid=4)(TensorDict({keys.OBS_INIT: o, keys.OBS_FINAL: moved}, [1]))[keys.CHANGE_MASK].sum()) == 1
     for bad in (0, 10):
         with pytest.raises(ValueError, match="min_neighbours"):
             ChangeMask(min_neighbours=bad)
-
-
-def test_change_motion_grows_in_proportion_to_the_move():
-    """A drawer front pulled out: its own pixels change depth by the pull; the strip it uncovers or now
-    covers changes by the gap to the wall behind. The motion follows the first, the pixel count does not."""
-    def pulled(by: float) -> TensorDict:
-        o = obs(1, views=2, size=32)
-        o[keys.DEPTH][:] = 1.0  # the wall
-        o[keys.DEPTH][0, :, 8:24, 8:24] = 0.8  # the drawer front, 20 cm in front of it
-        moved = o.clone()
-        moved[keys.DEPTH][0, :, 8:24, 8:24] -= by
-        moved[keys.DEPTH][0, :, 8:24, 24:26] = 0.8 - by  # its side now covers a strip of the wall
-        return TensorDict({keys.OBS_INIT: o, keys.OBS_FINAL: moved}, [1])
-
-    cm = ChangeMask()
-    small, large = (cm(pulled(d)) for d in (0.02, 0.08))
-    assert small[keys.CHANGE_MOTION].item() == pytest.approx(0.02, rel=1e-4)
-    assert large[keys.CHANGE_MOTION].item() == pytest.approx(0.08, rel=1e-4)
-    assert small[keys.CHANGE_MASK].sum() == large[keys.CHANGE_MASK].sum()  # the same cells: the mask saturates
-    o = pulled(0.02)[keys.OBS_INIT]
-    assert cm.motion(o[keys.DEPTH], o[keys.DEPTH]).item() == 0.0  # nothing moved
-    assert cm.motion(o[keys.DEPTH], pulled(0.02)[keys.OBS_FINAL][keys.DEPTH]).item() == pytest.approx(0.02, rel=1e-4)
 
 
 def _door_depth(angle_deg: float, size: int = 64) -> torch.Tensor:
@@ -177,6 +157,13 @@ def _door_depth(angle_deg: float, size: int = 64) -> torch.Tensor:
     return torch.where(on_door, t, torch.full_like(t, 1.5)).reshape(1, 1, size, size, 1)
 
 
+def _displacement(cm, depth0, depth1, cams) -> float:
+    rgb = torch.zeros(*depth0.shape[:-1], 3, dtype=torch.uint8)
+    td = TensorDict({keys.OBS_INIT: {keys.RGB: rgb, keys.DEPTH: depth0, **cams},
+                     keys.OBS_FINAL: {keys.RGB: rgb, keys.DEPTH: depth1}}, [1])
+    return cm(td)[keys.CHANGE_DISPLACEMENT].item()
+
+
 def test_change_displacement_follows_a_pull_and_a_swing():
     """In 3D: a drawer front pulled out moves its surface by the pull; a door swung about its hinge moves its
     far edge by about its width times the sine of the angle, so the displacement grows with the angle."""
@@ -185,25 +172,15 @@ def test_change_displacement_follows_a_pull_and_a_swing():
     wall = torch.full((1, 1, 64, 64, 1), 1.0)
     wall[..., 16:48, 16:48, :] = 0.8  # the drawer front, 20 cm in front of the wall
     for pull in (0.02, 0.08):
-        out = cm.displacement(wall, wall - pull * (wall < 1.0), cams[keys.INTRINSICS], cams[keys.CAM2WORLD])
-        assert out.item() == pytest.approx(pull, rel=0.15)
+        assert _displacement(cm, wall, wall - pull * (wall < 1.0), cams) == pytest.approx(pull, rel=0.15)
     closed = _door_depth(0.0)
-    disp = [cm.displacement(closed, _door_depth(a), cams[keys.INTRINSICS], cams[keys.CAM2WORLD]).item()
-            for a in (5, 10, 20, 30)]
+    disp = [_displacement(cm, closed, _door_depth(a), cams) for a in (5, 10, 20, 30)]
     assert disp == sorted(disp) and disp[0] > 0.01
     assert disp[1] / disp[0] == pytest.approx(2.0, rel=0.2) and disp[2] / disp[1] == pytest.approx(2.0, rel=0.2)
     assert disp[3] == pytest.approx(0.4 * math.sin(math.radians(30)), rel=0.2)  # the edge's distance to the old plane
-    assert cm.displacement(closed, closed, cams[keys.INTRINSICS], cams[keys.CAM2WORLD]).item() == 0.0
-    td = TensorDict({keys.OBS_INIT: {keys.RGB: torch.zeros(1, 1, 64, 64, 3, dtype=torch.uint8), keys.DEPTH: closed,
-                                     **cams},
-                     keys.OBS_FINAL: {keys.RGB: torch.zeros(1, 1, 64, 64, 3, dtype=torch.uint8),
-                                      keys.DEPTH: _door_depth(20)}}, [1])
-    assert cm(td.clone())[keys.CHANGE_DISPLACEMENT].item() == pytest.approx(disp[2])
-    del td[keys.OBS_INIT][keys.INTRINSICS]
+    assert _displacement(cm, closed, closed, cams) == 0.0
     with pytest.raises(KeyError, match="intrinsics"):
-        cm(td.clone())
-    with pytest.raises(ValueError, match="quantile"):
-        ChangeMask(displacement_quantile=1.5)
+        _displacement(cm, closed, closed, {keys.CAM2WORLD: cams[keys.CAM2WORLD]})
 
 
 def test_change_size_blends_the_score_and_the_displacement():
@@ -241,12 +218,13 @@ def test_partwise_success_scales_with_each_part_not_with_the_object():
     part = np.arange(40) >= 20
     scores = np.where(part, 0.5, 0.01) * frac
     masks = np.stack([door if p else drawer for p in part])
-    passed, groups = partwise_success(scores, masks, ratio=0.6)
+    pull = np.full(40, -0.01)  # every move towards the cameras
+    passed, groups = partwise_success(scores, masks, ratio=0.6, depth_change=pull)
     assert (passed == (frac >= 0.6)).all()
-    assert (partwise_success(scores, masks)[0] == (frac >= 0.7)).all()  # the default ratio, PART_RATIO
+    assert (partwise_success(scores, masks, depth_change=pull)[0] == (frac >= 0.7)).all()  # the default, PART_RATIO
     assert len(set(groups[:20])) == 1 and len(set(groups[20:])) == 1 and groups[0] != groups[20]
     # no change at all, or a score at the noise floor, never passes
-    passed, groups = partwise_success([0.0, 1e-7], np.stack([np.zeros(64, bool), drawer]))
+    passed, groups = partwise_success([0.0, 1e-7], np.stack([np.zeros(64, bool), drawer]), depth_change=[0.0, -0.01])
     assert not passed.any() and groups.tolist() == [-1, -1]
 
 
@@ -258,8 +236,6 @@ def test_each_direction_of_a_part_is_judged_against_its_own_largest_move():
     scores = np.array([0.2, 0.09, 0.1, 0.095, 0.04])
     depth = np.array([-0.01, -0.004, 0.01, 0.009, 0.002])
     masks = np.stack([drawer] * 5)
-    together, _ = partwise_success(scores, masks)
-    assert together.tolist() == [True, False, False, False, False]  # the full pushes fall under 0.6 of a full pull
     passed, part = partwise_success(scores, masks, depth_change=depth)
     assert passed.tolist() == [True, False, True, True, False] and len(set(part)) == 1
     with pytest.raises(ValueError, match="depth changes"):
@@ -280,20 +256,24 @@ def test_recorded_trajectories_with_known_outcomes_are_separated():
     try:
         base = env.base_env
         embed = TaskEmbedder()
-        scores, labels, masks = [], [], []
+        scores, labels, masks, depth = [], [], [], []
         for amount, direction in [(0.45, 1), (0.45, -1), (0.1, 1), (0.05, -1)]:
             td = env.reset()
             kp = scripted_keyposes(base.assets[0], base.placements[0], "joint_drawer_1", direction, amount=amount)
             td.set(keys.ACTION, kp.to_action()[None])
             nxt = env.step(td)["next"]
             scores.append(float(embed(nxt.clone())[keys.SUCCESS_SCORE][0]))
-            masks.append(ChangeMask()(nxt.clone())[keys.CHANGE_MASK][0].numpy())
+            change = ChangeMask()(nxt.clone())
+            masks.append(change[keys.CHANGE_MASK][0].numpy())
+            depth.append(float(change[keys.CHANGE_DEPTH][0]))
             labels.append(float(nxt[keys.GT_DELTA].abs().max()) >= 0.3)
         td = env.reset()
         td.set(keys.ACTION, torch.tensor([[[0.3, 0.0, 0.9, 1, 0, 0, 0, 1.0]] * 4]))  # a move in free space
         nxt = env.step(td)["next"]
         scores.append(float(embed(nxt.clone())[keys.SUCCESS_SCORE][0]))
-        masks.append(ChangeMask()(nxt.clone())[keys.CHANGE_MASK][0].numpy())
+        change = ChangeMask()(nxt.clone())
+        masks.append(change[keys.CHANGE_MASK][0].numpy())
+        depth.append(float(change[keys.CHANGE_DEPTH][0]))
         labels.append(False)
     finally:
         env.close()
@@ -302,7 +282,7 @@ def test_recorded_trajectories_with_known_outcomes_are_separated():
     assert scores[4] < 1e-3  # robot hidden: a trajectory that touches nothing changes nothing
     # the part rule on these five: the drawer's moves are one part, the two 45% moves pass
     assert not masks[4].any() and all(m.any() for m in masks[:4])
-    passed, part = partwise_success(scores, np.stack(masks))
+    passed, part = partwise_success(scores, np.stack(masks), depth_change=depth)
     assert passed.tolist() == labels, (passed, scores)
     assert len(set(part[:4].tolist())) == 1 and part[4] == -1
 

@@ -129,10 +129,6 @@ def test_round_trip_3d_pixel_3d_within_half_a_voxel():
     centres = pix.floor() + 0.5  # the pixel each point falls in
     back = ov.triangulate(centres)
     assert ((back - pts).abs() <= 0.5 * ov.pixel_size + 1e-6).all()
-    coords = ov.to_view(pts)
-    for v in range(len(ov.views)):
-        assert torch.allclose(ov.from_view(coords[v], v), pts, atol=1e-5)
-        assert torch.allclose(ov.pixel_to_point(coords[v, :, :2], coords[v, :, 2], v), pts, atol=1e-5)
 
 
 def test_heatmaps_to_point_recovers_a_known_point():

@@ -7,7 +7,6 @@ import torch
 
 from actaim2.collectors import random_unit_quaternions
 from actaim2.envs.keypose import (
-    InvalidKeyPoseError,
     KeyPoses,
     euler_xyz_to_matrix,
     look_rotation,
@@ -19,15 +18,15 @@ from actaim2.envs.keypose import (
 )
 
 
-def test_flat_round_trip_and_prq():
+def test_flat_round_trip_and_rotation_matrix():
     act = torch.randn(3, 4, 8)
     act[..., 3:7] = random_unit_quaternions(12).reshape(3, 4, 4)
     act[..., 7] = torch.tensor([1.0, 1.0, 0.0, 0.0])
     kp = KeyPoses.from_action(act)
     assert kp.shape == (3, 4)
     assert torch.equal(kp.to_action(), act)
-    p, R, q = kp.to_prq()
-    assert R.shape == (3, 4, 3, 3) and torch.equal(q, act[..., 7])
+    R = kp.rotation_matrix()
+    assert R.shape == (3, 4, 3, 3)
     assert torch.allclose(R @ R.transpose(-1, -2), torch.eye(3).expand(3, 4, 3, 3), atol=1e-5)
     assert kp[1].shape == (4,)  # indexes like a tensor
 
@@ -64,20 +63,17 @@ def good():
 def test_invalid_key_poses_are_rejected_with_a_reason():
     bounds = torch.tensor([[0.0, -0.5, 0.0], [1.0, 0.5, 1.0]])
     kp = good()
-    kp.check(bounds=bounds)
-    assert bool(kp.validate(bounds=bounds))
+    assert kp.problems(bounds=bounds) == [[]] and bool(kp.validate(bounds=bounds))
     nan = good()
     nan.position[2, 0] = float("nan")
-    with pytest.raises(InvalidKeyPoseError, match="grasping: NaN"):
-        nan.check(bounds=bounds)
+    assert nan.problems(bounds=bounds) == [["grasping: NaN or infinite value"]]
     bad_q = good()
     bad_q.quaternion[1] = torch.tensor([1.0, 1.0, 0, 0])
-    with pytest.raises(InvalidKeyPoseError, match=r"reaching: quaternion norm 1.4142 is not 1"):
-        bad_q.check()
+    assert bad_q.problems() == [["reaching: quaternion norm 1.4142 is not 1"]]
     outside = good()
     outside.position[3] = torch.tensor([2.0, 0.0, 0.5])
-    with pytest.raises(InvalidKeyPoseError, match="manipulating: position .* outside the workspace"):
-        outside.check(bounds=bounds)
+    (problem,), = outside.problems(bounds=bounds)
+    assert problem.startswith("manipulating: position") and "outside the workspace" in problem
     grip = good()
     grip.gripper[0] = 2.0
     assert not bool(grip.validate())

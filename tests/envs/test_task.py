@@ -74,8 +74,9 @@ def test_objects_are_in_reach_and_clear_of_the_home_pose():
         p = place_object(asset)
         # the closest part of the half-open object stands clear of the tucked hand (x ~ 0.26 m)
         assert p.bounds[0, 0] >= 0.4
-        for _, point in asset.handle_points(asset.middle_qpos()):
-            world = point + np.asarray(p.position)
+        poses = asset.link_poses(asset.middle_qpos())
+        for h in asset.handles:
+            world = poses[h["link"]][:3, :3] @ np.asarray(h["grasp"]) + poses[h["link"]][:3, 3] + np.asarray(p.position)
             assert np.linalg.norm(world - np.array([0, 0, 0.333])) < 1.05, f"{cat}:{idx} handle out of reach"
 
 

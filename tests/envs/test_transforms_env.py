@@ -40,15 +40,3 @@ def test_rendered_ground_backprojects_onto_the_floor(base):
     z = pts[on_ground][:, 2]
     assert on_ground.sum() > 500
     assert z.abs().quantile(0.99) < 1e-3  # within a millimetre of the floor plane
-
-
-def test_crop_to_object_by_segmentation(base):
-    td = base.reset()
-    ids = base.base_env.object_segmentation_ids()
-    crop = FusedPointCloud(num_points=1024, keep_segmentation_ids=ids, voxel_size=None)(td.clone())
-    pts = crop[keys.POINTS][0]
-    wb = base.base_env.workspace_bounds(margin=0.02)
-    assert ((pts >= wb[0]) & (pts <= wb[1])).all()  # only object points survive, not floor or robot
-    assert pts[:, 0].min() > 0.4 - 0.02  # the robot (x < 0.35) is gone
-    full = FusedPointCloud(num_points=1024, voxel_size=None)(td.clone())[keys.POINTS][0]
-    assert (full[:, 1].abs() > 1.0).any()  # without the crop, the floor all around is there

@@ -17,9 +17,9 @@ DRAWER[:4], DOOR[8:] = True, True
 
 
 def _rec(mask, size, depth=-0.01):
-    """A change of ``size``: the score, the displacement and the motion all ``size`` (the blend is ``size``)."""
+    """A change of ``size``: the score and the displacement both ``size`` (the blend is ``size``)."""
     return {"score": size, "change": pack_mask(torch.as_tensor(mask)), "change_depth": depth if mask.any() else 0.0,
-            "change_motion": size, "change_displacement": size}
+            "change_displacement": size}
 
 
 def _result(episodes: dict) -> dict:
@@ -79,7 +79,7 @@ def test_episode_change_measures_a_finished_episode_and_not_a_refused_one():
     nxt = TensorDict({keys.OBS_INIT: _views(1.0), keys.OBS_FINAL: _views(0.9), keys.STAGE: torch.tensor([4])}, [1])
     rec = EpisodeChange()(nxt)
     assert rec["score"] > 0 and rec["change_depth"] < 0 and rec["change_displacement"] > 0.05
-    assert set(rec) >= {"change", "change_motion", "change_neighbours", "change_quantile"}
+    assert set(rec) == {"score", "change", "change_depth", "change_displacement"}
     same = EpisodeChange()(nxt.clone().set(keys.OBS_FINAL, _views(1.0)))
     assert same["score"] == 0.0 and same["change_displacement"] == 0.0
     assert EpisodeChange()(nxt.clone().set(keys.STAGE, torch.tensor([2]))) is None  # a key pose was refused
@@ -140,9 +140,3 @@ def test_install_action_predictor_copies_the_choice_and_refuses_to_overwrite_ano
     assert target.read_bytes() == b"second training" and not list(run.glob(".*.tmp"))
     with pytest.raises(ValueError, match="action_predictor_candidates"):
         PipelineConfig(action_predictor_candidates=0)
-
-
-def test_visual_metrics_refuse_reference_records_without_change_measures():
-    result = _result({"a": [(_rec(DRAWER, 1.0), 0.5)]})
-    with pytest.raises(ValueError, match="r7.*no change measures"):
-        visual_metrics(result, reference={"storage_furniture:0": [{"id": "r7", "score": 0.1}]})

@@ -162,24 +162,19 @@ def test_a_pooled_embedding_is_read_cell_by_cell(tmp_path):
 
 @pytest.mark.slow
 def test_a_scene_with_thirty_times_smaller_embeddings_is_learnt_as_well():
-    # a faucet's two ways differ by about a thirtieth of a cabinet's: fed raw, the predictor did not
-    # execute one of them from its own training embeddings
-    scores = {}
-    for norm in (False, True):
-        torch.manual_seed(0)
-        cfg = ActionPredictorConfig(**CFG, embedding_norm=norm, embedding_views=2)
-        data = synthetic_keypose_data(64, config=cfg, scenes=2)
-        scene = data[keys.VALIDATION, "scene"]
-        eps = data[keys.TASK_EMBEDDING].clone()
-        eps[scene == 1] *= 0.03
-        data[keys.TASK_EMBEDDING] = eps
-        model, _ = train_action_predictor(data, config=cfg, train=TrainConfig(steps=500, batch_size=16, lr=5e-4,
-                                                                              progress=False))
-        scores[norm] = [evaluate_action_predictor(model, data[scene == s]) for s in (0, 1)]
-    for res in scores[True]:
-        assert res["within_1cm"] == 1.0 and res["rotation_within_one_bin"] == 1.0, scores
-        assert res["gripper_accuracy"] == 1.0, scores
-    assert scores[False][1]["rotation_within_one_bin"] < 0.9, scores  # raw, the small scene's are confused
+    # a faucet's two ways differ by about a thirtieth of a cabinet's
+    torch.manual_seed(0)
+    cfg = ActionPredictorConfig(**CFG, embedding_views=2)
+    data = synthetic_keypose_data(64, config=cfg, scenes=2)
+    scene = data[keys.VALIDATION, "scene"]
+    eps = data[keys.TASK_EMBEDDING].clone()
+    eps[scene == 1] *= 0.03
+    data[keys.TASK_EMBEDDING] = eps
+    model, _ = train_action_predictor(data, config=cfg, train=TrainConfig(steps=500, batch_size=16, lr=5e-4,
+                                                                          progress=False))
+    for res in [evaluate_action_predictor(model, data[scene == s]) for s in (0, 1)]:
+        assert res["within_1cm"] == 1.0 and res["rotation_within_one_bin"] == 1.0, res
+        assert res["gripper_accuracy"] == 1.0, res
 
 
 def test_cli_train_action_predictor_and_bad_dataset(tmp_path, capsys):
@@ -197,7 +192,7 @@ def test_cli_train_action_predictor_and_bad_dataset(tmp_path, capsys):
     shifted = tmp_path / "ap_shift.pt"
     assert main(["train", "action-predictor", "--dataset", str(tmp_path / "d"), "--out", str(shifted), "--steps", "2",
                  "--workspace", "0.6", "0", "0.5", "0.4", "--shift", "2"]) == 0
-    assert torch.load(shifted, weights_only=False)["loss_config"] == {"sigma": 1.5, "shift": 2}
+    assert torch.load(shifted, weights_only=False)["loss_config"] == {"shift": 2}
     pooled = tmp_path / "ap_pool.pt"  # the synthetic 16-feature embedding is a 4 x 2 x 2 grid
     assert main(["train", "action-predictor", "--dataset", str(tmp_path / "d"), "--out", str(pooled), "--steps", "2",
                  "--workspace", "0.6", "0", "0.5", "0.4", "--embedding-pool", "1"]) == 0

@@ -162,12 +162,6 @@ class ArticulatedObjectAsset:
         b = np.stack(list(self.link_bounds(qpos).values()))
         return np.stack([b[:, 0].min(0), b[:, 1].max(0)])
 
-    def handle_points(self, qpos: dict[str, float] | None = None) -> list[tuple[dict, np.ndarray]]:
-        """Object-frame grasp points of the known handles at ``qpos`` (validation / scripts only)."""
-        poses = self.link_poses(qpos)
-        return [(h, poses[h["link"]][:3, :3] @ np.asarray(h["grasp"]) + poses[h["link"]][:3, 3])
-                for h in self.handles]
-
 
 def _axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
     x, y, z = axis

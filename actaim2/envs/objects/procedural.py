@@ -110,16 +110,13 @@ def _add_handle(link: Link, rng: np.random.Generator, kind: str, at: tuple[float
     return (x - standoff, y, z)
 
 
-def _shell(base: Link, *, w: float, d: float, h: float, z0: float, t: float, rgba,
-           open_front: bool = True) -> None:
+def _shell(base: Link, *, w: float, d: float, h: float, z0: float, t: float, rgba) -> None:
     """An open-fronted box carcass: back, sides, top and bottom plates, from ``z0`` to ``z0+h``."""
     base.box((t, w, h), (d / 2 - t / 2, 0, z0 + h / 2), rgba, name="body_back")
     for s in (-1, 1):
         base.box((d, t, h), (0, s * (w / 2 - t / 2), z0 + h / 2), rgba, name="body_side")
     base.box((d, w, t), (0, 0, z0 + h - t / 2), rgba, name="body_top")
     base.box((d, w, t), (0, 0, z0 + t / 2), rgba, name="body_bottom")
-    if not open_front:
-        base.box((t, w, h), (-d / 2 + t / 2, 0, z0 + h / 2), rgba, name="body_front")
 
 
 def _add_drawer(doc: URDF, design: Design, rng, *, parent: str, idx: int, front_x: float,
@@ -153,9 +150,9 @@ def _add_drawer(doc: URDF, design: Design, rng, *, parent: str, idx: int, front_
 def _add_hinged_door(doc: URDF, design: Design, rng, *, parent: str, idx: int, front_x: float,
                      y_hinge: float, side: int, zc: float, width: float, height: float, t: float,
                      max_angle: float, rgba, handle_rgba, handle_kind: str,
-                     semantic: str = "door", opens_toward_robot: bool = True,
                      handle_height: float | None = None) -> None:
-    """A panel hinged on a vertical axis at ``y_hinge``; ``side=+1`` if the panel extends to +y.
+    """A panel hinged on a vertical axis at ``y_hinge``, opening towards the robot; ``side=+1`` if the
+    panel extends to +y.
 
     ``handle_height``: the handle's height on the panel, a share of the panel's height from its
     centre (0.35: near its top edge); None draws it within 0.1 of the centre.
@@ -173,10 +170,9 @@ def _add_hinged_door(doc: URDF, design: Design, rng, *, parent: str, idx: int, f
     grasp = _add_handle(link, rng, handle_kind, (0.0, side * (c + pw - 0.05), hz),
                         length=length, vertical=True, rgba=handle_rgba)
     # side=+1 (hinge on -y, panel to +y): +z rotation swings the free edge to -x (towards the robot).
-    axis_z = float(side) if opens_toward_robot else -float(side)
     doc.joint(f"joint_{name}", "revolute", parent, name, (front_x - t - 0.002, y_hinge, zc),
-              axis=(0, 0, axis_z), lower=0.0, upper=round(max_angle, 4))
-    design.semantics.append((name, "hinge", semantic))
+              axis=(0, 0, float(side)), lower=0.0, upper=round(max_angle, 4))
+    design.semantics.append((name, "hinge", "door"))
     design.handles.append({"link": name, "joint": f"joint_{name}", "grasp": list(grasp),
                            "approach": [1.0, 0.0, 0.0], "kind": handle_kind, "bar_axis": [0.0, 0.0, 1.0]})
 

@@ -27,7 +27,6 @@ class Shape:
     rpy: Vec3 = (0.0, 0.0, 0.0)
     rgba: tuple[float, float, float, float] = (0.7, 0.7, 0.7, 1.0)
     name: str | None = None
-    collision: bool = True
 
     def geometry_element(self) -> ET.Element:
         geom = ET.Element("geometry")
@@ -48,8 +47,8 @@ class Link:
     name: str
     shapes: list[Shape] = field(default_factory=list)
 
-    def box(self, size: Vec3, xyz: Vec3, rgba, *, name: str | None = None, rpy: Vec3 = (0, 0, 0)):
-        self.shapes.append(Shape("box", tuple(size), tuple(xyz), tuple(rpy), tuple(rgba), name))
+    def box(self, size: Vec3, xyz: Vec3, rgba, *, name: str | None = None):
+        self.shapes.append(Shape("box", tuple(size), tuple(xyz), (0, 0, 0), tuple(rgba), name))
         return self
 
     def cylinder(self, radius: float, length: float, xyz: Vec3, rgba, *, rpy: Vec3 = (0, 0, 0),
@@ -72,7 +71,6 @@ class Joint:
     axis: Vec3 = (0.0, 0.0, 1.0)
     lower: float = 0.0
     upper: float = 0.0
-    rpy: Vec3 = (0.0, 0.0, 0.0)
 
 
 @dataclass
@@ -100,11 +98,10 @@ class URDF:
         return link
 
     def joint(self, name: str, type: str, parent: str, child: str, xyz: Vec3, *,
-              axis: Vec3 = (0.0, 0.0, 1.0), lower: float = 0.0, upper: float = 0.0,
-              rpy: Vec3 = (0.0, 0.0, 0.0)) -> None:
+              axis: Vec3 = (0.0, 0.0, 1.0), lower: float = 0.0, upper: float = 0.0) -> None:
         if type not in ("fixed", "revolute", "prismatic"):
             raise ValueError(f"unsupported joint type {type!r}")
-        self.joints.append(Joint(name, type, parent, child, tuple(xyz), tuple(axis), lower, upper, tuple(rpy)))
+        self.joints.append(Joint(name, type, parent, child, tuple(xyz), tuple(axis), lower, upper))
 
     def to_xml(self) -> str:
         robot = ET.Element("robot", name=self.name)
@@ -117,13 +114,12 @@ class URDF:
                 vis.append(shape.geometry_element())
                 mat = ET.SubElement(vis, "material", name=f"{label}_mat")
                 ET.SubElement(mat, "color", rgba=_fmt(shape.rgba))
-                if shape.collision:
-                    col = ET.SubElement(el, "collision", name=label)
-                    ET.SubElement(col, "origin", xyz=_fmt(shape.xyz), rpy=_fmt(shape.rpy))
-                    col.append(shape.geometry_element())
+                col = ET.SubElement(el, "collision", name=label)
+                ET.SubElement(col, "origin", xyz=_fmt(shape.xyz), rpy=_fmt(shape.rpy))
+                col.append(shape.geometry_element())
         for joint in self.joints:
             el = ET.SubElement(robot, "joint", name=joint.name, type=joint.type)
-            ET.SubElement(el, "origin", xyz=_fmt(joint.xyz), rpy=_fmt(joint.rpy))
+            ET.SubElement(el, "origin", xyz=_fmt(joint.xyz), rpy="0 0 0")
             ET.SubElement(el, "parent", link=joint.parent)
             ET.SubElement(el, "child", link=joint.child)
             if joint.type != "fixed":
