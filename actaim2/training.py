@@ -165,6 +165,10 @@ def fit(model: torch.nn.Module, loss_module: torch.nn.Module, data: TensorDictBa
     saved_draws = None  # the checkpoint's minibatch generator state
     if checkpoint is not None and Path(checkpoint).exists():
         state = torch.load(checkpoint, map_location=device, weights_only=False)
+        if missing := [k for k in ("config", "loss_config", "model", "optim", "step", "history", "generator")
+                       if not isinstance(state, dict) or k not in state]:
+            raise ValueError(f"{checkpoint}: not a checkpoint fit() wrote (no {', '.join(missing)}): "
+                             "remove it or give another path")
         for what, entry, given in (("model config", "config", model_config), ("loss config", "loss_config", loss_config)):
             check_resumed(checkpoint, what, state[entry], given or {})
         model.load_state_dict(state["model"])

@@ -117,3 +117,25 @@ def test_a_training_cut_off_resumes_to_the_uninterrupted_model(tmp_path):
     assert all(torch.allclose(a[k], b[k], atol=0, rtol=0) for k in a)
     final = torch.load(tmp_path / "cut.pt", weights_only=False)
     assert final["step"] == 6 and all(torch.equal(final["model"][k], a[k]) for k in a)
+
+
+def test_fit_names_a_file_that_is_not_its_checkpoint(tmp_path):
+    path = tmp_path / "other.pt"
+    torch.save({"model": {}, "step": 3}, path)
+    loss = _Seen()
+    with pytest.raises(ValueError, match=r"other.pt: not a checkpoint fit\(\) wrote \(no config, loss_config, optim, "
+                                         r"history, generator\)"):
+        fit(loss, loss, _data(), config=TrainConfig(steps=4, batch_size=2, progress=False, device="cpu"), checkpoint=path)
+
+
+def test_a_config_with_fields_this_version_lacks_is_refused_by_name():
+    from actaim2.modules.action_predictor import ActionPredictorConfig
+    from actaim2.modules.mode_selector import ModeSelectorConfig
+
+    saved = {**ModeSelectorConfig().to_dict(), "prior_latent": True, "embedding_norm": "rms"}
+    with pytest.raises(ValueError, match=r"a ModeSelectorConfig with fields this actaim2 does not have "
+                                         r"\(embedding_norm, prior_latent\): .*train it again"):
+        ModeSelectorConfig.from_dict(saved)
+    assert ModeSelectorConfig.from_dict(ModeSelectorConfig().to_dict()) == ModeSelectorConfig()
+    with pytest.raises(ValueError, match=r"ActionPredictorConfig .*\(embedding_direction\)"):
+        ActionPredictorConfig.from_dict({**ActionPredictorConfig().to_dict(), "embedding_direction": True})

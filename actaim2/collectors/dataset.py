@@ -17,6 +17,7 @@ record, the file and the problem. Loads never write nor zero-fill a short file.
 from __future__ import annotations
 
 import contextlib
+import errno
 import fcntl
 import hashlib
 import json
@@ -37,6 +38,7 @@ FORMAT_VERSION = 1
 CHECKSUM = "sha256"  # the checksum append records (a hashlib name)
 INTEGRITY_KEY = "integrity"  # the info.json entry of a record's file sizes and checksums (not in infos())
 LOCK_FILE, QUARANTINE_DIR = ".lock", "quarantine"
+_RESOURCE_ERRNOS = {errno.ENOMEM, errno.EMFILE, errno.ENFILE}  # the reader is out of resources, the record is fine
 
 log = logging.getLogger(__name__)
 _RECORD_NAME = re.compile(r"\d{7,}")
@@ -161,6 +163,8 @@ def _check_record(folder: Path, *, checksums: bool = False, full: bool = False) 
             if full and rel.endswith(".json"):
                 read_json(p, rel)
     except OSError as e:  # a file that cannot be read (permissions, I/O error)
+        if e.errno in _RESOURCE_ERRNOS:
+            raise
         name = os.path.relpath(e.filename, folder) if e.filename else "a file"
         raise DatasetError(f"{name}: unreadable ({e.strerror or e})") from None
     return info
@@ -302,16 +306,25 @@ class TrajectoryDataset:
             return TensorDict.load_memmap(path, mode="r")
         except DatasetError as e:
             raise self._damage(record_id, str(e)) from None
-        except (OSError, RuntimeError, ValueError, KeyError, TypeError) as e:  # changed since the check
+        except OSError as e:
+            if e.errno in _RESOURCE_ERRNOS:  # this process is out of maps, descriptors or memory: not damage
+                raise
+            raise self._damage(record_id, f"unreadable by tensordict ({type(e).__name__}: {e})") from None
+        except (RuntimeError, ValueError, KeyError, TypeError) as e:  # changed since the check
             raise self._damage(record_id, f"unreadable by tensordict ({type(e).__name__}: {e})") from None
 
     def stack(self, record_ids: Iterable[str], select: Iterable | None = None, *, checksums: bool = False) -> TensorDict:
         """Load records (see :meth:`load`) into one TensorDict ``[len(ids)]`` (``select``: keys to keep,
         default all); ValueError if there are none."""
-        tds = [self.load(rid, checksums=checksums) for rid in record_ids]
+        keys = None if select is None else list(select)
+        tds = []
+        for rid in record_ids:  # copied one at a time: no more than one record's files mapped at once
+            td = self.load(rid, checksums=checksums)
+            tds.append((td.select(*keys) if keys is not None else td).clone())
+            del td
         if not tds:
             raise ValueError("no records to stack")
-        return torch.stack([(td.select(*select) if select is not None else td).clone() for td in tds])
+        return torch.stack(tds)
 
     def verify(self, *, checksums: bool = False) -> dict[str, str]:
         """Check every record again as :meth:`load` does (``checksums``: also the checksums); those found
@@ -366,6 +379,10 @@ class TrajectoryDataset:
             os.close(fd)
             raise DatasetError(f"another writer (pid {holder or '?'}) holds {path}: one collection at a time "
                                f"may write to {self.root}") from None
+        except OSError as e:
+            os.close(fd)
+            raise DatasetError(f"cannot lock {path} ({e.strerror or e}): is {self.root} on a file system "
+                               "without flock?") from None
         except BaseException:
             os.close(fd)
             raise

@@ -34,7 +34,7 @@ from ..envs.keypose import (
     quat_to_euler_xyz,
 )
 from ..envs.transforms import RandomViewShift
-from .common import direction_and_log_size
+from .common import check_config_fields, direction_and_log_size
 from .encoders import pixel_grid
 
 AP = keys.ACTION_PREDICTOR
@@ -89,6 +89,7 @@ class ActionPredictorConfig:
     @classmethod
     def from_dict(cls, d: dict) -> ActionPredictorConfig:
         """The inverse of :meth:`to_dict`, for a checkpoint's config."""
+        check_config_fields(cls, d)
         return cls(**{**d, "views": tuple(d["views"])})
 
     def ortho_views(self) -> OrthoViews:

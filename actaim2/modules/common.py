@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import asdict
+from dataclasses import asdict, fields
 
 import torch
 from torch import nn
@@ -18,7 +18,17 @@ class ConfigDict:
 
     @classmethod
     def from_dict(cls, d: dict):
+        """The config ``d`` describes; a ValueError names any field this version does not have (a checkpoint
+        written by an older or newer actaim2) instead of a bare TypeError."""
+        check_config_fields(cls, d)
         return cls(**d)
+
+
+def check_config_fields(cls, d: dict) -> None:
+    """ValueError naming the keys of ``d`` that are not fields of the dataclass ``cls``."""
+    if unknown := sorted(set(d) - {f.name for f in fields(cls)}):
+        raise ValueError(f"a {cls.__name__} with fields this actaim2 does not have ({', '.join(unknown)}): the "
+                         "checkpoint was written by another version of actaim2; train it again")
 
 
 def positive_scale(raw: torch.Tensor, *, minimum: float = 1e-3) -> torch.Tensor:

@@ -404,3 +404,57 @@ def test_a_write_that_fails_half_way_leaves_the_dataset_as_it_was(tmp_path, monk
     assert TrajectoryDataset(root, create=False).load("0000003", checksums=True)["action"][0, 0] == 3.0
     after = _snapshot(root)
     assert {k: after[k] for k in before} == before
+
+
+def test_running_out_of_resources_while_loading_is_not_damage(tmp_path, monkeypatch):
+    """A reader out of memory maps or descriptors gets the OSError; the record stays sound."""
+    import errno
+
+    ds = _make(tmp_path / "ds", n=2)
+
+    def out_of_maps(*args, **kwargs):
+        raise OSError(errno.ENOMEM, "Cannot allocate memory")
+
+    monkeypatch.setattr(TensorDict, "load_memmap", out_of_maps)
+    with pytest.raises(OSError, match="Cannot allocate memory"):
+        ds.load("0000000")
+    assert ds.damaged == {} and "0000000" in ds.ids()
+    monkeypatch.undo()
+    assert ds.load("0000000")["action"].eq(0).all()
+
+
+def test_stack_copies_each_record_before_loading_the_next(tmp_path, monkeypatch):
+    """At most one record's files are mapped at a time: every earlier record was copied out of its map."""
+    ds = _make(tmp_path / "ds", n=4)
+    import gc
+    import weakref
+
+    loaded, real_load = [], TensorDict.load_memmap
+
+    def tracked(*args, **kwargs):
+        td = real_load(*args, **kwargs)
+        if "action" in td.keys():  # a record (tensordict also loads its nested tensordicts through here)
+            gc.collect()
+            assert all(ref() is None for ref in loaded), "an earlier record's memory map is still held"
+            loaded.append(weakref.ref(td["action"]))
+        return td
+
+    monkeypatch.setattr(TensorDict, "load_memmap", tracked)
+    out = ds.stack(ds.ids(), select=["action"])
+    assert out.batch_size == torch.Size([4]) and list(out.keys()) == ["action"]
+    assert out["action"][:, 0, 0].tolist() == [0.0, 1.0, 2.0, 3.0]
+
+
+def test_a_file_system_without_flock_is_a_named_error(tmp_path, monkeypatch):
+    import errno
+    import fcntl
+
+    ds = _make(tmp_path / "ds", n=1)
+
+    def no_locks(fd, op):
+        raise OSError(errno.ENOLCK, "No locks available")
+
+    monkeypatch.setattr(fcntl, "flock", no_locks)
+    with pytest.raises(DatasetError, match=r"cannot lock .*\.lock \(No locks available\)"):
+        TrajectoryDataset(tmp_path / "ds").lock()
+    assert ds.ids()
