@@ -7,6 +7,7 @@ Built on torchrl and ManiSkill3. Subpackages:
 - :mod:`actaim2.collectors`: samplers (torchrl policies), the success filter, the iterative collection loop, the dataset.
 - :mod:`actaim2.modules`: image encoders, mode selectors (CGMVAE, VQ-VAE), the action predictor, the policy.
 - :mod:`actaim2.objectives`: the losses.
+- :mod:`actaim2.trainers`: training, loading and evaluating the models (the shared loop :func:`~actaim2.trainers.fit`).
 - :mod:`actaim2.evaluation`: closed-loop evaluation and its figures.
 """
 

@@ -131,8 +131,8 @@ def _load_dataset(path, need=None):
 
 def _train_or_exit(fn, /, *args, **kwargs):
     """``fn(*args, **kwargs)`` (a training function), with a checkpoint's refusal to resume under other options
-    (:class:`~actaim2.training.ResumeRefused`, which names them) turned into the command's error message."""
-    from .training import ResumeRefused
+    (:class:`~actaim2.trainers.ResumeRefused`, which names them) turned into the command's error message."""
+    from .trainers import ResumeRefused
 
     try:
         return fn(*args, **kwargs)
@@ -152,14 +152,15 @@ def _add_training_options(p, data: str, *, steps: int, batch_size: int, lr: floa
 
 
 def _train_config(args, **extra):
-    from .training import TrainConfig
+    from .trainers import TrainConfig
 
     return TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, device=args.device, seed=args.seed,
                        **extra)
 
 
 def cmd_train_mode_selector(args) -> int:
-    from .modules.mode_selector import ModeSelectorConfig, train_mode_selector
+    from .modules.mode_selector import ModeSelectorConfig
+    from .trainers import train_mode_selector
 
     data = _load_dataset(args.dataset)
     V, Do = data.get("obs_features").shape[-2:]
@@ -181,7 +182,8 @@ def cmd_train_mode_selector(args) -> int:
 
 def cmd_train_action_predictor(args) -> int:
     from . import keys
-    from .modules.action_predictor import ActionPredictorConfig, train_action_predictor
+    from .modules.action_predictor import ActionPredictorConfig
+    from .trainers import train_action_predictor
 
     data = _load_dataset(args.dataset, [keys.ORTHO_VIEWS, keys.TASK_EMBEDDING, keys.STAGE, keys.ACTION])
     data = data.select(keys.ORTHO_VIEWS, keys.TASK_EMBEDDING, keys.STAGE, keys.ACTION).to_tensordict()
@@ -205,7 +207,7 @@ def cmd_evaluate_mode_selector(args) -> int:
 
     from . import keys
     from .evaluation import tsne_figure
-    from .modules.mode_selector import evaluate_mode_selector, load_mode_selector
+    from .trainers import evaluate_mode_selector, load_mode_selector
 
     data = _load_dataset(args.dataset)
     model = load_mode_selector(args.checkpoint)

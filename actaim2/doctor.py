@@ -8,6 +8,10 @@ import platform
 import re
 from typing import Any
 
+from .modules.contact_graspnet import find_contact_graspnet_checkpoint
+from .modules.encoders import active_encoder_description
+from .weights import find_vgg19_weights
+
 PACKAGES = ["torch", "torchrl", "tensordict", "mani-skill", "sapien", "open3d", "numpy", "scikit-learn"]
 
 
@@ -57,10 +61,14 @@ def sim_backends() -> dict[str, Any]:
     return out
 
 
+def available_weights() -> dict[str, str | None]:
+    """Which pretrained weights exist locally: ``{name: path or None}``."""
+    vgg, cgn = find_vgg19_weights(), find_contact_graspnet_checkpoint()
+    return {"vgg19_imagenet": str(vgg) if vgg else None, "contact_graspnet": str(cgn) if cgn else None}
+
+
 def report() -> dict[str, Any]:
     """Everything ``actaim2 doctor --json`` prints."""
-    from .weights import available_weights
-
     device, reason = render_device()
     rep: dict[str, Any] = {
         "python": platform.python_version(),
@@ -74,8 +82,6 @@ def report() -> dict[str, Any]:
         rep["open3d_import"] = True
     except Exception as e:
         rep["open3d_import"] = f"failed: {e} (open3d needs the system library libusb-1.0-0)"
-    from .modules.encoders import active_encoder_description
-
     rep["image_encoder"] = active_encoder_description()
     problems = []
     if device is None:

@@ -75,7 +75,7 @@ TASK_EMBEDDING = "task_embedding"          # [B, V, D_e] z = E(O_init) - E(O_fin
 GENERATED_EMBEDDING = "generated_embedding"  # [B, V, D_e] the mode selector's decoded embedding
 CLUSTER = "cluster"                        # [B] long, the chosen / assigned cluster
 MODE_SELECTOR = "mode_selector"            # (MODE_SELECTOR, k): latents and q(c | x, y, O) of the CGMVAE
-SAMPLE_WEIGHT = "sample_weight"            # [N] float, a training sample's relative chance of being drawn (training.fit)
+SAMPLE_WEIGHT = "sample_weight"            # [N] float, a training sample's relative chance of being drawn (trainers.fit)
 ACTION_PREDICTOR = "action_predictor"      # (ACTION_PREDICTOR, k): heatmap / rotation / gripper logits
 
 # --- action / env bookkeeping (torchrl's names) ---------------------------------------------

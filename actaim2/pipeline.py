@@ -62,7 +62,7 @@ def mode_selector_configs(cfg: PipelineConfig, views: int, obs_dim: int, embeddi
 
 def _trained(path: Path, steps: int) -> bool:
     """Whether the checkpoint at ``path`` has trained ``steps`` steps; one cut off before resumes from where it is."""
-    from .training import checkpoint_step
+    from .trainers import checkpoint_step
 
     return checkpoint_step(path) >= steps
 
@@ -191,24 +191,19 @@ def run_pipeline(out: str | Path, config: PipelineConfig | None = None, *, progr
         methods_figure,
     )
     from .evaluation.figures import heatmap_figure, tsne_figure
-    from .modules.action_predictor import (
-        ActionPredictorConfig,
-        embedding_grid,
-        load_action_predictor,
-        train_action_predictor,
-    )
+    from .modules.action_predictor import ActionPredictorConfig, embedding_grid
     from .modules.encoders import MultiViewEncoder, make_image_encoder
-    from .modules.mode_selector import (
+    from .trainers import (
+        TrainConfig,
         evaluate_mode_selector,
-        load_mode_selector,
-        train_mode_selector,
-    )
-    from .modules.vqvae import (
         evaluate_vqvae_mode_selector,
+        load_action_predictor,
+        load_mode_selector,
         load_vqvae_mode_selector,
+        train_action_predictor,
+        train_mode_selector,
         train_vqvae_mode_selector,
     )
-    from .training import TrainConfig
 
     cfg = config or PipelineConfig()
     cfg.__post_init__()  # again: a field may have been set after construction
@@ -407,10 +402,8 @@ def build_methods(run_dir: str | Path, *, encoder=None, seed: int = 0, reach: fl
     """
     from .collectors.iterative import make_grasp_sampler
     from .collectors.samplers import RandomSampler
-    from .modules.action_predictor import load_action_predictor
-    from .modules.mode_selector import load_mode_selector
     from .modules.policy import ActAIM2Policy
-    from .modules.vqvae import load_vqvae_mode_selector
+    from .trainers import load_action_predictor, load_mode_selector, load_vqvae_mode_selector
 
     run_dir = Path(run_dir)
     need = ["mode_selector.pt", "vqvae.pt", "action_predictor.pt", "action_predictor_no_mode.pt"]
@@ -553,9 +546,8 @@ def select_action_predictor(run_dir: str | Path, candidates: Sequence[str | Path
     from .collectors.success import TaskEmbedder
     from .evaluation.closed_loop import evaluate_methods
     from .evaluation.visual import EpisodeChange
-    from .modules.action_predictor import load_action_predictor
-    from .modules.mode_selector import load_mode_selector
     from .modules.policy import ActAIM2Policy
+    from .trainers import load_action_predictor, load_mode_selector
 
     run_dir = Path(run_dir)
     candidates = [Path(c) for c in candidates]

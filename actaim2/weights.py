@@ -37,14 +37,3 @@ def find_vgg19_weights() -> Path | None:
                 return hits[0]
     return None
 
-
-def available_weights() -> dict[str, str | None]:
-    """Which pretrained weights exist locally: ``{name: path or None}``."""
-    vgg = find_vgg19_weights()
-    from .modules.contact_graspnet import find_contact_graspnet_checkpoint
-
-    cgn = find_contact_graspnet_checkpoint()
-    return {
-        "vgg19_imagenet": str(vgg) if vgg else None,
-        "contact_graspnet": str(cgn) if cgn else None,
-    }

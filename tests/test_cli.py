@@ -156,9 +156,10 @@ def test_cli_mode_selector_coverage_and_decoder_reach_the_library():
 
     from actaim2.cli import DECODERS as CLI_DECODERS
     from actaim2.cli import _pipeline_config, build_parser
-    from actaim2.modules.mode_selector import DECODERS, ModeSelectorConfig, train_mode_selector
+    from actaim2.modules.mode_selector import DECODERS, ModeSelectorConfig
     from actaim2.objectives import ModeSelectorLoss
     from actaim2.pipeline import PipelineConfig
+    from actaim2.trainers import train_mode_selector
 
     defaults = inspect.signature(train_mode_selector).parameters
     loss_defaults = inspect.signature(ModeSelectorLoss).parameters

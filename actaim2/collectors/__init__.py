@@ -3,7 +3,7 @@
 from .contact_graspnet import ContactGraspNetProposer
 from .dataset import DatasetError, TrajectoryDataset, verify_dataset
 from .iterative import CollectionConfig, IterativeCollector, dataset_stats
-from .policies import UniformKeyPosePolicy, random_unit_quaternions, use_file_system_sharing
+from .policies import UniformKeyPosePolicy, use_file_system_sharing
 from .samplers import (
     AntipodalGraspProposer,
     GMMAdaptiveSampler,
@@ -47,7 +47,6 @@ __all__ = [
     "partwise_success",
     "change_size",
     "group_shares",
-    "random_unit_quaternions",
     "reverse_move",
     "use_file_system_sharing",
 ]

@@ -10,6 +10,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from ..modules.contact_graspnet import ContactGraspNet
+
 __all__ = ["ContactGraspNetProposer"]
 
 
@@ -54,8 +56,6 @@ class ContactGraspNetProposer:
 
     def __init__(self, checkpoint=None, *, crop: float = 0.15, behind: float = 0.05, on_segment: float = 0.01,
                  min_confidence: float = 0.3, seed: int = 0, device: str | torch.device = "cpu"):
-        from ..modules.contact_graspnet import ContactGraspNet
-
         self.net = ContactGraspNet.from_pretrained(checkpoint).to(device)
         self.device = torch.device(device)
         self.crop, self.behind, self.on_segment = float(crop), float(behind), float(on_segment)

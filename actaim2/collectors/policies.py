@@ -7,16 +7,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from .. import keys
-from ..envs.keypose import CLOSED, NUM_STAGES, OPEN, quat_to_matrix
-
-
-def random_unit_quaternions(n: int, *, generator: torch.Generator | None = None) -> torch.Tensor:
-    """``[n, 4]`` rotations uniform on SO(3) (w, x, y, z; Shoemake's method)."""
-    u = torch.rand((n, 3), generator=generator)
-    a, b = torch.sqrt(1 - u[:, 0]), torch.sqrt(u[:, 0])
-    t1, t2 = 2 * torch.pi * u[:, 1], 2 * torch.pi * u[:, 2]
-    q = torch.stack([b * torch.cos(t2), a * torch.sin(t1), a * torch.cos(t1), b * torch.sin(t2)], -1)
-    return q * torch.where(q[:, :1] < 0, -1.0, 1.0)
+from ..envs.keypose import CLOSED, NUM_STAGES, OPEN, quat_to_matrix, random_unit_quaternions
 
 
 def approach_and_move(p1: torch.Tensor, q: torch.Tensor, *, approach_distance: float,

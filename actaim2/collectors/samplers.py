@@ -1,12 +1,11 @@
-"""Samplers of ActAIM2's data collection, as torchrl policies (TensorDictModules writing key poses).
-
-None reads ground truth: each sees only the observation (the fused point cloud).
-"""
+"""Samplers of ActAIM2's data collection, as torchrl policies (TensorDictModules writing key poses). None reads ground
+truth: each sees only the observation (the fused point cloud)."""
 
 from __future__ import annotations
 
 import math
 import os
+import warnings
 from typing import NamedTuple
 
 import numpy as np
@@ -15,9 +14,20 @@ from tensordict import TensorDict, TensorDictBase  # noqa: F401  (TensorDict: do
 from tensordict.nn import TensorDictModuleBase
 
 from .. import keys
-from ..envs.keypose import CLOSED, NUM_STAGES, OPEN
+from ..envs.geometry import project_points
+from ..envs.keypose import (
+    CLOSED,
+    NUM_STAGES,
+    OPEN,
+    look_rotation,
+    matrix_to_quat,
+    quat_to_matrix,
+    random_unit_quaternions,
+    slerp,
+)
+from ..envs.objects.loader import _axis_angle
 from ..robot import SHOULDER
-from .policies import approach_and_move, grasp_sequence, random_unit_quaternions
+from .policies import approach_and_move, grasp_sequence
 
 
 def clearance(points: torch.Tensor, cloud: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
@@ -30,15 +40,11 @@ def clearance(points: torch.Tensor, cloud: torch.Tensor, mask: torch.Tensor | No
 
 def behind_observed_surface(points: torch.Tensor, depth: torch.Tensor, intrinsics: torch.Tensor,
                             cam2world: torch.Tensor, *, margin: float = 0.02) -> torch.Tensor:
-    """Whether each of ``points`` ``[B, P, 3]`` lies inside the observed geometry: behind the surface seen by
-    every camera whose image it falls in (by more than ``margin``), and in at least one image.
+    """``[B, P]`` bool: whether each of ``points`` ``[B, P, 3]`` lies inside the observed geometry: behind the surface
+    seen by every camera whose image it falls in (by more than ``margin``), and in at least one image.
 
-    ``depth`` ``[B, V, H, W, 1]`` metres (0: no return), ``intrinsics`` ``[B, V, 3, 3]``,
-    ``cam2world`` ``[B, V, 4, 4]``. A point in front of any observed surface, or where a
-    camera sees nothing, is outside. Returns ``[B, P]`` bool.
-    """
-    from ..envs.geometry import project_points
-
+    ``depth`` ``[B, V, H, W, 1]`` metres (0: no return), ``intrinsics`` ``[B, V, 3, 3]``, ``cam2world``
+    ``[B, V, 4, 4]``. A point in front of any observed surface, or where a camera sees nothing, is outside."""
     B, V, H, W = depth.shape[:4]
     uvz = project_points(points[:, None].expand(B, V, *points.shape[1:]), intrinsics, cam2world)  # [B, V, P, 3]
     u, v, z = uvz[..., 0].floor().long(), uvz[..., 1].floor().long(), uvz[..., 2]
@@ -52,10 +58,11 @@ def behind_observed_surface(points: torch.Tensor, depth: torch.Tensor, intrinsic
 class RandomSampler(TensorDictModuleBase):
     """ActAIM2's random sampling on the observed point cloud.
 
-    p1 is a random point of the cloud, R0 a uniformly random rotation, p0 sits
-    ``approach_distance`` behind p1 along R0's approach axis, and p2 is p1 moved by a
-    random displacement inside the box. A draw whose p0 or p2 lies inside the observed
-    geometry is drawn again. Sequence: ``{(p0,R0,open), (p1,R0,open), (p1,R0,closed), (p2,R0,closed)}``.
+    p1 is a random point of the cloud, R0 a uniformly random rotation, p0 sits ``approach_distance`` behind p1 along
+    R0's approach axis, and p2 is p1 moved by a random displacement inside the box. A draw whose p0 or p2 lies inside
+    the observed geometry is drawn again. Sequence: ``{(p0,R0,open), (p1,R0,open), (p1,R0,closed), (p2,R0,closed)}``.
+    Reads ``points`` and ``point_mask`` (and, when present, the depth, intrinsics and cam2world under
+    ``occlusion_prefix``); writes ``action`` ``[B, 4, 8]``.
 
     Args:
         bounds: ``[2, 3]`` valid area for p1 and p2 (world, metres).
@@ -65,12 +72,9 @@ class RandomSampler(TensorDictModuleBase):
         max_tries: draws per sample before keeping the best one.
         seed: the sampler's own generator.
         occlusion_prefix: where the cameras for the inside test are (None: no inside test).
-        reach: reject draws with a key pose farther than this (metres) from ``shoulder`` (None: no
-            reach test, the paper's sampler; the collection passes :data:`~actaim2.robot.REACH`).
+        reach: reject draws with a key pose farther than this (metres) from ``shoulder`` (None: no reach test, the
+            paper's sampler; the collection passes :data:`~actaim2.robot.REACH`).
         shoulder: world position of the arm's shoulder.
-
-    Keys: reads ``points`` and ``point_mask`` (and, when present, the depth,
-    intrinsics and cam2world under ``occlusion_prefix``); writes ``action`` ``[B, 4, 8]``.
     """
 
     def __init__(self, bounds: torch.Tensor, *, approach_distance: float = 0.1,
@@ -86,10 +90,8 @@ class RandomSampler(TensorDictModuleBase):
         self.out_keys = [keys.ACTION]
         keys.assert_no_validation_keys(self.in_keys, owner="RandomSampler")
         self.register_buffer("bounds", torch.as_tensor(bounds, dtype=torch.float32))
-        self.approach_distance = approach_distance
-        self.move_distance = move_distance
-        self.min_clearance = min_clearance
-        self.max_tries = max_tries
+        self.approach_distance, self.move_distance = approach_distance, move_distance
+        self.min_clearance, self.max_tries = min_clearance, max_tries
         self.reach = None if reach is None else float(reach)
         self.register_buffer("shoulder", torch.as_tensor(shoulder, dtype=torch.float32))
         self.generator = torch.Generator().manual_seed(seed) if seed is not None else None
@@ -155,10 +157,9 @@ class RandomSampler(TensorDictModuleBase):
 class AntipodalGraspProposer:
     """Antipodal grasps on a point segment: pairs of points whose normals face each other.
 
-    ``propose(points [N, 3], normals [N, 3], approach_hint [3]) -> list of (centre, approach,
-    finger, score)``, best first. The finger axis joins the two contacts; the approach is
-    ``approach_hint`` made orthogonal to it. A pair scores by how antipodal its contact
-    normals are and by how far its finger axis is from the approach hint.
+    ``propose(points [N, 3], normals [N, 3], approach_hint [3]) -> list of (centre, approach, finger, score)``, best
+    first. The finger axis joins the two contacts; the approach is ``approach_hint`` made orthogonal to it. A pair
+    scores by how antipodal its contact normals are and by how far its finger axis is from the approach hint.
 
     Args:
         max_width: the gripper's largest opening (Panda: 0.08 m).
@@ -174,8 +175,7 @@ class AntipodalGraspProposer:
         n = len(points)
         if n < 2:
             return []
-        i = self.rng.integers(0, n, self.pairs)
-        j = self.rng.integers(0, n, self.pairs)
+        i, j = self.rng.integers(0, n, self.pairs), self.rng.integers(0, n, self.pairs)
         d = points[j] - points[i]
         width = np.linalg.norm(d, axis=1)
         keep = (width > self.min_width) & (width < self.max_width)
@@ -183,8 +183,7 @@ class AntipodalGraspProposer:
             return []
         i, j, d, width = i[keep], j[keep], d[keep], width[keep]
         u = d / width[:, None]
-        # antipodal: each contact normal (anti)parallel to the line between the contacts, and the
-        # fingers across the approach direction (the gripper closes sideways, not along its approach)
+        # antipodal contact normals, the fingers across the approach (the gripper closes sideways, not along it)
         hint = np.asarray(approach_hint, dtype=np.float64)
         hint = hint / np.linalg.norm(hint)
         score = np.abs((normals[i] * u).sum(1)) * np.abs((normals[j] * u).sum(1)) * (1 - np.abs(u @ hint))
@@ -203,8 +202,8 @@ class HandleSegment(NamedTuple):
     Attributes:
         indices: the segment's points (indices into the cloud).
         normal: ``[3]`` normal of the face it stands on, turned to the robot (up for a top).
-        hinge: ``[3]`` unit vector, horizontal in the face, from a handle off-centre on a front towards
-            the face's far vertical edge (a door's likely hinge); zeros for any other handle.
+        hinge: ``[3]`` unit vector, horizontal in the face, from a handle off-centre on a front towards the face's far
+            vertical edge (a door's likely hinge); zeros for any other handle.
         lever: distance from the handle to that edge (0 when ``hinge`` is zeros).
     """
 
@@ -224,11 +223,9 @@ def _fit_plane(points: np.ndarray) -> tuple[np.ndarray, float]:
 def _face(pts, members, n, d, view, min_extent: float, cell: float, min_fill: float):
     """The plane ``(n, d)`` through ``pts[members]`` as a face ``(n, d, u, v, (u0, u1, v0, v1))``, or None.
 
-    ``n`` is turned up for a near-horizontal plane and towards ``view`` otherwise;
-    ``u`` is horizontal in the face. None when the members are not a face: narrower
-    than ``min_extent`` (a bar, a post), or filling less than ``min_fill`` of their
-    bounding box in ``cell`` cells (coplanar pieces spread apart).
-    """
+    ``n`` is turned up for a near-horizontal plane and towards ``view`` otherwise; ``u`` is horizontal in the face. None
+    when the members are not a face: narrower than ``min_extent`` (a bar, a post), or filling less than ``min_fill`` of
+    their bounding box in ``cell`` cells (coplanar pieces spread apart)."""
     n = np.asarray(n, dtype=np.float64)
     scale = np.linalg.norm(n)
     n, d = n / scale, float(d) / scale
@@ -251,8 +248,8 @@ def _face(pts, members, n, d, view, min_extent: float, cell: float, min_fill: fl
 
 def _refit_piece(pts, candidates, members, *, plane_distance: float, eps: float, min_points: int, cell: float):
     """The largest connected piece of a plane's ``members``, refitted: the points of ``candidates`` within
-    ``plane_distance`` of the piece's own plane and over its extent (plus ``cell``); None if the
-    piece is too small to be a face."""
+    ``plane_distance`` of the piece's own plane and over its extent (plus ``cell``); None if the piece is too small to
+    be a face."""
     import open3d as o3d
 
     labels = np.asarray(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts[members])).cluster_dbscan(
@@ -278,34 +275,29 @@ def _covered(point: np.ndarray, planes: list) -> bool:
 
 
 def handle_segments(points, *, plane_distance: float = 0.01, eps: float = 0.02, min_points: int = 10,
-                    max_extent: float = 0.3, max_offset: float = 0.2, max_planes: int = 4,
-                    viewpoint=(0.0, 0.0, 0.6), top_depth: float = 0.04,
-                    min_plane_extent: float = 0.08, off_centre: float = 0.25,
-                    flat_patch: float = 0.015, face_cell: float = 0.02,
-                    min_face_fill: float = 0.4, ransac_iterations: int = 200,
-                    seed: int | None = None) -> list[HandleSegment]:
+                    max_extent: float = 0.3, max_offset: float = 0.2, max_planes: int = 4, viewpoint=(0.0, 0.0, 0.6),
+                    top_depth: float = 0.04, min_plane_extent: float = 0.08, off_centre: float = 0.25,
+                    flat_patch: float = 0.015, face_cell: float = 0.02, min_face_fill: float = 0.4,
+                    ransac_iterations: int = 200, seed: int | None = None) -> list[HandleSegment]:
     """Segments of a cloud that look like handles, knobs, levers or buttons, each with its supporting face.
 
-    Up to ``max_planes`` planes (a cabinet's front, top and sides, a wall, a base) are fitted with
-    RANSAC (``ransac_iterations`` each, at most ``2 * max_planes`` tries) and removed. A near-horizontal
-    plane's normal is taken upwards (a top), any other's towards ``viewpoint``. A plane is a face unless
-    it is narrower than ``min_plane_extent`` or fills less than ``min_face_fill`` of its bounding box in
-    ``face_cell`` cells (coplanar pieces apart, such as a row of handles); a plane that is not a face is
-    tried once more as its largest connected piece, refitted, else its points stay for the segments.
+    Up to ``max_planes`` planes (a cabinet's front, top and sides, a wall, a base) are fitted with RANSAC
+    (``ransac_iterations`` each, at most ``2 * max_planes`` tries) and removed. A near-horizontal plane's normal is
+    taken upwards (a top), any other's towards ``viewpoint``. A plane is a face unless it is narrower than
+    ``min_plane_extent`` or fills less than ``min_face_fill`` of its bounding box in ``face_cell`` cells (coplanar
+    pieces apart, such as a row of handles); a plane that is not a face is tried once more as its largest connected
+    piece, refitted, else its points stay for the segments.
 
-    DBSCAN splits the rest into segments. A segment is kept when it is small (extent below
-    ``max_extent``), not a flat patch (spread by more than ``flat_patch`` in two directions and under a
-    third of that in the third), and stands on the visible side of a face (median offset at most
-    ``max_offset``) over its extent; it is paired with the nearest such face. A segment on a top under
-    another top (a table's leg) is dropped; one on a top is cut to its upper ``top_depth``. A segment on
-    a front off the face's centre by ``off_centre`` of its width gets the face's far edge as its likely
-    hinge. ``seed`` seeds open3d's RANSAC (None: open3d's global stream).
-    """
+    DBSCAN splits the rest into segments. A segment is kept when it is small (extent below ``max_extent``), not a flat
+    patch (spread by more than ``flat_patch`` in two directions and under a third of that in the third), and stands on
+    the visible side of a face (median offset at most ``max_offset``) over its extent; it is paired with the nearest
+    such face. A segment on a top under another top (a table's leg) is dropped; one on a top is cut to its upper
+    ``top_depth``. A segment on a front off the face's centre by ``off_centre`` of its width gets the face's far edge as
+    its likely hinge. ``seed`` seeds open3d's RANSAC (None: open3d's global stream)."""
     import open3d as o3d
 
     if seed is not None:
         o3d.utility.random.seed(int(seed))
-
     pts = np.asarray(points, dtype=np.float64)
     if len(pts) < 3 * min_points:
         return []
@@ -324,23 +316,19 @@ def handle_segments(points, *, plane_distance: float = 0.01, eps: float = 0.02, 
         members = pool[inl]
         face = _face(pts, members, np.asarray(plane[:3]), plane[3], view, min_plane_extent, face_cell, min_face_fill)
         if face is None:
-            # the plane may run through several faces apart from each other (a small drawer front
-            # and the legs beside it, each cut by a slightly tilted plane): its largest connected
-            # piece, refitted, may still be a face
+            # the plane may run through several faces apart from each other (a small drawer front and the legs
+            # beside it, each cut by a slightly tilted plane): its largest connected piece, refitted, may be a face
             piece = _refit_piece(pts, pool, members, plane_distance=plane_distance, eps=eps,
                                  min_points=min_points, cell=face_cell)
             if piece is not None:
-                face = _face(pts, piece, *_fit_plane(pts[piece]), view, min_plane_extent, face_cell,
-                             min_face_fill)
+                face = _face(pts, piece, *_fit_plane(pts[piece]), view, min_plane_extent, face_cell, min_face_fill)
             if face is None:
-                # not a face (a row of handles, the tops of a row of drawers): its points stay for
-                # the segments, and the next plane is fitted without them
+                # not a face (a row of handles, the tops of a row of drawers): its points stay for the segments
                 pool = np.setdiff1d(pool, members)
                 continue
             members = piece
         planes.append(face)
-        rest = np.setdiff1d(rest, members)
-        pool = np.setdiff1d(pool, members)
+        rest, pool = np.setdiff1d(rest, members), np.setdiff1d(pool, members)
     if not planes or len(rest) < min_points:
         return []
     labels = np.asarray(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts[rest])).cluster_dbscan(
@@ -385,37 +373,30 @@ def handle_segments(points, *, plane_distance: float = 0.01, eps: float = 0.02, 
 class GraspHeuristicSampler(RandomSampler):
     """ActAIM2's heuristic grasp sampling: grasp a handle- or button-like segment of the cloud.
 
-    Crops the cloud to ``bounds``, finds handle-like segments (:func:`handle_segments`), proposes
-    grasps with a pluggable ``proposer`` (default :class:`AntipodalGraspProposer`) and uses the best as
-    p1 / R0; p0 and p2 are drawn as in :class:`RandomSampler`, which it falls back to when no segment
-    is found.
+    Crops the cloud to ``bounds``, finds handle-like segments (:func:`handle_segments`), proposes grasps with a
+    pluggable ``proposer`` (default :class:`AntipodalGraspProposer`) and uses the best as p1 / R0; p0 and p2 are drawn
+    as in :class:`RandomSampler`, which it falls back to when no segment is found.
 
-    With probability ``along_normal`` the move p1 -> p2 follows the face the handle stands on: on a
-    front, a pull or a push along its normal (up to 0.3 of the move sideways) for a centred handle;
-    for an off-centre one (a door's, see :class:`HandleSegment`), a turn by an angle drawn in
-    ``door_turn`` about the face's far edge, along the arc's chord, the hand turning with the door; on
-    a top, a random direction over it (``along_normal=0``: the paper's p2). With probability
-    ``top_roll`` a part on a top is gripped turned a quarter about the approach, one finger above the
-    part and one below it.
+    With probability ``along_normal`` the move p1 -> p2 follows the face the handle stands on: on a front, a pull or a
+    push along its normal (up to 0.3 of the move sideways) for a centred handle; for an off-centre one (a door's, see
+    :class:`HandleSegment`), a turn by an angle drawn in ``door_turn`` about the face's far edge, along the arc's chord,
+    the hand turning with the door; on a top, a random direction over it (``along_normal=0``: the paper's p2).
 
     Args:
         bounds: as :class:`RandomSampler`.
-        proposer: an object with ``propose(points, normals, approach_hint)`` returning
-            ``(centre, approach, finger, score)`` tuples, best first (see
-            :class:`AntipodalGraspProposer`). One with ``uses_scene = True`` also gets
-            ``scene=`` (the cropped cloud, ``[N, 3]``) and ``face=`` (the normal of the face
-            the segment stands on), as :class:`~actaim2.collectors.ContactGraspNetProposer`.
+        proposer: an object whose ``propose(points, normals, approach_hint)`` returns
+            ``(centre, approach, finger, score)`` tuples, best first (:class:`AntipodalGraspProposer`); one with
+            ``uses_scene = True`` also gets ``scene=`` (the cropped cloud ``[N, 3]``) and ``face=`` (the normal of the
+            segment's face), as :class:`~actaim2.collectors.ContactGraspNetProposer`.
         top_k: the grasp is drawn among the proposer's ``top_k`` best.
         along_normal: share of moves drawn around the plane normal.
-        move_distance: ``(min, max)`` of |p2 - p1|; longer than the random sampler's
-            by default, since a grasped part moves by what the gripper moves.
+        move_distance: ``(min, max)`` of |p2 - p1|, longer than for random draws (a grasped part moves with the hand).
         viewpoint: where the robot works from; faces turned to it rank first.
         top_tilt: a part on a top is approached from the robot's side, tilted down by ``atan(top_tilt)``.
-        side_reach: heights (world z) between which the arm can approach horizontally; handles on a
-            front outside them are skipped.
+        side_reach: heights (world z) where the arm can approach horizontally; front handles outside them are skipped.
         door_turn: ``(min, max)`` angle (radians) an off-centre handle is turned about its likely hinge.
         max_door_move: longest such move (metres).
-        top_roll: share of a top part's grasps turned a quarter about the approach.
+        top_roll: share of a top part's grasps turned a quarter about the approach (a finger above the part, one below).
         **kwargs: :class:`RandomSampler`'s options.
     """
 
@@ -427,13 +408,9 @@ class GraspHeuristicSampler(RandomSampler):
         super().__init__(bounds, move_distance=move_distance, **kwargs)
         self.proposer = proposer or AntipodalGraspProposer(seed=0 if self.generator is None else
                                                            int(torch.randint(0, 2**31, (1,), generator=self.generator)))
-        self.top_k = top_k
-        self.along_normal = float(along_normal)
-        self.viewpoint = tuple(viewpoint)
-        self.top_tilt = float(top_tilt)
-        self.side_reach = tuple(side_reach)
-        self.door_turn = tuple(door_turn)
-        self.max_door_move = float(max_door_move)
+        self.top_k, self.along_normal, self.viewpoint = top_k, float(along_normal), tuple(viewpoint)
+        self.top_tilt, self.side_reach = float(top_tilt), tuple(side_reach)
+        self.door_turn, self.max_door_move = tuple(door_turn), float(max_door_move)
         if not 0.0 <= top_roll <= 1.0:
             raise ValueError(f"top_roll must lie in [0, 1], got {top_roll}")
         self.top_roll = float(top_roll)
@@ -457,8 +434,7 @@ class GraspHeuristicSampler(RandomSampler):
             to_view = np.asarray(self.viewpoint) - centre
             facing = max(0.0, float(normal @ to_view / np.linalg.norm(to_view)))
             if normal[2] > 0.7:
-                # a part on a top (a lever, a knob): from above is out of the arm's reach past about
-                # 0.6 m, so come from the robot's side, tilted down
+                # a part on a top (a lever, a knob): from above is out of the arm's reach past about 0.6 m
                 h = centre - np.asarray(self.viewpoint)
                 h[2] = 0.0
                 hint = h / max(np.linalg.norm(h), 1e-6) - self.top_tilt * normal
@@ -481,9 +457,6 @@ class GraspHeuristicSampler(RandomSampler):
         return cands[int(torch.randint(0, min(self.top_k, len(cands)), (1,), generator=self.generator))]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        from ..envs.keypose import look_rotation, slerp
-        from ..envs.objects.loader import _axis_angle
-
         super().forward(tensordict)  # the random draw: kept where no grasp is found, p2 reused otherwise
         cloud, mask = tensordict.get(keys.POINTS), tensordict.get(keys.POINT_MASK)
         act = tensordict.get(keys.ACTION)
@@ -497,15 +470,13 @@ class GraspHeuristicSampler(RandomSampler):
             if g is None:
                 continue
             centre, approach, finger, _, face, hinge, lever = g
-            p1 = torch.as_tensor(centre, dtype=torch.float32, device=cloud.device)
-            a = torch.as_tensor(approach, dtype=torch.float32, device=cloud.device)
-            f = torch.as_tensor(finger, dtype=torch.float32, device=cloud.device)
+            p1, a, f = (torch.as_tensor(x, dtype=torch.float32, device=cloud.device)
+                        for x in (centre, approach, finger))
             gen = self.generator
             on_top = abs(float(face[2])) > 0.7  # the part stands on a top (a lever, a knob), not on a front
             if on_top and float(torch.rand((), generator=gen)) < self.top_roll:
-                # a part on a top, gripped from above and below rather than from either side: the
-                # cloud shows only a part's upper side, so its antipodal pairs all close sideways, and
-                # a lever that hinges up needs a finger under it to be lifted
+                # gripped from above and below: the cloud shows only a part's upper side, so its antipodal pairs
+                # all close sideways, and a lever that hinges up needs a finger under it to be lifted
                 f = torch.linalg.cross(a, f)
                 f = f / f.norm().clamp_min(1e-6)
             q = look_rotation(a, f)
@@ -520,9 +491,8 @@ class GraspHeuristicSampler(RandomSampler):
                 if on_top:  # turn it, sideways over the top
                     move = side * move.norm()
                 elif lever > 0:
-                    # an off-centre handle, likely on a hinged door: turn it by an angle drawn in
-                    # ``door_turn`` about the face's far edge, moving along the chord of that arc
-                    # (a pull and a push both bend towards the hinge)
+                    # an off-centre handle, likely on a hinged door, turned about the face's far edge (see the
+                    # class docstring): a pull and a push both bend towards the hinge
                     sign = 1.0 if float(torch.rand((), generator=gen)) < 0.5 else -1.0
                     lo_t, hi_t = self.door_turn
                     turn = lo_t + (hi_t - lo_t) * float(torch.rand((), generator=gen))
@@ -562,17 +532,14 @@ class GraspHeuristicSampler(RandomSampler):
 class GMMAdaptiveSampler(TensorDictModuleBase):
     """ActAIM2's adaptive sampling: cluster the successes' task embeddings, then sample actions per cluster.
 
-    :meth:`fit` fits a K-component Gaussian mixture to the successes' task embeddings (reduced by
-    PCA) and a Gaussian mixture over the actions of each cluster. ``forward`` draws from the clusters
-    in turn, puts each draw back on the samplers' key-pose structure (stage 1's grasp point closed on
-    at stage 2, stage 1's rotation for stages 0-2) and writes its ``cluster``.
+    :meth:`fit` fits a K-component Gaussian mixture to the successes' task embeddings (reduced by PCA), and one to each
+    cluster's actions. ``forward`` draws from the clusters in turn, puts each draw back on the samplers' key-pose
+    structure (stage 1's grasp point closed on at stage 2, its rotation for stages 0-2) and writes its ``cluster``.
 
-    A share ``reverse_share`` of the draws goes beyond the paper: it reverses the drawn move
-    (:func:`reverse_move`), and the hand's turn over it, to try the opposite direction of a mode
-    already found (every object starts half-open). Such draws are flagged in ``("sampler", "reversed")``.
-
-    The fitted mixtures live in fixed-size buffers, so a collector worker's copy sees a refit once
-    they are shared (``share_memory()``).
+    A share ``reverse_share`` of the draws goes beyond the paper: it reverses the drawn move (:func:`reverse_move`), and
+    the hand's turn over it, to try the opposite direction of a mode already found (every object starts half-open). Such
+    draws are flagged in ``("sampler", "reversed")``. The fitted mixtures live in fixed-size buffers, so a collector
+    worker's copy sees a refit once they are shared (``share_memory()``).
 
     Args:
         bounds: ``[2, 3]`` box the sampled positions are clipped to.
@@ -580,8 +547,7 @@ class GMMAdaptiveSampler(TensorDictModuleBase):
         action_components: components of each cluster's action mixture (at most the cluster's size).
         pca_dim: embedding dimensions kept before clustering.
         reverse_share: share of draws whose move is reversed (0 keeps the paper's sampler).
-        std_floor: the least standard deviation of an action dimension (a lone success is drawn
-            with this spread).
+        std_floor: the least standard deviation of an action dimension (a lone success is drawn with this spread).
         seed: for the mixtures and the draws.
 
     Examples:
@@ -621,6 +587,7 @@ class GMMAdaptiveSampler(TensorDictModuleBase):
     def fit(self, embeddings: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Fit on successes: ``embeddings [M, ...]``, ``actions [M, 4, 8]``; returns each one's cluster ``[M]``."""
         from sklearn.decomposition import PCA
+        from sklearn.exceptions import ConvergenceWarning
         from sklearn.mixture import GaussianMixture
 
         X = embeddings.reshape(embeddings.shape[0], -1).double().cpu().numpy()
@@ -629,10 +596,6 @@ class GMMAdaptiveSampler(TensorDictModuleBase):
             raise ValueError(f"GMMAdaptiveSampler.fit needs at least 2 successful trajectories, got {M}")
         if actions.shape[0] != M:
             raise ValueError(f"{M} embeddings but {actions.shape[0]} actions")
-        import warnings
-
-        from sklearn.exceptions import ConvergenceWarning
-
         warnings.filterwarnings("ignore", category=ConvergenceWarning)  # tiny clusters converge loosely
         K = min(self.num_clusters, M)
         Z = PCA(min(self.pca_dim, M, X.shape[1]), random_state=self.seed).fit_transform(X)
@@ -680,8 +643,7 @@ class GMMAdaptiveSampler(TensorDictModuleBase):
         comp = torch.multinomial(self.log_weights[clusters].exp(), 1, generator=g).squeeze(-1)
         mu, sd = self.means[clusters, comp], self.stds[clusters, comp]
         act = (mu + sd * torch.randn(mu.shape, generator=g)).reshape(n, NUM_STAGES, 8)
-        # back onto the samplers' key-pose structure: one grasp point (stages 1 and 2), reached and
-        # closed on with one rotation (stages 0-2); the last stage keeps its own
+        # back onto the samplers' key-pose structure (see the class docstring); the last stage keeps its own
         act[:, 2, :3] = act[:, 1, :3]
         act[:, :3, 3:7] = act[:, 1:2, 3:7]
         reversed_ = torch.rand(n, generator=g) < self.reverse_share
@@ -693,8 +655,6 @@ class GMMAdaptiveSampler(TensorDictModuleBase):
         q = act[..., 3:7]
         act[..., 3:7] = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-6)
         if reversed_.any():  # the hand's turn over the move is undone the other way (a door turned back)
-            from ..envs.keypose import matrix_to_quat, quat_to_matrix
-
             R1, R3 = quat_to_matrix(act[reversed_, 1, 3:7]), quat_to_matrix(act[reversed_, 3, 3:7])
             act[reversed_, 3, 3:7] = matrix_to_quat(R1 @ R3.transpose(-1, -2) @ R1)
         act[..., 7] = torch.tensor([OPEN, OPEN, CLOSED, CLOSED])
@@ -713,9 +673,8 @@ class GMMAdaptiveSampler(TensorDictModuleBase):
 def reverse_move(move: torch.Tensor, approach: torch.Tensor, *, along: float = 0.5) -> torch.Tensor:
     """The opposite of a manipulation move ``[..., 3]`` made after approaching along ``approach`` ``[..., 3]``.
 
-    A move whose component along the approach is at least ``along`` of its length
-    (a pull or a push) has that component reflected and keeps the rest; any other
-    move is negated.
+    A move whose component along the approach is at least ``along`` of its length (a pull or a push) has that component
+    reflected and keeps the rest; any other move is negated.
 
     Examples:
         >>> reverse_move(torch.tensor([-0.2, 0.05, 0.0]), torch.tensor([1.0, 0, 0])).tolist()
@@ -732,11 +691,9 @@ def reverse_move(move: torch.Tensor, approach: torch.Tensor, *, along: float = 0
 class MixedSampler(TensorDictModuleBase):
     """Draw each sample from one of several samplers, with given probabilities (the loop's sampler mix).
 
-    Writes the chosen sampler's ``action``, ``("sampler", "id")`` (an index into
-    :data:`actaim2.keys.SAMPLER_NAMES`), ``cluster`` (-1 unless the GMM sampler
-    drew it) and ``("sampler", "reversed")`` (False unless a GMM draw reversed its
-    move). The mix is a buffer, so a collector's worker copies follow
-    :meth:`set_mix` once it is shared (``share_memory()``).
+    Writes the chosen sampler's ``action``, ``("sampler", "id")`` (an index into :data:`actaim2.keys.SAMPLER_NAMES`),
+    ``cluster`` (-1 unless the GMM sampler drew it) and ``("sampler", "reversed")`` (False unless a GMM draw reversed
+    its move). The mix is a buffer: worker copies follow :meth:`set_mix` once it is shared (``share_memory()``).
 
     Args:
         samplers: ``{name: sampler}`` with names from :data:`~actaim2.keys.SAMPLER_NAMES`.
@@ -778,8 +735,8 @@ class MixedSampler(TensorDictModuleBase):
                 s.reseed(self.seed * 7919 + i)
 
     def _own_streams(self) -> None:
-        # a copy in another process (a collector worker) takes streams of its own: copies that
-        # shared one generator state would draw the same key poses
+        # a copy in another process (a collector worker) takes streams of its own: copies that shared one
+        # generator state would draw the same key poses
         if self._pid != os.getpid():
             self.reseed(self.seed + os.getpid())
 
@@ -790,8 +747,7 @@ class MixedSampler(TensorDictModuleBase):
         n = flat.shape[0]
         choice = torch.multinomial(self.mix, n, replacement=True, generator=self.generator)
         act = torch.zeros(n, NUM_STAGES, 8)
-        cluster = torch.full((n,), -1, dtype=torch.long)
-        reversed_ = torch.zeros(n, dtype=torch.bool)
+        cluster, reversed_ = torch.full((n,), -1, dtype=torch.long), torch.zeros(n, dtype=torch.bool)
         for name, sampler in self.samplers.items():
             sid = keys.SAMPLER_NAMES.index(name)
             sel = (choice == sid).nonzero().squeeze(-1)

@@ -1,13 +1,11 @@
 """The visual success filter: task embeddings z = E(O_init) - E(O_final) and a calibrated threshold.
 
-:class:`TaskEmbedder` encodes the robot-hidden observations before and after a trajectory with a
-frozen multi-view encoder; the task embedding is their difference and the success score its size.
-Two rules turn scores into verdicts, neither with labels: :class:`SuccessFilter`, one threshold
-calibrated by a two-component mixture on the log scores (:func:`unsupervised_threshold`), and
-:func:`partwise_success`, per moving part (:class:`ChangeMask` says where and how far each
-trajectory changed the scene), which the collection loop uses (default chosen in
-docs/experiments/success-filter.md). A ground-truth calibration exists for validation only.
-"""
+:class:`TaskEmbedder` encodes the robot-hidden observations before and after a trajectory with a frozen multi-view
+encoder; the task embedding is their difference and the success score its size. Two rules turn scores into verdicts,
+neither with labels: :class:`SuccessFilter`, one threshold calibrated by a two-component mixture on the log scores
+(:func:`unsupervised_threshold`), and :func:`partwise_success`, per moving part (:class:`ChangeMask` says where and how
+far each trajectory changed the scene), which the collection loop uses (default chosen in
+docs/experiments/success-filter.md). A ground-truth calibration exists for validation only."""
 
 from __future__ import annotations
 
@@ -25,14 +23,11 @@ from ..modules.encoders import MultiViewEncoder, make_image_encoder
 
 
 class TaskEmbedder(TensorDictModuleBase):
-    """``obs_init`` / ``obs_final`` camera keys -> ``obs_features``, ``task_embedding``, ``success_score``.
+    """``obs_init`` / ``obs_final`` camera keys -> ``obs_features``, E(O_init) ``[B, V, D]``, ``task_embedding``,
+    E(O_init) - E(O_final) ``[B, V, D]``, and ``success_score`` ``[B]``, the embedding's RMS over views and features.
 
     Args:
         encoder: a :class:`~actaim2.modules.encoders.MultiViewEncoder` (default: the pixel encoder).
-
-    ``obs_features`` is E(O_init) ``[B, V, D]``, ``task_embedding`` is
-    E(O_init) - E(O_final) ``[B, V, D]``, ``success_score`` ``[B]`` is the RMS of
-    the embedding over views and features.
     """
 
     def __init__(self, encoder: MultiViewEncoder | None = None):
@@ -61,33 +56,25 @@ class ChangeMask(TensorDictModuleBase):
     """``obs_init`` / ``obs_final`` camera images -> ``change_mask`` ``[B, V, grid, grid]`` bool: where the scene
     changed, ``change_depth`` ``[B]``: which way, and ``change_displacement`` ``[B]``: how far.
 
-    A pixel changed when its depth moved by more than ``depth_tol`` metres (where
-    both images have depth) or a colour channel by more than ``colour_tol`` (of
-    255). A depth change counts only where at least ``min_neighbours`` pixels of
-    its 3 x 3 neighbourhood (itself included) changed depth too: a part touched
-    without moving can flip a few edge pixels between it and the background. Each
-    view is pooled to ``grid x grid`` cells; a cell changed when any of its pixels
-    did. :func:`partwise_success` groups trajectories by the mask. ``change_depth``
-    is the depth change summed over the pixels whose depth moved, per view pixel
-    (metres): positive when the scene moved away from the cameras (a drawer pushed
-    in), negative when it came towards them.
+    A pixel changed when its depth moved by more than ``depth_tol`` metres (where both images have depth) or a colour
+    channel by more than ``colour_tol`` (of 255); a depth change counts only where at least ``min_neighbours`` pixels of
+    its 3 x 3 neighbourhood (itself included) changed depth too (why: docs/experiments/success-filter.md). Each view is
+    pooled to ``grid x grid`` cells; a cell changed when any of its pixels did. :func:`partwise_success` groups
+    trajectories by the mask. ``change_depth`` is the depth change summed over the pixels whose depth moved, per view
+    pixel (metres): positive when the scene moved away from the cameras (a drawer pushed in), negative when closer.
 
-    ``change_displacement`` (metres) measures the move in 3D: the pixels of O_init
-    whose depth moved are back-projected to points, and for each the distance to
-    the nearest point of O_final's fused cloud (all views) is taken; the
-    displacement is their 0.95 quantile (a door's edge, not its hinge). It needs ``obs_init``'s
-    ``intrinsics`` and ``cam2world`` (the cameras are fixed, so O_final's are the
-    same). :func:`change_size` blends it with the task embedding's score.
+    ``change_displacement`` (metres) measures the move in 3D: the 0.95 quantile of the distances from the O_init pixels
+    whose depth moved, back-projected, to O_final's fused cloud (all views; why: docs/experiments/success-filter.md). It
+    needs ``obs_init``'s ``intrinsics`` and ``cam2world`` (the cameras are fixed, so O_final's are the same);
+    :func:`change_size` blends it with the task embedding's score.
 
     Args:
         grid: cells per side of each view's mask.
         depth_tol: metres of depth change that count (above the depth buffer's noise).
         colour_tol: colour change that counts, in 0-255 units.
-        min_neighbours: depth-changed pixels of a 3 x 3 neighbourhood, itself included, for a
-            depth change to count (1: every pixel counts).
+        min_neighbours: depth-changed pixels of the 3 x 3 neighbourhood a depth change needs (1: every pixel counts).
 
     Examples:
-        >>> import torch
         >>> from tensordict import TensorDict
         >>> rgb = torch.zeros(1, 2, 32, 32, 3, dtype=torch.uint8)
         >>> depth = torch.ones(1, 2, 32, 32, 1)
@@ -177,20 +164,17 @@ class ChangeMask(TensorDictModuleBase):
         return tensordict
 
 
-#: The part rule's default ``ratio``: the share of its group's largest change a change must reach
-#: (why: docs/experiments/success-filter.md).
+#: The part rule's default ``ratio`` of its group's largest change (why: docs/experiments/success-filter.md).
 PART_RATIO = 0.7
 
 
 def change_groups(masks, *, overlap: float = 0.5) -> np.ndarray:
     """Group change masks by the part that moved: ``[N, ...]`` bool -> ``[N]`` group labels from 0.
 
-    Two changes are alike when their overlap coefficient, ``|A & B| / min(|A|, |B|)``,
-    is high: a small move of a part changes a subset of what a full move of it
-    changes. Groups are cut from a complete-linkage tree at ``1 - overlap``, so
-    every pair in a group overlaps by at least ``overlap``, and numbered in the order
-    they first appear. Empty masks overlap nothing.
-    """
+    Two changes are alike when their overlap coefficient, ``|A & B| / min(|A|, |B|)``, is high: a small move of a part
+    changes a subset of what a full move of it changes. Groups are cut from a complete-linkage tree at ``1 - overlap``,
+    so every pair in a group overlaps by at least ``overlap``, and numbered in the order they first appear. Empty masks
+    overlap nothing."""
     from scipy.cluster.hierarchy import fcluster, linkage
     from scipy.spatial.distance import squareform
 
@@ -211,16 +195,13 @@ def partwise_success(scores, masks, *, depth_change, ratio: float = PART_RATIO, 
                      floor: float = 1e-5) -> tuple[np.ndarray, np.ndarray]:
     """Success per moving part, without labels: ``(passed [N] bool, part [N] int)`` for one object's trajectories.
 
-    Every object starts half-open, so across many trajectories the largest change a
-    part shows is close to a move to one of its limits. The trajectories whose score
-    is above the noise ``floor`` are grouped by where they changed the scene
-    (:func:`change_groups`), each group is split by the direction of the move
-    (``depth_change`` ``[N]``, :class:`ChangeMask`'s ``change_depth``: towards the
-    cameras or away), and one passes when its score reaches ``ratio`` times the
-    largest of its group and direction. ``part`` is the group (-1: nothing changed).
-    The collection loop passes :func:`change_size` as the scores, for each object
-    after every round (:meth:`~actaim2.collectors.IterativeCollector.calibrate`). A
-    part that was only ever nudged has its largest nudge pass.
+    Every object starts half-open, so across many trajectories the largest change a part shows is close to a move to one
+    of its limits. The trajectories scoring above the noise ``floor`` are grouped by where they changed the scene
+    (:func:`change_groups`), each group split by the direction of the move (``depth_change`` ``[N]``,
+    :class:`ChangeMask`'s ``change_depth``), and one passes when its score reaches ``ratio`` times the largest of its
+    group and direction (a part only ever nudged has its largest nudge pass); ``part`` is the group (-1: nothing
+    changed). The collection loop passes :func:`change_size` as the scores, for each object after every round
+    (:meth:`~actaim2.collectors.IterativeCollector.calibrate`).
 
     Examples:
         >>> import numpy as np
@@ -246,13 +227,11 @@ def partwise_success(scores, masks, *, depth_change, ratio: float = PART_RATIO, 
 
 
 def group_shares(sizes, parts, depth_change=None) -> np.ndarray:
-    """Each change over the largest of its group: ``[N]`` in [0, 1], what :func:`partwise_success` compares
-    with its ``ratio``.
+    """Each change over its group's largest: ``[N]`` in [0, 1], what :func:`partwise_success` compares to ``ratio``.
 
-    A group is a part (``parts`` ``[N]``, -1: nothing changed, share 0) and, with ``depth_change``
-    (``[N]``), the direction of the move (towards the cameras or away). A group's largest change has
-    share 1. The models' training sets can keep the changes with a share above the filter's ratio
-    (:func:`~actaim2.collectors.training_data.successful_records`'s ``min_share``).
+    A group is a part (``parts`` ``[N]``, -1: nothing changed, share 0) and, with ``depth_change`` ``[N]``, the
+    direction of the move; its largest change has share 1. The models' training sets can keep the changes with a share
+    above the filter's ratio (:func:`~actaim2.collectors.training_data.successful_records`'s ``min_share``).
 
     Examples:
         >>> group_shares([0.2, 0.1, 0.05, 0.3], [0, 0, 1, -1]).tolist()
@@ -260,8 +239,7 @@ def group_shares(sizes, parts, depth_change=None) -> np.ndarray:
         >>> group_shares([0.2, 0.1], [0, 0], depth_change=[0.01, -0.01]).tolist()  # two directions, two groups
         [1.0, 1.0]
     """
-    s = np.asarray(sizes, dtype=np.float64).reshape(-1)
-    p = np.asarray(parts, dtype=np.int64).reshape(-1)
+    s, p = np.asarray(sizes, dtype=np.float64).reshape(-1), np.asarray(parts, dtype=np.int64).reshape(-1)
     if len(p) != len(s):
         raise ValueError(f"group_shares: {len(s)} sizes but {len(p)} parts")
     key = p
@@ -281,9 +259,8 @@ def group_shares(sizes, parts, depth_change=None) -> np.ndarray:
 def change_size(scores, displacement, *, weight: float = 0.4) -> np.ndarray:
     """How much each trajectory changed the scene, as the collection's part rule compares it: ``[N]``.
 
-    ``score ** (1 - weight) * displacement ** weight``: a blend of the task embedding's size
-    (``success_score``) and :class:`ChangeMask`'s ``change_displacement``, how far the surface seen
-    before moved in 3D (why: docs/experiments/success-filter.md).
+    ``score ** (1 - weight) * displacement ** weight``: a blend of the task embedding's size (``success_score``) and
+    :class:`ChangeMask`'s ``change_displacement`` (why: docs/experiments/success-filter.md).
 
     Examples:
         >>> change_size([0.2, 0.0], [0.1, 0.3]).round(4).tolist()
@@ -297,14 +274,11 @@ def change_size(scores, displacement, *, weight: float = 0.4) -> np.ndarray:
 
 
 def unsupervised_threshold(scores, *, seed: int = 0, floor: float = 0.01) -> float:
-    """Threshold between "moved" and "not moved" with no labels.
+    """Threshold between "moved" and "not moved" with no labels: where the two components of a Gaussian mixture fitted
+    to ``log(score + floor)`` have equal posteriors, between their means.
 
-    A two-component Gaussian mixture is fitted to ``log(score + floor)``; the
-    threshold is where the two components' posteriors are equal, between their
-    means. ``floor`` is the score's noise level: rendering is deterministic, so an
-    untouched scene scores exactly 0, and without a floor those zeros would form
-    a component of their own.
-    """
+    ``floor`` is the score's noise level: rendering is deterministic, so an untouched scene scores exactly 0, and
+    without a floor those zeros would form a component of their own."""
     from sklearn.mixture import GaussianMixture
 
     s = np.log(np.asarray(scores, dtype=np.float64).reshape(-1, 1) + floor)
@@ -321,13 +295,11 @@ def unsupervised_threshold(scores, *, seed: int = 0, floor: float = 0.01) -> flo
 
 def supervised_threshold(scores, labels) -> float:
     """The threshold with the best balanced accuracy against ground-truth labels (validation only)."""
-    s = np.asarray(scores, dtype=np.float64)
-    y = np.asarray(labels, dtype=bool)
+    s, y = np.asarray(scores, dtype=np.float64), np.asarray(labels, dtype=bool)
     best, best_t = -1.0, float(np.median(s))
     for t in np.unique(s):
         pred = s >= t
-        tpr = (pred & y).sum() / max(y.sum(), 1)
-        tnr = (~pred & ~y).sum() / max((~y).sum(), 1)
+        tpr, tnr = (pred & y).sum() / max(y.sum(), 1), (~pred & ~y).sum() / max((~y).sum(), 1)
         if (tpr + tnr) / 2 > best:
             best, best_t = (tpr + tnr) / 2, float(t)
     return best_t
@@ -361,8 +333,7 @@ class SuccessFilter(TensorDictModuleBase):
     def __init__(self, threshold: float):
         super().__init__()
         self.threshold = float(threshold)
-        self.in_keys = [keys.SUCCESS_SCORE]
-        self.out_keys = [keys.SUCCESS]
+        self.in_keys, self.out_keys = [keys.SUCCESS_SCORE], [keys.SUCCESS]
 
     @classmethod
     def calibrated(cls, scores, *, seed: int = 0) -> SuccessFilter:

@@ -7,7 +7,7 @@
   executing a_i (O_init, robot hidden, for the first; O_{i-1} at the previous key
   pose for the others), z, the stage and a_i as the target.
 
-Both add a ``sample_weight`` (:func:`visual_mode_weights`) that :func:`~actaim2.training.fit`
+Both add a ``sample_weight`` (:func:`visual_mode_weights`) that :func:`~actaim2.trainers.fit`
 draws minibatches by; ``min_share`` leaves out the moves that fall short of their way's largest
 (:func:`successful_records`). The views are rendered by
 :class:`~actaim2.envs.transforms.ObservationViews`, as in the closed-loop policy. Ground truth

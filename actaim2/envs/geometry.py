@@ -1,19 +1,14 @@
 """Batched multi-view geometry in torch: back-projection, point-cloud fusion, orthographic views.
 
-Everything here works on any leading batch shape, on the CPU and the GPU, and
-is differentiable where that makes sense. Conventions:
+It all takes any leading batch shape, runs on CPU and GPU, and is differentiable where that makes sense. Conventions:
 
-- Cameras are OpenCV pinhole cameras: ``intrinsics`` ``[..., V, 3, 3]`` and
-  ``cam2world`` ``[..., V, 4, 4]`` (x right, y down, z forward). Depth is in
-  metres along the optical axis, 0 where there is no return.
-- Pixel ``(u, v)`` covers ``[u, u + 1) x [v, v + 1)``; its centre, used for
-  back-projection, is ``(u + 0.5, v + 0.5)``.
-- Orthographic views (RVT's virtual views) look at a cube ``workspace`` of
-  centre ``c`` and half-size ``h``. :class:`OrthoViews` defines each view by an
-  orthonormal frame ``M`` (rows: image-column direction, image-row direction,
-  viewing direction), so a point ``p`` has view coordinates
-  ``M (p - c) / (2h) + 1/2`` in ``[0, 1]^3``: column, row (times the image size
-  ``S``) and depth (0 nearest the virtual camera).
+- Cameras are OpenCV pinhole cameras, ``intrinsics`` ``[..., V, 3, 3]`` and ``cam2world`` ``[..., V, 4, 4]`` (x right, y
+  down, z forward); depth is in metres along the optical axis, 0 where there is no return.
+- Pixel ``(u, v)`` covers ``[u, u + 1) x [v, v + 1)``; its centre, used for back-projection, is ``(u + 0.5, v + 0.5)``.
+- Orthographic views (RVT's virtual views) look at a cube ``workspace`` of centre ``c`` and half-size ``h``.
+  :class:`OrthoViews` defines each view by an orthonormal frame ``M`` (rows: image-column direction, image-row
+  direction, viewing direction), so a point ``p`` has view coordinates ``M (p - c) / (2h) + 1/2`` in ``[0, 1]^3``:
+  column, row (times the image size ``S``) and depth (0 nearest the virtual camera).
 """
 
 from __future__ import annotations
@@ -25,14 +20,12 @@ import torch
 
 # --- back-projection -------------------------------------------------------------------------
 
-
 def backproject_depth(depth: torch.Tensor, intrinsics: torch.Tensor, cam2world: torch.Tensor) -> torch.Tensor:
     """World coordinates of every pixel, through its centre.
 
     Args:
         depth: ``[..., H, W, 1]`` or ``[..., H, W]`` metres.
-        intrinsics: ``[..., 3, 3]``.
-        cam2world: ``[..., 4, 4]`` (OpenCV camera frame).
+        intrinsics: ``[..., 3, 3]``; cam2world: ``[..., 4, 4]`` (OpenCV camera frame).
 
     Returns:
         ``[..., H, W, 3]`` world points (pixels without depth give the camera centre).
@@ -45,8 +38,7 @@ def backproject_depth(depth: torch.Tensor, intrinsics: torch.Tensor, cam2world: 
     fx, fy = intrinsics[..., 0, 0, None, None], intrinsics[..., 1, 1, None, None]
     cx, cy = intrinsics[..., 0, 2, None, None], intrinsics[..., 1, 2, None, None]
     d = depth.to(dt)
-    x = (u + 0.5 - cx) / fx * d
-    y = (v + 0.5 - cy) / fy * d
+    x, y = (u + 0.5 - cx) / fx * d, (v + 0.5 - cy) / fy * d
     cam = torch.stack([x, y, d], -1)  # [..., H, W, 3]
     R = cam2world[..., None, :3, :3].to(dt)  # [..., 1, 3, 3]
     t = cam2world[..., None, None, :3, 3].to(dt)
@@ -73,14 +65,11 @@ def project_points(points: torch.Tensor, intrinsics: torch.Tensor, cam2world: to
 
 # --- fixed-size sampling ---------------------------------------------------------------------
 
-
 def sample_valid(mask: torch.Tensor, num: int, *, generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Pick ``num`` indices per row among the True entries of ``mask`` ``[B, M]``.
 
-    Rows with at least ``num`` valid entries are sampled without replacement;
-    rows with fewer repeat their valid entries cyclically. Returns
-    ``(index [B, num], row_has_points [B])``.
-    """
+    Rows with at least ``num`` valid entries are sampled without replacement; rows with fewer repeat their valid entries
+    cyclically. Returns ``(index [B, num], row_has_points [B])``."""
     B, M = mask.shape
     gen_device = generator.device if generator is not None else mask.device
     scores = torch.rand((B, M), generator=generator, device=gen_device).to(mask.device)
@@ -95,7 +84,6 @@ def sample_valid(mask: torch.Tensor, num: int, *, generator: torch.Generator | N
 
 # --- fusion ----------------------------------------------------------------------------------
 
-
 def voxel_downsample(points: torch.Tensor, colors: torch.Tensor, valid: torch.Tensor, voxel_size: float,
                      origin: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Average the points (and colours) that fall in each voxel, per batch row.
@@ -104,8 +92,7 @@ def voxel_downsample(points: torch.Tensor, colors: torch.Tensor, valid: torch.Te
         points ``[B, M, 3]``, colors ``[B, M, C]``, valid ``[B, M]``; ``origin`` ``[3]`` of the grid.
 
     Returns:
-        ``(points [B, U, 3], colors [B, U, C], valid [B, U])``, padded to the
-        largest number of occupied voxels ``U`` of any row.
+        ``(points [B, U, 3], colors [B, U, C], valid [B, U])``, padded to the most occupied voxels ``U`` of any row.
     """
     B, M, _ = points.shape
     if origin is None:
@@ -152,8 +139,7 @@ def fuse_point_cloud(rgb: torch.Tensor, depth: torch.Tensor, intrinsics: torch.T
         generator: for reproducible sampling.
 
     Returns:
-        ``points [B, N, 3]``, ``colors [B, N, 3]`` (float in [0, 1]) and
-        ``mask [B, N]`` (False only in a row that had no valid point at all).
+        ``points [B, N, 3]``, ``colors [B, N, 3]`` (float in [0, 1]) and ``mask [B, N]`` (False only in empty rows).
     """
     B = rgb.shape[0]
     pts = backproject_depth(depth, intrinsics, cam2world).reshape(B, -1, 3)
@@ -187,10 +173,9 @@ VIEW_FRAMES: dict[str, tuple[tuple[float, float, float], ...]] = {
 
 def _zbuffer(col: torch.Tensor, row: torch.Tensor, depth: torch.Tensor, inside: torch.Tensor, ids: torch.Tensor,
              S: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Z-buffered splatting into ``B x V`` images of ``S x S``: each of the ``[B, V, P]`` entries (pixel
-    ``col``, ``row``; ``depth`` in [0, 1]; counted where ``inside``) lands in its pixel, the nearest of a
-    pixel's entries kept (the largest ``ids`` among equally near ones). Returns ``(winner, zbuf)``, each
-    ``[B * V * S * S]``: the kept entry's id (-1: none) and its depth."""
+    """Z-buffered splatting into ``B x V`` images of ``S x S``: each of the ``[B, V, P]`` entries (pixel ``col``,
+    ``row``; ``depth`` in [0, 1]; counted where ``inside``) lands in its pixel, the nearest kept (the largest ``ids`` on
+    ties). Returns ``(winner, zbuf)``, each ``[B * V * S * S]``: the kept entry's id (-1: none) and depth."""
     B, V = col.shape[:2]
     slots = B * V * S * S
     pix = torch.arange(B * V, device=col.device).reshape(B, V, 1) * S * S + row.clamp(0, S - 1) * S + col.clamp(0, S - 1)
@@ -277,18 +262,16 @@ class OrthoViews:
             points ``[B, N, 3]``, colors ``[B, N, 3]`` in [0, 1], mask ``[B, N]``.
 
         Returns:
-            ``[B, V, 10, S, S]`` float: channels :data:`VIEW_CHANNELS`: RGB, depth
-            (0 nearest, 1 farthest), the point's workspace coordinates in [-1, 1],
-            the pixel location in [-1, 1] (RVT's extra channels) and occupancy.
-            Empty pixels are 0 except the pixel-location channels.
+            ``[B, V, 10, S, S]`` float: channels :data:`VIEW_CHANNELS`: RGB, depth (0 nearest, 1 farthest), the point's
+            workspace coordinates in [-1, 1], the pixel location in [-1, 1] (RVT's extra channels) and occupancy. Empty
+            pixels are 0 except the pixel-location channels.
         """
         B, N, _ = points.shape
         V, S = len(self.views), self.image_size
         if mask is None:
             mask = torch.ones((B, N), dtype=torch.bool, device=points.device)
         coords = self.to_view(points)  # [B, V, N, 3]
-        col = coords[..., 0].floor().long()
-        row = coords[..., 1].floor().long()
+        col, row = coords[..., 0].floor().long(), coords[..., 1].floor().long()
         depth = coords[..., 2]
         inside = mask[:, None] & (col >= 0) & (col < S) & (row >= 0) & (row < S) & (depth >= 0) & (depth <= 1)
         winner, zbuf = _zbuffer(col, row, depth, inside, torch.arange(N, device=points.device).expand(B, V, N), S)
@@ -311,14 +294,14 @@ class OrthoViews:
         return out.reshape(B, V, len(VIEW_CHANNELS), S, S)
 
     def shift_views(self, views: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
-        """Rendered views ``[B, V, 10, S, S]`` of a cloud, as they would be of the same cloud moved by
-        ``shift`` ``[B, 3]`` whole voxels (:attr:`pixel_size`) along the world axes.
+        """Rendered views ``[B, V, 10, S, S]`` of a cloud, as they would be of the same cloud moved by ``shift``
+        ``[B, 3]`` whole voxels (:attr:`pixel_size`) along the world axes.
 
-        The views look along the world's axes, so a whole-voxel move shifts each view's pixels by whole
-        pixels and its depth and coordinate channels by constants: the result is what :meth:`render`
-        gives for the moved points wherever the cloud stays inside the cube. Near its faces it differs:
-        nothing comes in from outside (those points were never rendered), and a pixel whose nearest point
-        leaves the cube is left empty where :meth:`render` would show the point behind it.
+        The views look along the world's axes, so a whole-voxel move shifts each view's pixels by whole pixels and its
+        depth and coordinate channels by constants: the result is what :meth:`render` gives for the moved points
+        wherever the cloud stays inside the cube. Near its faces it differs: nothing comes in from outside (those points
+        were never rendered), and a pixel whose nearest point leaves the cube is left empty where :meth:`render` would
+        show the point behind it.
         """
         if views.dim() != 5 or views.shape[2] != len(VIEW_CHANNELS) or views.shape[1] != len(self.views):
             raise ValueError(f"shift_views: views {tuple(views.shape)} are not [B, {len(self.views)}, "
@@ -344,16 +327,12 @@ class OrthoViews:
         return out
 
     def heatmaps_to_point(self, heatmaps: torch.Tensor) -> torch.Tensor:
-        """The 3D point ``[B, 3]`` whose projections score best on per-view heatmaps ``[B, V, S, S]``
-        (non-negative: probabilities or softmaxed logits).
-
-        Each candidate of a grid over the workspace (``max(8, S // 2)`` per axis) is scored by the sum over
-        views of the log heatmap value at its projection; the best candidate is refined on a finer grid
-        around it, then to sub-pixel: the heatmap's centre of mass in a 5 x 5 window around its projection
-        in each view, triangulated.
-        """
-        B = heatmaps.shape[0]
-        S = self.image_size
+        """The 3D point ``[B, 3]`` whose projections score best on per-view heatmaps ``[B, V, S, S]`` (non-negative:
+        probabilities or softmaxed logits). Each candidate of a grid over the workspace (``max(8, S // 2)`` per axis) is
+        scored by the sum over views of the log heatmap value at its projection; the best candidate is refined on a
+        finer grid around it, then to sub-pixel: the heatmap's centre of mass in a 5 x 5 window around its projection in
+        each view, triangulated."""
+        B, S = heatmaps.shape[0], self.image_size
         eps, refine = 1e-12, 2
         logh = torch.log(heatmaps.clamp_min(0) + eps).reshape(B, len(self.views), -1)
         res = max(8, S // 2)

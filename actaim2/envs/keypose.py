@@ -76,6 +76,15 @@ def euler_xyz_to_matrix(e: torch.Tensor) -> torch.Tensor:
                            device=e.device).reshape(*e.shape[:-1], 3, 3)
 
 
+def random_unit_quaternions(n: int, *, generator: torch.Generator | None = None) -> torch.Tensor:
+    """``[n, 4]`` rotations uniform on SO(3) (w, x, y, z; Shoemake's method)."""
+    u = torch.rand((n, 3), generator=generator)
+    a, b = torch.sqrt(1 - u[:, 0]), torch.sqrt(u[:, 0])
+    t1, t2 = 2 * torch.pi * u[:, 1], 2 * torch.pi * u[:, 2]
+    q = torch.stack([b * torch.cos(t2), a * torch.sin(t1), a * torch.cos(t1), b * torch.sin(t2)], -1)
+    return q * torch.where(q[:, :1] < 0, -1.0, 1.0)
+
+
 def quat_angle(q1: torch.Tensor, q2: torch.Tensor) -> torch.Tensor:
     """Geodesic angle (radians) between two batches of unit quaternions."""
     dot = (q1 * q2).sum(-1).abs().clamp(max=1.0)

@@ -162,7 +162,7 @@ class ActAIM2ArticulatedEnv(BaseEnv):
 
     Examples:
         >>> import gymnasium as gym
-        >>> import actaim2.envs  # registers the task
+        >>> import actaim2.envs.task  # registers the task
         >>> env = gym.make("ActAIM2-Articulated-v1", object="storage_furniture:0",
         ...                obs_mode="rgbd", camera_width=64, camera_height=64)  # doctest: +SKIP
         >>> obs, _ = env.reset(seed=0)  # doctest: +SKIP

@@ -197,7 +197,7 @@ class RandomViewShift(TensorDictModuleBase):
         max_shift: voxels each way along each axis (0: samples pass unchanged).
         seed: of the module's own generator (the draws do not touch torch's global one). The
             generator's state is part of the module's ``state_dict``, so a training run resumed from
-            a checkpoint (:func:`~actaim2.training.fit`) goes on with the draws it would have made.
+            a checkpoint (:func:`~actaim2.trainers.fit`) goes on with the draws it would have made.
 
     Keys: reads and writes :data:`~actaim2.keys.ORTHO_VIEWS` ``[B, V, 10, S, S]`` and
     :data:`~actaim2.keys.ACTION` ``[B, 8]`` (one batch dimension).

@@ -1,20 +1,17 @@
 """Closed-loop evaluation in simulation: execute each method on each object and score the modes it reaches.
 
-Every method runs the same number of episodes on the same objects in the same
-stepwise :class:`~actaim2.envs.KeyPoseEnv` (one key pose per step, O_i after
-each). Policies conditioned on a cluster (ActAIM2, the VQ-VAE variant) run
-``samples`` episodes per cluster; the others run as many episodes in all.
+Every method runs the same number of episodes on the same objects in the same stepwise :class:`~actaim2.envs.KeyPoseEnv`
+(one key pose per step, O_i after each). Policies conditioned on a cluster (ActAIM2, the VQ-VAE variant) run ``samples``
+episodes per cluster; the others run as many episodes in all.
 
 Scores (ground truth, read after the episode for scoring only):
 
-- ``ssr``: sample success rate, the share of episodes that moved some joint by
-  at least ``gt_threshold`` of its range, with ``ssr_ci``, its 95 % Wilson interval;
-- ``modes_found`` of ``modes_total``: distinct (joint, direction) pairs reached
-  by successful episodes, out of two per joint;
-- ``normalized_entropy``: entropy of the successful episodes' modes (the
-  largest joint change of each) divided by ``log(modes_total)``;
-- ``discovery``: the modes found in ``b`` of the episodes, expected over every way of
-  choosing them, for ``b`` = 1 to all (:func:`discovery_curve`).
+- ``ssr``: sample success rate, the share of episodes that moved some joint by at least ``gt_threshold`` of its range,
+  with ``ssr_ci``, its 95 % Wilson interval;
+- ``modes_found`` of ``modes_total`` (two per joint): distinct (joint, direction) pairs reached by successful episodes;
+- ``normalized_entropy``: entropy of the successful episodes' modes (the largest joint change of each) over
+  ``log(modes_total)``;
+- ``discovery``: the modes expected in ``b`` of the episodes, ``b`` = 1 to all (:func:`discovery_curve`).
 """
 
 from __future__ import annotations
@@ -39,13 +36,10 @@ def run_episode(env, *, policy=None, trajectory: torch.Tensor | None = None, clu
                 frames: list | None = None, on_finish: Callable | None = None) -> list[float]:
     """One stepwise episode; returns the joints' changes (share of range, validation only).
 
-    Either ``policy`` (a stepwise policy writing one key pose per step, e.g.
-    :class:`~actaim2.modules.policy.ActAIM2Policy`) or ``trajectory``, a callable
-    that maps the reset observation to key poses ``[1, 4, 8]`` (a sampler).
-    ``frames`` collects the first camera's RGB after reset and each key pose.
-    ``on_finish`` is called with the last step's ``"next"`` tensordict (O_init and O_final,
-    robot hidden; e.g. :class:`~actaim2.evaluation.visual.EpisodeChange`).
-    """
+    Either ``trajectory``, a callable mapping the reset observation to key poses ``[1, 4, 8]`` (a sampler), or
+    ``policy``, a stepwise policy writing one key pose per step (e.g. :class:`~actaim2.modules.policy.ActAIM2Policy`).
+    ``frames`` collects the first camera's RGB after reset and each key pose; ``on_finish`` gets the last step's
+    ``"next"`` tensordict (O_init and O_final, robot hidden; e.g. :class:`~actaim2.evaluation.visual.EpisodeChange`)."""
     td = env.reset()
     if cluster is not None:
         td.set(keys.CLUSTER, torch.tensor([int(cluster)]))
@@ -96,11 +90,9 @@ def wilson_interval(successes: int, n: int, *, z: float = 1.96) -> list[float]:
 def discovery_curve(deltas, *, gt_threshold: float = 0.3) -> np.ndarray:
     """``[n]``: the modes found by ``b`` of ``n`` episodes, ``b`` = 1 ... n, expected over every choice of them.
 
-    The rarefaction curve of ``modes_found``, exact rather than resampled: a mode that ``c``
-    of the episodes reach (a joint moved by ``gt_threshold`` of its range, in one direction)
-    is among ``b`` episodes drawn without replacement with probability
-    ``1 - C(n - c, b) / C(n, b)``, and the curve sums that over the modes. Its last value is
-    :func:`mode_metrics`'s ``modes_found``.
+    The rarefaction curve of ``modes_found``, exact rather than resampled: a mode that ``c`` of the episodes reach (a
+    joint moved by ``gt_threshold`` of its range, in one direction) is among ``b`` episodes drawn without replacement
+    with probability ``1 - C(n - c, b) / C(n, b)``, summed over the modes (the last value is ``modes_found``).
 
     Examples:
         >>> discovery_curve([[0.5], [0.5], [-0.5], [0.0]]).round(3).tolist()  # 0+ twice, 0- once
@@ -115,8 +107,8 @@ def discovery_curve(deltas, *, gt_threshold: float = 0.3) -> np.ndarray:
 
 
 def _expected_found(reach: np.ndarray, n: int, upto: int) -> np.ndarray:
-    """``[..., upto]``: modes expected among ``b`` = 1 ... ``upto`` of ``n`` episodes, ``reach`` ``[..., modes]``
-    of them reaching each mode. ``b`` episodes all miss a mode that ``c`` reach with probability
+    """``[..., upto]``: modes expected among ``b`` = 1 ... ``upto`` of ``n`` episodes, ``reach`` ``[..., modes]`` of
+    them reaching each mode. ``b`` episodes all miss a mode that ``c`` reach with probability
     ``prod_{i < b} (n - c - i) / (n - i)``."""
     i = np.arange(upto)
     miss = np.cumprod(np.clip(n - reach[..., None] - i, 0, None) / (n - i), axis=-1)  # [..., modes, upto]
@@ -124,8 +116,8 @@ def _expected_found(reach: np.ndarray, n: int, upto: int) -> np.ndarray:
 
 
 def mode_metrics(deltas: list[list[float]], *, gt_threshold: float = 0.3) -> dict:
-    """``ssr`` (with ``successes`` and ``ssr_ci``), ``modes_found``, ``modes_total``, ``normalized_entropy``
-    and ``discovery`` (:func:`discovery_curve`) of a list of episodes' joint changes."""
+    """``ssr`` (with ``successes`` and ``ssr_ci``), ``modes_found``, ``modes_total``, ``normalized_entropy`` and
+    ``discovery`` (:func:`discovery_curve`) of a list of episodes' joint changes."""
     if not deltas:
         raise ValueError("mode_metrics needs at least one episode")
     succ = [d for d in deltas if gt_mode(d, gt_threshold)]
@@ -143,8 +135,8 @@ _MEANS = ("ssr", "modes_found", "modes_total", "normalized_entropy")
 
 
 def _summary(rows: list[dict]) -> dict:
-    """Means over objects of the per-object metrics (``discovery``: up to the fewest episodes any object had);
-    ``n``, ``successes`` and ``ssr_ci`` of the pooled episodes."""
+    """Means over objects of the per-object metrics (``discovery``: up to the fewest episodes any object had); ``n``,
+    ``successes`` and ``ssr_ci`` of the pooled episodes."""
     out = {k: round(float(np.mean([r[k] for r in rows])), 4) for k in _MEANS}
     n, won = sum(r["n"] for r in rows), sum(r["successes"] for r in rows)
     out.update(n=n, successes=won, ssr_ci=wilson_interval(won, n))
@@ -164,12 +156,10 @@ def resampled_metrics(deltas, index: np.ndarray, *, gt_threshold: float = 0.3,
                       budget: int | None = None) -> dict[str, np.ndarray]:
     """:func:`mode_metrics`'s ``ssr``, ``modes_found`` and ``normalized_entropy`` of many resamples at once.
 
-    ``deltas`` ``[n, J]`` are one method's episodes on one object; ``index`` ``[B, m]``
-    picks the episodes of each of ``B`` resamples. Returns ``{metric: [B]}``; the
-    identity ``index`` (``np.arange(n)[None]``) gives :func:`mode_metrics`'s values.
-    With ``budget`` (at most ``m``), also ``modes_at_budget``: each resample's
-    :func:`discovery_curve` at ``budget`` episodes.
-    """
+    ``deltas`` ``[n, J]`` are one method's episodes on one object; ``index`` ``[B, m]`` picks the episodes of each of
+    ``B`` resamples. Returns ``{metric: [B]}``; the identity ``index`` (``np.arange(n)[None]``) gives
+    :func:`mode_metrics`'s values. With ``budget`` (at most ``m``), also ``modes_at_budget``: each resample's
+    :func:`discovery_curve` at ``budget`` episodes."""
     d = np.asarray(deltas, dtype=np.float64)
     if d.ndim != 2 or len(d) == 0:
         raise ValueError(f"resampled_metrics needs deltas [episodes, joints], got shape {d.shape}")
@@ -198,9 +188,8 @@ def resampled_metrics(deltas, index: np.ndarray, *, gt_threshold: float = 0.3,
 
 
 def _budget(result: dict, budget: int | None, lengths: list[int], caller: str) -> int | None:
-    """The budget a comparison or a table counts: ``budget``, or the result's ``num_clusters`` when it is
-    None; None where it has none, where some object had fewer episodes than that, or where none had more
-    (there modes_found says it all)."""
+    """The budget a comparison or a table counts: ``budget`` (None: the result's ``num_clusters``), or None where there
+    is none, where some object had fewer episodes, or where none had more (there modes_found says it all)."""
     budget = result.get("num_clusters") if budget is None else budget
     if budget is None:
         return None
@@ -214,24 +203,18 @@ def compare_methods(result: dict, method: str = "actaim2", *, objects=None, resa
                     resample_objects: bool = False) -> dict:
     """How ``method`` stands against every other method of an :func:`evaluate_methods` result, with intervals.
 
-    For every other method and each metric of :data:`COMPARED`: the ``difference``
-    of the means over ``objects`` (all of the result's by default), ``method``
-    minus the other, and its bootstrap ``interval`` at ``level``: each object's
-    episodes are resampled with replacement, for each method on its own,
-    ``resamples`` times. The ``verdict`` is ``"ahead"`` when the interval lies
-    above 0, ``"behind"`` when it lies below, else ``"tied"``: a gap that a few
-    episodes more or less could close is a tie.
+    For every other method and each metric of :data:`COMPARED`: the ``difference`` of the means over ``objects``
+    (default: all), ``method`` minus the other, and its bootstrap ``interval`` at ``level`` (each object's episodes
+    resampled with replacement, for each method on its own, ``resamples`` times). The ``verdict`` is ``"ahead"`` when
+    the interval lies above 0, ``"behind"`` when below, else ``"tied"``: a gap that a few episodes more or less could
+    close is a tie. ``goal_met`` is the ActAIM2 issue's criterion: ahead of every other method on ``modes_found`` and
+    ``normalized_entropy`` and behind none on ``ssr``.
 
-    ``goal_met`` is the ActAIM2 issue's criterion: ahead of every other method on
-    ``modes_found`` and ``normalized_entropy`` and behind none on ``ssr``.
-
-    Each row also has ``modes_at_budget``, compared alike but not part of the goal: the
-    modes found in ``budget`` episodes per object, expected (:func:`discovery_curve`); by
-    default the result's ``num_clusters`` (one episode per cluster); none where it has
-    none, where an object had fewer episodes, or where none had more.
-
-    With ``resample_objects`` each resample also draws the objects, with replacement and
-    the same ones for both methods: would the verdict hold on other objects like these.
+    Each row also has ``modes_at_budget``, compared alike but not part of the goal: the modes found in ``budget``
+    episodes per object, expected (:func:`discovery_curve`); by default the result's ``num_clusters`` (one episode per
+    cluster); none where it has none, where an object had fewer episodes, or where none had more. With
+    ``resample_objects`` each resample also draws the objects, with replacement and the same ones for both methods:
+    would the verdict hold on other objects like these.
 
     Raises:
         KeyError: ``method`` or an object is not in the result.
@@ -250,8 +233,7 @@ def compare_methods(result: dict, method: str = "actaim2", *, objects=None, resa
             if "deltas" not in per_object[o].get(name, {}):
                 raise ValueError(f"compare_methods: {name!r} on {o} has no episodes ('deltas'): evaluate again "
                                  "with this version, whose evaluate_methods keeps them")
-    rng = np.random.default_rng(seed)
-    threshold = result.get("gt_threshold", 0.3)
+    rng, threshold = np.random.default_rng(seed), result.get("gt_threshold", 0.3)
     budget = _budget(result, budget, [len(per_object[o][name]["deltas"]) for o in objects for name in names],
                      "compare_methods")
     metrics = COMPARED + (() if budget is None else ("modes_at_budget",))
@@ -307,26 +289,22 @@ def evaluate_methods(objects, methods: dict[str, dict], *, env_fn: Callable, num
     Args:
         objects: object specs.
         methods: ``{name: {"policy": stepwise policy, "conditioned": bool}}`` or
-            ``{name: {"sampler": factory(env) -> module writing [B, 4, 8] actions}}``; an entry's
-            ``"draws"``: the name whose draws the method takes (default its own, see ``seed``), so
-            that methods differing by one part (trainings of a predictor) see the same latents.
+            ``{name: {"sampler": factory(env) -> module writing [B, 4, 8] actions}}``; an entry's ``"draws"``: the name
+            whose draws the method takes (default its own, see ``seed``), so that methods differing by one part
+            (trainings of a predictor) see the same latents.
         env_fn: ``env_fn(obj)`` -> a stepwise env (with the fused cloud samplers read).
-        num_clusters: K; conditioned policies run ``samples`` episodes per cluster,
-            the others ``K * samples`` episodes.
+        num_clusters: K; conditioned policies run ``samples`` episodes per cluster, the others ``K * samples`` episodes.
         video_object: record per-cluster frames of the conditioned methods on this object.
-        seed: the policies' draws on each object come from torch's generator seeded with
-            :func:`episode_seed` of ``seed``, the object and the method, inside
-            :func:`torch.random.fork_rng` (the caller's generator is left as it was): a method's
-            episodes do not depend on which others ran. The baselines' samplers take their own seed.
-        visual: an :class:`~actaim2.evaluation.visual.EpisodeChange`: each object's method metrics
-            also keep ``visual``, its measures of each episode, for
-            :func:`~actaim2.evaluation.visual.visual_metrics` (the episodes judged without labels).
+        seed: the policies' draws on each object come from torch's generator seeded with :func:`episode_seed` of
+            ``seed``, the object and the method, inside :func:`torch.random.fork_rng` (the caller's generator is left as
+            it was): a method's episodes do not depend on which others ran. The baselines' samplers take their own seed.
+        visual: an :class:`~actaim2.evaluation.visual.EpisodeChange`, whose measures of each episode the metrics keep
+            under ``visual`` for :func:`~actaim2.evaluation.visual.visual_metrics` (the episodes judged without labels).
 
     Returns:
-        ``{"objects": {obj: {method: metrics}}, "categories": {cat: {method: means}},
-        "overall": {method: means}, "gt_threshold", "num_clusters", "frames": {method: {cluster:
-        [frames]}}}``; each object's metrics keep its episodes' normalised joint changes under
-        ``deltas`` (``[episodes, joints]``, cluster by cluster).
+        ``{"objects": {obj: {method: metrics}}, "categories": {cat: {method: means}}, "overall": {method: means},
+        "gt_threshold", "num_clusters", "frames": {method: {cluster: [frames]}}}``; each object's metrics keep its
+        episodes' normalised joint changes under ``deltas`` (``[episodes, joints]``, cluster by cluster).
     """
     per_object: dict = {}
     frames: dict = defaultdict(dict)
@@ -359,16 +337,15 @@ def evaluate_methods(objects, methods: dict[str, dict], *, env_fn: Callable, num
 
 
 def episode_seed(seed: int, obj: str, method: str) -> int:
-    """The seed of ``method``'s draws on ``obj`` in :func:`evaluate_methods`: ``seed`` mixed with a CRC-32
-    of the two names (stable across processes and Python versions, unlike ``hash``)."""
+    """The seed of ``method``'s draws on ``obj`` in :func:`evaluate_methods`: ``seed`` mixed with a CRC-32 of the two
+    names (stable across processes and Python versions, unlike ``hash``)."""
     return (int(seed) * 1_000_003 + zlib.crc32(f"{obj}/{method}".encode())) % (2**63)
 
 
 def _episodes(env, m: dict, sampler, frames: dict, *, num_clusters: int, samples: int, record: bool,
               bar, on_finish: Callable | None = None) -> list[list[float]]:
-    """One method's episodes on one object, cluster by cluster: their joint changes; with ``record`` the
-    first episode of each cluster keeps its frames in ``frames[cluster]``; ``on_finish`` as
-    :func:`run_episode`'s."""
+    """One method's episodes on one object, cluster by cluster: their joint changes; with ``record`` the first episode
+    of each cluster keeps its frames in ``frames[cluster]``; ``on_finish`` as :func:`run_episode`'s."""
     deltas = []
     for k in range(num_clusters):
         for s in range(samples):
@@ -400,20 +377,17 @@ def _summarised(per_object: dict, gt_threshold: float) -> dict:
 def merge_results(*results: dict, runs: Sequence[str] | None = None) -> dict:
     """Pool the episodes of several :func:`evaluate_methods` results (JSON-loaded or not) into one.
 
-    Each object's metrics are computed again from the pooled episodes (``deltas``) of every
-    result that ran that method on it: repetitions with another ``seed``, or methods evaluated
-    apart (``actaim2 evaluate policy --methods ...``). A ``comparison`` in the inputs is
-    dropped (run :func:`compare_methods` on the merge). The episodes' ``visual`` records
-    (``evaluate_methods``' ``visual=``) pool with them where every pooled result has them.
-
-    ``runs`` names the run (the collection and models) behind each result. Results of one run
-    pool as above; those of different runs stay apart, each object once per run, named
-    ``"<object>@<run>"``: the means and :func:`compare_methods` take them as objects of their own.
+    Each object's metrics are computed again from the pooled episodes (``deltas``) of every result that ran that method
+    on it: repetitions with another ``seed``, or methods evaluated apart (``actaim2 evaluate policy --methods ...``). A
+    ``comparison`` in the inputs is dropped (run :func:`compare_methods` on the merge). The episodes' ``visual`` records
+    (``evaluate_methods``' ``visual=``) pool with them where every pooled result has them. ``runs`` names the run (the
+    collection and models) behind each result: results of one run pool, those of different runs stay apart, each object
+    once per run as ``"<object>@<run>"``, which the means and :func:`compare_methods` take as objects of their own.
 
     Raises:
-        ValueError: no results; thresholds that differ; a method on an object without episodes,
-            or with episodes of another number of joints; objects left with different methods;
-            ``runs`` not one non-empty name per result, or a name with an ``@``.
+        ValueError: no results; thresholds that differ; a method on an object without episodes, or with episodes of
+            another number of joints; objects left with different methods; ``runs`` not one non-empty name per result,
+            or a name with an ``@``.
     """
     if not results:
         raise ValueError("merge_results needs at least one result")
@@ -463,14 +437,11 @@ def merge_results(*results: dict, runs: Sequence[str] | None = None) -> dict:
 
 
 def markdown_tables(result: dict, *, budget: int | None = None) -> str:
-    """One markdown table per category (methods as rows), then the overall means, then the result's
-    ``comparison`` (:func:`compare_methods`) where it has one.
+    """One markdown table per category (methods as rows), then the overall means, then the result's ``comparison``.
 
-    The ssr column gives the pooled episodes' 95 % interval after the mean, where the result has it.
-    A column gives the modes found in ``budget`` episodes per object, expected
-    (:func:`discovery_curve`), where every object had that many and some more; by default the
-    result's ``num_clusters``, one episode per cluster.
-    """
+    The ssr column gives the pooled episodes' 95 % interval after the mean, where the result has it. A column gives the
+    modes found in ``budget`` episodes per object, expected (:func:`discovery_curve`), where every object had that many
+    and some more; by default the result's ``num_clusters``, one episode per cluster."""
     lines = []
     blocks = list(result["categories"].items()) + [("all objects", result["overall"])]
     for cat, ms in blocks:
@@ -516,9 +487,9 @@ def comparison_table(comparison: dict) -> list[str]:
 
 
 def methods_figure(result: dict, path, *, budget: int | None = None) -> str:
-    """Bar charts of ssr, modes found / total and normalised entropy per method (all objects), and, where
-    the result has them, the methods' discovery curves (:func:`discovery_curve`, means over objects),
-    ``budget`` episodes marked (by default the result's ``num_clusters``, one per cluster)."""
+    """Bar charts of ssr, modes found / total and normalised entropy per method (all objects), and, where the result has
+    them, the methods' discovery curves (:func:`discovery_curve`, means over objects), ``budget`` episodes marked (by
+    default the result's ``num_clusters``, one per cluster)."""
     import matplotlib
 
     matplotlib.use("Agg")

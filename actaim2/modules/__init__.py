@@ -1,11 +1,9 @@
-"""Models: the image encoders, the mode selectors (CGMVAE, VQ-VAE baseline), the action predictor, the policy."""
+"""Models: the image encoders, the mode selectors (CGMVAE, VQ-VAE baseline), the action predictor, the policy.
 
-from .action_predictor import (
-    ActionPredictor,
-    ActionPredictorConfig,
-    load_action_predictor,
-    train_action_predictor,
-)
+Training, loading and evaluating them: :mod:`actaim2.trainers`.
+"""
+
+from .action_predictor import ActionPredictor, ActionPredictorConfig
 from .contact_graspnet import ContactGraspNet
 from .encoders import (
     MultiViewEncoder,
@@ -14,42 +12,12 @@ from .encoders import (
     active_encoder_description,
     make_image_encoder,
 )
-from .mode_selector import (
-    ModeSelector,
-    ModeSelectorConfig,
-    evaluate_mode_selector,
-    load_mode_selector,
-    scene_labels,
-    train_mode_selector,
-)
+from .mode_selector import ModeSelector, ModeSelectorConfig, scene_labels
 from .policy import ActAIM2Policy
-from .vqvae import (
-    VQVAEConfig,
-    VQVAEModeSelector,
-    load_vqvae_mode_selector,
-    train_vqvae_mode_selector,
-)
+from .vqvae import VQVAEConfig, VQVAEModeSelector
 
 __all__ = [
-    "ActAIM2Policy",
-    "ActionPredictor",
-    "ActionPredictorConfig",
-    "ContactGraspNet",
-    "ModeSelector",
-    "ModeSelectorConfig",
-    "MultiViewEncoder",
-    "PixelEncoder",
-    "VGG19Features",
-    "VQVAEConfig",
-    "VQVAEModeSelector",
-    "active_encoder_description",
-    "evaluate_mode_selector",
-    "load_action_predictor",
-    "load_mode_selector",
-    "load_vqvae_mode_selector",
-    "make_image_encoder",
-    "scene_labels",
-    "train_action_predictor",
-    "train_mode_selector",
-    "train_vqvae_mode_selector",
+    "ActAIM2Policy", "ActionPredictor", "ActionPredictorConfig", "ContactGraspNet", "ModeSelector",
+    "ModeSelectorConfig", "MultiViewEncoder", "PixelEncoder", "VGG19Features", "VQVAEConfig",
+    "VQVAEModeSelector", "active_encoder_description", "make_image_encoder", "scene_labels"
 ]

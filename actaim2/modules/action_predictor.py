@@ -9,14 +9,13 @@ tokens before every per-view layer and the first ``cond_layers`` joint
 layers), read as a direction plus a log size (:func:`condition_input`). Outputs: a translation heatmap per view at full resolution
 (upsampled from the patch tokens), rotation as 72 bins per XYZ Euler axis,
 and gripper open / closed logits. :func:`decode` turns them into a key pose; trained by
-:func:`train_action_predictor`, it picks the rotation among the training data's
+:func:`~actaim2.trainers.train_action_predictor`, it picks the rotation among the training data's
 (:meth:`ActionPredictor.set_rotation_vocabulary`) rather than axis by axis.
 """
 
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import asdict, dataclass, field
 
 import torch
@@ -32,8 +31,8 @@ from ..envs.keypose import (
     euler_xyz_to_matrix,
     matrix_to_quat,
     quat_to_euler_xyz,
+    random_unit_quaternions,
 )
-from ..envs.transforms import RandomViewShift
 from .common import check_config_fields, direction_and_log_size
 from .encoders import pixel_grid
 
@@ -324,14 +323,6 @@ def _first_of_each(rows: torch.Tensor) -> torch.Tensor:
     return first.scatter_reduce(0, inverse, torch.arange(len(rows)), reduce="amin").sort().values
 
 
-def load_action_predictor(checkpoint: str | os.PathLike, map_location="cpu") -> ActionPredictor:
-    """The predictor trained into ``checkpoint`` (:func:`train_action_predictor`'s), in eval mode."""
-    state = torch.load(checkpoint, map_location=map_location, weights_only=False)
-    model = ActionPredictor(ActionPredictorConfig.from_dict(state["config"]))
-    model.load_state_dict(state["model"])
-    return model.eval()
-
-
 def synthetic_keypose_data(n: int, *, config: ActionPredictorConfig, scenes: int = 4, seed: int = 0) -> TensorDict:
     """Small scenes of boxes rendered into orthographic views, with targets that depend on eps.
 
@@ -339,8 +330,6 @@ def synthetic_keypose_data(n: int, *, config: ActionPredictorConfig, scenes: int
     one observation has two different targets for two different eps. Rotations
     and gripper states are drawn per (scene, eps, stage).
     """
-    from ..collectors.policies import random_unit_quaternions
-
     g = torch.Generator().manual_seed(seed)
     ov = config.ortho_views()
     c, h = ov.center, config.workspace_half_size
@@ -371,54 +360,3 @@ def synthetic_keypose_data(n: int, *, config: ActionPredictorConfig, scenes: int
     return TensorDict({keys.ORTHO_VIEWS: torch.stack(views)[idx_scene], keys.TASK_EMBEDDING: eps_codes[idx_eps],
                        keys.STAGE: stage, keys.ACTION: action, (keys.VALIDATION, "scene"): idx_scene,
                        (keys.VALIDATION, "code"): idx_eps}, [n])
-
-
-def train_action_predictor(data: TensorDictBase, *, config: ActionPredictorConfig, train=None, checkpoint=None,
-                           log_dir=None, shift: int = 0):
-    """Fit an :class:`ActionPredictor` on ``data`` (``ortho_views``, ``task_embedding``, ``stage``, ``action``).
-
-    ``shift``: each minibatch's samples move, views and key pose together, by up to this many voxels
-    along each axis (:class:`~actaim2.envs.transforms.RandomViewShift`, seeded from ``train.seed``;
-    0, the default: as they are). A ``checkpoint`` that exists is resumed with its own model config;
-    resuming it under another ``shift`` is refused, naming it (:class:`~actaim2.training.ResumeRefused`).
-    The heatmaps' Gaussian targets have a sigma of 1.5 pixels (:class:`~actaim2.objectives.ActionPredictorLoss`).
-
-    Returns ``(model, history)``.
-    """
-    from ..objectives.action_predictor import ActionPredictorLoss
-    from ..training import TrainConfig, fit, make_logger
-
-    if checkpoint is not None and os.path.exists(checkpoint):
-        config = ActionPredictorConfig.from_dict(torch.load(checkpoint, map_location="cpu", weights_only=False)["config"])
-    train = train or TrainConfig()
-    torch.manual_seed(train.seed)  # the initialisation, as the minibatches, follows train.seed
-    model = ActionPredictor(config)
-    model.set_rotation_vocabulary(data)
-    loss = ActionPredictorLoss(model)
-    sel = data.select(keys.ORTHO_VIEWS, keys.TASK_EMBEDDING, keys.STAGE, keys.ACTION, keys.SAMPLE_WEIGHT, strict=False)
-    augment = RandomViewShift(model.views, max_shift=shift, seed=train.seed) if shift else None
-    history = fit(model, loss, sel, config=train, checkpoint=checkpoint,
-                  logger=make_logger(log_dir, "action_predictor"), model_config=config.to_dict(), transform=augment,
-                  loss_config={"shift": int(shift)})
-    return model, history
-
-
-@torch.no_grad()
-def evaluate_action_predictor(model: ActionPredictor, data: TensorDictBase, *, batch_size: int = 64) -> dict:
-    """Position error, rotation-bin and gripper accuracy of predicted key poses against ``"action"``."""
-    model.eval()
-    errs, rot_ok, grip_ok = [], [], []
-    for i in range(0, data.shape[0], batch_size):
-        b = data[i:i + batch_size]
-        pred = model.predict_keypose(b)
-        tgt = b.get(keys.ACTION)
-        errs.append((pred[:, :3] - tgt[:, :3]).norm(dim=-1))
-        pb, tb = model.rotation_to_bins(pred[:, 3:7]), model.rotation_to_bins(tgt[:, 3:7])
-        d = (pb - tb).abs()
-        d = torch.minimum(d, model.config.rotation_bins - d)  # angles wrap
-        rot_ok.append((d <= 1).all(-1))
-        grip_ok.append(pred[:, 7] == (tgt[:, 7] > 0.5).float())
-    err = torch.cat(errs)
-    return {"n": int(data.shape[0]), "position_error_mean_m": float(err.mean()), "position_error_max_m": float(err.max()),
-            "within_1cm": float((err <= 0.01).float().mean()), "rotation_within_one_bin": float(torch.cat(rot_ok).float().mean()),
-            "gripper_accuracy": float(torch.cat(grip_ok).float().mean())}

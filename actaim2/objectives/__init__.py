@@ -2,5 +2,6 @@
 
 from .action_predictor import ActionPredictorLoss
 from .gmvae import ModeSelectorLoss
+from .vqvae import VQVAELoss
 
-__all__ = ["ActionPredictorLoss", "ModeSelectorLoss"]
+__all__ = ["ActionPredictorLoss", "ModeSelectorLoss", "VQVAELoss"]

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import NestedKey, TensorDict, TensorDictBase
 from torch.nn import functional as F
-from torchrl.objectives import LossModule
 
 from .. import keys
 from ..modules.action_predictor import AP, ActionPredictor
+from .common import KeyedLoss
 
 
 def gaussian_heatmaps(pixels: torch.Tensor, size: int, sigma: float) -> torch.Tensor:
@@ -20,32 +22,60 @@ def gaussian_heatmaps(pixels: torch.Tensor, size: int, sigma: float) -> torch.Te
     return h / h.flatten(2).sum(-1)[..., None, None].clamp_min(1e-12)
 
 
-class ActionPredictorLoss(LossModule):
+class ActionPredictorLoss(KeyedLoss):
     """Cross-entropy of the heatmaps against Gaussian targets, of the rotation bins and of the gripper.
 
-    Returns ``loss_heatmap``, ``loss_rotation`` and ``loss_gripper`` (batch means).
-    The target key pose is read from ``"action"`` (``[B, 8]``: position, quaternion, gripper).
+    Returns ``loss_heatmap``, ``loss_rotation`` and ``loss_gripper`` (batch means). The target key pose is
+    read from the ``action`` key (``[B, 8]``: position, quaternion, gripper).
+
+    Reads ``tensor_keys`` ``ortho_views``, ``task_embedding``, ``stage`` (the model's inputs) and ``action`` (the
+    target); :meth:`set_keys` changes them.
 
     Args:
         model: the action predictor.
+
+    Keyword Args:
         sigma: standard deviation of the Gaussian heatmap targets, pixels (default 1.5).
+
+    Examples:
+        >>> import torch
+        >>> from actaim2.modules.action_predictor import ActionPredictor, ActionPredictorConfig, synthetic_keypose_data
+        >>> cfg = ActionPredictorConfig(image_size=32, patch_size=8, embedding_dim=16, dim=32, view_layers=1,
+        ...                             joint_layers=1)
+        >>> loss = ActionPredictorLoss(ActionPredictor(cfg))
+        >>> data = synthetic_keypose_data(2, config=cfg, scenes=1)
+        >>> _ = data.rename_key_("action", ("expert", "keypose"))
+        >>> loss.set_keys(action=("expert", "keypose"))
+        >>> loss.in_keys
+        ['ortho_views', 'task_embedding', 'stage', ('expert', 'keypose')]
+        >>> out = loss(data)
+        >>> list(out.keys()) == loss.out_keys == ["loss_heatmap", "loss_rotation", "loss_gripper"]
+        True
     """
+
+    @dataclass
+    class _AcceptedKeys:
+        """What the loss reads: views ``[B, V, 10, S, S]``, task embedding, stage ``[B]`` and target ``[B, 8]``."""
+
+        ortho_views: NestedKey = keys.ORTHO_VIEWS
+        task_embedding: NestedKey = keys.TASK_EMBEDDING
+        stage: NestedKey = keys.STAGE
+        action: NestedKey = keys.ACTION
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+    model_keys = {"ortho_views": keys.ORTHO_VIEWS, "task_embedding": keys.TASK_EMBEDDING, "stage": keys.STAGE}
 
     def __init__(self, model: ActionPredictor, *, sigma: float = 1.5):
         super().__init__()
         self.model = model
         self.sigma = sigma
-
-    @property
-    def in_keys(self):
-        return [*self.model.net.in_keys, keys.ACTION]
+        self.out_keys = ["loss_heatmap", "loss_rotation", "loss_gripper"]
+        self._set_in_keys()
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        missing = [k for k in self.in_keys if tensordict.get(k, None) is None]
-        if missing:
-            raise KeyError(f"ActionPredictorLoss needs {missing} in the tensordict")
-        td = self.model(tensordict.select(*self.model.net.in_keys).clone(False))
-        target = tensordict.get(keys.ACTION)
+        td = self.model(self.model_input(tensordict))
+        target = tensordict.get(self.tensor_keys.action)
         heat = td.get((AP, "heatmap_logits"))
         pix = self.model.views.point_to_pixel(target[:, None, :3])[:, 0]  # [B, V, 2]
         goal = gaussian_heatmaps(pix, heat.shape[-1], self.sigma)

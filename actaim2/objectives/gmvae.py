@@ -7,10 +7,10 @@ import math
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torch.nn import functional as F
-from torchrl.objectives import LossModule
 
 from .. import keys
 from ..modules.mode_selector import ModeSelector, gaussian_log_prob, scene_labels
+from .common import KeyedLoss, SelectorKeys
 
 
 def balanced_plan(cost: torch.Tensor, *, epsilon: float = 0.05, iterations: int = 100) -> torch.Tensor:
@@ -44,7 +44,7 @@ def gaussian_kl(loc_q, scale_q, loc_p, scale_p) -> torch.Tensor:
     return (torch.log(scale_p / scale_q) + (scale_q**2 + (loc_q - loc_p) ** 2) / (2 * scale_p**2) - 0.5)
 
 
-class ModeSelectorLoss(LossModule):
+class ModeSelectorLoss(KeyedLoss):
     """Negative ELBO of :class:`~actaim2.modules.mode_selector.ModeSelector`, one key per term.
 
     Returns a TensorDict with ``loss_reconstruction`` (Gaussian NLL of the task
@@ -53,7 +53,8 @@ class ModeSelectorLoss(LossModule):
     N(0, I)), ``loss_kl_c`` (KL of q(c | x, y, O) to pi), each averaged over
     the batch, ``loss_cluster_balance`` (``log K - H(mean_b q(c | x, y, O))``, which keeps the batch from
     collapsing onto one cluster), ``loss_coverage`` (see
-    ``coverage_weight``), plus ``temperature`` and ``cluster_entropy`` (diagnostics, not losses).
+    ``coverage_weight``), plus ``temperature`` and ``cluster_entropy`` (diagnostics, not losses: their names
+    do not start with ``loss_``, so a trainer that sums the ``loss_*`` entries leaves them out).
 
     ``loss_coverage`` ties every cluster's generation to the data, scene by scene: the samples of a batch
     whose observations coincide (``scene_tolerance``) form a scene; the cost of cluster c for sample j is
@@ -64,15 +65,50 @@ class ModeSelectorLoss(LossModule):
     the clusters out evenly. A scene of one sample (or of one sample drawn several times) is left out
     (why: docs/experiments/mode-selector.md).
 
+    Reads ``tensor_keys.obs_features`` and ``tensor_keys.task_embedding`` (:meth:`set_keys` changes them).
+
+    The loss owns the Gumbel-softmax temperature schedule: each training forward (training mode, gradients
+    on, not in warm-up) uses ``tau(anneal_step)`` and advances the buffer :attr:`anneal_step`, which
+    :meth:`state_dict` saves, so a resumed training carries on; :meth:`set_step` moves it by hand.
+
     Args:
         model: the mode selector.
+
+    Keyword Args:
         temperature: initial Gumbel-softmax temperature.
         min_temperature: floor of the schedule.
         anneal_rate: ``tau(step) = max(min, tau0 * exp(-rate * step))``.
         coverage_weight: weight of ``loss_coverage`` (0 disables it).
         scene_tolerance: two observations are one scene when their standardised features lie
             closer than this share of their typical norm (renders of one scene differ by noise).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from actaim2.modules.mode_selector import ModeSelector, ModeSelectorConfig
+        >>> model = ModeSelector(ModeSelectorConfig(num_views=2, obs_dim=8, embedding_dim=8, hidden=32, decoder_layers=1))
+        >>> loss = ModeSelectorLoss(model, anneal_rate=0.1)
+        >>> loss.set_keys(task_embedding=("custom", "z"))
+        >>> loss.in_keys
+        ['obs_features', ('custom', 'z')]
+        >>> td = TensorDict({"obs_features": torch.randn(4, 2, 8), ("custom", "z"): torch.randn(4, 2, 8)}, [4])
+        >>> out = loss(td)
+        >>> [k for k in loss.out_keys if k.startswith("loss_")] == [k for k in out.keys() if k.startswith("loss_")]
+        True
+        >>> float(out["temperature"]), int(loss.anneal_step)  # the forward used tau(0), then advanced
+        (1.0, 1)
+        >>> _ = loss(td)
+        >>> int(loss.anneal_step), round(float(loss.temperature), 4)  # tau(2) = exp(-0.2)
+        (2, 0.8187)
+        >>> with torch.no_grad():
+        ...     _ = loss.eval()(td)
+        >>> int(loss.anneal_step)  # eval mode: no step
+        2
     """
+
+    _AcceptedKeys = default_keys = SelectorKeys
+    tensor_keys: SelectorKeys
+    model_keys = {"obs_features": keys.OBS_FEATURES, "task_embedding": keys.TASK_EMBEDDING}
 
     def __init__(self, model: ModeSelector, *, temperature: float = 1.0, min_temperature: float = 0.5,
                  anneal_rate: float = 1e-3, coverage_weight: float = 1.0, scene_tolerance: float = 0.01):
@@ -82,10 +118,26 @@ class ModeSelectorLoss(LossModule):
         self.coverage_weight, self.scene_tolerance = float(coverage_weight), float(scene_tolerance)
         self.model = model
         self.tau0, self.min_tau, self.anneal_rate = temperature, min_temperature, anneal_rate
-        self.register_buffer("temperature", torch.tensor(float(temperature)))
+        self.register_buffer("anneal_step", torch.zeros((), dtype=torch.long))  # training forwards so far
+        self.register_buffer("temperature", torch.tensor(self.temperature_at(0)))
         #: during warm-up the cluster terms are off and x is pulled towards N(0, I): an
         #: autoencoder whose latents then initialise the mixture prior (as VaDE does)
         self.warmup = False
+        self.out_keys = ["loss_reconstruction", "loss_kl_x", "loss_kl_y", "loss_kl_c", "loss_cluster_balance",
+                         "loss_coverage", "temperature", "cluster_entropy"]
+        self._set_in_keys()
+
+    def temperature_at(self, step: int) -> float:
+        """The schedule: ``max(min_temperature, temperature * exp(-anneal_rate * step))``."""
+        return max(self.min_tau, self.tau0 * math.exp(-self.anneal_rate * step))
+
+    def set_step(self, step: int) -> float:
+        """Move the temperature schedule to step ``step`` (the next training forward uses ``tau(step)``);
+        returns that temperature. Training needs no call: each training forward advances the step itself."""
+        tau = self.temperature_at(step)
+        self.anneal_step.fill_(int(step))
+        self.temperature.fill_(tau)
+        return tau
 
     def scenes(self, obs: torch.Tensor) -> torch.Tensor:
         """Scene label ``[B]`` of standardised observations ``[B, ...]`` (:func:`~actaim2.modules.mode_selector.scene_labels`
@@ -98,7 +150,7 @@ class ModeSelectorLoss(LossModule):
         label = self.scenes(obs)
         x = td.get((MS, "x_loc")).detach().flatten(1)  # the posterior means: targets, not trained here
         # a scene needs two different samples: minibatches drawn with replacement repeat one
-        eps = td.get(keys.TASK_EMBEDDING).flatten(1)
+        eps = td.get(self.model_keys["task_embedding"]).flatten(1)
         ids = [i for i in torch.unique(label) if len(torch.unique(eps[label == i], dim=0)) > 1]
         if not ids:
             return torch.zeros((), device=obs.device)
@@ -114,22 +166,9 @@ class ModeSelectorLoss(LossModule):
             total = total + 2 * (balanced_plan(cost - cost.min()) * nll).sum()
         return total / len(ids)
 
-    def set_step(self, step: int) -> float:
-        """Anneal the Gumbel-softmax temperature to training step ``step``; returns it."""
-        tau = max(self.min_tau, self.tau0 * math.exp(-self.anneal_rate * step))
-        self.temperature.fill_(tau)
-        return tau
-
-    @property
-    def in_keys(self):
-        return [keys.OBS_FEATURES, keys.TASK_EMBEDDING]
-
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         MS = keys.MODE_SELECTOR
-        missing = [k for k in self.in_keys if tensordict.get(k, None) is None]
-        if missing:
-            raise KeyError(f"ModeSelectorLoss needs {missing} in the tensordict")
-        td = self.model(tensordict.select(*self.in_keys).clone(False))
+        td = self.model(self.model_input(tensordict))
         # the likelihood of the embedding as the networks see it (standardised): sigma_eps in its std
         eps, rec = td.get((MS, "embedding_standardised")), td.get((MS, "generated_standardised"))
         sigma = self.model.config.embedding_scale
@@ -137,14 +176,17 @@ class ModeSelectorLoss(LossModule):
         logits = td.get((MS, "cluster_logits"))
         y_loc, y_scale = td.get((MS, "y_loc")), td.get((MS, "y_scale"))
         kl_y = gaussian_kl(y_loc, y_scale, torch.zeros_like(y_loc), torch.ones_like(y_scale)).sum(-1)
+        tau = self.temperature.detach().clone()
         if self.warmup:
             x_loc, x_scale = td.get((MS, "x_loc")), td.get((MS, "x_scale"))
             kl_x0 = gaussian_kl(x_loc, x_scale, torch.zeros_like(x_loc), torch.ones_like(x_scale)).flatten(1).sum(-1)
             zero = torch.zeros((), device=nll.device)
             return TensorDict({"loss_reconstruction": nll.mean(), "loss_kl_x": kl_x0.mean(), "loss_kl_y": kl_y.mean(),
                                "loss_kl_c": zero, "loss_cluster_balance": zero, "loss_coverage": zero,
-                               "temperature": self.temperature.detach().clone(), "cluster_entropy": zero}, [])
-        c = F.gumbel_softmax(logits, tau=float(self.temperature), hard=False)  # [B, K]
+                               "temperature": tau, "cluster_entropy": zero}, [])
+        c = F.gumbel_softmax(logits, tau=float(tau), hard=False)  # [B, K]
+        if self.training and torch.is_grad_enabled():  # a training step: the schedule moves on
+            self.set_step(int(self.anneal_step) + 1)
         w = c[..., None, None]
         prior_loc = (w * td.get((MS, "prior_loc"))).sum(-3)
         prior_scale = (w * td.get((MS, "prior_scale"))).sum(-3)
@@ -162,6 +204,6 @@ class ModeSelectorLoss(LossModule):
             "loss_cluster_balance": math.log(logits.shape[-1]) - entropy,
             "loss_coverage": self.coverage_weight * self._coverage(td) if self.coverage_weight else
             torch.zeros((), device=nll.device),
-            "temperature": self.temperature.detach().clone(),
+            "temperature": tau,
             "cluster_entropy": entropy.detach(),
         }, batch_size=[])

@@ -23,19 +23,15 @@ import torch
 
 from actaim2 import keys
 from actaim2.evaluation import heatmap_figure, tsne_figure
-from actaim2.modules.action_predictor import (
-    ActionPredictorConfig,
+from actaim2.modules.action_predictor import ActionPredictorConfig, synthetic_keypose_data
+from actaim2.modules.mode_selector import ModeSelectorConfig, synthetic_modes
+from actaim2.trainers import (
+    TrainConfig,
     evaluate_action_predictor,
-    synthetic_keypose_data,
-    train_action_predictor,
-)
-from actaim2.modules.mode_selector import (
-    ModeSelectorConfig,
     evaluate_mode_selector,
-    synthetic_modes,
+    train_action_predictor,
     train_mode_selector,
 )
-from actaim2.training import TrainConfig
 
 SMALL = os.environ.get("ACTAIM2_DOCS_SMALL") == "1"
 OUT = Path(os.environ.get("ACTAIM2_DOCS_OUT", "outputs/docs"))

@@ -35,21 +35,22 @@ from actaim2.collectors import CollectionConfig, IterativeCollector, RandomSampl
 from actaim2.collectors.iterative import make_collection_env
 from actaim2.collectors.training_data import action_predictor_data, mode_selector_data
 from actaim2.evaluation.closed_loop import (
-                       compare_methods,
-                       evaluate_methods,
-                       markdown_tables,
-                       methods_figure,
+    compare_methods,
+    evaluate_methods,
+    markdown_tables,
+    methods_figure,
 )
 from actaim2.evaluation.visual import EpisodeChange, visual_metrics
-from actaim2.modules.action_predictor import ActionPredictorConfig, train_action_predictor
+from actaim2.modules.action_predictor import ActionPredictorConfig
 from actaim2.modules.encoders import MultiViewEncoder, make_image_encoder
-from actaim2.modules.mode_selector import (
-                       ModeSelectorConfig,
-                       evaluate_mode_selector,
-                       train_mode_selector,
-)
+from actaim2.modules.mode_selector import ModeSelectorConfig
 from actaim2.modules.policy import ActAIM2Policy
-from actaim2.training import TrainConfig
+from actaim2.trainers import (
+    TrainConfig,
+    evaluate_mode_selector,
+    train_action_predictor,
+    train_mode_selector,
+)
 
 SMALL = os.environ.get("ACTAIM2_DOCS_SMALL") == "1"
 OUT = Path(os.environ.get("ACTAIM2_DOCS_OUT", "outputs/docs"))

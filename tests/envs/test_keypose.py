@@ -5,7 +5,6 @@ import math
 import pytest
 import torch
 
-from actaim2.collectors import random_unit_quaternions
 from actaim2.envs.keypose import (
     KeyPoses,
     euler_xyz_to_matrix,
@@ -14,6 +13,7 @@ from actaim2.envs.keypose import (
     quat_angle,
     quat_to_euler_xyz,
     quat_to_matrix,
+    random_unit_quaternions,
     slerp,
 )
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-import actaim2.envs  # noqa: F401  (registers the task)
+import actaim2.envs.task  # noqa: F401  (registers the task)
 from actaim2.envs import CATEGORIES, ENV_ID, list_procedural, place_object, procedural_object
 
 pytestmark = pytest.mark.slow

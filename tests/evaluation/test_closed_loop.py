@@ -268,65 +268,6 @@ def test_compare_methods_says_what_is_missing():
         compare_methods(res)
 
 
-@pytest.mark.parametrize("scale", [1.0, 0.02])
-def test_vqvae_mode_selector_separates_synthetic_modes(scale):
-    """Also at the scale of real task embeddings (a std of 0.02 a dimension, features of 1)."""
-    from sklearn.metrics import normalized_mutual_info_score
-
-    from actaim2.modules.mode_selector import synthetic_modes
-    from actaim2.modules.vqvae import VQVAEConfig, train_vqvae_mode_selector
-    from actaim2.training import TrainConfig
-
-    data = synthetic_modes(600, num_modes=3, num_views=2, seed=0)
-    data["task_embedding"] = data["task_embedding"] * scale
-    V, Do = data["obs_features"].shape[-2:]
-    cfg = VQVAEConfig(num_views=V, obs_dim=Do, embedding_dim=data["task_embedding"].shape[-1], num_clusters=3,
-                      hidden=64)
-    model, hist = train_vqvae_mode_selector(data, config=cfg, train=TrainConfig(steps=600, batch_size=64, lr=2e-3,
-                                                                               progress=False))
-    nmi = normalized_mutual_info_score(data[keys.VALIDATION, "mode"].numpy(), model.assign(data).numpy())
-    assert nmi > 0.7
-    assert hist[-1]["loss_reconstruction"] < hist[0]["loss_reconstruction"]
-    gen = model.generate_all(data["obs_features"][:4], sample=False)
-    assert gen.shape == (4, 3, V, cfg.embedding_dim) and torch.isfinite(gen).all()
-    spread = gen.std(1).mean() / data["task_embedding"].std(0).mean()
-    assert 0.3 < spread < 3  # the codes decode to distinct embeddings on the data's own scale
-
-
-@pytest.mark.parametrize("cut", [1, 9], ids=["in the warm-up", "after the codebook"])
-def test_a_vqvae_training_cut_off_resumes_to_the_uninterrupted_model(tmp_path, monkeypatch, cut):
-    """The checkpoint counts both phases' steps: a run stopped after ``cut`` steps and run again ends with
-    the model, and the step count, of one that was never stopped."""
-    from actaim2.modules import vqvae
-    from actaim2.modules.mode_selector import synthetic_modes
-    from actaim2.training import TrainConfig
-
-    data = synthetic_modes(64, num_modes=2, num_views=2, seed=0)
-    V, Do = data["obs_features"].shape[-2:]
-    cfg = vqvae.VQVAEConfig(num_views=V, obs_dim=Do, embedding_dim=data["task_embedding"].shape[-1], num_clusters=2,
-                            hidden=16)
-    train = TrainConfig(steps=20, batch_size=8, progress=False, checkpoint_every=1)  # a 2-step warm-up
-    whole, _ = vqvae.train_vqvae_mode_selector(data, config=cfg, train=train, checkpoint=tmp_path / "whole.pt")
-
-    calls, forward = [0], vqvae.VQVAELoss.forward
-
-    def crash_after_cut(self, td):
-        calls[0] += 1
-        if calls[0] > cut:
-            raise KeyboardInterrupt
-        return forward(self, td)
-
-    monkeypatch.setattr(vqvae.VQVAELoss, "forward", crash_after_cut)
-    with pytest.raises(KeyboardInterrupt):
-        vqvae.train_vqvae_mode_selector(data, config=cfg, train=train, checkpoint=tmp_path / "parts.pt")
-    assert torch.load(tmp_path / "parts.pt", weights_only=False)["step"] == cut
-    monkeypatch.setattr(vqvae.VQVAELoss, "forward", forward)
-    resumed, hist = vqvae.train_vqvae_mode_selector(data, config=cfg, train=train, checkpoint=tmp_path / "parts.pt")
-    a, b = whole.state_dict(), resumed.state_dict()
-    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
-    assert torch.load(tmp_path / "parts.pt", weights_only=False)["step"] == 20 and hist[-1]["step"] == 20
-
-
 def _obs(B=2, V=3, S=16):
     cams = {keys.RGB: torch.randint(0, 255, (B, V, S, S, 3), dtype=torch.uint8),
             keys.DEPTH: torch.full((B, V, S, S, 1), 800, dtype=torch.int16),

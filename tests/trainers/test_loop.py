@@ -5,7 +5,7 @@ import torch
 from tensordict import TensorDict
 
 from actaim2 import keys
-from actaim2.training import TrainConfig, fit
+from actaim2.trainers import TrainConfig, fit
 
 
 class _Seen(torch.nn.Module):

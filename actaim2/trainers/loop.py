@@ -16,9 +16,11 @@ from pathlib import Path
 import torch
 import torch.distributed as dist
 from tensordict import TensorDictBase
+from torch.nn.parallel import DistributedDataParallel
+from torchrl.record.loggers import CSVLogger
 from tqdm import tqdm
 
-from . import keys
+from .. import keys
 
 
 @dataclass
@@ -84,8 +86,6 @@ def make_logger(log_dir: str | os.PathLike | None, name: str):
     """A torchrl CSV logger under ``log_dir`` (None: no logging)."""
     if log_dir is None:
         return None
-    from torchrl.record.loggers import CSVLogger
-
     return CSVLogger(exp_name=name, log_dir=str(log_dir))
 
 
@@ -171,6 +171,8 @@ def fit(model: torch.nn.Module, loss_module: torch.nn.Module, data: TensorDictBa
                              "remove it or give another path")
         for what, entry, given in (("model config", "config", model_config), ("loss config", "loss_config", loss_config)):
             check_resumed(checkpoint, what, state[entry], given or {})
+        if "loss" in state:  # the loss's own state (a temperature schedule); the model's entries next, which win
+            loss_module.load_state_dict(state["loss"])
         model.load_state_dict(state["model"])
         optim.load_state_dict(state["optim"])
         step = int(state["step"])
@@ -181,11 +183,10 @@ def fit(model: torch.nn.Module, loss_module: torch.nn.Module, data: TensorDictBa
         del state
     train_module = _AsDict(loss_module)
     if world > 1:
-        from torch.nn.parallel import DistributedDataParallel as DDP
-
         # find_unused_parameters: phases such as the mode selector's warm-up leave some parameters out
-        train_module = DDP(train_module, device_ids=[device.index] if device.type == "cuda" else None,
-                           find_unused_parameters=True)
+        train_module = DistributedDataParallel(train_module,
+                                               device_ids=[device.index] if device.type == "cuda" else None,
+                                               find_unused_parameters=True)
     gen = torch.Generator().manual_seed(config.seed * 1000 + rank * 7919 + step)
     if world == 1 and saved_draws is not None:  # one process: resume its draws exactly
         gen.set_state(saved_draws)
@@ -202,7 +203,8 @@ def fit(model: torch.nn.Module, loss_module: torch.nn.Module, data: TensorDictBa
 
     def _save():
         if checkpoint is not None and rank == 0:
-            save_checkpoint(checkpoint, {"model": model.state_dict(), "optim": optim.state_dict(), "step": step,
+            save_checkpoint(checkpoint, {"model": model.state_dict(), "loss": loss_module.state_dict(),
+                                         "optim": optim.state_dict(), "step": step,
                                          "history": history, "config": model_config or {},
                                          "loss_config": _plain(loss_config or {}),
                                          "generator": gen.get_state(),
