@@ -306,11 +306,9 @@ class TrajectoryDataset:
             return TensorDict.load_memmap(path, mode="r")
         except DatasetError as e:
             raise self._damage(record_id, str(e)) from None
-        except OSError as e:
-            if e.errno in _RESOURCE_ERRNOS:  # this process is out of maps, descriptors or memory: not damage
+        except (OSError, RuntimeError, ValueError, KeyError, TypeError) as e:  # changed since the check
+            if isinstance(e, OSError) and e.errno in _RESOURCE_ERRNOS:  # the reader is out of maps or memory
                 raise
-            raise self._damage(record_id, f"unreadable by tensordict ({type(e).__name__}: {e})") from None
-        except (RuntimeError, ValueError, KeyError, TypeError) as e:  # changed since the check
             raise self._damage(record_id, f"unreadable by tensordict ({type(e).__name__}: {e})") from None
 
     def stack(self, record_ids: Iterable[str], select: Iterable | None = None, *, checksums: bool = False) -> TensorDict:
